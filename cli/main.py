@@ -1,0 +1,97 @@
+"""Entry point of the ``flair-rec`` command.
+
+Each area lives in its own module that exposes ``register(app, bench_app)``;
+this file only assembles them and turns user errors into one-line messages:
+
+    error: items.parquet: column 'embedding' row 17 has 29 values, expected 30
+
+with exit code 2 (usage) or 1 (runtime). ``--debug`` re-raises to show the
+traceback.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from typing import Annotated
+
+import typer
+
+from flair_rec import __version__
+from flair_rec.errors import FlairError
+
+app = typer.Typer(
+    name="flair-rec",
+    help="FLAIR: listwise RL retrieval for recommendation over huge catalogs.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+bench_app = typer.Typer(help="Performance benchmarks (results go to benchmarks/RESULTS.md).",
+                        no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+
+# Modules under flair_rec.cli that add commands; each defines register(app, bench_app).
+COMMAND_MODULES = [
+    "catalog",
+]
+
+_state = {"debug": False}
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"flair-rec {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Show the version.")
+    ] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks of errors.")] = False,
+) -> None:
+    _state["debug"] = debug
+
+
+for _name in COMMAND_MODULES:
+    importlib.import_module(f"flair_rec.cli.{_name}").register(app, bench_app)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the CLI; user errors become ``error: ...`` and an exit code."""
+    args = sys.argv[1:] if argv is None else argv
+    debug = "--debug" in args
+    try:
+        app(args=args, standalone_mode=False)
+    except SystemExit:
+        raise
+    except FlairError as exc:
+        if debug:
+            raise
+        typer.echo(f"error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        sys.exit(130)
+    except Exception as exc:  # noqa: BLE001 - last resort: never a traceback without --debug
+        import click
+
+        if isinstance(exc, click.exceptions.Exit):
+            sys.exit(exc.exit_code)
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            sys.exit(exc.exit_code)
+        if isinstance(exc, click.exceptions.Abort):
+            typer.echo("aborted", err=True)
+            sys.exit(1)
+        if debug:
+            raise
+        typer.echo(f"error: {type(exc).__name__}: {exc} (run with --debug for the traceback)",
+                   err=True)
+        sys.exit(1)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,1 @@
+"""gymnasium environments of flair-rec (imported as ``flair_rec.envs``)."""

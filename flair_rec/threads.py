@@ -1,0 +1,64 @@
+"""Deliberate thread settings.
+
+torch, faiss (OpenMP) and onnxruntime each default to one thread per core and
+oversubscribe a small machine when they run in one process. We set their
+counts on purpose:
+
+* training: torch gets ``n`` intra-op threads, faiss gets 1 (its searches are
+  tiny batches where OpenMP start-up costs more than it saves);
+* serving: onnxruntime sessions get 1 intra-op thread per session, faiss 1,
+  so per-request latency is not spent waking thread pools;
+* benchmarks of batched throughput may raise faiss to all cores.
+
+``configure_threads`` is idempotent and imports only what is installed.
+"""
+
+from __future__ import annotations
+
+import os
+
+DEFAULT_THREADS = 1
+
+
+def configure_threads(torch_threads: int | None = None, faiss_threads: int = 1) -> None:
+    """Set thread counts for torch (if imported/installed) and faiss.
+
+    ``torch_threads=None`` leaves torch at ``min(2, cores)``.
+    """
+    cores = os.cpu_count() or 1
+    try:
+        import faiss
+
+        faiss.omp_set_num_threads(max(1, faiss_threads))
+    except ImportError:  # pragma: no cover - faiss is a hard dependency
+        pass
+    if torch_threads is None:
+        torch_threads = min(2, cores)
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is not None:
+        import sys
+
+        # Only touch torch if the caller already uses it: never import it on
+        # the serving path.
+        if "torch" in sys.modules:
+            import torch
+
+            torch.set_num_threads(max(1, torch_threads))
+            try:
+                torch.set_num_interop_threads(1)
+            except RuntimeError:
+                # Only settable before the first parallel op; keep what is set.
+                pass
+
+
+def onnx_session_options(intra_op_threads: int = 1):
+    """onnxruntime ``SessionOptions`` tuned for per-request latency."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = intra_op_threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return options

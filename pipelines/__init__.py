@@ -1,0 +1,1 @@
+"""Multi-step offline pipelines and experiment grids (imported as ``flair_rec.pipelines``)."""

@@ -1,0 +1,1 @@
+"""Serving: model bundles, ``Recommender`` and the HTTP app. Never imports torch."""
