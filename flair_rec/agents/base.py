@@ -1,0 +1,320 @@
+"""The agent interface: ``Decision``, ``EnvSpec``, ``AgentConfig`` and the ``Agent`` protocol.
+
+Every agent in ``flair_rec.agents`` takes an ``EnvSpec`` (what the environment
+looks like), an ``AgentConfig`` (hyper-parameters, Table 1 defaults for RecSim)
+and a seed, and offers the same small interface to the training loop, to export
+and to rollout code:
+
+* ``act(obs, explore=..., step=...) -> Decision``: queries, candidates, scores,
+  the executed actions and (when they are computable) their propensities;
+* ``update(batch) -> dict[str, float]``: one gradient step of every network,
+  metrics with namespaced keys (``losses/selection``, ``losses/critic_0``...);
+* ``state_dict()`` / ``load_state_dict()``: everything needed to resume,
+  target networks, optimisers and the exploration RNG included;
+* ``retrieval_module()`` / ``selection_module()``: the torch modules export
+  turns into ``actor.onnx`` / ``selection.onnx``.
+
+This module does not import torch so that the training loop and the CLI can
+read specs and configs cheaply; the agents themselves do.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from flair_rec.errors import ConfigError
+
+if TYPE_CHECKING:  # pragma: no cover
+    import torch
+
+    from flair_rec.replay import Batch
+
+
+@dataclass
+class Decision:
+    """What an agent decided for a batch of B observations."""
+
+    actions: np.ndarray
+    """Executed actions: discrete ``(B, m)`` int64 catalog positions; continuous ``(B, A)``
+    float32."""
+    queries: np.ndarray | None
+    """``(B, q, D)`` float32 retrieval queries after exploration noise (q = k for FLAIR,
+    1 for the k-NN baselines); ``None`` for agents without retrieval (DQN oracle). This is
+    what the replay buffer stores in ``queries``."""
+    candidate_ids: np.ndarray | None
+    """``(B, k)`` int64 catalog positions of the retrieved candidates (discrete envs)."""
+    candidate_scores: np.ndarray | None
+    """``(B, k)`` float32 selection-Q score of each candidate."""
+    slate_pscore: np.ndarray | None
+    """``(B,)`` float64 probability of the whole slate under the acting policy; ``None``
+    when query noise was used (no computable marginal) and in continuous envs."""
+    pscore_item_position: np.ndarray | None
+    """``(B, m)`` float64 marginal probability of each slate item at its position."""
+    epsilon: float = 0.0
+    """ε of the ε-mixing used for this decision (0 when greedy)."""
+    query_noise: float = 0.0
+    """Standard deviation of the Gaussian query noise used (0 when none)."""
+
+
+@dataclass(frozen=True, eq=False)
+class EnvSpec:
+    """The shape of an environment as the agents see it (built by the training loop)."""
+
+    obs_shape: tuple[int, ...]
+    """Observation shape of one env, e.g. ``(30,)`` RecSim, ``(8, 8, 3)`` MineWorld."""
+    discrete: bool
+    """True when actions are catalog positions (RecSim, MineWorld)."""
+    representations: np.ndarray | None
+    """``(N, D)`` float32 action representations of a discrete env; ``None`` if continuous."""
+    action_dim: int
+    """D: representation dimension (discrete) or continuous action dimension."""
+    slate_size: int = 1
+    """m: items per executed action (1 = the paper's setting)."""
+    obs_encoder: bool = False
+    """Embed grid cells before the MLPs (MineWorld; Table 1 "obs encoder applied")."""
+    action_low: tuple[float, ...] | None = None
+    """Lower bound of a continuous action (Box.low); ``None`` for discrete envs."""
+    action_high: tuple[float, ...] | None = None
+    """Upper bound of a continuous action (Box.high); ``None`` for discrete envs."""
+
+    def __post_init__(self) -> None:
+        if self.discrete:
+            if self.representations is None:
+                raise ConfigError("EnvSpec: a discrete env needs representations (N, D)")
+            reps = np.ascontiguousarray(self.representations, dtype=np.float32)
+            if reps.ndim != 2 or reps.shape[1] != self.action_dim:
+                raise ConfigError(
+                    f"EnvSpec: representations shape {reps.shape} does not match "
+                    f"action_dim={self.action_dim}"
+                )
+            if not np.isfinite(reps).all():
+                raise ConfigError("EnvSpec: representations contain NaN or inf")
+            object.__setattr__(self, "representations", reps)
+            if not 1 <= self.slate_size <= reps.shape[0]:
+                raise ConfigError(
+                    f"EnvSpec: slate_size={self.slate_size} must be in 1..{reps.shape[0]}"
+                )
+        else:
+            if self.slate_size != 1:
+                raise ConfigError("EnvSpec: continuous envs have slate_size 1")
+            low = self.action_low or (-1.0,) * self.action_dim
+            high = self.action_high or (1.0,) * self.action_dim
+            if len(low) != self.action_dim or len(high) != self.action_dim:
+                raise ConfigError(
+                    f"EnvSpec: action bounds have {len(low)}/{len(high)} values, "
+                    f"expected action_dim={self.action_dim}"
+                )
+            object.__setattr__(self, "action_low", tuple(float(v) for v in low))
+            object.__setattr__(self, "action_high", tuple(float(v) for v in high))
+
+    @classmethod
+    def from_env(cls, env: Any) -> EnvSpec:
+        """Build the spec from a gymnasium env (a single env or a ``VectorEnv``)."""
+        import gymnasium as gym
+
+        obs_space = getattr(env, "single_observation_space", env.observation_space)
+        act_space = getattr(env, "single_action_space", env.action_space)
+        unwrapped = getattr(env, "unwrapped", env)
+        obs_shape = tuple(int(v) for v in obs_space.shape)
+        if isinstance(act_space, gym.spaces.Box):
+            return cls(
+                obs_shape=obs_shape,
+                discrete=False,
+                representations=None,
+                action_dim=int(np.prod(act_space.shape)),
+                obs_encoder=bool(getattr(unwrapped, "obs_encoder", len(obs_shape) == 3)),
+                action_low=tuple(np.asarray(act_space.low, dtype=np.float64).ravel().tolist()),
+                action_high=tuple(np.asarray(act_space.high, dtype=np.float64).ravel().tolist()),
+            )
+        reps = getattr(unwrapped, "action_representations", None)
+        if reps is None and hasattr(env, "get_attr"):
+            reps = env.get_attr("action_representations")[0]
+        if reps is None:
+            raise ConfigError(
+                f"{type(unwrapped).__name__}: discrete env has no action_representations"
+            )
+        reps = np.asarray(reps, dtype=np.float32)
+        if isinstance(act_space, gym.spaces.Discrete):
+            slate_size = 1
+        elif isinstance(act_space, gym.spaces.MultiDiscrete):
+            slate_size = int(np.prod(act_space.shape))
+        else:
+            raise ConfigError(f"unsupported action space {act_space!r}")
+        return cls(
+            obs_shape=obs_shape,
+            discrete=True,
+            representations=reps,
+            action_dim=int(reps.shape[1]),
+            slate_size=slate_size,
+            obs_encoder=bool(getattr(unwrapped, "obs_encoder", len(obs_shape) == 3)),
+        )
+
+    @property
+    def state_dim(self) -> int:
+        """S: flattened observation size (what exported modules take)."""
+        return int(np.prod(self.obs_shape))
+
+    @property
+    def num_items(self) -> int:
+        """N: catalog size (0 for continuous envs)."""
+        return 0 if self.representations is None else int(self.representations.shape[0])
+
+    @property
+    def action_shape(self) -> tuple[int, ...]:
+        """Shape of one stored action: ``(m,)`` positions or ``(A,)`` continuous."""
+        return (self.slate_size,) if self.discrete else (self.action_dim,)
+
+    @property
+    def action_dtype(self) -> np.dtype:
+        """dtype of a stored action: int64 positions or float32 continuous actions."""
+        return np.dtype(np.int64) if self.discrete else np.dtype(np.float32)
+
+    def query_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-dimension ``(low, high)`` of the query space: the range of the representations
+        (discrete) or the action box (continuous); queries are squashed and clipped into it."""
+        if self.discrete:
+            assert self.representations is not None
+            low = self.representations.min(axis=0)
+            high = self.representations.max(axis=0)
+            high = np.where(high - low < 1e-6, low + 1e-6, high)
+            return low.astype(np.float32), high.astype(np.float32)
+        return (
+            np.asarray(self.action_low, dtype=np.float32),
+            np.asarray(self.action_high, dtype=np.float32),
+        )
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Agent hyper-parameters; defaults are Table 1 of the paper for RecSim."""
+
+    k: int = 4
+    """Candidate list length: number of retrieved candidates per decision."""
+    gamma: float = 0.99
+    """Discount factor of every TD target."""
+    tau: float = 0.005
+    """Polyak factor of the target networks (target <- tau*online + (1-tau)*target)."""
+    batch_size: int = 256
+    """Transitions per gradient update (the training loop samples this many)."""
+    lr: float = 1e-3
+    """Adam learning rate of the selection Q-network."""
+    actor_lr: float = 1e-4
+    """Adam learning rate of the retrieval actors (Table 1 "WOLP actor lr")."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the retrieval critics and the list encoder ("WOLP critic lr")."""
+    selection_hidden: tuple[int, ...] = (64, 32)
+    """Hidden sizes of the selection Q MLP (Table 1 "Q-network hidden dimension")."""
+    actor_hidden: tuple[int, ...] = (256, 256, 256)
+    """Hidden sizes of each cascaded actor MLP (3 hidden = the paper's 4-layer MLP)."""
+    critic_hidden: tuple[int, ...] = (256,)
+    """Hidden sizes of each cascaded critic MLP (1 hidden = the paper's 2-layer MLP)."""
+    list_encoder: str = "deepset"
+    """List encoder shared by actors and critics: deepset | bilstm | transformer | identity
+    (identity = FLAIR w/o cascading: no list input)."""
+    encoder_dim: int = 64
+    """Width of the list encoder's hidden layers and of its output summary."""
+    init: str = "xavier"
+    """Weight init: xavier (uniform, zero bias) | gaussian (N(0, init_std)) |
+    xavier+gaussian (xavier hidden layers, N(0, init_std) output layers)."""
+    init_std: float = 0.01
+    """Standard deviation of the Gaussian init."""
+    query_noise_start: float = 0.2
+    """Std of the Gaussian noise added to queries at step 0, in units of the query range."""
+    query_noise_end: float = 0.02
+    """Std of the query noise after ``query_noise_decay`` env steps."""
+    query_noise_decay: int = 200_000
+    """Env steps of the linear query-noise decay ("actor decay")."""
+    epsilon_start: float = 0.2
+    """ε of the ε-mixing selection exploration at step 0."""
+    epsilon_end: float = 0.01
+    """ε after ``epsilon_decay`` env steps."""
+    epsilon_decay: int = 200_000
+    """Env steps of the linear ε decay ("critic decay")."""
+    exploration_pool: str = "candidates"
+    """Pool of the ε-mixing draws: candidates (the retrieved k) | catalog (all items)."""
+    index_kind: str = "flat"
+    """faiss index over the representations: flat | hnsw | ivf | auto."""
+    obs_embed_dim: int = 8
+    """MineWorld observation encoder: size of each grid cell's embedding."""
+    obs_hidden: int = 128
+    """MineWorld observation encoder: width of the state feature after the cell embeddings."""
+    oracle_chunk: int = 65_536
+    """DQN oracle: catalog items scored per chunk (bounds memory of whole-catalog scoring)."""
+    grad_clip: float = 10.0
+    """Max global gradient norm of every optimiser step (0 = no clipping)."""
+
+    def __post_init__(self) -> None:
+        checks = [
+            ("k", self.k >= 1, self.k),
+            ("gamma", 0.0 <= self.gamma <= 1.0, self.gamma),
+            ("tau", 0.0 < self.tau <= 1.0, self.tau),
+            ("batch_size", self.batch_size >= 1, self.batch_size),
+            ("list_encoder", self.list_encoder in LIST_ENCODERS, self.list_encoder),
+            ("init", self.init in INITS, self.init),
+            ("exploration_pool", self.exploration_pool in ("candidates", "catalog"),
+             self.exploration_pool),
+            ("index_kind", self.index_kind in ("flat", "hnsw", "ivf", "auto"), self.index_kind),
+            ("encoder_dim", self.encoder_dim >= 1, self.encoder_dim),
+            ("epsilon_start", 0.0 <= self.epsilon_start <= 1.0, self.epsilon_start),
+            ("epsilon_end", 0.0 <= self.epsilon_end <= 1.0, self.epsilon_end),
+            ("query_noise_start", self.query_noise_start >= 0.0, self.query_noise_start),
+            ("query_noise_end", self.query_noise_end >= 0.0, self.query_noise_end),
+        ]
+        for name, ok, value in checks:
+            if not ok:
+                raise ConfigError(f"agent.{name}: invalid value {value!r}")
+        for name in ("selection_hidden", "actor_hidden", "critic_hidden"):
+            value = getattr(self, name)
+            value = tuple(int(v) for v in value)
+            if any(v < 1 for v in value):
+                raise ConfigError(f"agent.{name}: hidden sizes must be >= 1, got {value!r}")
+            object.__setattr__(self, name, value)
+
+    def replace(self, **changes: Any) -> AgentConfig:
+        """A copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **changes)
+
+
+LIST_ENCODERS = ("deepset", "bilstm", "transformer", "identity")
+INITS = ("xavier", "gaussian", "xavier+gaussian")
+
+
+@runtime_checkable
+class Agent(Protocol):
+    """What the training loop, export and rollouts use of an agent."""
+
+    config: AgentConfig
+    spec: EnvSpec
+    query_shape: tuple[int, ...] | None
+    """Shape of ``Decision.queries`` per row (the replay buffer's ``query_shape``)."""
+
+    def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
+        """Decide for ``obs`` (B, *obs_shape); ``step`` (env steps so far) drives decays."""
+        ...
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One gradient step of every network on ``batch``; returns metrics."""
+        ...
+
+    def state_dict(self) -> dict:
+        """Networks, target networks, optimisers and exploration RNG state."""
+        ...
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what ``state_dict`` returned."""
+        ...
+
+    def retrieval_module(self) -> torch.nn.Module:
+        """state (B, S) float32 -> queries (B, q, D) float32, deterministic."""
+        ...
+
+    def selection_module(self) -> torch.nn.Module:
+        """state (B, S), items (B, n, D) -> scores (B, n)."""
+        ...
+
+
+__all__ = ["Agent", "AgentConfig", "Decision", "EnvSpec", "INITS", "LIST_ENCODERS"]
