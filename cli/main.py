@@ -34,6 +34,7 @@ app.add_typer(bench_app, name="bench")
 # Modules under flair_rec.cli that add commands; each defines register(app, bench_app).
 COMMAND_MODULES = [
     "catalog",
+    "pipeline",
 ]
 
 _state = {"debug": False}

@@ -1,0 +1,110 @@
+"""``flair-rec pipeline`` and ``flair-rec experiment``: offline pipelines and experiment grids."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from flair_rec.pipelines.experiment import (
+    EXECUTORS,
+    expand_grid,
+    load_experiment_config,
+    run_experiment,
+)
+from flair_rec.pipelines.offline import STEPS, load_pipeline_config, run_pipeline
+from flair_rec.pipelines.report import write_report
+
+pipeline_app = typer.Typer(
+    help="Offline pipeline: catalog → index → train → export → evaluate.", no_args_is_help=True
+)
+experiment_app = typer.Typer(
+    help="Experiment grids (agents × envs × seeds) and their reports.", no_args_is_help=True
+)
+
+ConfigPath = Annotated[Path, typer.Argument(help="Config TOML.", exists=True, dir_okay=False)]
+
+
+@pipeline_app.command("run")
+def pipeline_run(
+    config: ConfigPath,
+    out: Annotated[
+        Path | None, typer.Option(help="Run folder (default runs/<config name>).")
+    ] = None,
+    from_step: Annotated[
+        str | None, typer.Option("--from", help=f"Re-run from this step: {', '.join(STEPS)}.")
+    ] = None,
+) -> None:
+    """Run the pipeline; unchanged steps are skipped, a changed one re-runs from there on."""
+    settings = load_pipeline_config(config)
+    out = out or Path("runs") / config.stem
+    result = run_pipeline(settings, out, from_step=from_step, echo=typer.echo)
+    ran = [o.name for o in result.outcomes if o.status == "ran"]
+    typer.echo(
+        f"pipeline done in {out}: ran {', '.join(ran) or 'nothing'}; "
+        f"skipped {len(result.outcomes) - len(ran)} unchanged step(s)"
+    )
+    report = out / "evaluate" / "report.json"
+    if report.exists():
+        typer.echo(f"offline evaluation report: {report}")
+
+
+@experiment_app.command("run")
+def experiment_run(
+    config: ConfigPath,
+    seeds: Annotated[
+        int | None, typer.Option(help="Seeds per (env, agent); default from config.")
+    ] = None,
+    executor: Annotated[str, typer.Option(help=f"One of {', '.join(EXECUTORS)}.")] = "local",
+    address: Annotated[str | None, typer.Option(help="Ray cluster address (ray executor).")] = None,
+    budget: Annotated[float, typer.Option(help="Scale factor on every run's step budget.")] = 1.0,
+    workers: Annotated[int | None, typer.Option(help="Parallel runs (local executor).")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Experiment folder (default runs/<name>).")
+    ] = None,
+    dry_run: Annotated[bool, typer.Option(help="List the runs and exit.")] = False,
+) -> None:
+    """Run every unfinished run of the grid; finished runs are skipped, interrupted ones resumed."""
+    settings = load_experiment_config(config)
+    name = settings["experiment"].get("name", config.stem)
+    out = out or Path("runs") / name
+    if dry_run:
+        for run in expand_grid(settings, seeds=seeds, budget=budget):
+            typer.echo(f"{run.key}: {run.steps} steps")
+        return
+    outcomes = run_experiment(
+        settings,
+        out,
+        seeds=seeds,
+        budget=budget,
+        executor=executor,
+        workers=workers,
+        address=address,
+        echo=typer.echo,
+    )
+    failed = [o for o in outcomes if o.status == "failed"]
+    typer.echo(
+        f"experiment {name}: {len(outcomes) - len(failed)}/{len(outcomes)} runs finished in {out}"
+    )
+    if failed:
+        for outcome in failed:
+            typer.echo(f"  failed {outcome.key}: {outcome.message}", err=True)
+        raise typer.Exit(1)
+
+
+@experiment_app.command("report")
+def experiment_report(
+    exp_dir: Annotated[
+        Path, typer.Argument(help="Experiment folder.", exists=True, file_okay=False)
+    ],
+    out: Annotated[Path | None, typer.Option(help="Where to write PNGs and report.md.")] = None,
+) -> None:
+    """Learning curves (mean ± std over seeds) per env and a Markdown results table."""
+    for path in write_report(exp_dir, out):
+        typer.echo(f"wrote {path}")
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    app.add_typer(pipeline_app, name="pipeline")
+    app.add_typer(experiment_app, name="experiment")

@@ -1,0 +1,282 @@
+"""The offline pipeline: catalog → validate → index → train → export → collect → evaluate.
+
+Each step writes into its own folder of the pipeline run (``OUT/<step>/``)
+and records a *digest* of everything that determines its output: its own
+settings and the digests of the steps it reads from. A re-run skips a step
+whose digest is unchanged and whose outputs are still there; a changed
+setting changes that step's digest, and therefore every later digest, so the
+pipeline re-runs from that step on. ``--from STEP`` forces a re-run from STEP.
+
+A step runs the same ``flair-rec`` command a user would type (see
+``flair_rec.pipelines.commands``); a failure stops the pipeline with a
+message that names the step and repeats the command's own one-line error.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from flair_rec.errors import ConfigError, FlairError
+from flair_rec.pipelines.commands import run_flair_rec, set_args
+from flair_rec.utils import atomic_path, atomic_write_json, sha256_file
+
+STEPS = ("catalog", "validate", "index", "train", "export", "collect", "evaluate")
+DIGEST_FILE = "step.json"
+
+
+class PipelineError(FlairError):
+    """A pipeline step failed; the message names the step."""
+
+
+@dataclass(frozen=True)
+class Step:
+    """One pipeline step: its name, the steps it reads, and how to run it."""
+
+    name: str
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]  # paths relative to the step folder that must exist after it ran
+    # Returns the flair-rec arguments to run, or a callable doing the work in-process.
+    build_args: Callable[[dict[str, Any], dict[str, Path]], list[str] | Callable[[], None]]
+
+
+def _catalog_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
+    out = dirs["catalog"] / "items.parquet"
+    if "path" in settings:
+        # A user catalog: copied in, so the run folder holds every input it used.
+        return lambda: _copy_catalog(Path(settings["path"]), out)
+    return [
+        "catalog",
+        "synth",
+        "--items",
+        str(settings.get("items", 10_000)),
+        "--dim",
+        str(settings.get("dim", 30)),
+        "--seed",
+        str(settings.get("seed", 0)),
+        "--out",
+        str(out),
+    ]
+
+
+def _copy_catalog(source: Path, out: Path) -> None:
+    if not source.is_file():
+        raise PipelineError(f"pipeline step 'catalog': {source}: no such catalog file")
+    with atomic_path(out) as tmp:
+        shutil.copyfile(source, tmp)
+
+
+def _validate_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
+    return ["catalog", "validate", str(dirs["catalog"] / "items.parquet")]
+
+
+def _index_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
+    return [
+        "catalog",
+        "index",
+        str(dirs["catalog"] / "items.parquet"),
+        "--out",
+        str(dirs["index"]),
+        "--kind",
+        str(settings.get("kind", "auto")),
+    ]
+
+
+def _train_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
+    args = [
+        "train",
+        "--catalog",
+        str(dirs["catalog"] / "items.parquet"),
+        "--agent",
+        str(settings.get("agent", "flair")),
+        "--steps",
+        str(settings.get("steps", 20_000)),
+        "--seed",
+        str(settings.get("seed", 0)),
+        "--out",
+        str(dirs["train"]),
+        "--no-progress",
+    ]
+    return args + set_args(settings.get("set", {}))
+
+
+def _export_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
+    return ["export", str(dirs["train"]), "--out", str(dirs["export"] / "bundle")]
+
+
+def _collect_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
+    args = [
+        "collect",
+        str(dirs["export"] / "bundle"),
+        "--env",
+        "recsim",
+        "--catalog",
+        str(dirs["catalog"] / "items.parquet"),
+        "--episodes",
+        str(settings.get("episodes", 50)),
+        "--epsilon",
+        str(settings.get("epsilon", 0.2)),
+        "--seed",
+        str(settings.get("seed", 1)),
+        "--out",
+        str(dirs["collect"] / "log"),
+    ]
+    if settings.get("freeze_interests", False):
+        args.append("--freeze-interests")
+    return args
+
+
+def _evaluate_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
+    return [
+        "evaluate",
+        "--logs",
+        str(dirs["collect"] / "log"),
+        "--policy",
+        str(dirs["export"] / "bundle"),
+        "--estimators",
+        ",".join(settings.get("estimators", ["ips", "snips", "dm", "dr"])),
+        "--bootstrap",
+        str(settings.get("bootstrap", 200)),
+        "--out",
+        str(dirs["evaluate"] / "report.json"),
+    ]
+
+
+PIPELINE: tuple[Step, ...] = (
+    Step("catalog", (), ("items.parquet",), _catalog_args),
+    Step("validate", ("catalog",), (), _validate_args),
+    Step("index", ("catalog",), ("index.faiss", "manifest.json"), _index_args),
+    Step("train", ("catalog",), ("summary.json",), _train_args),
+    Step("export", ("train",), ("bundle/manifest.json",), _export_args),
+    Step("collect", ("export", "catalog"), ("log",), _collect_args),
+    Step("evaluate", ("collect", "export"), ("report.json",), _evaluate_args),
+)
+
+
+@dataclass
+class StepOutcome:
+    name: str
+    status: str  # "ran" | "skipped"
+    seconds: float
+    digest: str
+
+
+@dataclass
+class PipelineResult:
+    out_dir: Path
+    outcomes: list[StepOutcome] = field(default_factory=list)
+
+    def status(self, step: str) -> str:
+        return next(o.status for o in self.outcomes if o.name == step)
+
+
+def load_pipeline_config(path: Path) -> dict[str, Any]:
+    """Read a pipeline TOML; unknown sections are refused with their names."""
+    try:
+        config = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such pipeline config") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    unknown = sorted(set(config) - set(STEPS) - {"pipeline"})
+    if unknown:
+        raise ConfigError(
+            f"{path}: unknown section(s) {', '.join(unknown)}; valid: pipeline, {', '.join(STEPS)}"
+        )
+    return config
+
+
+def _digest(step: Step, settings: dict[str, Any], input_digests: list[str]) -> str:
+    if step.name == "catalog" and "path" in settings and Path(settings["path"]).is_file():
+        # A user catalog is an input by content, not by name.
+        settings = {**settings, "sha256": sha256_file(settings["path"])}
+    payload = json.dumps(
+        {"step": step.name, "settings": settings, "inputs": input_digests}, sort_keys=True
+    )
+    return hashlib.sha256(payload.encode()).hexdigest()
+
+
+def _recorded_digest(step_dir: Path) -> str | None:
+    try:
+        return json.loads((step_dir / DIGEST_FILE).read_text())["digest"]
+    except (FileNotFoundError, KeyError, json.JSONDecodeError):
+        return None
+
+
+def run_pipeline(
+    config: dict[str, Any],
+    out_dir: Path,
+    *,
+    from_step: str | None = None,
+    echo: Callable[[str], None] = lambda _msg: None,
+) -> PipelineResult:
+    """Run (or resume) the pipeline described by ``config`` into ``out_dir``."""
+    if from_step is not None and from_step not in STEPS:
+        raise ConfigError(f"--from {from_step!r}: unknown step; valid: {', '.join(STEPS)}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dirs = {step.name: out_dir / step.name for step in PIPELINE}
+    digests: dict[str, str] = {}
+    forced = False
+    result = PipelineResult(out_dir)
+    for step in PIPELINE:
+        settings = dict(config.get(step.name, {}))
+        digest = _digest(step, settings, [digests[name] for name in step.inputs])
+        digests[step.name] = digest
+        step_dir = dirs[step.name]
+        forced = forced or step.name == from_step
+        outputs_there = all((step_dir / rel).exists() for rel in step.outputs)
+        if not forced and _recorded_digest(step_dir) == digest and outputs_there:
+            echo(f"[{step.name}] unchanged, skipped")
+            result.outcomes.append(StepOutcome(step.name, "skipped", 0.0, digest))
+            continue
+        if step_dir.exists():
+            _clear(step_dir)
+        step_dir.mkdir(parents=True, exist_ok=True)
+        args = step.build_args(settings, dirs)
+        started = time.perf_counter()
+        if callable(args):
+            echo(f"[{step.name}] in-process")
+            args()
+            args = []
+        else:
+            echo(f"[{step.name}] flair-rec {' '.join(args)}")
+            threads = int(config.get("pipeline", {}).get("threads", 1))
+            outcome = run_flair_rec(args, threads=threads, log_file=step_dir / "command.log")
+            if outcome.returncode != 0:
+                raise PipelineError(
+                    f"pipeline step '{step.name}' failed ({outcome.error_line}); "
+                    f"full output in {step_dir / 'command.log'}"
+                )
+        seconds = time.perf_counter() - started
+        missing = [rel for rel in step.outputs if not (step_dir / rel).exists()]
+        if missing:
+            raise PipelineError(
+                f"pipeline step '{step.name}' did not produce {', '.join(missing)} in {step_dir}"
+            )
+        atomic_write_json(
+            step_dir / DIGEST_FILE,
+            {
+                "step": step.name,
+                "digest": digest,
+                "settings": settings,
+                "seconds": round(seconds, 3),
+                "command": ["flair-rec", *args],
+            },
+        )
+        # A step that ran invalidates everything after it, even if their
+        # digests happen to match (their inputs were rewritten).
+        forced = True
+        result.outcomes.append(StepOutcome(step.name, "ran", seconds, digest))
+    return result
+
+
+def _clear(step_dir: Path) -> None:
+    shutil.rmtree(step_dir)

@@ -1,0 +1,213 @@
+"""Experiment reports: learning curves (PNG) and a Markdown results table.
+
+Reads every ``EXP/<env>/<agent>/seed-<s>/`` run folder of an experiment grid:
+the evaluation rows of its ``episodes.parquet`` (``eval = true``) give one
+learning curve per run (mean evaluation return at each ``global_step``), and
+its ``summary.json`` gives the random-policy and reference returns of the env.
+Per env and agent the curves are averaged over seeds (mean ± std shading, as
+in Figure 4 of the paper).
+
+Table columns per (env, agent): final return mean ± std over seeds, area
+under the curve (mean return over the evaluation points, i.e. the
+step-weighted trapezoid normalised by the step range), and steps to reach 80%
+of the reference return (first evaluation at or above it; mean over the seeds
+that reached it, with the count).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from flair_rec.errors import FlairError
+from flair_rec.utils import atomic_path, atomic_write_text
+
+REFERENCE_FRACTION = 0.8
+
+
+@dataclass
+class Curve:
+    """Evaluation returns of one run: ``returns[i]`` at ``steps[i]``."""
+
+    steps: np.ndarray
+    returns: np.ndarray
+
+
+@dataclass
+class AgentResult:
+    env: str
+    agent: str
+    curves: dict[int, Curve] = field(default_factory=dict)  # seed -> curve
+
+
+@dataclass
+class EnvResult:
+    env: str
+    agents: dict[str, AgentResult] = field(default_factory=dict)
+    random_return: float | None = None
+    reference_return: float | None = None
+
+
+def read_curve(run_dir: Path) -> Curve | None:
+    """The evaluation learning curve of one run, or None if it has no evaluations yet."""
+    path = Path(run_dir) / "episodes.parquet"
+    if not path.exists():
+        return None
+    table = pq.read_table(path, columns=["global_step", "return", "eval"])
+    table = table.filter(pc.equal(table["eval"], True))
+    if table.num_rows == 0:
+        return None
+    steps = table["global_step"].to_numpy()
+    returns = table["return"].to_numpy().astype(np.float64)
+    unique_steps, inverse = np.unique(steps, return_inverse=True)
+    means = np.bincount(inverse, weights=returns) / np.bincount(inverse)
+    return Curve(unique_steps.astype(np.int64), means)
+
+
+def _summary_value(summary: dict, *names: str) -> float | None:
+    for name in names:
+        value = summary.get(name)
+        if isinstance(value, (int, float)) and math.isfinite(value):
+            return float(value)
+    return None
+
+
+def collect_results(exp_dir: Path) -> dict[str, EnvResult]:
+    """Walk ``EXP/<env>/<agent>/seed-*/`` and read every run's curve and anchors."""
+    exp_dir = Path(exp_dir)
+    if not exp_dir.is_dir():
+        raise FlairError(f"{exp_dir}: no such experiment folder")
+    results: dict[str, EnvResult] = {}
+    for run_dir in sorted(exp_dir.glob("*/*/seed-*")):
+        env, agent = run_dir.parent.parent.name, run_dir.parent.name
+        try:
+            seed = int(run_dir.name.removeprefix("seed-"))
+        except ValueError:
+            continue
+        curve = read_curve(run_dir)
+        if curve is None:
+            continue
+        env_result = results.setdefault(env, EnvResult(env))
+        env_result.agents.setdefault(agent, AgentResult(env, agent)).curves[seed] = curve
+        summary_path = run_dir / "summary.json"
+        if summary_path.exists():
+            summary = json.loads(summary_path.read_text())
+            random_return = _summary_value(summary, "random_return")
+            reference_return = _summary_value(summary, "reference_return")
+            if env_result.random_return is None:
+                env_result.random_return = random_return
+            if env_result.reference_return is None:
+                env_result.reference_return = reference_return
+    if not results:
+        raise FlairError(
+            f"{exp_dir}: no run with evaluation episodes found (EXP/<env>/<agent>/seed-<s>/)"
+        )
+    return results
+
+
+def _aligned(curves: dict[int, Curve]) -> tuple[np.ndarray, np.ndarray]:
+    """Curves on the steps all seeds share: (steps,), (seeds, steps)."""
+    common = None
+    for curve in curves.values():
+        common = curve.steps if common is None else np.intersect1d(common, curve.steps)
+    assert common is not None
+    stacked = np.stack([np.interp(common, c.steps, c.returns) for _, c in sorted(curves.items())])
+    return common, stacked
+
+
+def area_under_curve(steps: np.ndarray, returns: np.ndarray) -> float:
+    """Mean return over the step range (trapezoid normalised by its width)."""
+    if len(steps) == 1:
+        return float(returns[0])
+    return float(np.trapezoid(returns, steps) / (steps[-1] - steps[0]))
+
+
+def steps_to_reach(curve: Curve, target: float) -> int | None:
+    hits = np.nonzero(curve.returns >= target)[0]
+    return int(curve.steps[hits[0]]) if len(hits) else None
+
+
+def _fmt(value: float | None, digits: int = 3) -> str:
+    return "—" if value is None else f"{value:.{digits}g}"
+
+
+def render_table(env_result: EnvResult) -> str:
+    reference = env_result.reference_return
+    target = None if reference is None else REFERENCE_FRACTION * reference
+    lines = [
+        f"### {env_result.env}",
+        "",
+        f"Random policy: {_fmt(env_result.random_return)}; reference: {_fmt(reference)}.",
+        "",
+        "| agent | seeds | final return (mean ± std) | AUC | steps to 80% of reference |",
+        "|---|---|---|---|---|",
+    ]
+    for agent, result in sorted(env_result.agents.items()):
+        finals = np.array([c.returns[-1] for c in result.curves.values()])
+        aucs = np.array([area_under_curve(c.steps, c.returns) for c in result.curves.values()])
+        reach = "—"
+        if target is not None:
+            hits = [steps_to_reach(c, target) for c in result.curves.values()]
+            reached = [h for h in hits if h is not None]
+            reach = (
+                f"{np.mean(reached):.0f} ({len(reached)}/{len(hits)} seeds)"
+                if reached
+                else f"not reached (0/{len(hits)})"
+            )
+        lines.append(
+            f"| {agent} | {len(result.curves)} | {finals.mean():.3f} ± {finals.std():.3f} "
+            f"| {aucs.mean():.3f} | {reach} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_env(env_result: EnvResult, out_png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for agent, result in sorted(env_result.agents.items()):
+        steps, stacked = _aligned(result.curves)
+        mean, std = stacked.mean(axis=0), stacked.std(axis=0)
+        (line,) = ax.plot(steps, mean, label=f"{agent} (n={len(result.curves)})")
+        ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    if env_result.reference_return is not None:
+        ax.axhline(env_result.reference_return, color="black", linestyle="--", label="reference")
+    if env_result.random_return is not None:
+        ax.axhline(env_result.random_return, color="grey", linestyle=":", label="random")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("evaluation return")
+    ax.set_title(env_result.env)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
+def write_report(exp_dir: Path, out_dir: Path | None = None) -> list[Path]:
+    """Write ``<env>.png`` per env and ``report.md``; returns the written paths."""
+    exp_dir = Path(exp_dir)
+    out_dir = Path(out_dir) if out_dir is not None else exp_dir
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results = collect_results(exp_dir)
+    written = []
+    sections = ["# Experiment report", "", f"Source: `{exp_dir}`", ""]
+    for env, env_result in sorted(results.items()):
+        png = out_dir / f"{env}.png"
+        plot_env(env_result, png)
+        written.append(png)
+        sections += [render_table(env_result), f"![{env}]({png.name})", ""]
+    report = out_dir / "report.md"
+    atomic_write_text(report, "\n".join(sections))
+    written.append(report)
+    return written

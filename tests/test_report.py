@@ -1,0 +1,115 @@
+"""Experiment report and grid expansion, on small hand-made results folders."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from flair_rec.errors import ConfigError, FlairError
+from flair_rec.pipelines.experiment import expand_grid, run_state
+from flair_rec.pipelines.report import (
+    Curve,
+    area_under_curve,
+    collect_results,
+    read_curve,
+    steps_to_reach,
+    write_report,
+)
+
+
+def _write_run(folder: Path, steps: list[int], returns: list[float], *, episodes_per_eval=2,
+               random_return=0.1, reference_return=1.0) -> None:
+    folder.mkdir(parents=True)
+    rows = {"global_step": [], "return": [], "eval": []}
+    for step, value in zip(steps, returns, strict=True):
+        # Evaluation episodes scatter around the curve value; their mean is the value.
+        for offset in np.linspace(-0.05, 0.05, episodes_per_eval):
+            rows["global_step"].append(step)
+            rows["return"].append(value + offset)
+            rows["eval"].append(True)
+        rows["global_step"].append(step)  # a training episode, never on the curve
+        rows["return"].append(-100.0)
+        rows["eval"].append(False)
+    table = pa.table({
+        "global_step": pa.array(rows["global_step"], pa.int64()),
+        "return": pa.array(rows["return"], pa.float64()),
+        "eval": pa.array(rows["eval"], pa.bool_()),
+    })
+    pq.write_table(table, folder / "episodes.parquet")
+    (folder / "summary.json").write_text(json.dumps(
+        {"random_return": random_return, "reference_return": reference_return, "finished": True}))
+
+
+@pytest.fixture
+def exp_dir(tmp_path: Path) -> Path:
+    steps = [0, 100, 200, 300]
+    _write_run(tmp_path / "recsim" / "flair" / "seed-0", steps, [0.1, 0.5, 0.8, 0.9])
+    _write_run(tmp_path / "recsim" / "flair" / "seed-1", steps, [0.1, 0.3, 0.7, 0.7])
+    _write_run(tmp_path / "recsim" / "ddpg-knn" / "seed-0", steps, [0.1, 0.2, 0.3, 0.4])
+    return tmp_path
+
+
+def test_curve_averages_eval_episodes_only(exp_dir: Path) -> None:
+    curve = read_curve(exp_dir / "recsim" / "flair" / "seed-0")
+    assert curve is not None
+    np.testing.assert_array_equal(curve.steps, [0, 100, 200, 300])
+    np.testing.assert_allclose(curve.returns, [0.1, 0.5, 0.8, 0.9])
+
+
+def test_auc_and_steps_to_reach() -> None:
+    steps = np.array([0, 100, 200])
+    assert area_under_curve(steps, np.array([0.0, 1.0, 1.0])) == pytest.approx(0.75)
+    assert steps_to_reach(Curve(steps, np.array([0.0, 0.85, 0.9])), 0.8) == 100
+    assert steps_to_reach(Curve(steps, np.array([0.0, 0.5, 0.6])), 0.8) is None
+
+
+def test_report_writes_png_and_table(exp_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "report-out"
+    written = write_report(exp_dir, out)
+    png = out / "recsim.png"
+    assert png in written and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (out / "report.md").read_text()
+    # flair: finals 0.9 and 0.7 -> 0.800 ± 0.100; reaches 0.8 at 200 on seed 0 only.
+    assert "| flair | 2 | 0.800 ± 0.100 |" in report
+    assert "200 (1/2 seeds)" in report
+    assert "| ddpg-knn | 1 | 0.400 ± 0.000 |" in report
+    assert "not reached (0/1)" in report
+    assert "Random policy: 0.1; reference: 1." in report
+
+
+def test_report_on_empty_folder_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(FlairError, match="no run with evaluation episodes"):
+        collect_results(tmp_path)
+
+
+def test_grid_expansion_budget_and_restrictions() -> None:
+    config = {
+        "experiment": {"envs": ["recsim", "reacher"], "agents": ["flair", "dqn-oracle"],
+                       "steps": 1000, "seeds": 2},
+        "set": {"eval_every": 100},
+        "env": {"reacher": {"steps": 4000, "set": {"eval_every": 500}}},
+        "agent": {"dqn-oracle": {"envs": ["recsim"]}},
+    }
+    runs = expand_grid(config, budget=0.5)
+    keys = [r.key for r in runs]
+    assert keys == ["recsim/flair/seed-0", "recsim/flair/seed-1", "recsim/dqn-oracle/seed-0",
+                    "recsim/dqn-oracle/seed-1", "reacher/flair/seed-0", "reacher/flair/seed-1"]
+    assert {r.steps for r in runs if r.env == "recsim"} == {500}
+    assert {r.steps for r in runs if r.env == "reacher"} == {2000}
+    assert dict(runs[-1].sets)["eval_every"] == 500
+    assert len(expand_grid(config, seeds=3)) == 9
+    with pytest.raises(ConfigError):
+        expand_grid(config, budget=0)
+
+
+def test_run_state(tmp_path: Path) -> None:
+    assert run_state(tmp_path / "nothing") == "new"
+    (tmp_path / "checkpoint.pt").write_bytes(b"x")
+    assert run_state(tmp_path) == "interrupted"
+    (tmp_path / "summary.json").write_text(json.dumps({"finished": True}))
+    assert run_state(tmp_path) == "finished"
