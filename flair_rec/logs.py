@@ -1,0 +1,538 @@
+"""Parquet decision logs (one row per decision) and the episode log.
+
+A decision log is a directory of part files ``part-00000.parquet``,
+``part-00001.parquet``, ... with :data:`DECISION_SCHEMA` (DESIGN §2). A part is
+written as ``.part-NNNNN.parquet.tmp`` and renamed when it is closed, so a
+crashed writer leaves only complete, readable visible parts (plus a hidden
+temp file that readers ignore and :func:`prune_parts` removes).
+
+The episode log ``episodes.parquet`` holds one row per finished episode
+(:data:`EPISODE_SCHEMA`) and is rewritten atomically on every flush.
+
+Importing this module does not import torch (serving writes decision logs).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import re
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+
+from flair_rec.errors import LogError
+from flair_rec.utils import atomic_path
+
+DECISION_SCHEMA = pa.schema(
+    [
+        pa.field("run_id", pa.string()),
+        pa.field("policy_version", pa.string()),
+        pa.field("index_version", pa.string()),
+        pa.field("episode_id", pa.int64()),
+        pa.field("step", pa.int32()),
+        pa.field("env_index", pa.int32()),
+        pa.field("timestamp", pa.timestamp("us")),
+        pa.field("state", pa.list_(pa.float32())),
+        pa.field("candidate_ids", pa.list_(pa.int64())),
+        pa.field("candidate_scores", pa.list_(pa.float32())),
+        pa.field("slate_ids", pa.list_(pa.int64())),
+        pa.field("slate_pscore", pa.float64()),
+        pa.field("pscore_item_position", pa.list_(pa.float64())),
+        pa.field("clicks", pa.list_(pa.int8())),
+        pa.field("reward", pa.float64()),
+        pa.field("terminated", pa.bool_()),
+        pa.field("truncated", pa.bool_()),
+        pa.field("epsilon", pa.float32()),
+        pa.field("query_noise", pa.float32()),
+    ]
+)
+
+EPISODE_SCHEMA = pa.schema(
+    [
+        pa.field("run_id", pa.string()),
+        pa.field("agent", pa.string()),
+        pa.field("env", pa.string()),
+        pa.field("seed", pa.int64()),
+        pa.field("global_step", pa.int64()),
+        pa.field("episode", pa.int64()),
+        pa.field("return", pa.float64()),
+        pa.field("length", pa.int64()),
+        pa.field("eval", pa.bool_()),
+        pa.field("wall_time", pa.float64()),
+    ]
+)
+
+PART_PATTERN = re.compile(r"^part-(\d{5,})\.parquet$")
+TEMP_PATTERN = re.compile(r"^\.part-(\d{5,})\.parquet\.tmp$")
+
+OBP_SCHEMA = pa.schema(
+    [
+        pa.field("slate_id", pa.int64()),
+        pa.field("position", pa.int64()),
+        pa.field("action", pa.int64()),
+        pa.field("reward", pa.float64()),
+        pa.field("pscore", pa.float64()),
+        pa.field("pscore_item_position", pa.float64()),
+        pa.field("pscore_cascade", pa.float64()),
+    ]
+)
+
+
+def part_name(index: int) -> str:
+    """File name of part ``index``: ``part-00000.parquet``."""
+    return f"part-{index:05d}.parquet"
+
+
+def _temp_name(index: int) -> str:
+    return f".{part_name(index)}.tmp"
+
+
+def list_parts(directory: str | os.PathLike) -> list[str]:
+    """Visible part file names in ``directory``, in part order (empty if none / missing)."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    found = [
+        (int(match.group(1)), name)
+        for name in os.listdir(directory)
+        if (match := PART_PATTERN.match(name))
+    ]
+    return [name for _, name in sorted(found)]
+
+
+# ---------------------------------------------------------------------------- columns -> arrow
+
+
+def _is_scalar(value: Any) -> bool:
+    return value is None or isinstance(
+        value, str | bytes | int | float | bool | np.generic | _dt.datetime | np.datetime64
+    )
+
+
+def _list_array(name: str, value: Any, field: pa.Field, rows: int) -> pa.Array:
+    value_type = field.type.value_type
+    if isinstance(value, np.ndarray) and value.ndim == 2 and value.dtype != object:
+        # (rows, L): one flat buffer + regular offsets, no per-row python work
+        width = value.shape[1]
+        flat = pa.array(np.ascontiguousarray(value).reshape(-1), type=value_type)
+        offsets = pa.array(np.arange(0, rows * width + 1, width, dtype=np.int32))
+        return pa.ListArray.from_arrays(offsets, flat, type=field.type)
+    if isinstance(value, np.ndarray) and value.ndim == 1 and value.dtype != object:
+        raise LogError(
+            f"decision log column {name!r} is a list column: pass a 2-D array (rows, length) "
+            f"or a sequence of per-row arrays, got a 1-D array of shape {value.shape}"
+        )
+    # ragged fallback: a sequence of per-row arrays / lists / None
+    items = [None if row is None else np.asarray(row).ravel().tolist() for row in value]
+    return pa.array(items, type=field.type)
+
+
+def _scalar_array(name: str, value: Any, field: pa.Field) -> pa.Array:
+    if field.type == pa.timestamp("us"):
+        array = np.asarray(value)
+        if np.issubdtype(array.dtype, np.number):
+            # float / int seconds since the Unix epoch
+            micro = np.round(array.astype(np.float64) * 1e6).astype(np.int64)
+            return pa.array(micro.astype("datetime64[us]"), type=field.type)
+        if np.issubdtype(array.dtype, np.datetime64):
+            return pa.array(array.astype("datetime64[us]"), type=field.type)
+    if isinstance(value, np.ndarray) and value.ndim != 1:
+        raise LogError(
+            f"decision log column {name!r} holds one value per row: expected a 1-D array, "
+            f"got shape {value.shape}"
+        )
+    return pa.array(value, type=field.type)
+
+
+def _to_array(name: str, value: Any, field: pa.Field, rows: int) -> pa.Array:
+    try:
+        if isinstance(value, pa.ChunkedArray):
+            value = value.combine_chunks()
+        if isinstance(value, pa.Array):
+            array = value if value.type == field.type else value.cast(field.type)
+        elif _is_scalar(value):
+            array = _broadcast(name, value, field, rows)
+        elif pa.types.is_list(field.type):
+            array = _list_array(name, value, field, rows)
+        else:
+            array = _scalar_array(name, value, field)
+    except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, ValueError, OverflowError) as exc:
+        raise LogError(
+            f"decision log column {name!r}: cannot convert to {field.type}: {exc}".splitlines()[0]
+        ) from None
+    if len(array) != rows:
+        raise LogError(f"decision log column {name!r} has {len(array)} rows, expected {rows}")
+    return array
+
+
+def _broadcast(name: str, value: Any, field: pa.Field, rows: int) -> pa.Array:
+    if value is None:
+        return pa.nulls(rows, type=field.type)
+    if pa.types.is_list(field.type):
+        raise LogError(f"decision log column {name!r} is a list column; a scalar cannot fill it")
+    one = _scalar_array(
+        name, np.asarray([value]) if field.type == pa.timestamp("us") else [value], field
+    )
+    return pa.repeat(one[0], rows) if rows else pa.array([], type=field.type)
+
+
+def _batch_rows(columns: Mapping[str, Any]) -> int:
+    for value in columns.values():
+        if not _is_scalar(value):
+            return len(value)
+    raise LogError("decision log batch has no per-row column (only scalars); cannot tell its size")
+
+
+def decision_batch(columns: Mapping[str, Any]) -> pa.RecordBatch:
+    """Convert a columnar batch (column -> array / list / scalar) to a DECISION_SCHEMA batch.
+
+    2-D numpy arrays become list columns through one flat buffer; scalars are broadcast;
+    columns not given are null; ``timestamp`` accepts datetimes or seconds since the epoch.
+    """
+    unknown = [name for name in columns if DECISION_SCHEMA.get_field_index(name) < 0]
+    if unknown:
+        raise LogError(
+            f"decision log has no column {unknown[0]!r} "
+            f"(columns: {', '.join(DECISION_SCHEMA.names)})"
+        )
+    rows = _batch_rows(columns)
+    arrays = []
+    for field in DECISION_SCHEMA:
+        if field.name in columns:
+            arrays.append(_to_array(field.name, columns[field.name], field, rows))
+        else:
+            arrays.append(pa.nulls(rows, type=field.type))
+    return pa.RecordBatch.from_arrays(arrays, schema=DECISION_SCHEMA)
+
+
+# ---------------------------------------------------------------------------- writer
+
+
+class DecisionLogWriter:
+    """Appends decision rows to a directory of Parquet parts.
+
+    Rows are buffered and written as row groups of ``row_group_size`` rows; a part
+    holds at most ``rows_per_part`` rows and becomes visible (renamed from its temp
+    name) only when closed -- by rollover, :meth:`close_part` (checkpoints) or
+    :meth:`close`. ``start_part=None`` continues after the highest existing part
+    (resume); an explicit ``start_part`` refuses to overwrite an existing part.
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike,
+        *,
+        rows_per_part: int = 100_000,
+        row_group_size: int = 10_000,
+        start_part: int | None = None,
+    ) -> None:
+        if rows_per_part < 1 or row_group_size < 1:
+            raise LogError(
+                f"rows_per_part and row_group_size must be >= 1, got {rows_per_part} and "
+                f"{row_group_size}"
+            )
+        self.directory = Path(directory)
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise LogError(f"{self.directory}: cannot create the decision log: {exc}") from None
+        self.rows_per_part = int(rows_per_part)
+        self.row_group_size = int(row_group_size)
+        if start_part is None:
+            existing = list_parts(self.directory)
+            start_part = int(PART_PATTERN.match(existing[-1]).group(1)) + 1 if existing else 0
+        self._next_index = int(start_part)
+        self._parts: list[str] = []
+        self._buffer: list[pa.RecordBatch] = []
+        self._buffered = 0
+        self._written = 0  # rows already in the open part's file
+        self._writer: pq.ParquetWriter | None = None
+        self._closed = False
+
+    # -- public -----------------------------------------------------------------------------
+    @property
+    def parts(self) -> list[str]:
+        """Closed part file names written by this writer, in order."""
+        return list(self._parts)
+
+    @property
+    def rows_pending(self) -> int:
+        """Rows written to the open part (file or buffer) that are not visible yet."""
+        return self._written + self._buffered
+
+    def write(self, columns: Mapping[str, Any] | pa.RecordBatch | pa.Table) -> None:
+        """Append a columnar batch (see :func:`decision_batch`)."""
+        if self._closed:
+            raise LogError(f"{self.directory}: decision log writer is closed")
+        if isinstance(columns, pa.Table):
+            batch = columns.cast(DECISION_SCHEMA).combine_chunks().to_batches()
+            batch = batch[0] if batch else None
+        elif isinstance(columns, pa.RecordBatch):
+            batch = columns.cast(DECISION_SCHEMA)
+        else:
+            batch = decision_batch(columns)
+        if batch is None or batch.num_rows == 0:
+            return
+        offset = 0
+        while offset < batch.num_rows:
+            space = self.rows_per_part - self.rows_pending
+            take = min(space, batch.num_rows - offset)
+            self._buffer.append(batch.slice(offset, take))
+            self._buffered += take
+            offset += take
+            while self._buffered >= self.row_group_size:
+                self._flush(self.row_group_size)
+            if self.rows_pending >= self.rows_per_part:
+                self.close_part()
+
+    def close_part(self) -> str | None:
+        """Flush and make the open part visible; returns its name (None if it had no rows)."""
+        if self._buffered:
+            self._flush(self._buffered)
+        if self._writer is None:
+            return None
+        self._writer.close()
+        self._writer = None
+        index = self._next_index
+        temp = self.directory / _temp_name(index)
+        with open(temp, "rb+") as handle:
+            os.fsync(handle.fileno())
+        os.replace(temp, self.directory / part_name(index))
+        self._parts.append(part_name(index))
+        self._next_index += 1
+        self._written = 0
+        return part_name(index)
+
+    def close(self) -> None:
+        """Close the open part (if any); further writes are refused."""
+        if not self._closed:
+            self.close_part()
+            self._closed = True
+
+    def __enter__(self) -> DecisionLogWriter:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    # -- internal ---------------------------------------------------------------------------
+    def _flush(self, rows: int) -> None:
+        table = pa.Table.from_batches(self._buffer, schema=DECISION_SCHEMA)
+        if self._writer is None:
+            final = self.directory / part_name(self._next_index)
+            if final.exists():
+                raise LogError(f"{final}: part already exists; refusing to overwrite it")
+            self._writer = pq.ParquetWriter(
+                self.directory / _temp_name(self._next_index), DECISION_SCHEMA
+            )
+        self._writer.write_table(table.slice(0, rows), row_group_size=rows)
+        rest = table.slice(rows)
+        self._buffer = rest.to_batches() if rest.num_rows else []
+        self._buffered = rest.num_rows
+        self._written += rows
+
+
+def prune_parts(directory: str | os.PathLike, keep: Iterable[str]) -> None:
+    """Delete visible parts not in ``keep`` and every stray temp part (resume after a crash)."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return
+    keep = set(keep)
+    for name in os.listdir(directory):
+        if (PART_PATTERN.match(name) and name not in keep) or TEMP_PATTERN.match(name):
+            (directory / name).unlink()
+
+
+# ---------------------------------------------------------------------------- readers
+
+
+def open_decisions(directory: str | os.PathLike) -> ds.Dataset:
+    """A pyarrow dataset over the visible parts; LogError if missing, empty or mismatched."""
+    directory = Path(directory)
+    if not directory.exists():
+        raise LogError(f"{directory}: decision log directory does not exist")
+    if not directory.is_dir():
+        raise LogError(f"{directory}: decision log is not a directory")
+    parts = list_parts(directory)
+    if not parts:
+        raise LogError(f"{directory}: decision log has no part files (part-*.parquet)")
+    for name in parts:
+        path = directory / name
+        try:
+            schema = pq.read_schema(path)
+        except (pa.ArrowInvalid, OSError) as exc:
+            raise LogError(f"{path}: not a readable Parquet file: {exc}".splitlines()[0]) from None
+        for field in DECISION_SCHEMA:
+            index = schema.get_field_index(field.name)
+            if index < 0:
+                raise LogError(f"{path}: decision log column {field.name!r} is missing")
+            if schema.field(index).type != field.type:
+                raise LogError(
+                    f"{path}: decision log column {field.name!r} has type "
+                    f"{schema.field(index).type}, expected {field.type}"
+                )
+    return ds.dataset(
+        [str(directory / name) for name in parts], schema=DECISION_SCHEMA, format="parquet"
+    )
+
+
+def iter_decision_batches(
+    directory: str | os.PathLike, columns: Sequence[str] | None = None, batch_size: int = 65_536
+) -> Iterator[pa.RecordBatch]:
+    """Stream the decision log as record batches (memory stays flat for large logs)."""
+    dataset = open_decisions(directory)
+    if columns is not None:
+        unknown = [name for name in columns if DECISION_SCHEMA.get_field_index(name) < 0]
+        if unknown:
+            raise LogError(f"{directory}: decision log has no column {unknown[0]!r}")
+        columns = list(columns)
+    yield from dataset.to_batches(columns=columns, batch_size=batch_size)
+
+
+def _aligned(table: pa.Table, name: str, offsets: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """A list column flattened and aligned with ``slate_ids`` positions; NaN where null. (n,)"""
+    total = int(offsets[-1])
+    out = np.full(total, np.nan)
+    column = table.column(name).combine_chunks()
+    if column.null_count == len(column):
+        return out
+    column_lengths = pc.fill_null(pc.list_value_length(column), -1).to_numpy(zero_copy_only=False)
+    present = column_lengths >= 0
+    mismatch = np.flatnonzero(present & (column_lengths != lengths))
+    if mismatch.size:
+        row = int(mismatch[0])
+        raise LogError(
+            f"decision row {row}: {name!r} has {int(column_lengths[row])} values but the slate has "
+            f"{int(lengths[row])}"
+        )
+    values = pc.list_flatten(column)  # values of non-null lists, in row order
+    parents = pc.list_parent_indices(column).to_numpy()
+    present_lengths = np.where(present, column_lengths, 0)
+    value_starts = np.cumsum(present_lengths) - present_lengths  # row -> first index in values
+    local = np.arange(len(values)) - value_starts[parents]  # position inside the row's list
+    flat = pc.fill_null(values.cast(pa.float64()), np.nan).to_numpy(zero_copy_only=False)
+    out[offsets[parents] + local] = flat
+    return out
+
+
+def to_obp_long(table: pa.Table) -> pa.Table:
+    """Decision rows -> Open Bandit Pipeline long format, one row per (decision, position).
+
+    Columns: ``slate_id`` (the decision's row number in ``table``), ``position``
+    (0-based), ``action`` (item id), ``reward`` (the click at that position; for
+    m = 1 decisions without clicks, the decision reward; else null), ``pscore``
+    (``slate_pscore``, repeated), ``pscore_item_position`` and ``pscore_cascade``.
+    ``pscore_cascade`` at position j is the product of the logged position
+    marginals at positions 0..j -- the standard approximation of the cascade
+    propensity P(s_0..s_j); it is exact for m = 1, not in general, since exact
+    cascade propensities are not logged. Null propensities stay null.
+    """
+    for name in ("slate_ids", "slate_pscore", "pscore_item_position", "clicks", "reward"):
+        if table.schema.get_field_index(name) < 0:
+            raise LogError(f"to_obp_long: decision table has no column {name!r}")
+    slates = table.column("slate_ids").combine_chunks()
+    lengths = pc.fill_null(pc.list_value_length(slates), 0).to_numpy(zero_copy_only=False)
+    lengths = lengths.astype(np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    total = int(offsets[-1])
+    slate_id = np.repeat(np.arange(len(lengths), dtype=np.int64), lengths)  # (n,)
+    position = np.arange(total, dtype=np.int64) - offsets[slate_id]
+    action = pc.list_flatten(slates).cast(pa.int64()).to_numpy(zero_copy_only=False)
+
+    clicks = _aligned(table, "clicks", offsets, lengths)
+    decision_reward = pc.fill_null(table.column("reward").cast(pa.float64()), np.nan)
+    decision_reward = decision_reward.to_numpy()
+    single = (lengths == 1)[slate_id]
+    reward = np.where(np.isnan(clicks) & single, decision_reward[slate_id], clicks)
+
+    slate_pscore = pc.fill_null(table.column("slate_pscore").cast(pa.float64()), np.nan)
+    pscore = slate_pscore.to_numpy()[slate_id]
+    marginal = _aligned(table, "pscore_item_position", offsets, lengths)
+    cascade = marginal.copy()
+    for j in range(1, int(lengths.max(initial=0))):
+        at = np.flatnonzero(position == j)
+        cascade[at] = cascade[at - 1] * marginal[at]
+
+    def column(values: np.ndarray, dtype: pa.DataType) -> pa.Array:
+        return pa.array(values, type=dtype, mask=np.isnan(values))
+
+    return pa.Table.from_arrays(
+        [
+            pa.array(slate_id),
+            pa.array(position),
+            pa.array(action),
+            column(reward, pa.float64()),
+            column(pscore, pa.float64()),
+            column(marginal, pa.float64()),
+            column(cascade, pa.float64()),
+        ],
+        schema=OBP_SCHEMA,
+    )
+
+
+# ---------------------------------------------------------------------------- episode log
+
+
+class EpisodeLog:
+    """``episodes.parquet``: one row per finished episode, rewritten atomically on flush.
+
+    An existing file is loaded on construction (so a resumed run appends to it);
+    :meth:`truncate` drops rows after a global step (rows logged after the
+    checkpoint a run resumes from).
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self._table = EPISODE_SCHEMA.empty_table()
+        if self.path.exists():
+            try:
+                table = pq.read_table(self.path)
+            except (pa.ArrowInvalid, OSError) as exc:
+                raise LogError(
+                    f"{self.path}: not a readable episode log: {exc}".splitlines()[0]
+                ) from None
+            missing = [name for name in EPISODE_SCHEMA.names if name not in table.column_names]
+            if missing:
+                raise LogError(f"{self.path}: episode log column {missing[0]!r} is missing")
+            try:
+                self._table = table.select(EPISODE_SCHEMA.names).cast(EPISODE_SCHEMA)
+            except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
+                raise LogError(f"{self.path}: episode log has wrong column types: {exc}") from None
+
+    def append(self, rows: Sequence[Mapping[str, Any]]) -> None:
+        """Add episode rows (dicts keyed by EPISODE_SCHEMA names; missing keys are null)."""
+        if not rows:
+            return
+        for row in rows:
+            unknown = [key for key in row if EPISODE_SCHEMA.get_field_index(key) < 0]
+            if unknown:
+                raise LogError(f"{self.path}: episode log has no column {unknown[0]!r}")
+        try:
+            table = pa.Table.from_pylist([dict(row) for row in rows], schema=EPISODE_SCHEMA)
+        except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
+            raise LogError(f"{self.path}: bad episode row: {exc}".splitlines()[0]) from None
+        self._table = pa.concat_tables([self._table, table])
+
+    def truncate(self, global_step: int) -> None:
+        """Drop rows with ``global_step`` greater than the given step."""
+        steps = pc.fill_null(self._table.column("global_step"), 0)
+        self._table = self._table.filter(pc.less_equal(steps, int(global_step)))
+
+    def flush(self) -> None:
+        """Rewrite the file atomically with every row held."""
+        with atomic_path(self.path) as temp:
+            pq.write_table(self._table, temp)
+
+    def read(self) -> pa.Table:
+        """All rows held (flushed or not)."""
+        return self._table
+
+    def __len__(self) -> int:
+        return self._table.num_rows

@@ -1,0 +1,344 @@
+"""Parquet decision log / episode log: round trips, rollover, crash safety, OBP format."""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from flair_rec.errors import LogError
+from flair_rec.logs import (
+    DECISION_SCHEMA,
+    EPISODE_SCHEMA,
+    DecisionLogWriter,
+    EpisodeLog,
+    iter_decision_batches,
+    list_parts,
+    open_decisions,
+    prune_parts,
+    to_obp_long,
+)
+
+
+def _columns(rows: int, start: int = 0, m: int = 2, k: int = 3, state_dim: int = 4) -> dict:
+    rng = np.random.default_rng(start)
+    episode = np.arange(start, start + rows, dtype=np.int64)
+    return {
+        "run_id": "run-1",
+        "policy_version": "p7",
+        "episode_id": episode,
+        "step": (episode % 20).astype(np.int32),
+        "env_index": np.zeros(rows, dtype=np.int64),  # cast to int32 on write
+        "timestamp": 1_700_000_000.25 + episode,  # seconds since the epoch
+        "state": rng.normal(size=(rows, state_dim)).astype(np.float32),
+        "candidate_ids": rng.integers(0, 100, size=(rows, k)),
+        "candidate_scores": rng.normal(size=(rows, k)),
+        "slate_ids": rng.integers(0, 100, size=(rows, m)),
+        "slate_pscore": rng.random(rows),
+        "pscore_item_position": rng.random((rows, m)),
+        "clicks": rng.integers(0, 2, size=(rows, m)).astype(np.int8),
+        "reward": rng.random(rows),
+        "terminated": episode % 2 == 0,
+        "truncated": False,
+        "epsilon": 0.1,
+        "query_noise": np.zeros(rows, dtype=np.float32),
+    }
+
+
+def test_round_trip_every_column_type(tmp_path: Path) -> None:
+    cols = _columns(6)
+    with DecisionLogWriter(tmp_path / "log") as writer:
+        writer.write(cols)
+    assert writer.parts == ["part-00000.parquet"]
+    table = open_decisions(tmp_path / "log").to_table()
+    assert table.schema == DECISION_SCHEMA
+    assert table.num_rows == 6
+    assert table.column("run_id").to_pylist() == ["run-1"] * 6
+    assert table.column("policy_version").to_pylist() == ["p7"] * 6
+    np.testing.assert_array_equal(table.column("episode_id").to_numpy(), cols["episode_id"])
+    np.testing.assert_array_equal(table.column("step").to_numpy(), cols["step"])
+    assert table.column("env_index").to_pylist() == [0] * 6
+    first = table.column("timestamp")[0].as_py()
+    assert first == dt.datetime(2023, 11, 14, 22, 13, 20, 250000)
+    list_dtypes = {
+        "state": np.float32,
+        "candidate_ids": np.int64,
+        "candidate_scores": np.float32,
+        "slate_ids": np.int64,
+        "pscore_item_position": np.float64,
+        "clicks": np.int8,
+    }
+    for name, dtype in list_dtypes.items():
+        got = np.array(table.column(name).to_pylist(), dtype=dtype)
+        np.testing.assert_array_equal(got, np.asarray(cols[name]).astype(dtype), err_msg=name)
+    np.testing.assert_array_equal(table.column("slate_pscore").to_numpy(), cols["slate_pscore"])
+    np.testing.assert_array_equal(table.column("reward").to_numpy(), cols["reward"])
+    assert table.column("terminated").to_pylist() == [True, False] * 3
+    assert table.column("truncated").to_pylist() == [False] * 6
+    np.testing.assert_allclose(table.column("epsilon").to_numpy(), 0.1, rtol=1e-6)
+
+
+def test_missing_columns_are_null_and_ragged_lists(tmp_path: Path) -> None:
+    with DecisionLogWriter(tmp_path) as writer:
+        writer.write(
+            {
+                "episode_id": np.array([1, 2, 3]),
+                "slate_ids": [np.array([4, 5]), [6], None],  # ragged, one null
+                "query_noise": np.float32(0.3),
+                "timestamp": np.array(["2024-01-01T00:00:00"], dtype="datetime64[s]").repeat(3),
+            }
+        )
+    table = open_decisions(tmp_path).to_table()
+    assert table.column("slate_ids").to_pylist() == [[4, 5], [6], None]
+    for name in (
+        "run_id",
+        "state",
+        "slate_pscore",
+        "pscore_item_position",
+        "clicks",
+        "reward",
+        "terminated",
+        "epsilon",
+    ):
+        assert table.column(name).null_count == 3, name
+    np.testing.assert_allclose(table.column("query_noise").to_numpy(), 0.3, rtol=1e-6)
+    assert table.column("timestamp")[2].as_py() == dt.datetime(2024, 1, 1)
+
+
+def test_part_rollover_and_row_groups(tmp_path: Path) -> None:
+    writer = DecisionLogWriter(tmp_path, rows_per_part=10, row_group_size=4)
+    for start in range(0, 25, 7):
+        writer.write(_columns(min(7, 25 - start), start=start))
+    assert writer.parts == ["part-00000.parquet", "part-00001.parquet"]
+    assert writer.rows_pending == 5
+    assert list_parts(tmp_path) == writer.parts  # open part is not visible
+    writer.close()
+    assert list_parts(tmp_path) == [
+        "part-00000.parquet",
+        "part-00001.parquet",
+        "part-00002.parquet",
+    ]
+    sizes = [pq.ParquetFile(tmp_path / p).metadata for p in writer.parts]
+    assert [meta.num_rows for meta in sizes] == [10, 10, 5]
+    groups = [
+        meta.row_group(i).num_rows for i in range(sizes[0].num_row_groups) for meta in sizes[:1]
+    ]
+    assert groups == [4, 4, 2]
+    episodes = open_decisions(tmp_path).to_table().column("episode_id").to_pylist()
+    assert episodes == list(range(25))
+    assert not [name for name in os.listdir(tmp_path) if name.endswith(".tmp")]
+
+
+def test_close_part_for_checkpoints_and_resume_continues(tmp_path: Path) -> None:
+    writer = DecisionLogWriter(tmp_path, rows_per_part=100, row_group_size=50)
+    assert writer.close_part() is None  # nothing written yet
+    writer.write(_columns(3))
+    assert writer.close_part() == "part-00000.parquet"
+    writer.write(_columns(2, start=3))
+    writer.close()
+    resumed = DecisionLogWriter(tmp_path)
+    resumed.write(_columns(1, start=5))
+    resumed.close()
+    assert resumed.parts == ["part-00002.parquet"]
+    assert open_decisions(tmp_path).count_rows() == 6
+    with pytest.raises(LogError, match="part-00001.parquet: part already exists"):
+        with DecisionLogWriter(tmp_path, start_part=1) as clash:
+            clash.write(_columns(1))
+
+
+CRASHING_WRITER = textwrap.dedent(
+    """
+    import os, signal, sys
+    import numpy as np
+    from flair_rec.logs import DecisionLogWriter
+    writer = DecisionLogWriter(sys.argv[1], rows_per_part=8, row_group_size=3)
+    for start in range(0, 20, 5):   # 20 rows: parts 0 and 1 closed, 4 rows in the open part
+        writer.write({"episode_id": np.arange(start, start + 5), "reward": np.ones(5)})
+    print(writer.parts, writer.rows_pending, flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)
+    """
+)
+
+
+def test_killed_writer_leaves_only_readable_visible_parts(tmp_path: Path) -> None:
+    log = tmp_path / "log"
+    result = subprocess.run(
+        [sys.executable, "-c", CRASHING_WRITER, str(log)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == -signal.SIGKILL, result.stderr
+    assert result.stdout.strip() == "['part-00000.parquet', 'part-00001.parquet'] 4"
+    assert list_parts(log) == ["part-00000.parquet", "part-00001.parquet"]
+    assert (log / ".part-00002.parquet.tmp").exists()  # the abandoned part, hidden
+    table = open_decisions(log).to_table()
+    assert table.column("episode_id").to_pylist() == list(range(16))
+    # resume from a checkpoint that knew only part 0: later parts and temps go
+    prune_parts(log, keep=["part-00000.parquet"])
+    assert sorted(os.listdir(log)) == ["part-00000.parquet"]
+    with DecisionLogWriter(log) as writer:
+        writer.write({"episode_id": np.array([99])})
+    assert writer.parts == ["part-00001.parquet"]
+    assert open_decisions(log).count_rows() == 9
+
+
+def test_iter_decision_batches_streams_selected_columns(tmp_path: Path) -> None:
+    with DecisionLogWriter(tmp_path, rows_per_part=40, row_group_size=10) as writer:
+        writer.write(_columns(100))
+    batches = list(iter_decision_batches(tmp_path, columns=["episode_id", "reward"], batch_size=16))
+    assert all(batch.num_rows <= 16 for batch in batches)
+    assert all(batch.schema.names == ["episode_id", "reward"] for batch in batches)
+    episodes = np.concatenate([batch.column("episode_id").to_numpy() for batch in batches])
+    np.testing.assert_array_equal(episodes, np.arange(100))
+    with pytest.raises(LogError, match="no column 'rewards'"):
+        list(iter_decision_batches(tmp_path, columns=["rewards"]))
+
+
+def test_obp_long_format_hand_computed() -> None:
+    table = pa.Table.from_batches(
+        [
+            _to_batch(
+                {
+                    "slate_ids": [[10, 20], [30], [40, 50], [60, 70]],
+                    "clicks": [[0, 1], None, [1, 0], None],
+                    "reward": np.array([1.0, 1.0, 1.0, 0.5]),
+                    "slate_pscore": pa.array([0.1, 0.3, None, 0.2], type=pa.float64()),
+                    "pscore_item_position": [[0.5, 0.4], [0.3], None, [0.25, 0.5]],
+                }
+            )
+        ]
+    )
+    long = to_obp_long(table)
+    assert long.column_names == [
+        "slate_id",
+        "position",
+        "action",
+        "reward",
+        "pscore",
+        "pscore_item_position",
+        "pscore_cascade",
+    ]
+    assert long.column("slate_id").to_pylist() == [0, 0, 1, 2, 2, 3, 3]
+    assert long.column("position").to_pylist() == [0, 1, 0, 0, 1, 0, 1]
+    assert long.column("action").to_pylist() == [10, 20, 30, 40, 50, 60, 70]
+    # clicks per position; m = 1 without clicks -> decision reward; m > 1 without clicks -> null
+    assert long.column("reward").to_pylist() == [0.0, 1.0, 1.0, 1.0, 0.0, None, None]
+    assert long.column("pscore").to_pylist() == [0.1, 0.1, 0.3, None, None, 0.2, 0.2]
+    assert long.column("pscore_item_position").to_pylist() == [0.5, 0.4, 0.3, None, None, 0.25, 0.5]
+    cascade = long.column("pscore_cascade").to_pylist()
+    assert cascade[:3] == [0.5, pytest.approx(0.2), 0.3]
+    assert cascade[3:5] == [None, None] and cascade[5:] == [0.25, 0.125]
+
+
+def test_obp_long_rejects_misaligned_propensities() -> None:
+    table = pa.Table.from_batches(
+        [_to_batch({"slate_ids": [[1, 2]], "pscore_item_position": [[0.5]]})]
+    )
+    with pytest.raises(LogError, match="decision row 0: 'pscore_item_position' has 1 values"):
+        to_obp_long(table)
+
+
+def _to_batch(columns: dict) -> pa.RecordBatch:
+    from flair_rec.logs import decision_batch
+
+    return decision_batch(columns)
+
+
+def test_episode_log_append_truncate_read(tmp_path: Path) -> None:
+    path = tmp_path / "run" / "episodes.parquet"
+    log = EpisodeLog(path)
+    assert len(log) == 0 and log.read().schema == EPISODE_SCHEMA
+    rows = [
+        {
+            "run_id": "r",
+            "agent": "flair",
+            "env": "recsim",
+            "seed": 1,
+            "global_step": step,
+            "episode": i,
+            "return": float(i),
+            "length": 20,
+            "eval": i % 2 == 1,
+            "wall_time": 0.5 * i,
+        }
+        for i, step in enumerate([20, 40, 60, 80])
+    ]
+    log.append(rows[:3])
+    log.flush()
+    assert pq.read_table(path).num_rows == 3
+    reopened = EpisodeLog(path)  # loads what is on disk
+    assert reopened.read().column("global_step").to_pylist() == [20, 40, 60]
+    reopened.truncate(40)  # resume from a checkpoint at step 40
+    reopened.append([rows[3], {"episode": 9, "global_step": 100}])  # missing keys are null
+    reopened.flush()
+    table = EpisodeLog(path).read()
+    assert table.column("global_step").to_pylist() == [20, 40, 80, 100]
+    assert table.column("return").to_pylist() == [0.0, 1.0, 3.0, None]
+    assert table.column("eval").to_pylist() == [False, True, True, None]
+    assert not [name for name in os.listdir(path.parent) if name.endswith(".tmp")]
+    with pytest.raises(LogError, match="no column 'returns'"):
+        reopened.append([{"returns": 1.0}])
+
+
+def test_bad_episode_log_file(tmp_path: Path) -> None:
+    path = tmp_path / "episodes.parquet"
+    pq.write_table(pa.table({"run_id": ["x"]}), path)
+    with pytest.raises(LogError, match="episode log column 'agent' is missing"):
+        EpisodeLog(path)
+
+
+def test_bad_decision_logs_give_log_errors(tmp_path: Path) -> None:
+    with pytest.raises(LogError, match="does not exist"):
+        open_decisions(tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / ".part-00000.parquet.tmp").write_bytes(b"half")
+    with pytest.raises(LogError, match=r"empty: decision log has no part files"):
+        open_decisions(tmp_path / "empty")
+
+    missing = tmp_path / "missing"
+    missing.mkdir()
+    table = DECISION_SCHEMA.empty_table().drop_columns(["slate_pscore"])
+    pq.write_table(table, missing / "part-00000.parquet")
+    with pytest.raises(
+        LogError, match="part-00000.parquet: decision log column 'slate_pscore' is missing"
+    ):
+        open_decisions(missing)
+
+    wrong = tmp_path / "wrong"
+    wrong.mkdir()
+    fields = [pa.field("reward", pa.string()) if f.name == "reward" else f for f in DECISION_SCHEMA]
+    pq.write_table(pa.schema(fields).empty_table(), wrong / "part-00000.parquet")
+    with pytest.raises(LogError, match="column 'reward' has type string, expected double"):
+        open_decisions(wrong)
+
+    garbage = tmp_path / "garbage"
+    garbage.mkdir()
+    (garbage / "part-00000.parquet").write_bytes(b"not parquet")
+    with pytest.raises(LogError, match="not a readable Parquet file"):
+        open_decisions(garbage)
+
+
+def test_bad_writes_give_log_errors(tmp_path: Path) -> None:
+    writer = DecisionLogWriter(tmp_path)
+    with pytest.raises(LogError, match="no column 'slates'"):
+        writer.write({"slates": np.zeros((2, 1))})
+    with pytest.raises(LogError, match="'reward' has 3 rows, expected 2"):
+        writer.write({"episode_id": np.arange(2), "reward": np.ones(3)})
+    with pytest.raises(LogError, match="'slate_ids' is a list column"):
+        writer.write({"slate_ids": np.arange(2)})
+    with pytest.raises(LogError, match="'run_id'"):
+        writer.write({"episode_id": np.arange(2), "run_id": np.zeros((2, 2))})
+    writer.close()
+    assert writer.parts == [] and list_parts(tmp_path) == []
+    with pytest.raises(LogError, match="writer is closed"):
+        writer.write({"episode_id": np.arange(2)})
