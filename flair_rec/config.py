@@ -1,0 +1,318 @@
+"""Training configuration: the frozen ``TrainConfig``, Table 1 presets, overrides.
+
+A run is configured in three layers, each overriding the one before:
+
+1. the per-env preset ``flair_rec/presets/<env>.toml`` (Table 1 of the paper),
+2. ``--config FILE.toml`` (same layout as a preset),
+3. ``--set key=value`` (dotted keys; values are TOML literals).
+
+Layout of a preset / config file::
+
+    [run]                  # TrainConfig fields (env, agent, steps, seed, ...)
+    steps = 640000
+    [env]                  # keyword arguments of the environment (make_vector)
+    num_items = 10000
+    [agent]                # AgentConfig fields
+    k = 4
+
+``--set steps=1000`` and ``--set run.steps=1000`` both set a run field;
+``--set env.num_items=500`` and ``--set agent.k=3`` set the tables.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+try:  # Python >= 3.11
+    import tomllib
+except ImportError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+from flair_rec.errors import ConfigError
+
+AGENT_NAMES = ("flair", "dqn-oracle", "ddpg-knn", "ddpg2-knn")
+ENV_PRESETS = ("recsim", "recsim-5k", "mine-world", "mine-world-small", "reacher", "reacher-d5")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs; saved as ``RUN_DIR/config.toml``."""
+
+    env: str = "recsim"
+    """Preset name of the environment (recsim, recsim-5k, mine-world, mine-world-small,
+    reacher, reacher-d5); names the preset file the run started from."""
+    env_id: str = "FlairRec/RecSim-v0"
+    """Registered gymnasium id passed to ``flair_rec.envs.make_vector``."""
+    agent: str = "flair"
+    """Agent name in ``flair_rec.agents.AGENTS`` (flair, dqn-oracle, ddpg-knn, ddpg2-knn)."""
+    steps: int = 640_000
+    """Total environment steps (summed over the vector envs) to train for."""
+    num_envs: int = 16
+    """Number of sub-environments stepped together (one vector step = num_envs env steps)."""
+    seed: int = 0
+    """Seeds torch, numpy Generators and the envs; same seed + 1 thread = identical run."""
+    warmup_steps: int = 2_000
+    """Env steps taken by uniformly random actions (no updates) before learning starts."""
+    updates_per_step: int = 1
+    """Gradient updates per vector step once the warm-up is over."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity in transitions."""
+    eval_every: int = 20_000
+    """Run evaluation episodes (no exploration) every this many env steps; 0 = only at the end."""
+    eval_episodes: int = 16
+    """Episodes per evaluation, on a separate eval vector env with its own seed."""
+    eval_envs: int = 8
+    """Number of sub-environments of the eval vector env."""
+    reference_episodes: int = 32
+    """Episodes used to measure the random-policy and reference returns at the start."""
+    checkpoint_every: int = 50_000
+    """Write ``checkpoint.pt`` every this many env steps (and at the end); 0 = only at the end."""
+    log_decisions: bool = True
+    """Write every training and evaluation decision to ``RUN_DIR/slates/``."""
+    rows_per_part: int = 100_000
+    """Decision-log rows per Parquet part file."""
+    threads: int = 1
+    """torch intra-op threads (faiss always gets 1)."""
+    catalog: str = ""
+    """Path of an ``items.parquet`` catalog for RecSim ("" = generated items)."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """The ``[env]`` table: keyword arguments of the environment."""
+    agent_config: dict[str, Any] = field(default_factory=dict)
+    """The ``[agent]`` table: AgentConfig fields overriding the agent's defaults."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """The TOML layout: ``{"run": {...}, "env": {...}, "agent": {...}}``."""
+        run = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+               if f.name not in ("env_kwargs", "agent_config")}
+        return {"run": run, "env": dict(self.env_kwargs), "agent": dict(self.agent_config)}
+
+    @property
+    def vector_steps(self) -> int:
+        """Number of vector steps the whole run takes (``ceil(steps / num_envs)``)."""
+        return math.ceil(self.steps / self.num_envs)
+
+
+RUN_FIELDS: tuple[str, ...] = tuple(
+    f.name for f in dataclasses.fields(TrainConfig) if f.name not in ("env_kwargs", "agent_config")
+)
+
+
+# ----------------------------------------------------------------------------- TOML
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Read a TOML file; ConfigError naming the file on a missing file or bad syntax."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+
+
+def preset_path(env: str) -> Path:
+    """Path of the packaged preset of ``env``."""
+    return Path(str(importlib.resources.files("flair_rec") / "presets" / f"{env}.toml"))
+
+
+def load_preset(env: str) -> dict[str, Any]:
+    """The preset of ``env`` as a raw ``{"run", "env", "agent"}`` dict."""
+    if env not in ENV_PRESETS:
+        raise ConfigError(f"unknown env {env!r}; valid: {', '.join(ENV_PRESETS)}")
+    return read_toml(preset_path(env))
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, str):
+        escaped = value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
+        return f'"{escaped}"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise ConfigError(f"cannot write value {value!r} of type {type(value).__name__} to TOML")
+
+
+def dumps_toml(tables: dict[str, dict[str, Any]]) -> str:
+    """Write ``{"table": {key: scalar | list}}`` as TOML (the only shape configs use)."""
+    lines: list[str] = []
+    for table, values in tables.items():
+        lines.append(f"[{table}]")
+        for key in sorted(values) if table != "run" else values:
+            lines.append(f"{key} = {_toml_value(values[key])}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- resolution
+
+def parse_set(item: str) -> tuple[str, Any]:
+    """``"agent.k=3"`` -> ``("agent.k", 3)``; values are TOML literals, bare words strings."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected key=value")
+    key, raw = item.split("=", 1)
+    key, raw = key.strip(), raw.strip()
+    if not key:
+        raise ConfigError(f"--set {item!r}: empty key")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # a bare word such as nonlinear or a path
+    return key, value
+
+
+def _agent_fields(agent: str) -> dict[str, Any] | None:
+    """AgentConfig field defaults (name -> default), or None if agents are not importable."""
+    try:
+        from flair_rec.agents.base import AgentConfig  # no torch
+    except ImportError:  # pragma: no cover - agents not installed
+        return None
+    out = {}
+    for f in dataclasses.fields(AgentConfig):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+            out[f.name] = f.default_factory()  # type: ignore[misc]
+        else:
+            out[f.name] = None
+    return out
+
+
+def _check_type(where: str, value: Any, expected: Any) -> Any:
+    """Coerce int -> float; ConfigError when ``value`` does not fit ``expected``'s type."""
+    if expected is None:
+        return value
+    if isinstance(expected, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(expected, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(expected, float):
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif isinstance(expected, str):
+        ok = isinstance(value, str)
+    elif isinstance(expected, list | tuple):
+        ok = isinstance(value, list | tuple)
+        value = list(value) if ok else value
+    else:
+        ok = True
+    if not ok:
+        raise ConfigError(f"{where} = {value!r}: expected {type(expected).__name__}, "
+                          f"got {type(value).__name__}")
+    return value
+
+
+def _apply_layer(merged: dict[str, dict[str, Any]], layer: dict[str, Any], origin: str,
+                 agent_fields: dict[str, Any] | None) -> None:
+    for table, values in layer.items():
+        if table not in ("run", "env", "agent"):
+            raise ConfigError(f"{origin}: unknown table [{table}]; valid: [run], [env], [agent]")
+        if not isinstance(values, dict):
+            raise ConfigError(f"{origin}: {table!r} must be a table")
+        for key, value in values.items():
+            _set_one(merged, table, key, value, origin, agent_fields)
+
+
+def _set_one(merged: dict[str, dict[str, Any]], table: str, key: str, value: Any, origin: str,
+             agent_fields: dict[str, Any] | None) -> None:
+    where = f"{origin}: {table}.{key}"
+    if table == "run":
+        if key in ("env_kwargs", "agent_config") or key not in RUN_FIELDS:
+            raise ConfigError(f"{where}: unknown key {key!r}; valid run keys: "
+                              f"{', '.join(RUN_FIELDS)}")
+        default = getattr(TrainConfig(), key)
+        merged["run"][key] = _check_type(where, value, default)
+    elif table == "agent":
+        if agent_fields is not None:
+            if key not in agent_fields:
+                raise ConfigError(f"{where}: unknown agent key {key!r}; valid: "
+                                  f"{', '.join(sorted(agent_fields))}")
+            value = _check_type(where, value, agent_fields[key])
+        merged["agent"][key] = value
+    else:  # env kwargs: type-checked against the preset's value where there is one
+        if key in merged["env"]:
+            value = _check_type(where, value, merged["env"][key])
+        merged["env"][key] = value
+
+
+def resolve_config(env: str | None = None, *, agent: str | None = None,
+                   config_file: str | Path | None = None, sets: list[str] | None = None,
+                   **run_overrides: Any) -> TrainConfig:
+    """Preset of ``env`` <- ``config_file`` <- ``sets`` <- explicit ``run_overrides``.
+
+    ``env`` None takes it from the config file (``[run] env``) or defaults to recsim.
+    ``run_overrides`` with value None are ignored (unset CLI options).
+    """
+    file_layer = read_toml(config_file) if config_file is not None else {}
+    if env is None:
+        env = file_layer.get("run", {}).get("env") or "recsim"
+    set_pairs = [parse_set(item) for item in sets or []]
+    for key, value in set_pairs:  # --set env=... / run.env=... picks the preset too
+        if key in ("env", "run.env") and isinstance(value, str):
+            env = value
+    merged: dict[str, dict[str, Any]] = {"run": {}, "env": {}, "agent": {}}
+    agent_fields = _agent_fields(agent or "flair")
+    _apply_layer(merged, load_preset(env), f"preset {env}", agent_fields)
+    if file_layer:
+        _apply_layer(merged, file_layer, str(config_file), agent_fields)
+    for key, value in set_pairs:
+        table, _, name = key.partition(".")
+        if not name:
+            table, name = "run", key
+        elif table not in ("run", "env", "agent"):
+            raise ConfigError(f"--set {key}: unknown table {table!r}; valid: run, env, agent "
+                              f"(or a bare run key: {', '.join(RUN_FIELDS)})")
+        _set_one(merged, table, name, value, "--set", agent_fields)
+    for key, value in run_overrides.items():
+        if value is not None:
+            _set_one(merged, "run", key, value, "option", agent_fields)
+    merged["run"]["env"] = env
+    if agent is not None:
+        merged["run"]["agent"] = agent
+    config = TrainConfig(**merged["run"], env_kwargs=merged["env"],
+                         agent_config=merged["agent"])
+    validate_config(config)
+    return config
+
+
+def config_from_dict(data: dict[str, Any], origin: str) -> TrainConfig:
+    """Rebuild a TrainConfig from its ``to_dict`` layout (e.g. a saved config.toml)."""
+    merged: dict[str, dict[str, Any]] = {"run": {}, "env": {}, "agent": {}}
+    _apply_layer(merged, data, origin, None)
+    return TrainConfig(**merged["run"], env_kwargs=merged["env"], agent_config=merged["agent"])
+
+
+def validate_config(config: TrainConfig) -> None:
+    """Range checks on run fields; ConfigError names the field and value."""
+    try:
+        from flair_rec.agents import AGENTS
+
+        agents = tuple(AGENTS)
+    except ImportError:  # the registry is not importable (yet): the paper's four
+        agents = AGENT_NAMES
+    if config.agent not in agents:
+        raise ConfigError(f"unknown agent {config.agent!r}; valid: {', '.join(agents)}")
+    positive = ("steps", "num_envs", "buffer_size", "eval_episodes", "eval_envs", "threads",
+                "rows_per_part")
+    for name in positive:
+        if getattr(config, name) <= 0:
+            raise ConfigError(f"{name} = {getattr(config, name)}: must be > 0")
+    for name in ("warmup_steps", "updates_per_step", "eval_every", "checkpoint_every",
+                 "reference_episodes"):
+        if getattr(config, name) < 0:
+            raise ConfigError(f"{name} = {getattr(config, name)}: must be >= 0")
+    if config.catalog and not Path(config.catalog).is_file():
+        raise ConfigError(f"catalog = {config.catalog!r}: file not found")
