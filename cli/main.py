@@ -60,12 +60,38 @@ for _name in COMMAND_MODULES:
     importlib.import_module(f"flair_rec.cli.{_name}").register(app, bench_app)
 
 
+def _click_exception_types() -> tuple[tuple[type, ...], tuple[type, ...], tuple[type, ...]]:
+    """(ClickException, Exit, Abort) classes: typer >= 0.2x vendors click as ``typer._click``;
+    older typer raises the ``click`` package's classes. Catch both."""
+    usage: list[type] = []
+    exits: list[type] = [typer.Exit]
+    aborts: list[type] = [typer.Abort]
+    try:
+        from typer._click import exceptions as vendored
+
+        usage.append(vendored.ClickException)  # Exit / Abort are typer.Exit / typer.Abort here
+    except ImportError:  # pragma: no cover - older typer
+        pass
+    try:
+        import click
+
+        usage.append(click.ClickException)
+        exits.append(click.exceptions.Exit)
+        aborts.append(click.exceptions.Abort)
+    except ImportError:  # pragma: no cover - click is not installed with newer typer
+        pass
+    return tuple(usage), tuple(exits), tuple(aborts)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run the CLI; user errors become ``error: ...`` and an exit code."""
-    args = sys.argv[1:] if argv is None else argv
+    args = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in args
+    usage_errors, exits, aborts = _click_exception_types()
     try:
-        app(args=args, standalone_mode=False)
+        # standalone_mode=False: Typer returns the code of ``typer.Exit(code)`` instead of
+        # exiting, and raises usage errors to us so they get the one-line format.
+        result = app(args=args, standalone_mode=False)
     except SystemExit:
         raise
     except FlairError as exc:
@@ -76,22 +102,25 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         typer.echo("interrupted", err=True)
         sys.exit(130)
+    except exits as exc:
+        sys.exit(exc.exit_code)
+    except aborts:
+        typer.echo("aborted", err=True)
+        sys.exit(1)
+    except usage_errors as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":
+            exc.show()  # a bare group (``flair-rec catalog``): show its help
+        else:
+            typer.echo(f"error: {exc.format_message()}", err=True)
+        sys.exit(exc.exit_code)
     except Exception as exc:  # noqa: BLE001 - last resort: never a traceback without --debug
-        import click
-
-        if isinstance(exc, click.exceptions.Exit):
-            sys.exit(exc.exit_code)
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
-        if isinstance(exc, click.exceptions.Abort):
-            typer.echo("aborted", err=True)
-            sys.exit(1)
         if debug:
             raise
         typer.echo(f"error: {type(exc).__name__}: {exc} (run with --debug for the traceback)",
                    err=True)
         sys.exit(1)
+    if isinstance(result, int) and not isinstance(result, bool) and result != 0:
+        sys.exit(result)
 
 
 if __name__ == "__main__":  # pragma: no cover
