@@ -90,6 +90,10 @@ def part_name(index: int) -> str:
     return f"part-{index:05d}.parquet"
 
 
+def _part_index(name: str) -> int:
+    return int(PART_PATTERN.match(name).group(1))
+
+
 def _temp_name(index: int) -> str:
     return f".{part_name(index)}.tmp"
 
@@ -245,10 +249,12 @@ class DecisionLogWriter:
             raise LogError(f"{self.directory}: cannot create the decision log: {exc}") from None
         self.rows_per_part = int(rows_per_part)
         self.row_group_size = int(row_group_size)
+        existing = list_parts(self.directory)
         if start_part is None:
-            existing = list_parts(self.directory)
-            start_part = int(PART_PATTERN.match(existing[-1]).group(1)) + 1 if existing else 0
+            start_part = _part_index(existing[-1]) + 1 if existing else 0
         self._next_index = int(start_part)
+        # parts of the same log already on disk (a resumed run, a restarted server)
+        self._earlier = [name for name in existing if _part_index(name) < self._next_index]
         self._parts: list[str] = []
         self._buffer: list[pa.RecordBatch] = []
         self._buffered = 0
@@ -259,7 +265,14 @@ class DecisionLogWriter:
     # -- public -----------------------------------------------------------------------------
     @property
     def parts(self) -> list[str]:
-        """Closed part file names written by this writer, in order."""
+        """Every closed part of the log, in order: the parts below ``start_part`` already in
+        the directory when the writer opened, then those this writer closed. This is the list
+        a checkpoint stores and :func:`prune_parts` keeps on resume."""
+        return self._earlier + self._parts
+
+    @property
+    def written_parts(self) -> list[str]:
+        """The parts closed by this writer only, in order."""
         return list(self._parts)
 
     @property

@@ -148,7 +148,9 @@ def test_close_part_for_checkpoints_and_resume_continues(tmp_path: Path) -> None
     resumed = DecisionLogWriter(tmp_path)
     resumed.write(_columns(1, start=5))
     resumed.close()
-    assert resumed.parts == ["part-00002.parquet"]
+    assert resumed.written_parts == ["part-00002.parquet"]
+    # parts = the whole log (what a checkpoint keeps), earlier parts included
+    assert resumed.parts == ["part-00000.parquet", "part-00001.parquet", "part-00002.parquet"]
     assert open_decisions(tmp_path).count_rows() == 6
     with pytest.raises(LogError, match="part-00001.parquet: part already exists"):
         with DecisionLogWriter(tmp_path, start_part=1) as clash:
@@ -188,8 +190,14 @@ def test_killed_writer_leaves_only_readable_visible_parts(tmp_path: Path) -> Non
     assert sorted(os.listdir(log)) == ["part-00000.parquet"]
     with DecisionLogWriter(log) as writer:
         writer.write({"episode_id": np.array([99])})
-    assert writer.parts == ["part-00001.parquet"]
+    assert writer.written_parts == ["part-00001.parquet"]
+    assert writer.parts == ["part-00000.parquet", "part-00001.parquet"]
     assert open_decisions(log).count_rows() == 9
+    # an explicit start_part (the checkpoint's part count) gives the same view
+    prune_parts(log, keep=["part-00000.parquet"])
+    with DecisionLogWriter(log, start_part=1) as again:
+        again.write({"episode_id": np.array([7])})
+    assert again.parts == ["part-00000.parquet", "part-00001.parquet"]
 
 
 def test_iter_decision_batches_streams_selected_columns(tmp_path: Path) -> None:
