@@ -1,0 +1,103 @@
+"""The direct-method reward model: ridge regression on (state, item representation) features.
+
+A per-item mean is useless on a recsys log over 10 000 items (most items are logged a
+handful of times), so the model shares strength across items through their
+representations. It predicts the reward credited to one slate position::
+
+    rhat(s, c, j) = s^T Theta c + a^T s + b^T c + e_j          # e_j: per-position offset
+
+i.e. a linear model on the features ``[vec(P_s s (P_c c)^T), s, c, onehot(j)]`` where
+``P_s, P_c`` are fixed random projections used only when ``S * D`` exceeds
+``max_bilinear`` (so the normal equations stay small). It is fitted by the normal
+equations, accumulated batch by batch (:meth:`RidgeRewardModel.partial_fit`), and its
+predictions never materialise the feature matrix. Because the model is linear in the
+item representation, its mean over any item distribution is its value at the mean
+representation (used for epsilon-mixing targets). numpy only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_FIT_CHUNK = 4096  # decisions per feature chunk while accumulating X^T X
+
+
+class RidgeRewardModel:
+    """Bilinear ridge regression of per-position rewards (see the module docstring)."""
+
+    def __init__(self, *, state_dim: int, item_dim: int, slate_size: int, l2: float = 1e-3,
+                 max_bilinear: int = 1024, seed: int = 0):
+        self.state_dim, self.item_dim, self.slate_size = state_dim, item_dim, slate_size
+        self.l2 = l2
+        rng = np.random.default_rng(seed)
+        side = int(np.floor(np.sqrt(max_bilinear)))
+        self.state_proj = None  # (S, S') or None
+        self.item_proj = None   # (D, D') or None
+        if state_dim * item_dim > max_bilinear:
+            if state_dim > side:
+                self.state_proj = (rng.normal(size=(state_dim, side)) / np.sqrt(side))
+            if item_dim > side:
+                self.item_proj = (rng.normal(size=(item_dim, side)) / np.sqrt(side))
+        self.proj_state_dim = state_dim if self.state_proj is None else side
+        self.proj_item_dim = item_dim if self.item_proj is None else side
+        self.num_features = (self.proj_state_dim * self.proj_item_dim + state_dim + item_dim
+                             + slate_size)
+        self.xtx = np.zeros((self.num_features, self.num_features))
+        self.xty = np.zeros(self.num_features)
+        self.count = 0
+        self.coef: np.ndarray | None = None  # (F,)
+
+    def _features(self, states: np.ndarray, items: np.ndarray) -> np.ndarray:
+        """states (B, S), items (B, m, D) -> features (B * m, F) float64."""
+        batch, m, _ = items.shape
+        s = states.astype(np.float64)
+        c = items.astype(np.float64)
+        ps = s if self.state_proj is None else s @ self.state_proj          # (B, S')
+        pc = c if self.item_proj is None else c @ self.item_proj            # (B, m, D')
+        bilinear = (ps[:, None, :, None] * pc[:, :, None, :]).reshape(batch, m, -1)
+        onehot = np.broadcast_to(np.eye(self.slate_size)[:m], (batch, m, self.slate_size))
+        parts = [bilinear, np.broadcast_to(s[:, None, :], (batch, m, s.shape[1])), c, onehot]
+        return np.concatenate(parts, axis=2).reshape(batch * m, -1)
+
+    def partial_fit(self, states: np.ndarray, items: np.ndarray, targets: np.ndarray) -> None:
+        """Accumulate normal equations. states (B, S), items (B, m, D), targets (B, m)."""
+        for start in range(0, states.shape[0], _FIT_CHUNK):
+            stop = start + _FIT_CHUNK
+            x = self._features(states[start:stop], items[start:stop])       # (b*m, F)
+            y = np.asarray(targets[start:stop], dtype=np.float64).reshape(-1)
+            self.xtx += x.T @ x
+            self.xty += x.T @ y
+            self.count += x.shape[0]
+
+    def solve(self) -> RidgeRewardModel:
+        """Solve ``(X^T X + lambda I) coef = X^T y`` with lambda relative to the mean diagonal."""
+        diag_mean = float(np.mean(np.diag(self.xtx))) if self.count else 1.0
+        ridge = self.l2 * max(diag_mean, 1e-12)
+        self.coef = np.linalg.solve(self.xtx + ridge * np.eye(self.num_features), self.xty)
+        return self
+
+    def fit(self, states: np.ndarray, items: np.ndarray, targets: np.ndarray) -> RidgeRewardModel:
+        self.partial_fit(states, items, targets)
+        return self.solve()
+
+    def predict(self, states: np.ndarray, items: np.ndarray) -> np.ndarray:
+        """Per-position predictions: states (B, S), items (B, m, D) -> (B, m) float64."""
+        assert self.coef is not None, "solve() first"
+        coef = self.coef
+        sp, dp = self.proj_state_dim, self.proj_item_dim
+        theta = coef[: sp * dp].reshape(sp, dp)                              # (S', D')
+        offset = sp * dp
+        a = coef[offset: offset + self.state_dim]
+        b = coef[offset + self.state_dim: offset + self.state_dim + self.item_dim]
+        e = coef[offset + self.state_dim + self.item_dim:]
+        s = states.astype(np.float64)
+        c = items.astype(np.float64)
+        ps = s if self.state_proj is None else s @ self.state_proj
+        pc = c if self.item_proj is None else c @ self.item_proj
+        m = items.shape[1]
+        bilinear = np.einsum("bd,bmd->bm", ps @ theta, pc)                   # (B, m)
+        return bilinear + (s @ a)[:, None] + c @ b + e[None, :m]
+
+    def predict_slate(self, states: np.ndarray, items: np.ndarray) -> np.ndarray:
+        """Predicted decision reward: the sum over positions. -> (B,)."""
+        return self.predict(states, items).sum(axis=1)

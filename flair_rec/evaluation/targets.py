@@ -1,0 +1,242 @@
+"""Target policies for off-policy evaluation: a model bundle, a run's checkpoint, or a rule.
+
+A target policy only has to say, for a batch of states, which candidates it retrieves
+and how it scores them (:meth:`TargetPolicy.candidates`). Everything else -- its greedy
+slate, the probability of any logged slate under its epsilon-mixing version, the
+per-position marginals and the expected item representation at each position (for the
+direct method) -- follows exactly from :mod:`flair_rec.propensity`, in catalog
+*positions* (row ``p`` of ``representations`` is item ``item_ids[p]``).
+
+* :class:`BundleTarget` runs a bundle through :class:`flair_rec.serving.Recommender`
+  (numpy + onnxruntime + faiss, no torch).
+* :class:`RunTarget` runs a training run's checkpoint (``flair_rec.training.load_run``;
+  imports torch, so only when asked for).
+* :class:`ScoringTarget` scores every catalog item with a fixed rule ``score(states, reps)``
+  (tests, the best-item reference, heuristics).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flair_rec.errors import CheckpointError, UsageError
+from flair_rec.propensity import POOLS, position_marginals, slate_probability
+
+
+@dataclass
+class TargetCandidates:
+    """What the target policy retrieves for a batch of B states."""
+
+    candidate_pos: np.ndarray  # (B, K) int64 catalog positions, -1 padded
+    candidate_scores: np.ndarray  # (B, K) float64 scores, -inf where padded
+    greedy: np.ndarray  # (B, m) int64 positions: the epsilon = 0 slate
+
+
+class TargetPolicy:
+    """Base class: subclasses set the catalog and implement :meth:`candidates`."""
+
+    name: str = "target"
+    item_ids: np.ndarray  # (N,) int64
+    representations: np.ndarray  # (N, D) float32, what the reward model sees
+    state_dim: int
+    epsilon: float = 0.0
+    pool: str = "catalog"
+
+    @property
+    def num_items(self) -> int:
+        return int(self.item_ids.shape[0])
+
+    def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------ id mapping
+    def _prepare_ids(self) -> None:
+        self._identity = bool(np.array_equal(self.item_ids, np.arange(self.num_items)))
+        self._order = np.argsort(self.item_ids, kind="stable")
+        self._sorted = self.item_ids[self._order]
+
+    def positions(self, item_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Item ids (any shape) -> (positions, known) with -1 where the id is not in the catalog."""
+        if not hasattr(self, "_order"):
+            self._prepare_ids()
+        item_ids = np.asarray(item_ids, dtype=np.int64)
+        if self._identity:
+            known = (item_ids >= 0) & (item_ids < self.num_items)
+            return np.where(known, item_ids, -1), known
+        where = np.minimum(np.searchsorted(self._sorted, item_ids), self.num_items - 1)
+        known = self._sorted[where] == item_ids
+        return np.where(known, self._order[where], -1), known
+
+    # ----------------------------------------------------------- probabilities
+    def probabilities(self, cands: TargetCandidates, logged: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """Probability of each logged slate (B,) and of each logged item at its position (B, m).
+
+        ``logged``: (B, m) positions. Deterministic target: indicators of matching the greedy
+        slate; epsilon > 0: exact epsilon-mixing probabilities.
+        """
+        if self.epsilon == 0.0:
+            match = logged == cands.greedy  # (B, m)
+            return match.all(axis=1).astype(np.float64), match.astype(np.float64)
+        kwargs = dict(epsilon=self.epsilon, pool=self.pool, num_items=self.num_items)
+        slate = slate_probability(logged, cands.candidate_pos, cands.candidate_scores, **kwargs)
+        marginal = position_marginals(logged, cands.candidate_pos, cands.candidate_scores,
+                                      **kwargs)
+        return slate, marginal
+
+    def expected_representations(self, cands: TargetCandidates, m: int) -> np.ndarray:
+        """E[c_{a_j}] under the target at each position j: (B, m, D) float64.
+
+        Exact for epsilon-mixing: every candidate's marginal at j from
+        :func:`position_marginals`, and (catalog pool) all non-candidates share one marginal.
+        """
+        reps = self.representations
+        if self.epsilon == 0.0:
+            return reps[cands.greedy].astype(np.float64)
+        batch, width = cands.candidate_pos.shape
+        kwargs = dict(epsilon=self.epsilon, pool=self.pool, num_items=self.num_items)
+        valid = cands.candidate_pos >= 0
+        cand_reps = reps[np.where(valid, cands.candidate_pos, 0)].astype(np.float64)  # (B,K,D)
+        cand_reps[~valid] = 0.0
+        expected = np.zeros((batch, m, reps.shape[1]))
+        mass = np.zeros((batch, m))
+        for column in range(width):
+            slate = np.repeat(cands.candidate_pos[:, column:column + 1], m, axis=1)
+            marginal = position_marginals(slate, cands.candidate_pos, cands.candidate_scores,
+                                          **kwargs) * valid[:, column:column + 1]  # (B, m)
+            expected += marginal[:, :, None] * cand_reps[:, column, None, :]
+            mass += marginal
+        if self.pool == "catalog":
+            # The remaining probability is spread evenly over the non-candidate items.
+            others = self.num_items - valid.sum(axis=1)  # (B,)
+            rest_sum = reps.sum(axis=0, dtype=np.float64)[None, :] - cand_reps.sum(axis=1)
+            rest_mean = rest_sum / np.maximum(others, 1)[:, None]  # (B, D)
+            expected += np.clip(1.0 - mass, 0.0, 1.0)[:, :, None] * rest_mean[:, None, :]
+        return expected
+
+
+def _check_target_settings(epsilon: float, pool: str) -> None:
+    if not 0.0 <= float(epsilon) <= 1.0:
+        raise UsageError(f"--target-epsilon must be in [0, 1], got {epsilon}")
+    if pool not in POOLS:
+        raise UsageError(f"--target-pool must be one of {', '.join(POOLS)}, got {pool!r}")
+
+
+class BundleTarget(TargetPolicy):
+    """A model bundle served by :class:`flair_rec.serving.Recommender` (no torch)."""
+
+    def __init__(self, bundle_dir: str | Path, *, epsilon: float = 0.0, pool: str = "catalog",
+                 intra_op_threads: int = 1):
+        from flair_rec.serving import Recommender
+
+        _check_target_settings(epsilon, pool)
+        self.recommender = Recommender(bundle_dir, intra_op_threads=intra_op_threads)
+        self.name = f"bundle:{Path(bundle_dir)}"
+        self.item_ids = np.asarray(self.recommender.item_ids, dtype=np.int64)
+        self.representations = self.recommender.representations
+        self.state_dim = int(self.recommender.state_dim)
+        self.k = int(self.recommender.k)
+        self.epsilon, self.pool = float(epsilon), pool
+        self.manifest = self.recommender.manifest.to_dict()
+
+    def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
+        rec = self.recommender.recommend(states, m)
+        cand_ids = rec.candidate_ids
+        valid = cand_ids >= 0
+        cand_pos = np.where(valid, self.recommender.positions(np.where(valid, cand_ids,
+                                                                       self.item_ids[0])), -1)
+        return TargetCandidates(
+            candidate_pos=cand_pos.astype(np.int64),
+            candidate_scores=rec.candidate_scores.astype(np.float64),
+            greedy=self.recommender.positions(rec.item_ids).astype(np.int64),
+        )
+
+
+class RunTarget(TargetPolicy):
+    """A training run's checkpoint (``flair_rec.training.load_run``; imports torch)."""
+
+    def __init__(self, run_dir: str | Path, *, epsilon: float = 0.0, pool: str = "catalog"):
+        _check_target_settings(epsilon, pool)
+        try:
+            from flair_rec.training import load_run
+        except ImportError as exc:  # pragma: no cover - training ships with the package
+            raise CheckpointError(f"{run_dir}: cannot load runs ({exc})") from exc
+        self.agent, self.config, catalog = load_run(run_dir)
+        self.name = f"run:{Path(run_dir)}"
+        reps_path = Path(run_dir) / "representations.npy"
+        if reps_path.exists():
+            self.representations = np.load(reps_path).astype(np.float32)
+        elif catalog is not None:
+            self.representations = catalog.representations
+        else:
+            raise CheckpointError(f"{run_dir}: no representations.npy and no catalog: "
+                                  "only discrete (catalog) runs can be evaluated")
+        if catalog is not None and len(catalog.item_ids) == len(self.representations):
+            self.item_ids = np.asarray(catalog.item_ids, dtype=np.int64)
+        else:
+            self.item_ids = np.arange(len(self.representations), dtype=np.int64)
+        spec = getattr(self.agent, "spec", None)
+        self.state_dim = int(getattr(spec, "state_dim", 0) or 0)
+        self.epsilon, self.pool = float(epsilon), pool
+        self.manifest = {"run": str(run_dir)}
+
+    def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
+        decision = self.agent.act(states, explore=False)
+        if decision.candidate_ids is None:
+            raise CheckpointError(f"{self.name}: the agent retrieves no discrete candidates")
+        cand_pos = np.asarray(decision.candidate_ids, dtype=np.int64)
+        scores = np.asarray(decision.candidate_scores, dtype=np.float64)
+        greedy = np.asarray(decision.actions, dtype=np.int64).reshape(len(states), -1)
+        if greedy.shape[1] != m:
+            # The agent's own slate size differs from the log's: take the top-m candidates.
+            order = np.argsort(-np.where(cand_pos >= 0, scores, -np.inf), axis=1,
+                               kind="stable")[:, :m]
+            greedy = np.take_along_axis(cand_pos, order, axis=1)
+        return TargetCandidates(cand_pos, scores, greedy)
+
+
+class ScoringTarget(TargetPolicy):
+    """Scores every catalog item with ``score_fn(states (B,S), reps (N,D)) -> (B, N)``.
+
+    Its candidates are the top ``k`` items by score. Used by tests (policies defined by
+    fixed scoring rules) and for reference policies such as RecSim's best item.
+    """
+
+    def __init__(self, score_fn, *, representations: np.ndarray, item_ids: np.ndarray | None = None,
+                 state_dim: int, k: int = 10, epsilon: float = 0.0, pool: str = "catalog",
+                 name: str = "scoring"):
+        _check_target_settings(epsilon, pool)
+        self.score_fn = score_fn
+        self.representations = np.asarray(representations, dtype=np.float32)
+        n = len(self.representations)
+        self.item_ids = np.arange(n, dtype=np.int64) if item_ids is None else np.asarray(item_ids)
+        self.state_dim, self.k = int(state_dim), int(k)
+        self.epsilon, self.pool, self.name = float(epsilon), pool, name
+        self.manifest = {"rule": name}
+
+    def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
+        scores = np.asarray(self.score_fn(states, self.representations), dtype=np.float64)
+        k = max(self.k, m)
+        top = np.argpartition(-scores, k - 1, axis=1)[:, :k]
+        top_scores = np.take_along_axis(scores, top, axis=1)
+        order = np.argsort(-top_scores, axis=1, kind="stable")
+        cand_pos = np.take_along_axis(top, order, axis=1).astype(np.int64)
+        cand_scores = np.take_along_axis(top_scores, order, axis=1)
+        return TargetCandidates(cand_pos, cand_scores, cand_pos[:, :m].copy())
+
+
+def load_target(policy: str | Path, *, epsilon: float = 0.0, pool: str = "catalog"
+                ) -> TargetPolicy:
+    """A bundle directory (has ``manifest.json``) or a run directory (has ``checkpoint.pt``)."""
+    path = Path(policy)
+    if (path / "manifest.json").exists() and (path / "actor.onnx").exists():
+        return BundleTarget(path, epsilon=epsilon, pool=pool)
+    if (path / "checkpoint.pt").exists():
+        return RunTarget(path, epsilon=epsilon, pool=pool)
+    if not path.exists():
+        raise UsageError(f"--policy: {path} does not exist")
+    raise UsageError(f"--policy: {path} is neither a model bundle (manifest.json + actor.onnx) "
+                     "nor a run folder (checkpoint.pt)")

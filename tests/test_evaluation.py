@@ -1,0 +1,251 @@
+"""Offline evaluation end to end: logs, targets, streaming, bad logs, simulator truth, CLI."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from flair_rec.errors import LogError
+from flair_rec.evaluation.metrics import RankingMetrics
+from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log, evaluate_table
+from flair_rec.evaluation.targets import ScoringTarget
+from flair_rec.logs import DecisionLogWriter, decision_batch
+from flair_rec.propensity import sample_slates
+
+NUM_ITEMS, DIM = 200, 5
+NO_CLICK = 1.5  # log-weight of the no-click option
+
+
+def _world(seed: int = 0):
+    rng = np.random.default_rng(seed)
+    reps = rng.normal(size=(NUM_ITEMS, DIM)).astype(np.float32)
+    return rng, reps
+
+
+def _click_probabilities(states, reps, slates):
+    """Multinomial logit over the slate with a no-click option. (B, m)"""
+    v = np.exp(np.einsum("bd,bmd->bm", states, reps[slates]))
+    return v / (np.exp(NO_CLICK) + v.sum(axis=1, keepdims=True))
+
+
+def _dot(states, reps):
+    return states @ reps.T
+
+
+def _neg_l2(states, reps):
+    return -((states[:, None, :] - reps[None, :, :]) ** 2).sum(axis=2)
+
+
+def _rerank_top4(states, reps):
+    """Nearest-first among the 4 best items by dot product (the logging policy's pool)."""
+    dot = _dot(states, reps)
+    top = np.argpartition(-dot, 3, axis=1)[:, :4]
+    scores = np.full_like(dot, -1e9)
+    np.put_along_axis(scores, top, np.take_along_axis(_neg_l2(states, reps), top, axis=1), axis=1)
+    return scores
+
+
+def _log_columns(rng, reps, n, m, epsilon=0.5, pool="catalog", k=10):
+    states = rng.normal(size=(n, DIM)).astype(np.float32)
+    logging = ScoringTarget(_dot, representations=reps, state_dim=DIM, k=k)
+    cands = logging.candidates(states, m)
+    sample = sample_slates(cands.candidate_pos, cands.candidate_scores, m=m, epsilon=epsilon,
+                           pool=pool, num_items=NUM_ITEMS, rng=rng)
+    probs = _click_probabilities(states, reps, sample.slate)
+    u = rng.random(n)[:, None]
+    upper = probs.cumsum(axis=1)
+    clicks = ((u < upper) & (u >= upper - probs)).astype(np.int8)
+    return {
+        "state": states,
+        "slate_ids": sample.slate,
+        "slate_pscore": sample.slate_pscore,
+        "pscore_item_position": sample.pscore_item_position,
+        "clicks": clicks,
+        "reward": clicks.sum(axis=1).astype(np.float64),
+        "epsilon": np.full(n, epsilon, dtype=np.float32),
+    }
+
+
+def _write(directory, columns, rows_per_part=1_000):
+    with DecisionLogWriter(directory, rows_per_part=rows_per_part, row_group_size=250) as writer:
+        writer.write(columns)
+    return directory
+
+
+def _truth(target, states, reps, m):
+    """The target's exact expected reward on the logged states (m = 1: closed form)."""
+    cands = target.candidates(states, m)
+    greedy_value = _click_probabilities(states, reps, cands.greedy).sum(axis=1)
+    if target.epsilon == 0:
+        return greedy_value.mean()
+    assert m == 1 and target.pool == "catalog"
+    every = np.exp(states @ reps.T)
+    mean_value = (every / (np.exp(NO_CLICK) + every)).mean(axis=1)
+    return ((1 - target.epsilon) * greedy_value + target.epsilon * mean_value).mean()
+
+
+TARGETS = [
+    ("dot", _dot, 0.0),
+    ("nearest", _neg_l2, 0.0),
+    ("dot-eps", _dot, 0.3),
+    ("nearest-eps", _neg_l2, 0.2),
+]
+
+
+@pytest.mark.parametrize(("name", "score", "epsilon"), TARGETS, ids=[t[0] for t in TARGETS])
+def test_estimators_land_within_three_standard_errors(tmp_path, name, score, epsilon):
+    rng, reps = _world(1)
+    columns = _log_columns(rng, reps, 20_000, 1)
+    log_dir = _write(tmp_path / "log", columns, rows_per_part=5_000)
+    target = ScoringTarget(score, representations=reps, state_dim=DIM, k=10, epsilon=epsilon)
+    truth = _truth(target, columns["state"], reps, 1)
+    report = evaluate_log(log_dir, target, EvaluationConfig(
+        estimators=("ips", "snips", "dm", "dr"), batch_size=4_096))
+    assert report.num_decisions == 20_000
+    for estimator in ("ips", "snips", "dr"):
+        est = report.estimates[estimator]
+        assert abs(est.value - truth) < 3 * est.stderr, (estimator, est, truth)
+        assert est.ess <= 20_000
+    # The logging policy's own value is the plain mean reward.
+    assert report.logged_value == pytest.approx(columns["reward"].mean())
+    # DR has a smaller standard error than IPS thanks to the reward model.
+    assert report.estimates["dr"].stderr < report.estimates["ips"].stderr
+
+
+def test_slate_estimators_on_multinomial_logit_slates(tmp_path):
+    rng, reps = _world(2)
+    m = 2
+    # The target re-ranks the logging policy's 4 candidates, so its slates have support.
+    columns = _log_columns(rng, reps, 30_000, m, epsilon=0.8, pool="candidates", k=4)
+    log_dir = _write(tmp_path / "log", columns, rows_per_part=10_000)
+    target = ScoringTarget(_rerank_top4, representations=reps, state_dim=DIM, k=4,
+                           pool="candidates")
+    truth = _truth(target, columns["state"], reps, m)
+    report = evaluate_log(log_dir, target, EvaluationConfig(
+        estimators=("ips", "snips", "dr", "iips", "rips"), batch_size=8_192))
+    assert report.slate_size == m
+    for estimator in ("ips", "snips", "dr"):
+        est = report.estimates[estimator]
+        assert abs(est.value - truth) < 3 * est.stderr, (estimator, est, truth)
+    # The position-wise estimators trade bias for variance: smaller standard errors.
+    assert report.estimates["iips"].stderr < report.estimates["ips"].stderr
+    assert report.estimates["rips"].ess > report.estimates["ips"].ess
+    assert report.metrics["intra_list_diversity"] > 0
+
+
+def test_streaming_equals_in_memory(tmp_path):
+    rng, reps = _world(3)
+    columns = _log_columns(rng, reps, 3_000, 2, epsilon=0.4)
+    log_dir = _write(tmp_path / "log", columns, rows_per_part=500)
+    target = ScoringTarget(_neg_l2, representations=reps, state_dim=DIM, k=8, epsilon=0.1)
+    names = ("ips", "snips", "dm", "dr", "iips", "rips")
+    streamed = evaluate_log(log_dir, target, EvaluationConfig(
+        estimators=names, bootstrap=30, batch_size=128))
+    table = pa.Table.from_batches([decision_batch(columns)])
+    whole = evaluate_table(table, target, EvaluationConfig(
+        estimators=names, bootstrap=30, batch_size=100_000))
+    assert streamed.num_decisions == whole.num_decisions == 3_000
+    for name, est in whole.estimates.items():
+        other = streamed.estimates[name]
+        for field in ("value", "stderr", "ci_low", "ci_high", "ess"):
+            assert getattr(other, field) == pytest.approx(getattr(est, field), rel=1e-7,
+                                                          abs=1e-12), (name, field)
+    for key, value in whole.metrics.items():
+        assert streamed.metrics[key] == pytest.approx(value)
+
+
+def test_expected_representations_match_monte_carlo():
+    rng, reps = _world(4)
+    states = rng.normal(size=(6, DIM)).astype(np.float32)
+    for pool in ("candidates", "catalog"):
+        target = ScoringTarget(_dot, representations=reps, state_dim=DIM, k=5, epsilon=0.4,
+                               pool=pool)
+        cands = target.candidates(states, 2)
+        exact = target.expected_representations(cands, 2)  # (B, m, D)
+        draws = 20_000
+        sample = sample_slates(np.repeat(cands.candidate_pos, draws, axis=0),
+                               np.repeat(cands.candidate_scores, draws, axis=0), m=2,
+                               epsilon=0.4, pool=pool, num_items=NUM_ITEMS, rng=rng)
+        monte_carlo = reps[sample.slate].reshape(6, draws, 2, DIM).mean(axis=1)
+        np.testing.assert_allclose(exact, monte_carlo, atol=0.05)
+
+
+def test_ranking_metrics_by_hand():
+    reps = np.array([[0.0, 0.0], [3.0, 4.0], [0.0, 1.0], [1.0, 0.0]], dtype=np.float32)
+    metrics = RankingMetrics(4, reps)
+    metrics.update(
+        target_slate=np.array([[1, 2], [0, 3]]),
+        target_ranking=np.array([[1, 2, 3], [0, 3, 2]]),
+        logged_slate=np.array([[2, 0], [1, 2]]),
+        clicks=np.array([[1, 0], [0, 0]], dtype=np.int8),
+    )
+    result = metrics.result()
+    assert result["clicked_decisions"] == 1
+    assert result["hit_rate"] == 1.0  # item 2 is in the target's slate [1, 2]
+    assert result["ndcg"] == pytest.approx(1 / np.log2(3))  # at rank 1 of the ranking
+    assert result["coverage"] == 1.0
+    # pairs: |(3,4)-(0,1)| = sqrt(18); |(0,0)-(1,0)| = 1
+    assert result["intra_list_diversity"] == pytest.approx((np.sqrt(18) + 1) / 2)
+
+
+# ----------------------------------------------------------------------------- bad logs
+
+
+@pytest.fixture
+def small_log(tmp_path):
+    rng, reps = _world(5)
+    columns = _log_columns(rng, reps, 100, 1)
+    target = ScoringTarget(_dot, representations=reps, state_dim=DIM, k=5)
+    return tmp_path, columns, target
+
+
+def test_missing_or_zero_propensities_are_refused_with_their_count(small_log):
+    tmp_path, columns, target = small_log
+    pscore = columns["slate_pscore"].astype(object)
+    pscore[[3, 7]] = None
+    pscore[11] = 0.0
+    columns = {**columns, "slate_pscore": list(pscore)}
+    log_dir = _write(tmp_path / "log", columns)
+    with pytest.raises(LogError, match=r"3 of 100 decisions have missing or zero propensities"):
+        evaluate_log(log_dir, target, EvaluationConfig(estimators=("ips",)))
+    report = evaluate_log(log_dir, target, EvaluationConfig(estimators=("ips", "dr"),
+                                                            skip_missing_pscore=True))
+    assert report.num_decisions == 97 and report.num_skipped == 3
+
+
+def test_state_dimension_mismatch(small_log):
+    tmp_path, columns, target = small_log
+    columns = {**columns, "state": np.hstack([columns["state"], columns["state"]])}
+    log_dir = _write(tmp_path / "log", columns)
+    with pytest.raises(LogError, match=r"'state' has 10 values per decision but the policy"):
+        evaluate_log(log_dir, target, EvaluationConfig(estimators=("ips",)))
+
+
+def test_empty_log_and_missing_directory(small_log):
+    tmp_path, columns, target = small_log
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    pq.write_table(pa.Table.from_batches([decision_batch(columns)]).slice(0, 0),
+                   empty / "part-00000.parquet")
+    with pytest.raises(LogError, match="empty"):
+        evaluate_log(empty, target, EvaluationConfig(estimators=("ips",)))
+    with pytest.raises(LogError, match="does not exist"):
+        evaluate_log(tmp_path / "nowhere", target)
+
+
+def test_missing_column_and_unknown_items(small_log):
+    tmp_path, columns, target = small_log
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    table = pa.Table.from_batches([decision_batch(columns)]).drop_columns(["slate_pscore"])
+    pq.write_table(table, bad / "part-00000.parquet")
+    with pytest.raises(LogError, match="'slate_pscore' is missing"):
+        evaluate_log(bad, target)
+    slates = columns["slate_ids"].copy()
+    slates[5, 0] = NUM_ITEMS + 7
+    log_dir = _write(tmp_path / "log", {**columns, "slate_ids": slates})
+    with pytest.raises(LogError, match=f"1 logged slate items are not in the policy's catalog "
+                                       f"\\(first: item id {NUM_ITEMS + 7}\\)"):
+        evaluate_log(log_dir, target, EvaluationConfig(estimators=("ips",)))
