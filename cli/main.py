@@ -35,6 +35,7 @@ app.add_typer(bench_app, name="bench")
 COMMAND_MODULES = [
     "catalog",
     "pipeline",
+    "serve",
 ]
 
 _state = {"debug": False}

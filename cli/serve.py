@@ -1,0 +1,220 @@
+"""``flair-rec export``, ``recommend``, ``serve`` and ``flair-rec bench serve``.
+
+Thin: parse, call ``flair_rec.export`` / ``flair_rec.serving``, print.
+``recommend`` and ``serve`` never import torch.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from flair_rec.errors import UsageError
+
+SERVE_CONFIG_ENV = "FLAIR_REC_SERVE_CONFIG"
+
+
+def _parse_floats(text: str, option: str) -> list[float]:
+    try:
+        return [float(v) for v in text.replace(" ", "").split(",") if v != ""]
+    except ValueError:
+        raise UsageError(f"{option} {text!r}: expected comma-separated numbers") from None
+
+
+def _parse_ints(text: str, option: str) -> list[int]:
+    try:
+        return [int(v) for v in text.replace(" ", "").split(",") if v != ""]
+    except ValueError:
+        raise UsageError(f"{option} {text!r}: expected comma-separated integer item ids") from None
+
+
+def export_command(
+    run_dir: Annotated[Path, typer.Argument(help="Trained run folder (has checkpoint.pt).")],
+    out: Annotated[Path, typer.Option("--out", help="Bundle directory to write.")],
+    index: Annotated[str, typer.Option(
+        "--index", help="faiss index of the bundle: auto | flat | hnsw.")] = "auto",
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="Replace an existing bundle directory.")] = False,
+) -> None:
+    """Export a trained run to a model bundle (actor.onnx, selection.onnx, index, manifest)."""
+    from flair_rec.export import export_bundle
+    from flair_rec.serving.bundle import read_manifest
+
+    start = time.perf_counter()
+    bundle = export_bundle(run_dir, out, overwrite=overwrite, index_kind=index)
+    manifest = read_manifest(bundle)
+    typer.echo(f"bundle {bundle}: agent {manifest.agent}, {manifest.num_items} items "
+               f"(D={manifest.dim}, {manifest.index.get('kind')} index), state_dim "
+               f"{manifest.state_dim}, k={manifest.k}, m={manifest.m}, policy "
+               f"{manifest.policy_version}; onnxruntime vs torch max |diff| "
+               f"{manifest.parity_max_abs_diff:.2g} ({time.perf_counter() - start:.1f} s)")
+
+
+def recommend_command(
+    bundle: Annotated[Path, typer.Argument(help="Model bundle directory (flair-rec export).")],
+    state: Annotated[str | None, typer.Option(
+        "--state", help="One state: comma-separated numbers (state_dim of them).")] = None,
+    states: Annotated[Path | None, typer.Option(
+        "--states", help="Parquet file with a list<float> column 'state': one slate per row.")
+    ] = None,
+    m: Annotated[int | None, typer.Option("--m", help="Slate size (default: the bundle's m).")
+                 ] = None,
+    exclude: Annotated[str | None, typer.Option(
+        "--exclude", help="Comma-separated item ids never to recommend.")] = None,
+    epsilon: Annotated[float, typer.Option(
+        "--epsilon", help="ε-mixing exploration (propensities are printed).")] = 0.0,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the exploration RNG.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON lines.")] = False,
+) -> None:
+    """Print the slate for one state (--state) or for each row of a Parquet file (--states)."""
+    import numpy as np
+
+    from flair_rec.serving import Recommender
+
+    if (state is None) == (states is None):
+        raise UsageError("give exactly one of --state or --states")
+    if state is not None:
+        array = np.asarray([_parse_floats(state, "--state")], dtype=np.float64)
+    else:
+        array = _read_states(states)
+    recommender = Recommender(bundle)
+    if array.shape[1] != recommender.state_dim:
+        where = "--state" if state is not None else f"{states}: column 'state'"
+        raise UsageError(f"{where} has {array.shape[1]} values, the bundle expects state_dim="
+                         f"{recommender.state_dim}")
+    excluded = _parse_ints(exclude, "--exclude") if exclude else None
+    rec = recommender.recommend(array, recommender.manifest.m if m is None else m, excluded,
+                                epsilon=epsilon, rng=np.random.default_rng(seed))
+    for b in range(len(rec)):
+        valid = rec.candidate_ids[b] >= 0
+        row = {"row": b, "items": rec.item_ids[b].tolist(),
+               "scores": [round(float(v), 6) for v in rec.scores[b]],
+               "candidates": rec.candidate_ids[b][valid].tolist(),
+               "slate_pscore": float(rec.slate_pscore[b])}
+        if as_json:
+            typer.echo(json.dumps(row))
+        else:
+            scores = ", ".join(f"{v:.4f}" for v in row["scores"])
+            typer.echo(f"row {b}: items {row['items']} scores [{scores}] candidates "
+                       f"{row['candidates']} pscore {row['slate_pscore']:.4g}")
+
+
+def _read_states(path: Path):
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if not path.is_file():
+        raise UsageError(f"{path}: file not found")
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise UsageError(f"{path}: not a readable Parquet file ({exc})".splitlines()[0]) from None
+    if "state" not in table.column_names:
+        raise UsageError(f"{path}: missing column 'state' (list<float>)")
+    column = table.column("state").combine_chunks()
+    if not (pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type)
+            or pa.types.is_large_list(column.type)):
+        raise UsageError(f"{path}: column 'state' is {column.type}, expected list<float>")
+    if len(column) == 0:
+        raise UsageError(f"{path}: column 'state' has no rows")
+    if column.null_count:
+        raise UsageError(f"{path}: column 'state' row {column.is_null().index(True).as_py()} "
+                         f"is null")
+    lengths = np.asarray(column.value_lengths() if hasattr(column, "value_lengths")
+                         else [len(v) for v in column.to_pylist()])
+    if (lengths != lengths[0]).any():
+        row = int(np.argmax(lengths != lengths[0]))
+        raise UsageError(f"{path}: column 'state' row {row} has {lengths[row]} values, row 0 "
+                         f"has {lengths[0]}")
+    try:
+        values = np.asarray(column.flatten().to_numpy(zero_copy_only=False), dtype=np.float64)
+    except (TypeError, ValueError, pa.ArrowInvalid):
+        raise UsageError(f"{path}: column 'state' is not numeric") from None
+    return values.reshape(len(column), int(lengths[0]))
+
+
+def serve_command(
+    bundle: Annotated[Path, typer.Argument(help="Model bundle directory (flair-rec export).")],
+    host: Annotated[str, typer.Option("--host", help="Address to bind.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option("--port", help="TCP port.")] = 8000,
+    log_dir: Annotated[Path | None, typer.Option(
+        "--log-dir", help="Decision log directory: every served slate becomes a row.")] = None,
+    workers: Annotated[int, typer.Option("--workers", help="Server processes.")] = 1,
+    epsilon: Annotated[float, typer.Option(
+        "--epsilon", help="ε-mixing exploration; exact propensities are logged.")] = 0.0,
+    explore_pool: Annotated[str, typer.Option(
+        "--explore-pool", help="Pool of exploration draws: catalog | candidates.")] = "catalog",
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of the exploration RNG.")
+                    ] = None,
+    access_log: Annotated[bool, typer.Option(
+        "--access-log/--no-access-log", help="uvicorn's per-request access log.")] = False,
+) -> None:
+    """Serve a bundle over HTTP: POST /v1/recommend, GET /healthz, GET /v1/metadata."""
+    import uvicorn
+
+    from flair_rec.serving.app import create_app
+
+    if workers < 1:
+        raise UsageError(f"--workers {workers}: must be >= 1")
+    if not 1 <= port <= 65535:
+        raise UsageError(f"--port {port}: must be in 1..65535")
+    if workers > 1 and log_dir is not None:
+        raise UsageError("--log-dir needs --workers 1 (parts of one log directory have one "
+                         "writer)")
+    settings = {"bundle_dir": str(bundle), "log_dir": None if log_dir is None else str(log_dir),
+                "epsilon": epsilon, "explore_pool": explore_pool, "seed": seed}
+    app = create_app(**settings)  # validates the bundle before binding the port
+    typer.echo(f"serving {bundle} (model {app.state.recommender.manifest.policy_version}) on "
+               f"http://{host}:{port} with {workers} worker(s)", err=True)
+    options = {"host": host, "port": port, "access_log": access_log, "log_level": "warning",
+               "timeout_graceful_shutdown": 10}
+    if workers == 1:
+        uvicorn.run(app, **options)
+    else:
+        os.environ[SERVE_CONFIG_ENV] = json.dumps(settings)
+        uvicorn.run("flair_rec.serving.app:app_from_env", factory=True, workers=workers,
+                    **options)
+
+
+def bench_serve_command(
+    items: Annotated[int, typer.Option("--items", help="Catalog size (HNSW index).")
+                     ] = 1_000_000,
+    dim: Annotated[int, typer.Option("--dim", help="Representation dimension D.")] = 32,
+    k: Annotated[int, typer.Option("--k", help="Candidates per decision.")] = 4,
+    requests: Annotated[int, typer.Option(
+        "--requests", help="In-process recommend calls timed.")] = 20_000,
+    duration: Annotated[float, typer.Option(
+        "--duration", help="Seconds of HTTP load (0 skips it).")] = 60.0,
+    concurrency: Annotated[int, typer.Option(
+        "--concurrency", help="Concurrent HTTP requests of the load client.")] = 32,
+    workers: Annotated[int, typer.Option("--workers", help="Server processes.")] = 1,
+    work_dir: Annotated[Path, typer.Option(
+        "--work-dir", help="Where the synthetic bundle is built (reused if present).")
+    ] = Path("bench-output/serve"),
+) -> None:
+    """Recommend latency (p50/p99, 1M-item HNSW) and HTTP throughput of flair-rec serve."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_serve.py"
+    if not path.is_file():
+        raise UsageError(f"{path}: benchmark script not found (run from a source checkout)")
+    spec = importlib.util.spec_from_file_location("bench_serve", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.main(items=items, dim=dim, k=k, requests=requests, duration=duration,
+                concurrency=concurrency, workers=workers, work_dir=work_dir)
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    """Add ``export``, ``recommend``, ``serve`` and ``flair-rec bench serve``."""
+    app.command("export")(export_command)
+    app.command("recommend")(recommend_command)
+    app.command("serve")(serve_command)
+    bench_app.command("serve")(bench_serve_command)

@@ -1,0 +1,404 @@
+"""Export a trained run to a model bundle (DESIGN §6) that serving reads without torch.
+
+``export_bundle(run_dir, out_dir)`` loads the run (``flair_rec.training.load_run``),
+takes the agent's ``retrieval_module()`` and ``selection_module()`` and writes,
+atomically (a temporary directory renamed into place),
+
+* ``actor.onnx``      ``state (B,S) -> queries (B,q,D)``, dynamic batch axis;
+* ``selection.onnx``  ``state (B,S), items (B,n,D) -> scores (B,n)``, dynamic B and n;
+* ``index.faiss``     faiss index over the representations, faiss ids = item ids;
+* ``item_ids.npy``, ``representations.npy`` and ``manifest.json``
+  (:class:`flair_rec.serving.bundle.BundleManifest`).
+
+Both graphs are checked with ``onnx.checker`` and onnxruntime is compared with
+torch on random states, batch 1 and batch 256 (``max |ort - torch| <= 1e-5``,
+else :class:`BundleError`). The graphs are exported with the TorchScript-based
+exporter (``dynamo=False``): torch 2.13's default ``torch.export`` exporter
+needs ``onnxscript`` and buys nothing for these static MLP graphs.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime as _dt
+import hashlib
+import os
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flair_rec import __version__
+from flair_rec.errors import BundleError, CheckpointError, FlairError
+from flair_rec.serving.bundle import (
+    ACTOR_FILE,
+    BUNDLE_FORMAT_VERSION,
+    INDEX_FILE,
+    ITEM_IDS_FILE,
+    MANIFEST_FILE,
+    REPRESENTATIONS_FILE,
+    SELECTION_FILE,
+    BundleManifest,
+)
+from flair_rec.utils import atomic_write_json, sha256_arrays
+
+DEFAULT_OPSET = 17
+PARITY_TOLERANCE = 1e-5
+PARITY_STATES = 256
+AUTO_FLAT_LIMIT = 100_000  # "auto" index: exact search up to this many items, HNSW above
+
+
+def export_bundle(run_dir: str | Path, out_dir: str | Path, *, overwrite: bool = False,
+                  index_kind: str = "auto", opset: int = DEFAULT_OPSET) -> Path:
+    """Export the trained run in ``run_dir`` to a bundle directory ``out_dir``.
+
+    Refuses (``CheckpointError``) a run without a checkpoint, and
+    (``BundleError``) an agent without a retrieval actor (DQN oracle), a
+    continuous-action run, or representations that do not match the run's catalog.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise CheckpointError(f"{run_dir}: run directory not found")
+    if not (run_dir / "checkpoint.pt").is_file():
+        raise CheckpointError(f"{run_dir}: no checkpoint.pt; train the run (flair-rec train "
+                              f"--out {run_dir}) before exporting it")
+    from flair_rec.training import load_run
+
+    run = load_run(run_dir)
+    agent = run.agent
+    name = run.config.agent
+    spec = agent.spec
+    if not spec.discrete:
+        raise BundleError(f"{run_dir}: agent '{name}' acts in a continuous env; bundles serve "
+                          f"item catalogs only")
+    representations, item_ids = run.representations, run.item_ids
+    if representations is None or item_ids is None:
+        raise CheckpointError(f"{run_dir}: no representations.npy / item_ids.npy / catalog.json")
+    representations = np.ascontiguousarray(representations, dtype=np.float32)
+    item_ids = np.ascontiguousarray(item_ids, dtype=np.int64)
+    if representations.shape != spec.representations.shape or not np.array_equal(
+            representations, spec.representations):
+        raise BundleError(f"{run_dir / 'representations.npy'}: does not match the "
+                          f"representations the agent was trained on")
+    catalog_info = dict(run.catalog_info or {})
+    _check_catalog(run_dir, catalog_info, item_ids, representations)
+    try:
+        retrieval = agent.retrieval_module()
+    except FlairError as exc:
+        raise BundleError(f"{run_dir}: agent '{name}' cannot be exported: {exc}") from exc
+    selection = agent.selection_module()
+    return write_bundle(
+        out_dir,
+        retrieval=retrieval,
+        selection=selection,
+        state_dim=spec.state_dim,
+        item_ids=item_ids,
+        representations=representations,
+        agent=name,
+        k=int(agent.config.k),
+        m=int(spec.slate_size),
+        normalization=catalog_info.get("normalizer") or {},
+        catalog_sha256=str(catalog_info.get("sha256", "")),
+        run=str(run_dir.resolve()),
+        run_id=str(run.run_id or run_dir.name),
+        index_kind=index_kind,
+        opset=opset,
+        overwrite=overwrite,
+    )
+
+
+def _check_catalog(run_dir: Path, info: dict[str, Any], item_ids: np.ndarray,
+                   representations: np.ndarray) -> None:
+    """Refuse representations that are not those of the run's catalog (``catalog.json``).
+
+    Without a catalog file the run records ``sha256_arrays(item_ids, representations)``;
+    with one, the catalog (if still on disk) must hash to the recorded sha and its
+    normalised embeddings must be the representations.
+    """
+    where = run_dir / "catalog.json"
+    if len(item_ids) != len(representations):
+        raise BundleError(f"{run_dir}: {len(item_ids)} item ids but {len(representations)} "
+                          f"representations")
+    for name, value in (("num_items", representations.shape[0]),
+                        ("dim", representations.shape[1])):
+        if name in info and int(info[name]) != int(value):
+            raise BundleError(f"{where}: field '{name}' is {info[name]}, representations.npy "
+                              f"has {value}")
+    sha = info.get("sha256")
+    source = info.get("source")
+    if not sha:
+        raise BundleError(f"{where}: missing field 'sha256'; cannot check the representations")
+    if not source:
+        if sha256_arrays(item_ids, representations) != sha:
+            raise BundleError(f"{run_dir}: item_ids.npy/representations.npy do not match "
+                              f"{where.name} field 'sha256'; the run folder is inconsistent")
+        return
+    if not Path(source).is_file():
+        return  # the catalog moved; the checkpoint's own representations were checked above
+    from flair_rec.catalog import ItemCatalog, Normalizer
+
+    catalog = ItemCatalog.read(source, normalization="none")
+    if catalog.sha256 != sha:
+        raise BundleError(f"{source}: catalog changed since training (sha256 {catalog.sha256[:12]}"
+                          f" != {where.name} {str(sha)[:12]}); export needs the trained catalog")
+    expected = Normalizer.from_dict(info["normalizer"]).transform(catalog.embeddings)
+    if (not np.array_equal(catalog.item_ids, item_ids)
+            or not np.allclose(expected, representations, atol=1e-6)):
+        raise BundleError(f"{run_dir / 'representations.npy'}: does not match catalog {source} "
+                          f"with the run's normaliser")
+
+
+def write_bundle(
+    out_dir: str | Path,
+    *,
+    retrieval: Any,
+    selection: Any,
+    state_dim: int,
+    item_ids: np.ndarray,
+    representations: np.ndarray,
+    agent: str,
+    k: int,
+    m: int = 1,
+    normalization: dict[str, Any] | None = None,
+    catalog_sha256: str = "",
+    run: str = "",
+    run_id: str = "",
+    index: Any = None,
+    index_kind: str = "auto",
+    index_params: dict[str, Any] | None = None,
+    opset: int = DEFAULT_OPSET,
+    overwrite: bool = False,
+    parity_seed: int = 0,
+) -> Path:
+    """Write a bundle from torch modules and the item table (what ``export_bundle`` uses).
+
+    ``retrieval``: ``state (B,S) -> queries (B,q,D)``; ``selection``:
+    ``state (B,S), items (B,n,D) -> scores (B,n)``; ``item_ids`` ``(N,)`` int64;
+    ``representations`` ``(N, D)`` float32. ``index`` is an optional prebuilt faiss
+    index whose ids are the item ids (else one of ``index_kind`` is built).
+    """
+    import torch
+
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not overwrite:
+        raise BundleError(f"{out_dir}: already exists (pass --overwrite to replace it)")
+    item_ids = np.ascontiguousarray(item_ids, dtype=np.int64)
+    representations = np.ascontiguousarray(representations, dtype=np.float32)
+    if representations.ndim != 2 or item_ids.shape != (representations.shape[0],):
+        raise BundleError(f"item_ids {item_ids.shape} / representations {representations.shape}:"
+                          f" expected (N,) and (N, D)")
+    if len(np.unique(item_ids)) != len(item_ids):
+        raise BundleError("item_ids: not unique")
+    num_items, dim = representations.shape
+    if opset < 17:
+        raise BundleError(f"opset {opset}: bundles need opset >= 17")
+
+    retrieval = copy.deepcopy(retrieval).eval()
+    selection = copy.deepcopy(selection).eval()
+    with torch.no_grad():
+        probe = retrieval(torch.zeros(2, state_dim))
+    if probe.ndim != 3 or probe.shape[0] != 2 or probe.shape[2] != dim:
+        raise BundleError(f"retrieval module returns {tuple(probe.shape)} for 2 states, "
+                          f"expected (2, q, {dim})")
+    num_queries = int(probe.shape[1])
+    if k % num_queries:
+        raise BundleError(f"k={k} is not a multiple of the actor's {num_queries} queries")
+    neighbours_per_query = k // num_queries
+    if not 1 <= m <= k:
+        raise BundleError(f"m={m}: slate size must be in 1..k={k}")
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    try:
+        _export_onnx(retrieval, selection, tmp, state_dim=state_dim, k=k, dim=dim, opset=opset)
+        parity = _check_parity(retrieval, selection, tmp, state_dim=state_dim, k=k,
+                               representations=representations, seed=parity_seed)
+        if index is None:
+            index, index_info = build_index(representations, item_ids, kind=index_kind,
+                                            **(index_params or {}))
+        else:
+            index_info = describe_index(index)
+        _check_index(index, item_ids, representations)
+        import faiss
+
+        faiss.write_index(index, str(tmp / INDEX_FILE))
+        np.save(tmp / ITEM_IDS_FILE, item_ids)
+        np.save(tmp / REPRESENTATIONS_FILE, representations)
+        manifest = BundleManifest(
+            format_version=BUNDLE_FORMAT_VERSION,
+            agent=agent,
+            state_dim=int(state_dim),
+            dim=int(dim),
+            k=int(k),
+            num_queries=num_queries,
+            m=int(m),
+            num_items=int(num_items),
+            neighbours_per_query=neighbours_per_query,
+            normalization=dict(normalization or {}),
+            opset=int(opset),
+            catalog_sha256=catalog_sha256,
+            run=run,
+            exported_at=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            policy_version=_files_digest(tmp / ACTOR_FILE, tmp / SELECTION_FILE),
+            index_version=_files_digest(tmp / INDEX_FILE, tmp / ITEM_IDS_FILE),
+            representations_sha256=sha256_arrays(item_ids, representations),
+            index=index_info,
+            run_id=run_id,
+            parity_max_abs_diff=parity,
+            flair_rec_version=__version__,
+        )
+        atomic_write_json(tmp / MANIFEST_FILE, manifest.to_dict())
+        _replace_dir(tmp, out_dir)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out_dir
+
+
+def _export_onnx(retrieval, selection, directory: Path, *, state_dim: int, k: int, dim: int,
+                 opset: int) -> None:
+    import onnx
+    import torch
+
+    state = torch.randn(2, state_dim)
+    items = torch.randn(2, k, dim)
+    with warnings.catch_warnings():
+        # The TorchScript exporter is deprecated in favour of dynamo (needs onnxscript).
+        warnings.simplefilter("ignore")
+        try:
+            torch.onnx.export(
+                retrieval, (state,), str(directory / ACTOR_FILE), input_names=["state"],
+                output_names=["queries"], opset_version=opset, dynamo=False,
+                dynamic_axes={"state": {0: "batch"}, "queries": {0: "batch"}},
+            )
+            torch.onnx.export(
+                selection, (state, items), str(directory / SELECTION_FILE),
+                input_names=["state", "items"], output_names=["scores"], opset_version=opset,
+                dynamo=False,
+                dynamic_axes={"state": {0: "batch"}, "items": {0: "batch", 1: "n"},
+                              "scores": {0: "batch", 1: "n"}},
+            )
+        except Exception as exc:  # torch raises many types; report in one line
+            raise BundleError(f"ONNX export failed: {type(exc).__name__}: "
+                              f"{str(exc).splitlines()[0] if str(exc) else ''}") from exc
+    for name in (ACTOR_FILE, SELECTION_FILE):
+        try:
+            onnx.checker.check_model(str(directory / name), full_check=True)
+        except onnx.checker.ValidationError as exc:
+            raise BundleError(f"{name}: onnx.checker rejects the graph: "
+                              f"{str(exc).splitlines()[0]}") from exc
+
+
+def _check_parity(retrieval, selection, directory: Path, *, state_dim: int, k: int,
+                  representations: np.ndarray, seed: int,
+                  num_states: int = PARITY_STATES) -> float:
+    """Max |onnxruntime - torch| over random states at batch 1 and batch ``num_states``."""
+    import onnxruntime as ort
+    import torch
+
+    from flair_rec.threads import onnx_session_options
+
+    rng = np.random.default_rng(seed)
+    states = rng.standard_normal((num_states, state_dim)).astype(np.float32)
+    picks = rng.integers(0, len(representations), size=(num_states, k))
+    items = representations[picks]  # (B, k, D) real item representations
+    options = onnx_session_options(1)
+    actor = ort.InferenceSession(str(directory / ACTOR_FILE), options,
+                                 providers=["CPUExecutionProvider"])
+    scorer = ort.InferenceSession(str(directory / SELECTION_FILE), options,
+                                  providers=["CPUExecutionProvider"])
+    worst = 0.0
+    with torch.no_grad():
+        for lo, hi in [(i, i + 1) for i in range(8)] + [(0, num_states)]:
+            s, it = states[lo:hi], items[lo:hi]
+            want_q = retrieval(torch.from_numpy(s)).numpy()
+            got_q = actor.run(None, {"state": s})[0]
+            want_s = selection(torch.from_numpy(s), torch.from_numpy(it)).numpy()
+            got_s = scorer.run(None, {"state": s, "items": it})[0]
+            if got_q.shape != want_q.shape or got_s.shape != want_s.shape:
+                raise BundleError(f"onnxruntime output shapes {got_q.shape}/{got_s.shape} differ "
+                                  f"from torch {want_q.shape}/{want_s.shape}")
+            worst = max(worst, float(np.abs(got_q - want_q).max()),
+                        float(np.abs(got_s - want_s).max()))
+    if not worst <= PARITY_TOLERANCE:
+        raise BundleError(f"onnxruntime differs from torch by {worst:.3g} (max abs) on random "
+                          f"states, tolerance {PARITY_TOLERANCE:g}")
+    return worst
+
+
+def build_index(representations: np.ndarray, item_ids: np.ndarray, *, kind: str = "auto",
+                hnsw_m: int = 32, ef_construction: int = 80,
+                ef_search: int = 64) -> tuple[Any, dict[str, Any]]:
+    """A faiss L2 index over ``representations`` whose ids are ``item_ids``.
+
+    ``kind``: ``flat`` (exact), ``hnsw`` or ``auto`` (flat up to 100 000 items).
+    Returns the index and its description for the manifest.
+    """
+    import faiss
+
+    num_items, dim = representations.shape
+    if kind == "auto":
+        kind = "flat" if num_items <= AUTO_FLAT_LIMIT else "hnsw"
+    if kind == "flat":
+        inner = faiss.IndexFlatL2(dim)
+        info: dict[str, Any] = {"kind": "flat", "metric": "l2"}
+    elif kind == "hnsw":
+        inner = faiss.IndexHNSWFlat(dim, hnsw_m)
+        inner.hnsw.efConstruction = ef_construction
+        inner.hnsw.efSearch = ef_search
+        info = {"kind": "hnsw", "metric": "l2", "M": hnsw_m, "efConstruction": ef_construction,
+                "efSearch": ef_search}
+    else:
+        raise BundleError(f"index kind {kind!r}: expected auto, flat or hnsw")
+    index = faiss.IndexIDMap2(inner)
+    index.add_with_ids(representations, item_ids)
+    return index, info
+
+
+def describe_index(index: Any) -> dict[str, Any]:
+    """Manifest description of a prebuilt faiss index (kind, metric, efSearch)."""
+    import faiss
+
+    inner = faiss.downcast_index(index.index) if hasattr(index, "id_map") else index
+    info: dict[str, Any] = {"kind": type(inner).__name__, "metric":
+                            "ip" if index.metric_type == faiss.METRIC_INNER_PRODUCT else "l2"}
+    if hasattr(inner, "hnsw"):
+        info.update(kind="hnsw", M=int(inner.hnsw.nb_neighbors(1)),
+                    efConstruction=int(inner.hnsw.efConstruction),
+                    efSearch=int(inner.hnsw.efSearch))
+    elif isinstance(inner, faiss.IndexFlat):
+        info["kind"] = "flat"
+    return info
+
+
+def _check_index(index: Any, item_ids: np.ndarray, representations: np.ndarray) -> None:
+    """The index must hold the N items and return item ids (spot-checked on a few items)."""
+    if index.ntotal != len(item_ids) or index.d != representations.shape[1]:
+        raise BundleError(f"index holds {index.ntotal} vectors of dimension {index.d}, expected "
+                          f"{len(item_ids)} of dimension {representations.shape[1]}")
+    probe = np.linspace(0, len(item_ids) - 1, num=min(8, len(item_ids))).astype(np.int64)
+    _, found = index.search(representations[probe], 1)
+    known = np.isin(found[:, 0], item_ids)
+    if not known.all():
+        raise BundleError(f"index returns id {int(found[~known][0, 0])}, which is not an item id")
+
+
+def _files_digest(*paths: Path) -> str:
+    digest = hashlib.sha256()
+    for path in paths:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def _replace_dir(tmp: Path, target: Path) -> None:
+    """Rename the finished temporary bundle onto ``target`` (old bundle removed after)."""
+    old = None
+    if target.exists():
+        old = target.with_name(f".{target.name}.old-{os.getpid()}")
+        os.replace(target, old)
+    os.replace(tmp, target)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)

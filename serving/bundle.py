@@ -1,0 +1,194 @@
+"""Model bundles: the directory ``flair-rec export`` writes and serving reads.
+
+A bundle holds everything a serving host needs, and nothing that needs torch::
+
+    BUNDLE/actor.onnx           state (B,S) float32 -> queries (B,k,D) float32
+    BUNDLE/selection.onnx       state (B,S), items (B,n,D) -> scores (B,n)
+    BUNDLE/index.faiss          ANN index over the representations; faiss ids = item ids
+    BUNDLE/item_ids.npy         (N,) int64, row p of representations.npy is item_ids[p]
+    BUNDLE/representations.npy  (N, D) float32, what the selection network scores
+    BUNDLE/manifest.json        :class:`BundleManifest`
+
+This module imports numpy and faiss only (onnxruntime is opened by
+:class:`flair_rec.serving.Recommender`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import MISSING, asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flair_rec.errors import BundleError
+
+BUNDLE_FORMAT_VERSION = 1
+ACTOR_FILE = "actor.onnx"
+SELECTION_FILE = "selection.onnx"
+INDEX_FILE = "index.faiss"
+ITEM_IDS_FILE = "item_ids.npy"
+REPRESENTATIONS_FILE = "representations.npy"
+MANIFEST_FILE = "manifest.json"
+BUNDLE_FILES = (ACTOR_FILE, SELECTION_FILE, INDEX_FILE, ITEM_IDS_FILE, REPRESENTATIONS_FILE,
+                MANIFEST_FILE)
+
+
+@dataclass(frozen=True)
+class BundleManifest:
+    """What ``manifest.json`` of a bundle records."""
+
+    format_version: int
+    """Bundle layout version; serving refuses versions it does not know."""
+    agent: str
+    """Registry name of the exported agent (``flair``, ``ddpg-knn``, ...)."""
+    state_dim: int
+    """S: length of the (flattened) state the actor takes."""
+    dim: int
+    """D: dimension of item representations and of the actor's queries."""
+    k: int
+    """Candidates per decision (the agent's k): ``num_queries * neighbours_per_query``."""
+    num_queries: int
+    """q: queries the actor emits per state (k for FLAIR, 1 for the k-NN baselines)."""
+    m: int
+    """Default slate size (the training run's)."""
+    num_items: int
+    """N: number of items in the index and in ``representations.npy``."""
+    neighbours_per_query: int
+    """Nearest items each query contributes as candidates (1 for FLAIR; k for DDPG k-NN)."""
+    normalization: dict[str, Any]
+    """The catalog normaliser (``Normalizer.to_dict()``) that produced the representations."""
+    opset: int
+    """ONNX opset of both graphs."""
+    catalog_sha256: str
+    """Content hash of the catalog the run was trained on."""
+    run: str
+    """The training run folder the bundle was exported from."""
+    exported_at: str
+    """UTC time of the export (ISO 8601)."""
+    policy_version: str
+    """Content hash of the two graphs (first 16 hex digits): logged with every slate."""
+    index_version: str
+    """Content hash of the index and the item table (first 16 hex digits)."""
+    representations_sha256: str = ""
+    """``sha256_arrays(item_ids, representations)``, checked on load when set."""
+    index: dict[str, Any] = field(default_factory=dict)
+    """Index description: ``kind``, ``metric`` and its parameters (e.g. ``efSearch``)."""
+    run_id: str = ""
+    """Run identifier logged with every served slate (``run_id`` column)."""
+    parity_max_abs_diff: float = 0.0
+    """Largest |onnxruntime - torch| measured at export over random states."""
+    flair_rec_version: str = ""
+    """Version of flair-rec that wrote the bundle."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], *, source: str = MANIFEST_FILE) -> BundleManifest:
+        """Validate a parsed manifest (names the file and the field on error)."""
+        if not isinstance(data, dict):
+            raise BundleError(f"{source}: expected a JSON object, got {type(data).__name__}")
+        known = {f.name: f for f in fields(cls)}
+        required = [f.name for f in fields(cls)
+                    if f.default is MISSING and f.default_factory is MISSING]
+        missing = [name for name in required if name not in data]
+        if missing:
+            raise BundleError(f"{source}: missing field '{missing[0]}'")
+        version = data["format_version"]
+        if version != BUNDLE_FORMAT_VERSION:
+            raise BundleError(f"{source}: field 'format_version' is {version!r}, this flair-rec "
+                              f"reads version {BUNDLE_FORMAT_VERSION}")
+        for name in ("state_dim", "dim", "k", "num_queries", "m", "num_items",
+                     "neighbours_per_query", "opset"):
+            value = data[name]
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise BundleError(f"{source}: field '{name}' must be a positive integer, "
+                                  f"got {value!r}")
+        return cls(**{name: value for name, value in data.items() if name in known})
+
+
+
+def read_manifest(bundle_dir: str | Path) -> BundleManifest:
+    """Read and validate ``BUNDLE/manifest.json``."""
+    bundle_dir = Path(bundle_dir)
+    path = bundle_dir / MANIFEST_FILE
+    if not bundle_dir.is_dir():
+        raise BundleError(f"{bundle_dir}: not a bundle directory (run `flair-rec export` first)")
+    if not path.is_file():
+        raise BundleError(f"{bundle_dir}: missing {MANIFEST_FILE}; not a flair-rec bundle")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BundleError(f"{path}: cannot be read as JSON ({exc})") from exc
+    return BundleManifest.from_dict(data, source=str(path))
+
+
+@dataclass
+class Bundle:
+    """An opened, validated bundle: manifest, paths, item table and index."""
+
+    directory: Path
+    manifest: BundleManifest
+    item_ids: np.ndarray  # (N,) int64
+    representations: np.ndarray  # (N, D) float32
+    index: Any  # faiss.Index; search returns item ids
+
+    @property
+    def actor_path(self) -> Path:
+        return self.directory / ACTOR_FILE
+
+    @property
+    def selection_path(self) -> Path:
+        return self.directory / SELECTION_FILE
+
+
+def load_bundle(bundle_dir: str | Path, *, verify_hash: bool = True) -> Bundle:
+    """Open a bundle and check that its parts agree with the manifest and each other.
+
+    Raises :class:`BundleError` naming the file and what is wrong: a missing file,
+    ids / representations of the wrong shape or dtype, an index of another size or
+    dimension, or (``verify_hash``) representations that are not those exported.
+    """
+    import faiss
+
+    bundle_dir = Path(bundle_dir)
+    manifest = read_manifest(bundle_dir)
+    for name in BUNDLE_FILES:
+        if not (bundle_dir / name).is_file():
+            raise BundleError(f"{bundle_dir}: missing {name}; re-export the bundle")
+    item_ids = _load_npy(bundle_dir / ITEM_IDS_FILE)
+    representations = _load_npy(bundle_dir / REPRESENTATIONS_FILE)
+    n, d = manifest.num_items, manifest.dim
+    if item_ids.dtype != np.int64 or item_ids.shape != (n,):
+        raise BundleError(f"{bundle_dir / ITEM_IDS_FILE}: expected ({n},) int64 (manifest "
+                          f"num_items), got {item_ids.shape} {item_ids.dtype}")
+    if representations.dtype != np.float32 or representations.shape != (n, d):
+        raise BundleError(f"{bundle_dir / REPRESENTATIONS_FILE}: expected ({n}, {d}) float32, "
+                          f"got {representations.shape} {representations.dtype}")
+    if len(np.unique(item_ids)) != n:
+        raise BundleError(f"{bundle_dir / ITEM_IDS_FILE}: item ids are not unique")
+    if verify_hash and manifest.representations_sha256:
+        from flair_rec.utils import sha256_arrays
+
+        if sha256_arrays(item_ids, representations) != manifest.representations_sha256:
+            raise BundleError(f"{bundle_dir}: {ITEM_IDS_FILE}/{REPRESENTATIONS_FILE} do not match "
+                              f"manifest field 'representations_sha256'; re-export the bundle")
+    try:
+        index = faiss.read_index(str(bundle_dir / INDEX_FILE))
+    except RuntimeError as exc:
+        raise BundleError(f"{bundle_dir / INDEX_FILE}: not a faiss index "
+                          f"({str(exc).splitlines()[0]})") from exc
+    if index.ntotal != n or index.d != d:
+        raise BundleError(f"{bundle_dir / INDEX_FILE}: holds {index.ntotal} vectors of dimension "
+                          f"{index.d}, manifest says {n} of dimension {d}")
+    return Bundle(directory=bundle_dir, manifest=manifest, item_ids=item_ids,
+                  representations=representations, index=index)
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    try:
+        return np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise BundleError(f"{path}: cannot be read as a .npy array ({exc})") from exc

@@ -1,0 +1,334 @@
+"""``Recommender``: slates from a model bundle with numpy, onnxruntime and faiss only.
+
+One call of :meth:`Recommender.recommend` on a batch of states runs
+
+1. the actor graph: ``state (B,S) -> queries (B,q,D)`` (q = k for FLAIR, 1 for
+   the k-NN baselines);
+2. one faiss search of the ``B*q`` queries: each query contributes its
+   ``neighbours_per_query`` nearest items (1 for FLAIR, k for DDPG k-NN) as
+   candidates, ``K = q * neighbours_per_query = k`` per row;
+3. the selection graph on the candidates' representations: ``scores (B,K)``;
+4. the top ``m`` candidates by score form the slate (optionally ε-mixed,
+   with exact propensities from :mod:`flair_rec.propensity`).
+
+Candidates. Item ids in ``exclude`` (e.g. items the user has already seen)
+never appear among the candidates or in the slate: the index is asked for
+``max(neighbours_per_query, m) + len(exclude)`` neighbours per query, so a
+query whose nearest item is excluded contributes its nearest *non-excluded*
+item instead -- the same item a catalog without the excluded items would give.
+Candidates retrieved by several queries are kept once (first query wins), so a
+row has at most ``K`` candidates and the arrays are
+padded with id ``-1`` / score ``-inf``. If de-duplication leaves fewer than
+``m`` candidates, further neighbours are added in order of (rank, query) until
+the slate can be filled.
+
+Never imports torch (tested in a process where ``import torch`` fails).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flair_rec.errors import BundleError, UsageError
+from flair_rec.serving.bundle import Bundle, BundleManifest, load_bundle
+
+
+@dataclass
+class Recommendation:
+    """Slates for a batch of B states (``K`` = candidate slots, ``-1``/``-inf`` padded)."""
+
+    item_ids: np.ndarray  # (B, m) int64 slate item ids, in slate order
+    scores: np.ndarray  # (B, m) float32 selection Q of each slate item
+    candidate_ids: np.ndarray  # (B, K) int64 retrieved candidates, -1 padded at the end
+    candidate_scores: np.ndarray  # (B, K) float32 selection Q of each candidate, -inf padded
+    slate_pscore: np.ndarray  # (B,) float64 probability of the whole slate
+    pscore_item_position: np.ndarray  # (B, m) float64 marginal probability per position
+    epsilon: float  # exploration used
+
+    def __len__(self) -> int:
+        return int(self.item_ids.shape[0])
+
+
+class Recommender:
+    """Serve slates from a bundle (see the module docstring for the algorithm).
+
+    Not thread-safe: keep one per thread / event loop (the HTTP app has one per
+    worker process).
+    """
+
+    def __init__(
+        self,
+        bundle_dir: str | Path,
+        *,
+        intra_op_threads: int = 1,
+        faiss_threads: int = 1,
+        ef_search: int | None = None,
+        explore_pool: str = "catalog",
+    ) -> None:
+        import faiss
+        import onnxruntime as ort
+
+        from flair_rec.threads import onnx_session_options
+
+        if explore_pool not in ("catalog", "candidates"):
+            raise UsageError(f"explore_pool must be 'catalog' or 'candidates', "
+                             f"got {explore_pool!r}")
+        self.bundle: Bundle = load_bundle(bundle_dir)
+        self.manifest: BundleManifest = self.bundle.manifest
+        self.explore_pool = explore_pool
+        faiss.omp_set_num_threads(max(1, faiss_threads))
+        options = onnx_session_options(intra_op_threads)
+        providers = ["CPUExecutionProvider"]
+        try:
+            self._actor = ort.InferenceSession(str(self.bundle.actor_path), options,
+                                               providers=providers)
+            self._selection = ort.InferenceSession(str(self.bundle.selection_path), options,
+                                                   providers=providers)
+        except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph types
+            raise BundleError(f"{self.bundle.directory}: cannot open the ONNX graphs "
+                              f"({str(exc).splitlines()[0]})") from exc
+        self._check_graphs()
+        self._actor_input = self._actor.get_inputs()[0].name
+        self._actor_output = self._actor.get_outputs()[0].name
+        sel_inputs = self._selection.get_inputs()
+        self._sel_state, self._sel_items = sel_inputs[0].name, sel_inputs[1].name
+        self._sel_output = self._selection.get_outputs()[0].name
+
+        m = self.manifest
+        self.state_dim, self.dim, self.k = m.state_dim, m.dim, m.k
+        self.num_queries = m.num_queries
+        self.num_items = m.num_items
+        self.neighbours_per_query = m.neighbours_per_query
+        self.item_ids = self.bundle.item_ids  # (N,) int64
+        self.representations = self.bundle.representations  # (N, D) float32
+        self.index = self.bundle.index
+        ef = ef_search if ef_search is not None else self.manifest.index.get("efSearch")
+        if ef is not None and "hnsw" in str(self.manifest.index.get("kind", "")).lower():
+            faiss.ParameterSpace().set_index_parameter(self.index, "efSearch", int(ef))
+        # item id -> row position: identity when ids are 0..N-1, else a sorted lookup.
+        self._identity_ids = bool(np.array_equal(self.item_ids, np.arange(self.num_items)))
+        self._id_order = np.argsort(self.item_ids, kind="stable")
+        self._sorted_ids = self.item_ids[self._id_order]
+
+    # ------------------------------------------------------------------ checks
+    def _check_graphs(self) -> None:
+        m = self.manifest
+        actor_in, actor_out = self._actor.get_inputs(), self._actor.get_outputs()
+        sel_in, sel_out = self._selection.get_inputs(), self._selection.get_outputs()
+        if len(actor_in) != 1 or len(actor_out) != 1:
+            raise BundleError(f"{self.bundle.actor_path}: expected 1 input and 1 output, got "
+                              f"{len(actor_in)} and {len(actor_out)}")
+        if len(sel_in) != 2 or len(sel_out) != 1:
+            raise BundleError(f"{self.bundle.selection_path}: expected 2 inputs and 1 output, "
+                              f"got {len(sel_in)} and {len(sel_out)}")
+        _check_shape(self.bundle.actor_path, "state", actor_in[0].shape, [None, m.state_dim])
+        _check_shape(self.bundle.actor_path, "queries", actor_out[0].shape,
+                     [None, m.num_queries, m.dim])
+        if m.num_queries * m.neighbours_per_query != m.k:
+            raise BundleError(f"{self.bundle.directory / 'manifest.json'}: num_queries "
+                              f"{m.num_queries} x neighbours_per_query {m.neighbours_per_query} "
+                              f"!= k {m.k}")
+        _check_shape(self.bundle.selection_path, "state", sel_in[0].shape, [None, m.state_dim])
+        _check_shape(self.bundle.selection_path, "items", sel_in[1].shape, [None, None, m.dim])
+
+    def positions(self, item_ids: np.ndarray) -> np.ndarray:
+        """Item ids (any shape, all in the catalog) -> row positions in representations."""
+        if self._identity_ids:
+            return item_ids
+        return self._id_order[np.searchsorted(self._sorted_ids, item_ids)]
+
+    # --------------------------------------------------------------- recommend
+    def recommend(
+        self,
+        states: np.ndarray | Sequence[float] | Sequence[Sequence[float]],
+        m: int = 1,
+        exclude: Sequence[int] | Sequence[Sequence[int]] | None = None,
+        *,
+        epsilon: float = 0.0,
+        rng: np.random.Generator | None = None,
+    ) -> Recommendation:
+        """Slates of ``m`` items for each state.
+
+        ``states``: ``(B, S)`` (or one state ``(S,)``), finite floats.
+        ``exclude``: item ids never to recommend -- one sequence per row, or one
+        flat sequence applied to every row.
+        ``epsilon``: ε-mixing exploration (DESIGN §2) with exact propensities;
+        ``rng`` is required when ``epsilon > 0``.
+        """
+        states = self._check_states(states)
+        batch = states.shape[0]
+        if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or not 1 <= m <= self.k:
+            raise UsageError(f"m must be an integer in 1..{self.k} (the bundle's k), got {m!r}")
+        if not 0.0 <= float(epsilon) <= 1.0:
+            raise UsageError(f"epsilon must be in [0, 1], got {epsilon!r}")
+        if epsilon > 0 and rng is None:
+            raise UsageError("epsilon > 0 needs an rng (numpy Generator) for exploration")
+        excluded = self._check_exclude(exclude, batch)
+        max_excluded = max((len(row) for row in excluded), default=0) if excluded else 0
+
+        queries = self._actor.run([self._actor_output], {self._actor_input: states})[0]
+        # queries: (B, q, D) float32
+        q = self.num_queries
+        fetch = min(max(self.neighbours_per_query, m) + max_excluded, self.num_items)
+        flat = np.ascontiguousarray(queries.reshape(batch * q, self.dim))
+        _, neighbour_ids = self.index.search(flat, fetch)  # (B*q, fetch) item ids, -1 = none
+        neighbour_ids = neighbour_ids.reshape(batch, q, fetch)
+        candidate_ids = self._candidates(neighbour_ids, excluded, m)  # (B, K), -1 padded
+        valid = candidate_ids >= 0
+        candidate_pos = self.positions(np.where(valid, candidate_ids, self.item_ids[0]))
+        items = self.representations[candidate_pos]  # (B, K, D)
+        candidate_scores = self._selection.run(
+            [self._sel_output], {self._sel_state: states, self._sel_items: items})[0]
+        candidate_scores = np.where(valid, candidate_scores, -np.inf).astype(np.float32)
+
+        if epsilon > 0:
+            return self._explore(states, candidate_ids, candidate_scores, m, float(epsilon),
+                                 rng, excluded)
+        # Greedy: top-m by score; stable so ties go to the earlier candidate.
+        order = np.argsort(-candidate_scores, axis=1, kind="stable")[:, :m]  # (B, m)
+        return Recommendation(
+            item_ids=np.take_along_axis(candidate_ids, order, axis=1),
+            scores=np.take_along_axis(candidate_scores, order, axis=1),
+            candidate_ids=candidate_ids,
+            candidate_scores=candidate_scores,
+            slate_pscore=np.ones(batch, dtype=np.float64),
+            pscore_item_position=np.ones((batch, m), dtype=np.float64),
+            epsilon=0.0,
+        )
+
+    def _check_states(self, states) -> np.ndarray:
+        try:
+            array = np.asarray(states, dtype=np.float32)
+        except (TypeError, ValueError) as exc:
+            raise UsageError(f"states must be numbers, got {type(states).__name__}") from exc
+        if array.ndim == 1:
+            array = array[None, :]
+        if array.ndim != 2 or array.shape[1] != self.state_dim or array.shape[0] == 0:
+            raise UsageError(f"states must have shape (B, {self.state_dim}) (manifest state_dim), "
+                             f"got {tuple(np.shape(states))}")
+        if not np.isfinite(array).all():
+            row = int(np.argwhere(~np.isfinite(array))[0, 0])
+            raise UsageError(f"states row {row} has NaN or infinite values")
+        return np.ascontiguousarray(array)
+
+    @staticmethod
+    def _check_exclude(exclude, batch: int) -> list[np.ndarray] | None:
+        if exclude is None:
+            return None
+        rows = list(exclude) if not isinstance(exclude, np.ndarray) else exclude
+        if len(rows) == 0:
+            return None
+        nested = isinstance(rows[0], (Sequence, np.ndarray)) and not isinstance(rows[0], str)
+        if not nested:
+            rows = [rows] * batch
+        if len(rows) != batch:
+            raise UsageError(f"exclude has {len(rows)} rows, states have {batch}")
+        out = []
+        for i, row in enumerate(rows):
+            try:
+                values = np.asarray(row, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise UsageError(f"exclude row {i} must be integer item ids") from exc
+            if values.ndim != 1 or not np.isfinite(values).all() or (values % 1 != 0).any():
+                raise UsageError(f"exclude row {i} must be a flat list of integer item ids")
+            out.append(np.unique(values.astype(np.int64)))
+        return out
+
+    def _candidates(self, neighbour_ids: np.ndarray, excluded: list[np.ndarray] | None,
+                    m: int) -> np.ndarray:
+        """``(B, q, fetch)`` neighbour ids -> ``(B, K)`` unique candidate ids, ``-1`` padded."""
+        batch, q, _ = neighbour_ids.shape
+        npq = self.neighbours_per_query
+        usable = neighbour_ids >= 0  # (B, k, fetch)
+        if excluded is not None:
+            for b, row in enumerate(excluded):
+                if len(row):
+                    usable[b] &= ~np.isin(neighbour_ids[b], row)
+        rank = np.cumsum(usable, axis=2) - 1  # rank among usable neighbours of the query
+        primary = usable & (rank < npq)
+        # Query j's r-th usable neighbour goes to slot j * npq + r.
+        slot = np.arange(q)[None, :, None] * npq + rank
+        candidates = np.full((batch, q * npq), -1, dtype=np.int64)
+        b_idx, _, _ = np.nonzero(primary)
+        candidates[b_idx, slot[primary]] = neighbour_ids[primary]
+        candidates = _dedupe_rows(candidates)
+        short = np.nonzero((candidates >= 0).sum(axis=1) < m)[0]
+        for b in short:  # rare: fill from deeper neighbours in (rank, query) order
+            have = [c for c in candidates[b] if c >= 0]
+            extra = neighbour_ids[b].T[(usable[b] & ~primary[b]).T]
+            for item in extra:
+                if len(have) >= m:
+                    break
+                if item not in have:
+                    have.append(int(item))
+            candidates[b] = -1
+            candidates[b, : len(have)] = have
+        return candidates
+
+    def _explore(self, states, candidate_ids, candidate_scores, m, epsilon, rng, excluded):
+        """ε-mixing slates with exact propensities (``flair_rec.propensity``, in positions)."""
+        from flair_rec.propensity import sample_slates
+
+        valid = candidate_ids >= 0
+        candidate_pos = np.where(valid, self.positions(np.where(valid, candidate_ids,
+                                                                self.item_ids[0])), -1)
+        exclude_pos = None
+        if excluded is not None:
+            exclude_pos = [self.positions(row[self.contains(row)]) for row in excluded]
+        sample = sample_slates(candidate_pos, candidate_scores, m=m, epsilon=epsilon,
+                               pool=self.explore_pool, num_items=self.num_items, rng=rng,
+                               exclude=exclude_pos)
+        slate_pos = sample.slate  # (B, m) positions
+        # An explored catalog item need not be a candidate: score the slate itself.
+        items = self.representations[slate_pos]  # (B, m, D)
+        scores = self._selection.run(
+            [self._sel_output], {self._sel_state: states, self._sel_items: items})[0]
+        return Recommendation(
+            item_ids=self.item_ids[slate_pos],
+            scores=scores.astype(np.float32),
+            candidate_ids=candidate_ids,
+            candidate_scores=candidate_scores,
+            slate_pscore=sample.slate_pscore,
+            pscore_item_position=sample.pscore_item_position,
+            epsilon=epsilon,
+        )
+
+    def contains(self, item_ids: np.ndarray) -> np.ndarray:
+        """Whether each item id is in the bundle's catalog. Same shape, bool."""
+        if self._identity_ids:
+            return (item_ids >= 0) & (item_ids < self.num_items)
+        where = np.minimum(np.searchsorted(self._sorted_ids, item_ids), self.num_items - 1)
+        return self._sorted_ids[where] == item_ids
+
+    # ---------------------------------------------------------------- metadata
+    def metadata(self) -> dict:
+        """What ``GET /v1/metadata`` shows: the manifest plus the serving settings."""
+        info = self.manifest.to_dict()
+        info["explore_pool"] = self.explore_pool
+        return info
+
+
+def _check_shape(path: Path, name: str, shape: list, expected: list) -> None:
+    if len(shape) != len(expected):
+        raise BundleError(f"{path}: '{name}' has rank {len(shape)}, expected {len(expected)}")
+    for got, want in zip(shape, expected, strict=True):
+        if want is not None and isinstance(got, int) and got != want:
+            raise BundleError(f"{path}: '{name}' has shape {shape}, expected {expected} "
+                              f"(None = any)")
+
+
+def _dedupe_rows(candidates: np.ndarray) -> np.ndarray:
+    """Drop repeated ids in each row (first occurrence kept); compact valid ids to the left."""
+    order = np.argsort(candidates, axis=1, kind="stable")
+    sorted_ids = np.take_along_axis(candidates, order, axis=1)
+    repeated = np.zeros_like(sorted_ids, dtype=bool)
+    repeated[:, 1:] = sorted_ids[:, 1:] == sorted_ids[:, :-1]
+    duplicate = np.empty_like(repeated)
+    np.put_along_axis(duplicate, order, repeated, axis=1)
+    candidates = np.where(duplicate, -1, candidates)
+    keep_order = np.argsort(candidates < 0, axis=1, kind="stable")
+    return np.take_along_axis(candidates, keep_order, axis=1)

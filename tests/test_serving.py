@@ -1,0 +1,319 @@
+"""Recommender over real bundles (real ONNX graphs, onnxruntime and faiss).
+
+The bundles here come from small hand-written torch modules with the agents'
+export signatures; ``test_export.py`` covers bundles of the real agents. The
+reference for every check is a direct torch + brute-force numpy computation.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+torch = pytest.importorskip("torch")
+from torch import nn  # noqa: E402
+
+from flair_rec.errors import BundleError, UsageError  # noqa: E402
+from flair_rec.export import write_bundle  # noqa: E402
+from flair_rec.propensity import position_marginals, slate_probability  # noqa: E402
+from flair_rec.serving import Recommender, load_bundle  # noqa: E402
+
+STATE_DIM, DIM = 6, 5
+
+
+class TinyActor(nn.Module):
+    """state (B,S) -> queries (B,q,D) in [0,1] (like the cascade's squashed queries)."""
+
+    def __init__(self, state_dim: int, num_queries: int, dim: int) -> None:
+        super().__init__()
+        self.num_queries, self.dim = num_queries, dim
+        self.net = nn.Sequential(nn.Linear(state_dim, 32), nn.Tanh(),
+                                 nn.Linear(32, num_queries * dim))
+        self.register_buffer("obs_scale", torch.full((state_dim,), 0.5))
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        out = torch.sigmoid(self.net(state * self.obs_scale))
+        return out.reshape(-1, self.num_queries, self.dim)
+
+
+class TinySelection(nn.Module):
+    """state (B,S), items (B,n,D) -> scores (B,n)."""
+
+    def __init__(self, state_dim: int, dim: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(state_dim + dim, 32), nn.ReLU(), nn.Linear(32, 1))
+
+    def forward(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
+        expanded = state.unsqueeze(1).expand(-1, items.shape[1], -1)
+        return self.net(torch.cat([expanded, items], dim=-1)).squeeze(-1)
+
+
+def make_tiny_bundle(out: Path, *, num_items: int = 200, k: int = 4, num_queries: int = 4,
+                     item_ids: np.ndarray | None = None, seed: int = 0, m: int = 1):
+    """A real bundle from tiny modules; returns (path, actor, selection, ids, reps)."""
+    torch.manual_seed(seed)
+    actor = TinyActor(STATE_DIM, num_queries, DIM).eval()
+    selection = TinySelection(STATE_DIM, DIM).eval()
+    reps = np.random.default_rng(seed).random((num_items, DIM), dtype=np.float32)
+    ids = np.arange(num_items, dtype=np.int64) if item_ids is None else item_ids
+    path = write_bundle(out, retrieval=actor, selection=selection, state_dim=STATE_DIM,
+                        item_ids=ids, representations=reps, agent="tiny", k=k, m=m,
+                        index_kind="flat", run_id="test-run")
+    return path, actor, selection, ids, reps
+
+
+def reference(actor, selection, ids, reps, states, *, npq: int, m: int, exclude=None):
+    """Torch + brute-force numpy: the documented candidate and slate rule, row by row."""
+    with torch.no_grad():
+        queries = actor(torch.from_numpy(states)).numpy()  # (B, q, D)
+    slates, candidate_sets = [], []
+    for b in range(len(states)):
+        banned = set() if exclude is None else set(exclude[b])
+        allowed = np.array([i not in banned for i in ids])
+        candidates: list[int] = []
+        ranked = []  # per query: allowed item ids, nearest first
+        for query in queries[b]:
+            dist = ((reps - query) ** 2).sum(axis=1)
+            ranked.append([int(ids[p]) for p in np.argsort(dist, kind="stable") if allowed[p]])
+        for near in ranked:
+            for item in near[:npq]:
+                if item not in candidates:
+                    candidates.append(item)
+        rank = npq  # too few unique candidates for m: deeper neighbours, (rank, query) order
+        while len(candidates) < m:
+            for near in ranked:
+                if len(candidates) < m and near[rank] not in candidates:
+                    candidates.append(near[rank])
+            rank += 1
+        order_ids = np.argsort(ids)
+        pos = order_ids[np.searchsorted(ids[order_ids], candidates)]
+        with torch.no_grad():
+            scores = selection(torch.from_numpy(states[b: b + 1]),
+                               torch.from_numpy(reps[pos][None])).numpy()[0]
+        top = np.argsort(-scores, kind="stable")[:m]
+        slates.append([candidates[t] for t in top])
+        candidate_sets.append(set(candidates))
+    return np.asarray(slates), candidate_sets
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    return make_tiny_bundle(tmp_path_factory.mktemp("bundle") / "b")
+
+
+def random_states(n: int, seed: int = 1) -> np.ndarray:
+    return np.random.default_rng(seed).standard_normal((n, STATE_DIM)).astype(np.float32)
+
+
+@pytest.mark.parametrize("m", [1, 3])
+def test_recommend_matches_torch_reference(tiny, m):
+    path, actor, selection, ids, reps = tiny
+    rec = Recommender(path)
+    states = random_states(64)
+    out = rec.recommend(states, m=m)
+    want, candidate_sets = reference(actor, selection, ids, reps, states, npq=1, m=m)
+    assert out.item_ids.shape == (64, m) and out.item_ids.dtype == np.int64
+    # Slates agree up to float ties between onnxruntime and torch (tie-tolerant comparison).
+    assert (out.item_ids == want).all(axis=1).mean() >= 0.98
+    for b in range(64):
+        got = set(out.candidate_ids[b][out.candidate_ids[b] >= 0].tolist())
+        assert got == candidate_sets[b]
+    assert np.all(out.slate_pscore == 1.0) and np.all(out.pscore_item_position == 1.0)
+    # Scores of the slate are its candidates' scores, best first.
+    assert np.all(np.diff(out.scores, axis=1) <= 0)
+    # Batched == one at a time.
+    single = np.concatenate([rec.recommend(s, m=m).item_ids for s in states[:16]])
+    np.testing.assert_array_equal(single, out.item_ids[:16])
+
+
+def test_exclusions_replace_the_nearest_item(tiny):
+    path, actor, selection, ids, reps = tiny
+    rec = Recommender(path)
+    states = random_states(32, seed=2)
+    first = rec.recommend(states, m=2)
+    # Exclude everything the first call retrieved, plus some random ids.
+    rng = np.random.default_rng(0)
+    exclude = [sorted(set(first.candidate_ids[b][first.candidate_ids[b] >= 0].tolist())
+                      | set(rng.integers(0, 200, 10).tolist())) for b in range(32)]
+    out = rec.recommend(states, m=2, exclude=exclude)
+    want, candidate_sets = reference(actor, selection, ids, reps, states, npq=1, m=2,
+                                     exclude=exclude)
+    for b in range(32):
+        got = out.candidate_ids[b][out.candidate_ids[b] >= 0]
+        assert not set(got.tolist()) & set(exclude[b])
+        assert not set(out.item_ids[b].tolist()) & set(exclude[b])
+        assert set(got.tolist()) == candidate_sets[b]
+    assert (out.item_ids == want).all(axis=1).mean() >= 0.95
+    # One flat list applies to every row.
+    flat = rec.recommend(states[:4], m=1, exclude=exclude[0])
+    assert not set(flat.item_ids.ravel().tolist()) & set(exclude[0])
+
+
+def test_duplicates_removed_and_slate_filled(tmp_path):
+    # A catalog of 3 items with k = 4 queries: queries must collide, the slate still fills.
+    path, *_ = make_tiny_bundle(tmp_path / "b", num_items=3, seed=3)
+    rec = Recommender(path)
+    out = rec.recommend(random_states(20, seed=4), m=3)
+    for b in range(20):
+        assert sorted(out.item_ids[b].tolist()) == [0, 1, 2]
+        valid = out.candidate_ids[b][out.candidate_ids[b] >= 0]
+        assert len(set(valid.tolist())) == len(valid)
+        assert np.all(np.isneginf(out.candidate_scores[b][out.candidate_ids[b] < 0]))
+
+
+def test_non_contiguous_item_ids_and_neighbours_per_query(tmp_path):
+    ids = np.arange(300, dtype=np.int64)[::-1] * 7 + 1000  # faiss ids = item ids, unsorted
+    path, actor, selection, ids, reps = make_tiny_bundle(tmp_path / "b", num_items=300, k=4,
+                                                         num_queries=1, item_ids=ids, seed=5)
+    manifest = load_bundle(path).manifest
+    assert (manifest.num_queries, manifest.neighbours_per_query) == (1, 4)
+    rec = Recommender(path)
+    states = random_states(40, seed=6)
+    out = rec.recommend(states, m=2)
+    want, candidate_sets = reference(actor, selection, ids, reps, states, npq=4, m=2)
+    assert set(np.unique(out.item_ids)) <= set(ids.tolist())
+    assert (out.item_ids == want).all(axis=1).mean() >= 0.95
+    assert all(set(out.candidate_ids[b].tolist()) == candidate_sets[b] for b in range(40))
+
+
+def test_epsilon_exploration_has_exact_propensities(tiny):
+    path, *_ = tiny
+    rec = Recommender(path)
+    states = random_states(8, seed=7)
+    greedy = rec.recommend(states, m=2)
+    out = rec.recommend(states, m=2, epsilon=0.3, rng=np.random.default_rng(0))
+    positions = out.candidate_ids  # identity ids: positions == ids
+    want = slate_probability(out.item_ids, positions, out.candidate_scores, epsilon=0.3,
+                             pool="catalog", num_items=200)
+    np.testing.assert_allclose(out.slate_pscore, want)
+    marg = position_marginals(out.item_ids, positions, out.candidate_scores, epsilon=0.3,
+                              pool="catalog", num_items=200)
+    np.testing.assert_allclose(out.pscore_item_position, marg)
+    assert out.epsilon == 0.3 and np.all(out.slate_pscore > 0)
+    # Monte Carlo: the greedy slate of row 0 is drawn as often as its propensity says.
+    draws = 3000
+    many = rec.recommend(np.repeat(states[:1], draws, axis=0), m=2, epsilon=0.3,
+                         rng=np.random.default_rng(1))
+    hit = (many.item_ids == greedy.item_ids[0]).all(axis=1)
+    p = many.slate_pscore[hit][0]
+    assert abs(hit.mean() - p) < 4 * np.sqrt(p * (1 - p) / draws)
+    # The slate's scores are the selection network's scores of those items.
+    sel = out.scores
+    assert sel.shape == (8, 2) and np.isfinite(sel).all()
+    with pytest.raises(UsageError, match="rng"):
+        rec.recommend(states, epsilon=0.1)
+
+
+def test_bad_inputs_raise_usage_errors(tiny):
+    rec = Recommender(tiny[0])
+    with pytest.raises(UsageError, match=r"shape \(B, 6\)"):
+        rec.recommend(np.zeros((2, 5), dtype=np.float32))
+    with pytest.raises(UsageError, match="NaN"):
+        rec.recommend(np.full((1, 6), np.nan))
+    with pytest.raises(UsageError, match="m must be"):
+        rec.recommend(np.zeros(6), m=5)
+    with pytest.raises(UsageError, match="m must be"):
+        rec.recommend(np.zeros(6), m=0)
+    with pytest.raises(UsageError, match="exclude has 3 rows"):
+        rec.recommend(np.zeros((2, 6)), exclude=[[1], [2], [3]])
+    with pytest.raises(UsageError, match="integer"):
+        rec.recommend(np.zeros((1, 6)), exclude=[[1.5]])
+
+
+def test_bundle_validation(tmp_path):
+    path, *_ = make_tiny_bundle(tmp_path / "b")
+    with pytest.raises(BundleError, match="already exists"):
+        make_tiny_bundle(tmp_path / "b")
+    with pytest.raises(BundleError, match="not a bundle directory"):
+        Recommender(tmp_path / "nowhere")
+    manifest = json.loads((path / "manifest.json").read_text())
+    bad = dict(manifest, format_version=99)
+    (path / "manifest.json").write_text(json.dumps(bad))
+    with pytest.raises(BundleError, match="format_version"):
+        Recommender(path)
+    bad = {key: v for key, v in manifest.items() if key != "state_dim"}
+    (path / "manifest.json").write_text(json.dumps(bad))
+    with pytest.raises(BundleError, match="missing field 'state_dim'"):
+        Recommender(path)
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    reps = np.load(path / "representations.npy")
+    np.save(path / "representations.npy", reps + 1)
+    with pytest.raises(BundleError, match="representations_sha256"):
+        Recommender(path)
+    np.save(path / "representations.npy", reps)
+    (path / "index.faiss").unlink()
+    with pytest.raises(BundleError, match="missing index.faiss"):
+        Recommender(path)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp dirs left
+
+
+def test_serving_never_imports_torch(tiny, tmp_path):
+    script = textwrap.dedent(f"""
+        import sys
+        sys.modules["torch"] = None  # any `import torch` now raises ImportError
+        import numpy as np
+        import flair_rec, flair_rec.serving
+        from flair_rec.serving import Recommender, create_app
+        rec = Recommender({str(tiny[0])!r})
+        out = rec.recommend(np.zeros((3, {STATE_DIM}), dtype=np.float32), m=2, exclude=[1, 2],
+                            epsilon=0.2, rng=np.random.default_rng(0))
+        create_app({str(tiny[0])!r})
+        import flair_rec.cli.serve
+        assert out.item_ids.shape == (3, 2)
+        print("ok", sorted(m for m in sys.modules if m.startswith("torch")))
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "ok ['torch']"  # only our None placeholder
+
+
+def test_cli_recommend(tiny, tmp_path):
+    from typer.testing import CliRunner
+
+    from flair_rec.cli.main import app
+
+    path = str(tiny[0])
+    rec = Recommender(path)
+    state = random_states(1, seed=9)[0]
+    want = rec.recommend(state, m=2, exclude=[3, 4]).item_ids[0].tolist()
+    runner = CliRunner()
+    text = ",".join(f"{v:.9g}" for v in state)
+    result = runner.invoke(app, ["recommend", path, "--state", text, "--m", "2",
+                                 "--exclude", "3,4", "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.output.strip())["items"] == want
+    states = random_states(5, seed=10)
+    pq.write_table(pa.table({"state": pa.array(states.tolist(), pa.list_(pa.float32()))}),
+                   tmp_path / "states.parquet")
+    result = runner.invoke(app, ["recommend", path, "--states", str(tmp_path / "states.parquet")])
+    assert result.exit_code == 0, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 5 and lines[0].startswith("row 0: items")
+    assert str(rec.recommend(states).item_ids[4].tolist()) in lines[4]
+
+
+def test_cli_recommend_errors_are_one_line(tiny, tmp_path):
+    from flair_rec.cli.main import main
+
+    cases = [
+        (["recommend", str(tiny[0]), "--state", "1,2"], "state_dim=6"),
+        (["recommend", str(tiny[0]), "--state", "a,b"], "comma-separated numbers"),
+        (["recommend", str(tmp_path / "missing"), "--state", "1"], "not a bundle directory"),
+        (["recommend", str(tiny[0]), "--state", "0,0,0,0,0,0", "--m", "9"], "m must be"),
+    ]
+    for argv, message in cases:
+        done = subprocess.run([sys.executable, "-c", "from flair_rec.cli.main import main; main()",
+                               *argv], capture_output=True, text=True, timeout=120)
+        assert done.returncode in (1, 2), done.stderr
+        assert done.stderr.startswith("error: ") and message in done.stderr, done.stderr
+        assert len(done.stderr.strip().splitlines()) == 1
+    assert callable(main)
