@@ -232,7 +232,9 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         where = ".".join(str(p) for p in first.get("loc", ())) or "body"
         return JSONResponse(status_code=422, content={
             "detail": f"{where}: {first.get('msg', 'invalid request')}",
-            "errors": jsonable_encoder(errors, custom_encoder={Exception: str})})
+            # loc/msg/type only: the offending input may hold NaN, which JSON cannot carry.
+            "errors": jsonable_encoder([{key: e.get(key) for key in ("loc", "msg", "type")}
+                                        for e in errors])})
 
     @app.exception_handler(FlairError)
     async def _user_error(_: Request, exc: FlairError) -> JSONResponse:
