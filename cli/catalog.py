@@ -202,6 +202,9 @@ def bench_retrieval(
     kinds: Annotated[str, typer.Option("--kinds", help="Comma-separated index kinds.")
                      ] = "flat,hnsw,ivf",
     seed: Annotated[int, typer.Option("--seed", help="Catalog / query seed.")] = 0,
+    noise: Annotated[
+        float, typer.Option("--noise", min=0.0, help="Query noise, x per-dimension std.")
+    ] = 0.1,
     out_json: Annotated[
         Path | None, typer.Option("--out-json", help="Also write the figures as JSON.")
     ] = None,
@@ -213,7 +216,7 @@ def bench_retrieval(
         if k not in ("flat", "hnsw", "ivf"):
             raise UsageError(f"--kinds: {k!r} is not one of flat, hnsw, ivf")
     results = bench.run(num_items=items, dim=dim, num_queries=queries, kinds=kind_list,
-                        seed=seed, echo=typer.echo)
+                        seed=seed, noise=noise, echo=typer.echo)
     typer.echo(bench.format_table(results))
     if out_json is not None:
         from flair_rec.utils import atomic_write_json

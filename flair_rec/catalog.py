@@ -361,7 +361,7 @@ class ItemCatalog:
             out = self._sorted_order[where]
             unknown = (~missing) & (sorted_ids[where] != ids)
         if unknown.any():
-            raise CatalogError(f"item id {ids[unknown].flat[0]} is not in the catalog")
+            raise CatalogError(f"item id {ids[unknown].flat[0].item()} is not in the catalog")
         out[missing] = -1
         return out
 
@@ -417,7 +417,9 @@ def _read_ids(name: str, column: pa.ChunkedArray) -> tuple[np.ndarray, list[str]
     ids = array.to_numpy(zero_copy_only=False)
     if pa.types.is_uint64(kind) and (ids > np.iinfo(np.int64).max).any():
         row = _first(ids > np.iinfo(np.int64).max)
-        raise CatalogError(f"{name}: column 'item_id' row {row} has id {ids[row]} > int64 max")
+        raise CatalogError(
+            f"{name}: column 'item_id' row {row} has id {ids[row].item()} > int64 max"
+        )
     ids = ids.astype(np.int64)
     _check_ids(f"{name}: column 'item_id'", ids)
     return ids, None
@@ -427,7 +429,7 @@ def _check_ids(where: str, ids: np.ndarray) -> None:
     if (ids < 0).any():
         row = _first(ids < 0)
         raise CatalogError(
-            f"{where} row {row} has negative id {ids[row]} (ids must be >= 0; faiss uses -1 "
+            f"{where} row {row} has negative id {ids[row].item()} (ids must be >= 0; faiss uses -1 "
             "for 'no result')"
         )
     _check_duplicates(where, ids)
@@ -441,7 +443,7 @@ def _check_duplicates(label: str, ids: np.ndarray) -> None:
         later_rows = order[1:][dup]
         row = int(later_rows.min())
         first = int(np.flatnonzero(ids == ids[row])[0])
-        raise CatalogError(f"{label} row {row} duplicates id {ids[row]!r} of row {first}")
+        raise CatalogError(f"{label} row {row} duplicates id {ids[row].item()!r} of row {first}")
 
 
 def _nulls(array: pa.Array) -> np.ndarray:
@@ -503,7 +505,7 @@ def _read_list_column(
         row = _first(~finite.all(axis=1))
         pos = _first(~finite[row])
         raise CatalogError(
-            f"{name}: column {col!r} row {row} has a non-finite value ({x[row, pos]}) at "
+            f"{name}: column {col!r} row {row} has a non-finite value ({x[row, pos].item()}) at "
             f"position {pos}"
         )
     return x
@@ -524,7 +526,9 @@ def _read_scalar_column(name: str, col: str, column: pa.ChunkedArray) -> np.ndar
         x = np.asarray(array.to_numpy(zero_copy_only=False)).astype(np.float32)
     if not np.isfinite(x).all():
         row = _first(~np.isfinite(x))
-        raise CatalogError(f"{name}: column {col!r} row {row} has a non-finite value ({x[row]})")
+        raise CatalogError(
+            f"{name}: column {col!r} row {row} has a non-finite value ({x[row].item()})"
+        )
     return x
 
 
@@ -887,13 +891,30 @@ def recall_at(index: ItemIndex, exact: ItemIndex, queries: np.ndarray, n: int = 
     q = np.asarray(queries, dtype=np.float32).reshape(-1, exact.dim)
     approx_d, approx_i = index.search(q, n)  # (Q, n)
     exact_d, exact_i = exact.search(q, n)
-    approx_d = approx_d.astype(np.float64)
-    bound = exact_d[:, -1:].astype(np.float64)  # (Q, 1) n-th exact distance
+    return recall_of_results(approx_d, approx_i, exact_d, exact_i, q, metric=exact.metric)
+
+
+def recall_of_results(
+    approx_d: np.ndarray,
+    approx_i: np.ndarray,
+    exact_d: np.ndarray,
+    exact_i: np.ndarray,
+    queries: np.ndarray,
+    *,
+    metric: str = "l2",
+) -> float:
+    """``recall_at`` from precomputed results (all (Q, n)): reuse one exact ground truth."""
+    n = exact_i.shape[-1]
+    q = np.asarray(queries, dtype=np.float32).reshape(-1, np.shape(queries)[-1])
+    approx_d = approx_d.reshape(-1, n).astype(np.float64)
+    approx_i = approx_i.reshape(-1, n)
+    exact_i = exact_i.reshape(-1, n)
+    bound = exact_d.reshape(-1, n)[:, -1:].astype(np.float64)  # (Q, 1) n-th exact distance
     # Float32 distance kernels differ (BLAS ||q||^2 + ||x||^2 - 2 q.x vs direct sums) by a
     # few ulps of the norms, so the tolerance scales with them.
     sq_norms = np.einsum("ij,ij->i", q, q).astype(np.float64)[:, None]  # (Q, 1)
     tol = 1e-5 * (np.abs(bound) + sq_norms) + 1e-6
-    within = approx_d <= bound + tol if exact.metric == "l2" else approx_d >= bound - tol
+    within = approx_d <= bound + tol if metric == "l2" else approx_d >= bound - tol
     same_id = (approx_i[:, :, None] == exact_i[:, None, :]).any(axis=2)  # (Q, n)
     hits = (within | same_id) & (approx_i >= 0)
     return float(hits.sum(axis=1).clip(max=n).mean() / n)
