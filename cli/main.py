@@ -36,6 +36,7 @@ COMMAND_MODULES = [
     "catalog",
     "pipeline",
     "serve",
+    "envs",
 ]
 
 _state = {"debug": False}

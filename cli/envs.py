@@ -1,0 +1,65 @@
+"""``flair-rec envs list`` and ``flair-rec bench envs``.
+
+The harness of the benchmark is ``benchmarks/bench_envs.py``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from flair_rec.errors import UsageError
+
+envs_app = typer.Typer(help="Registered environments.", no_args_is_help=True)
+
+
+@envs_app.command("list")
+def list_envs() -> None:
+    """Print every FlairRec env id, its entry point, episode length and availability."""
+    import gymnasium as gym
+
+    from flair_rec.envs import ENV_IDS, is_available
+
+    for env_id in ENV_IDS:
+        spec = gym.spec(env_id)
+        vector = " (native vector env)" if spec.vector_entry_point is not None else ""
+        status = "" if is_available(env_id) else "  [module not installed]"
+        kwargs = f" {spec.kwargs}" if spec.kwargs else ""
+        typer.echo(f"{env_id:30s} {spec.entry_point}{kwargs}  max_episode_steps="
+                   f"{spec.max_episode_steps}{vector}{status}")
+
+
+def _load_bench_module():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_envs.py"
+    if not path.exists():
+        raise UsageError(f"{path} not found: benchmarks run from a source checkout")
+    spec = importlib.util.spec_from_file_location("flair_rec_bench_envs", path)
+    module = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(module)
+    return module
+
+
+def bench_envs(
+    quick: Annotated[bool, typer.Option("--quick", help="Fewer steps and episodes.")] = False,
+    out_json: Annotated[
+        Path | None, typer.Option("--out-json", help="Also write the figures as JSON.")
+    ] = None,
+) -> None:
+    """Steps/s of every env and the returns of random and reference policies."""
+    bench = _load_bench_module()
+    results = bench.run(quick=quick, echo=typer.echo)
+    typer.echo(bench.format_table(results))
+    if out_json is not None:
+        from flair_rec.utils import atomic_write_json
+
+        atomic_write_json(out_json, results)
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    """Add ``envs`` and ``bench envs`` to the CLI."""
+    app.add_typer(envs_app, name="envs")
+    bench_app.command("envs")(bench_envs)
