@@ -36,6 +36,8 @@ COMMAND_MODULES = [
     "catalog",
     "pipeline",
     "serve",
+    "train",
+    "evaluate",
     "envs",
 ]
 

@@ -1,0 +1,122 @@
+"""``flair-rec train`` and ``flair-rec bench train``.
+
+Thin: parse the options, resolve the config (preset <- --config <- --set <-
+explicit options), call ``flair_rec.training``, print the learning summary.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from flair_rec.config import AGENT_NAMES, ENV_PRESETS
+from flair_rec.errors import UsageError
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The learning summary as a few human lines."""
+
+    def num(value: Any, fmt: str = ".3f") -> str:
+        return "-" if value is None else format(value, fmt)
+
+    lines = [
+        f"run {summary['run_id']}: {summary['agent']} on {summary['env']} "
+        f"(seed {summary['seed']}), {summary['global_step']} env steps, "
+        f"{summary['episodes']} episodes, {summary['updates']} updates",
+        f"  final eval return   {num(summary['final_eval_return'])}",
+        f"  random policy       {num(summary['random_return'])}",
+        f"  reference ({summary.get('reference') or 'none'})"
+        f"{' ' * max(1, 9 - len(summary.get('reference') or 'none'))}"
+        f"{num(summary['reference_return'])}",
+    ]
+    if summary.get("gap_closed_percent") is not None:
+        lines.append(f"  closed {summary['gap_closed_percent']:.1f}% of the random -> "
+                     "reference gap")
+    history = summary.get("eval_history") or []
+    if len(history) > 1:
+        curve = ", ".join(f"{h['global_step']}: {h['return']:.2f}" for h in history[-8:])
+        lines.append(f"  eval curve (step: return) {curve}")
+    if summary.get("wall_time_s") is not None:
+        lines.append(f"  wall time {summary['wall_time_s']:.1f} s, "
+                     f"{summary['steps_per_second']:.0f} env steps/s")
+    return "\n".join(lines)
+
+
+def train_command(
+    env: Annotated[str | None, typer.Option(
+        "--env", help=f"Environment preset: {', '.join(ENV_PRESETS)} (default recsim).")] = None,
+    agent: Annotated[str | None, typer.Option(
+        "--agent", help=f"Agent: {', '.join(AGENT_NAMES)} (default flair).")] = None,
+    catalog: Annotated[Path | None, typer.Option(
+        "--catalog", help="items.parquet: train on RecSim over this catalog.")] = None,
+    steps: Annotated[int | None, typer.Option("--steps", help="Total env steps.")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Random seed.")] = None,
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="Run folder (default runs/<env>-<agent>-seed<S>).")] = None,
+    config: Annotated[Path | None, typer.Option(
+        "--config", help="TOML file with [run], [env], [agent] tables.")] = None,
+    set_: Annotated[list[str] | None, typer.Option(
+        "--set", help="Override: key=value (TOML literal), e.g. agent.k=3, env.num_items=500, "
+                      "steps=1000. Repeatable.")] = None,
+    resume: Annotated[bool, typer.Option(
+        "--resume", help="Continue the killed run in --out with its own config.")] = False,
+    no_progress: Annotated[bool, typer.Option(
+        "--no-progress", help="No progress bar (for logs and CI).")] = False,
+) -> None:
+    """Train an agent: replay, warm-up, evaluation, checkpoints, Parquet logs."""
+    from flair_rec.config import resolve_config
+
+    if catalog is not None:
+        if env is not None and env not in ("recsim", "recsim-5k"):
+            raise UsageError(f"--catalog is a RecSim catalog; it cannot be used with --env {env}")
+        env = env or "recsim"
+        if not catalog.is_file():
+            raise UsageError(f"--catalog {catalog}: file not found")
+    if env is not None and env not in ENV_PRESETS:
+        raise UsageError(f"--env {env!r}: unknown; valid: {', '.join(ENV_PRESETS)}")
+    if steps is not None and steps <= 0:
+        raise UsageError(f"--steps {steps}: must be > 0")
+    resolved = resolve_config(env, agent=agent, config_file=config, sets=set_ or [],
+                              steps=steps, seed=seed,
+                              catalog=str(catalog) if catalog is not None else None)
+    if out is None:
+        out = Path("runs") / f"{resolved.env}-{resolved.agent}-seed{resolved.seed}"
+
+    from flair_rec.training import train
+
+    summary = train(resolved, out, resume=resume, progress=not no_progress)
+    typer.echo(format_summary(summary))
+    typer.echo(f"run folder: {out}")
+
+
+def bench_train_command(
+    steps: Annotated[int, typer.Option("--steps", help="Measured env steps per agent.")] = 8000,
+    agents: Annotated[str, typer.Option(
+        "--agents", help="Comma-separated agents.")] = "flair,ddpg-knn,dqn-oracle",
+    threads: Annotated[int, typer.Option("--threads", help="torch threads.")] = 1,
+    profile: Annotated[bool, typer.Option(
+        "--profile/--no-profile", help="cProfile the FLAIR run and print the top functions.")
+    ] = True,
+) -> None:
+    """Env steps/s and updates/s on the RecSim Table 1 preset; extrapolates the full budget."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_train.py"
+    if not path.is_file():
+        raise UsageError(f"{path}: benchmark script not found (run from a source checkout)")
+    spec = importlib.util.spec_from_file_location("bench_train", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    start = time.perf_counter()
+    module.main(steps=steps, agents=agents.split(","), threads=threads, profile=profile)
+    typer.echo(f"(benchmark wall time {time.perf_counter() - start:.0f} s)")
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    """Add ``train`` to the app and ``train`` to ``flair-rec bench``."""
+    app.command("train")(train_command)
+    bench_app.command("train")(bench_train_command)
