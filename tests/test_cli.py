@@ -1,0 +1,205 @@
+"""The ``flair-rec`` CLI: catalog commands, --version, --debug and one-line error formatting."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from flair_rec import __version__
+from flair_rec.catalog import ItemCatalog, ItemIndex
+from flair_rec.cli.main import app, main
+from flair_rec.errors import CatalogError
+
+runner = CliRunner()
+
+
+def _run_main(capsys, *argv: str) -> tuple[int, str, str]:
+    """Call ``main`` like the console script; returns (exit code, stdout, stderr)."""
+    try:
+        main(list(argv))
+        code = 0
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+@pytest.fixture(scope="module")
+def items(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("cli") / "items.parquet"
+    result = runner.invoke(app, ["catalog", "synth", "--items", "3000", "--dim", "8",
+                                 "--seed", "3", "--categories", "4", "--out", str(path)])
+    assert result.exit_code == 0, result.output
+    assert "3000 items x 8 dims" in result.output
+    return path
+
+
+def test_synth_is_deterministic(items, tmp_path):
+    again = tmp_path / "again.parquet"
+    result = runner.invoke(app, ["catalog", "synth", "--items", "3000", "--dim", "8", "--seed",
+                                 "3", "--categories", "4", "--out", str(again)])
+    assert result.exit_code == 0, result.output
+    assert pq.read_table(again).equals(pq.read_table(items))
+
+
+def test_validate_prints_one_line_summary(items):
+    result = runner.invoke(app, ["catalog", "validate", str(items)])
+    assert result.exit_code == 0, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1
+    for part in ("items=3000", "dim=8", "ids=int64", "features=8-d",
+                 "metadata=[category,subcategory,popularity]", "normalization=minmax"):
+        assert part in lines[0]
+
+
+def test_validate_embedding_cols(tmp_path):
+    path = tmp_path / "cols.parquet"
+    pq.write_table(pa.table({"item_id": ["a", "b", "c"], "x": [0.0, 1.0, 2.0],
+                             "y": [1.0, 1.0, 0.0]}), path)
+    result = runner.invoke(app, ["catalog", "validate", str(path), "--embedding-cols", "x,y"])
+    assert result.exit_code == 0, result.output
+    assert "items=3 dim=2 ids=string" in result.output
+
+
+@pytest.mark.parametrize("kind", ["flat", "hnsw", "ivf"])
+def test_index_then_search(items, tmp_path, kind):
+    out = tmp_path / f"index-{kind}"
+    result = runner.invoke(app, ["catalog", "index", str(items), "--out", str(out),
+                                 "--kind", kind, "--recall-queries", "200"])
+    assert result.exit_code == 0, result.output
+    assert f"kind={kind}" in result.output and "build" in result.output
+    assert ("recall@1" in result.output) == (kind != "flat")
+    assert (out / "index.faiss").exists() and (out / "manifest.json").exists()
+    assert json.loads((out / "manifest.json").read_text())["kind"] == kind
+
+    cat = ItemCatalog.read(items)
+    raw = cat.embeddings[42]
+    result = runner.invoke(app, ["catalog", "search", str(out), "--catalog", str(items),
+                                 "--query", ",".join(f"{v:.9g}" for v in raw), "--n", "3"])
+    assert result.exit_code == 0, result.output
+    first = result.output.splitlines()[0]
+    assert first.startswith("query 0: 42:0.0000"), first  # the item itself, at distance 0
+    assert len(first.split("  ")) == 3
+
+    result = runner.invoke(app, ["catalog", "search", str(out), "--catalog", str(items),
+                                 "--random-queries", "4", "--n", "5"])
+    assert result.exit_code == 0, result.output
+    assert sum(line.startswith("query ") for line in result.output.splitlines()) == 4
+
+
+def test_index_ip_metric_and_normalization(items, tmp_path):
+    out = tmp_path / "ip"
+    result = runner.invoke(app, ["catalog", "index", str(items), "--out", str(out), "--kind",
+                                 "flat", "--metric", "ip", "--normalization", "l2"])
+    assert result.exit_code == 0, result.output
+    index = ItemIndex.load(out, ItemCatalog.read(items, normalization="l2"))
+    assert index.metric == "ip" and index.normalizer.kind == "l2"
+
+
+def test_version(capsys):
+    code, out, _ = _run_main(capsys, "--version")
+    assert code == 0 and out.strip() == f"flair-rec {__version__}"
+
+
+def _bad_catalog(tmp_path) -> Path:
+    path = tmp_path / "items.parquet"
+    rows = [[0.5] * 30 for _ in range(20)]
+    rows[17] = [0.5] * 29
+    pq.write_table(pa.table({"item_id": np.arange(20), "embedding": rows}), path)
+    return path
+
+
+def test_bad_file_is_one_line_error_exit_1(capsys, tmp_path):
+    path = _bad_catalog(tmp_path)
+    code, out, err = _run_main(capsys, "catalog", "validate", str(path))
+    assert code == 1
+    assert err == f"error: {path}: column 'embedding' row 17 has 29 values, expected 30\n"
+    assert "Traceback" not in err + out
+
+
+def test_not_a_parquet_file(capsys, tmp_path):
+    path = tmp_path / "items.parquet"
+    path.write_text("hello")
+    code, _, err = _run_main(capsys, "catalog", "validate", str(path))
+    assert code == 1 and err.startswith(f"error: {path}: not a readable Parquet file")
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_debug_shows_the_exception(capsys, tmp_path):
+    with pytest.raises(CatalogError, match="row 17 has 29 values"):
+        main(["--debug", "catalog", "validate", str(_bad_catalog(tmp_path))])
+
+
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["catalog", "index", "ITEMS", "--out", "OUT", "--kind", "annoy"], "'--kind'"),
+        (["catalog", "index", "ITEMS", "--out", "OUT", "--metric", "cosine"], "'--metric'"),
+        (["catalog", "synth", "--items", "0", "--dim", "3", "--out", "OUT"], "'--items'"),
+        (["catalog", "validate"], "Missing argument"),
+        (["catalog", "nosuch"], "No such command"),
+        (["catalog", "search", "OUT", "--catalog", "ITEMS"], "exactly one of --query"),
+        (["catalog", "validate", "ITEMS", "--embedding-cols", ","], "--embedding-cols"),
+    ],
+)
+def test_usage_errors_exit_2(capsys, items, tmp_path, argv, fragment):
+    argv = [str(items) if a == "ITEMS" else str(tmp_path / "o") if a == "OUT" else a
+            for a in argv]
+    code, out, err = _run_main(capsys, *argv)
+    assert code == 2, (out, err)
+    assert err.startswith("error: ") and fragment in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_search_rejects_wrong_query_dim_and_other_catalog(capsys, items, tmp_path):
+    out = tmp_path / "idx"
+    assert runner.invoke(app, ["catalog", "index", str(items), "--out", str(out),
+                               "--kind", "flat"]).exit_code == 0
+    code, _, err = _run_main(capsys, "catalog", "search", str(out), "--catalog", str(items),
+                             "--query", "1,2,3")
+    assert code == 2 and "--query has 3 values, expected 8" in err
+    code, _, err = _run_main(capsys, "catalog", "search", str(out), "--catalog", str(items),
+                             "--query", "1,x")
+    assert code == 2 and "not a comma-separated list of numbers" in err
+    other = tmp_path / "other.parquet"
+    assert runner.invoke(app, ["catalog", "synth", "--items", "100", "--dim", "8",
+                               "--out", str(other)]).exit_code == 0
+    code, _, err = _run_main(capsys, "catalog", "search", str(out), "--catalog", str(other),
+                             "--random-queries", "1")
+    assert code == 1 and "index was built for catalog sha256" in err
+    code, _, err = _run_main(capsys, "catalog", "search", str(tmp_path / "none"), "--catalog",
+                             str(items), "--random-queries", "1")
+    assert code == 1 and "no such index directory" in err
+
+
+def test_bench_retrieval_small(tmp_path):
+    out = tmp_path / "bench.json"
+    result = runner.invoke(app, ["bench", "retrieval", "--items", "3000", "--dim", "8",
+                                 "--queries", "40", "--out-json", str(out)])
+    assert result.exit_code == 0, result.output
+    figures = json.loads(out.read_text())
+    assert set(figures["kinds"]) == {"flat", "hnsw", "ivf"}
+    assert figures["kinds"]["flat"]["recall_at_1"] == 1.0
+    for row in figures["kinds"].values():
+        assert row["latency"]["p99_ms"] >= row["latency"]["p50_ms"] > 0
+        assert row["batched_qps"] > 0 and row["index_mib"] > 0
+    assert "| hnsw |" in result.output
+
+
+def test_console_script_has_no_traceback(tmp_path):
+    """The installed entry point, in a fresh process."""
+    path = _bad_catalog(tmp_path)
+    proc = subprocess.run(
+        [sys.executable, "-c", "from flair_rec.cli.main import main; main()", "catalog",
+         "validate", str(path)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert proc.stderr.strip() == (
+        f"error: {path}: column 'embedding' row 17 has 29 values, expected 30")
