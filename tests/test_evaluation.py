@@ -11,7 +11,7 @@ from flair_rec.errors import LogError
 from flair_rec.evaluation.metrics import RankingMetrics
 from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log, evaluate_table
 from flair_rec.evaluation.targets import ScoringTarget
-from flair_rec.logs import DecisionLogWriter, decision_batch
+from flair_rec.logs import DecisionLogWriter, decision_batch, iter_decision_batches
 from flair_rec.propensity import sample_slates
 
 NUM_ITEMS, DIM = 200, 5
@@ -249,3 +249,180 @@ def test_missing_column_and_unknown_items(small_log):
     with pytest.raises(LogError, match=f"1 logged slate items are not in the policy's catalog "
                                        f"\\(first: item id {NUM_ITEMS + 7}\\)"):
         evaluate_log(log_dir, target, EvaluationConfig(estimators=("ips",)))
+
+
+# ------------------------------------------------------------------ RecSim simulator truth
+
+RECSIM = dict(num_items=30, dim=6, no_click_mass=0.0, score_scale=2.0)
+
+
+def _recsim_log(tmp_path, *, m, epsilon, pool, k, episodes, seed=0, **env):
+    from flair_rec.evaluation.collect import CollectConfig, collect, make_env
+
+    config = CollectConfig(episodes=episodes, epsilon=epsilon, pool=pool, m=m,
+                           freeze_interests=True, seed=seed, num_envs=100,
+                           env_kwargs={**RECSIM, **env})
+    sim = make_env(config, 1)
+    reps = sim.action_representations
+    state_dim = sim.single_observation_space.shape[0]
+    logging = ScoringTarget(_neg_l2, representations=reps, state_dim=state_dim, k=k)
+    summary = collect(logging, tmp_path / "log", config)
+    table = pa.Table.from_batches(list(iter_decision_batches(tmp_path / "log", ["state"])))
+    states = np.stack(table.column("state").to_numpy(zero_copy_only=False)).astype(np.float32)
+    return summary, sim, reps, state_dim, states
+
+
+def _recsim_truth(sim, target, states, m):
+    """The target's exact expected reward on the logged states (RecSim's choice model)."""
+    greedy = target.candidates(states, m).greedy
+    value = sim.expected_reward(states, greedy)
+    if target.epsilon:
+        assert m == 1 and target.pool == "catalog"
+        every = sim.model.item_values(states).astype(np.float64).mean(axis=1)  # (B,)
+        value = (1 - target.epsilon) * value + target.epsilon * every
+    return float(value.mean())
+
+
+def test_recsim_log_estimators_match_simulator_truth(tmp_path):
+    summary, sim, reps, state_dim, states = _recsim_log(
+        tmp_path, m=1, epsilon=0.6, pool="catalog", k=5, episodes=400)
+    assert summary.decisions == 400 * 20 == len(states)
+    best = ScoringTarget(lambda s, r: sim.model.item_values(s), representations=reps,
+                         state_dim=state_dim, k=5, name="best-item")
+    targets = [
+        best,
+        ScoringTarget(_dot, representations=reps, state_dim=state_dim, k=5, name="dot"),
+        ScoringTarget(_neg_l2, representations=reps, state_dim=state_dim, k=5, epsilon=0.1,
+                      name="logging greedy, eps 0.1"),
+    ]
+    for target in targets:
+        truth = _recsim_truth(sim, target, states, 1)
+        report = evaluate_log(tmp_path / "log", target, EvaluationConfig(
+            estimators=("ips", "snips", "dm", "dr")))
+        for estimator in ("ips", "snips", "dr"):
+            est = report.estimates[estimator]
+            assert abs(est.value - truth) < 3 * est.stderr, (target.name, estimator, est, truth)
+    # The best-item policy beats the logging policy, and the estimate says so.
+    assert report.logged_value < _recsim_truth(sim, best, states, 1)
+
+
+@pytest.mark.parametrize("choice_model", ["mnl", "cascade"])
+def test_recsim_slate_estimators(tmp_path, choice_model):
+    m = 2
+    summary, sim, reps, state_dim, states = _recsim_log(
+        tmp_path, m=m, epsilon=0.8, pool="candidates", k=4, episodes=500,
+        choice_model=choice_model)
+
+    def rerank(s, r):  # dot-product order among the logging policy's 4 candidates
+        near = _neg_l2(s, r)
+        top = np.argpartition(-near, 3, axis=1)[:, :4]
+        scores = np.full_like(near, -1e9)
+        np.put_along_axis(scores, top, np.take_along_axis(_dot(s, r), top, axis=1), axis=1)
+        return scores
+
+    target = ScoringTarget(rerank, representations=reps, state_dim=state_dim, k=4,
+                           pool="candidates")
+    truth = _recsim_truth(sim, target, states, m)
+    report = evaluate_log(tmp_path / "log", target, EvaluationConfig(
+        estimators=("ips", "snips", "dr", "iips", "rips")))
+    for estimator in ("ips", "snips", "dr"):
+        est = report.estimates[estimator]
+        assert abs(est.value - truth) < 3 * est.stderr, (estimator, est, truth)
+    assert report.metrics["hit_rate"] is not None
+
+
+# ---------------------------------------------------------------------------------- CLI
+
+
+def _tiny_bundle(path, reps, state_dim, k=4, seed=0):
+    """A real exported bundle whose actor and selection are fixed random linear rules."""
+    torch = pytest.importorskip("torch")
+    from flair_rec.export import write_bundle
+
+    dim = reps.shape[1]
+
+    class Actor(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.linear = torch.nn.Linear(state_dim, k * dim)
+
+        def forward(self, state):
+            return torch.sigmoid(self.linear(state)).reshape(-1, k, dim)
+
+    class Selection(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.linear = torch.nn.Linear(state_dim, dim)
+
+        def forward(self, state, items):
+            return (items * self.linear(state).unsqueeze(1)).sum(-1)
+
+    torch.manual_seed(seed)
+    return write_bundle(path, retrieval=Actor().eval(), selection=Selection().eval(),
+                        state_dim=state_dim, item_ids=np.arange(len(reps), dtype=np.int64),
+                        representations=np.asarray(reps, dtype=np.float32), agent="rule", k=k,
+                        m=1, index_kind="flat", run_id="rule-run")
+
+
+def test_cli_collect_and_evaluate_a_bundle(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from flair_rec.cli.main import app
+    from flair_rec.evaluation.collect import CollectConfig, make_env
+    from flair_rec.evaluation.targets import BundleTarget
+
+    sim = make_env(CollectConfig(), 1)  # the default 10k-item RecSim: the bundle's catalog
+    state_dim = sim.single_observation_space.shape[0]
+    bundle = _tiny_bundle(tmp_path / "bundle", sim.action_representations, state_dim)
+    runner = CliRunner()
+    log_dir = tmp_path / "log"
+    result = runner.invoke(app, ["collect", str(bundle), "--env", "recsim", "--episodes", "30",
+                                 "--epsilon", "0.5", "--pool", "candidates",
+                                 "--freeze-interests", "--seed", "3", "--out", str(log_dir)])
+    assert result.exit_code == 0, result.output
+    assert "wrote 600 decisions" in result.output
+    out = tmp_path / "report.json"
+    result = runner.invoke(app, ["evaluate", "--logs", str(log_dir), "--policy", str(bundle),
+                                 "--estimators", "ips,snips,dm,dr", "--bootstrap", "20",
+                                 "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "SNIPS" in result.output and "logging policy" in result.output
+    report = json.loads(out.read_text())
+    assert report["num_decisions"] == 600
+    assert set(report["estimates"]) == {"ips", "snips", "dm", "dr"}
+    # The deterministic bundle's truth on the logged states, from the simulator.
+    table = pa.Table.from_batches(list(iter_decision_batches(log_dir, ["state"])))
+    states = np.stack(table.column("state").to_numpy(zero_copy_only=False)).astype(np.float32)
+    target = BundleTarget(bundle)
+    truth = sim.expected_reward(states, target.candidates(states, 1).greedy).mean()
+    for name in ("ips", "snips", "dr"):
+        est = report["estimates"][name]
+        assert abs(est["value"] - truth) < 3 * est["stderr"] + 1e-9, (name, est, truth)
+        assert est["ci_low"] <= est["value"] <= est["ci_high"]
+
+
+def test_cli_bad_logs_are_one_line_errors(tmp_path, capsys):
+    from flair_rec.cli.main import main
+
+    rng, reps = _world(6)
+    bundle = _tiny_bundle(tmp_path / "bundle", reps, DIM)
+    columns = _log_columns(rng, reps, 100, 1)
+    cases = [
+        ({**columns, "slate_pscore": np.zeros(100)}, 1,
+         "100 of 100 decisions have missing or zero propensities"),
+        ({**columns, "state": columns["state"][:, :3]}, 1,
+         "column 'state' has 3 values per decision but the policy"),
+    ]
+    for number, (bad, code, message) in enumerate(cases):
+        log_dir = _write(tmp_path / f"log{number}", bad)
+        with pytest.raises(SystemExit) as exit_info:
+            main(["evaluate", "--logs", str(log_dir), "--policy", str(bundle)])
+        assert exit_info.value.code == code
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and message in err and "\n" not in err, err
+    with pytest.raises(SystemExit) as exit_info:
+        main(["evaluate", "--logs", str(tmp_path / "log0"), "--policy", str(tmp_path / "none")])
+    assert exit_info.value.code == 2
+    assert "--policy" in capsys.readouterr().err

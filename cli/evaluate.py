@@ -1,0 +1,157 @@
+"""``flair-rec evaluate`` (off-policy estimates of a logged slate log), ``flair-rec collect``
+(OPE-grade logs from RecSim rollouts) and ``flair-rec bench evaluate``
+(the harness is ``benchmarks/bench_evaluate.py``)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from flair_rec.errors import UsageError
+
+
+class Pool(StrEnum):
+    catalog = "catalog"
+    candidates = "candidates"
+
+
+class Env(StrEnum):
+    recsim = "recsim"
+
+
+def evaluate(
+    logs: Annotated[Path, typer.Option("--logs", help="Decision log directory (part-*.parquet).")],
+    policy: Annotated[Path, typer.Option("--policy", help="Model bundle or training run folder.")],
+    estimators: Annotated[str, typer.Option(
+        "--estimators", help="Comma-separated: ips, snips, dm, dr, iips, rips (sips = ips).")
+    ] = "ips,snips,dm,dr",
+    bootstrap: Annotated[int, typer.Option(
+        "--bootstrap", min=0, help="Poisson bootstrap replicates for the 95% CIs (0: normal).")
+    ] = 0,
+    target_epsilon: Annotated[float, typer.Option(
+        "--target-epsilon", min=0.0, max=1.0, help="Evaluate the epsilon-greedy target.")
+    ] = 0.0,
+    target_pool: Annotated[Pool, typer.Option(
+        "--target-pool", help="Exploration pool of the epsilon-greedy target.")
+    ] = Pool.catalog,
+    skip_missing_pscore: Annotated[bool, typer.Option(
+        "--skip-missing-pscore", help="Skip rows without propensities instead of refusing.")
+    ] = False,
+    batch_size: Annotated[int, typer.Option(
+        "--batch-size", min=1, help="Decisions per record batch.")] = 65_536,
+    reservoir: Annotated[int, typer.Option(
+        "--reservoir", min=1, help="Decisions sampled to fit the DM reward model.")] = 100_000,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of bootstrap / reservoir.")] = 0,
+    on_policy: Annotated[float | None, typer.Option(
+        "--on-policy", help="The target's on-policy value, printed next to the estimates.")
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Write the JSON report here.")] = None,
+) -> None:
+    """Estimate a target policy's value from a logged decision log (IPS, SNIPS, DM, DR, ...)."""
+    from flair_rec.evaluation.estimators import parse_estimators
+    from flair_rec.evaluation.report import print_report
+    from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log
+    from flair_rec.evaluation.targets import load_target
+    from flair_rec.threads import configure_threads
+    from flair_rec.utils import atomic_write_json
+
+    configure_threads(torch_threads=1, faiss_threads=1)
+    config = EvaluationConfig(
+        estimators=tuple(parse_estimators(estimators)), bootstrap=bootstrap,
+        skip_missing_pscore=skip_missing_pscore, batch_size=batch_size,
+        reservoir_size=reservoir, seed=seed)
+    target = load_target(policy, epsilon=target_epsilon, pool=target_pool.value)
+    report = evaluate_log(logs, target, config)
+    print_report(report, on_policy=on_policy)
+    if out is not None:
+        data = report.to_dict()
+        if on_policy is not None:
+            data["on_policy"] = on_policy
+        atomic_write_json(out, data)
+        typer.echo(f"wrote {out}")
+
+
+def collect(
+    policy: Annotated[Path, typer.Argument(help="Model bundle or training run folder.")],
+    out: Annotated[Path, typer.Option("--out", help="New decision log directory.")],
+    env: Annotated[Env, typer.Option("--env", help="Simulator.")] = Env.recsim,
+    catalog: Annotated[Path | None, typer.Option(
+        "--catalog", help="items.parquet of the simulator (the policy's catalog).")] = None,
+    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes to roll out.")
+                        ] = 100,
+    epsilon: Annotated[float, typer.Option(
+        "--epsilon", min=0.0, max=1.0, help="epsilon-mixing exploration per slate position.")
+    ] = 0.1,
+    pool: Annotated[Pool, typer.Option("--pool", help="Where exploration draws items from.")
+                    ] = Pool.catalog,
+    m: Annotated[int, typer.Option("--m", min=1, help="Slate size.")] = 1,
+    freeze_interests: Annotated[bool, typer.Option(
+        "--freeze-interests", help="Freeze user interests (contextual bandit).")] = False,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of users and exploration.")] = 0,
+    num_envs: Annotated[int, typer.Option("--num-envs", min=1, help="Users stepped together.")
+                        ] = 64,
+) -> None:
+    """Roll a policy out in a simulator with epsilon-mixing and log exact propensities."""
+    from flair_rec.evaluation.collect import CollectConfig
+    from flair_rec.evaluation.collect import collect as run_collect
+    from flair_rec.evaluation.targets import load_target
+    from flair_rec.threads import configure_threads
+
+    configure_threads(torch_threads=1, faiss_threads=1)
+    if catalog is not None and not catalog.exists():
+        raise UsageError(f"--catalog: {catalog} does not exist")
+    target = load_target(policy)
+    config = CollectConfig(env=env.value, catalog=None if catalog is None else str(catalog),
+                           episodes=episodes, epsilon=epsilon, pool=pool.value, m=m,
+                           freeze_interests=freeze_interests, seed=seed, num_envs=num_envs)
+    summary = run_collect(target, out, config)
+    typer.echo(f"wrote {summary.decisions} decisions ({summary.episodes} episodes, "
+               f"{len(summary.parts)} parts) to {out} in {summary.seconds:.1f}s; "
+               f"logging policy mean reward {summary.mean_reward:.4f}, "
+               f"mean return {summary.mean_return:.3f}")
+
+
+def _load_bench_module():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_evaluate.py"
+    if not path.exists():
+        raise UsageError(f"{path} not found: benchmarks run from a source checkout")
+    spec = importlib.util.spec_from_file_location("flair_rec_bench_evaluate", path)
+    module = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(module)
+    return module
+
+
+def bench_evaluate(
+    decisions: Annotated[int, typer.Option("--decisions", min=1000, help="Logged decisions.")
+                         ] = 10_000_000,
+    items: Annotated[int, typer.Option("--items", min=10, help="Catalog size.")] = 10_000,
+    workdir: Annotated[Path, typer.Option(
+        "--workdir", help="Where the generated log and bundle go (reused if present).")
+    ] = Path("bench-output/evaluate"),
+    batch_size: Annotated[int, typer.Option("--batch-size", min=1024)] = 65_536,
+    out_json: Annotated[Path | None, typer.Option("--out", help="Also write JSON here.")] = None,
+) -> None:
+    """Throughput and peak memory of offline evaluation on a generated log."""
+    bench = _load_bench_module()
+    results = bench.run(num_decisions=decisions, num_items=items, workdir=workdir,
+                        batch_size=batch_size, echo=typer.echo)
+    typer.echo(bench.format_results(results))
+    if out_json is not None:
+        from flair_rec.utils import atomic_write_json
+
+        atomic_write_json(out_json, results)
+    else:
+        typer.echo(json.dumps(results, indent=2, default=str))
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    """Add ``evaluate``, ``collect`` and ``bench evaluate`` to the CLI."""
+    app.command("evaluate")(evaluate)
+    app.command("collect")(collect)
+    bench_app.command("evaluate")(bench_evaluate)

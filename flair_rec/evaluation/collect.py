@@ -1,0 +1,193 @@
+"""``flair-rec collect``: roll a policy out in RecSim and write an OPE-grade decision log.
+
+The policy (a bundle through :class:`flair_rec.serving.Recommender`, a run's checkpoint,
+or any :class:`~flair_rec.evaluation.targets.TargetPolicy`) retrieves and scores its
+candidates deterministically; exploration is epsilon-mixing only (no query noise), so
+every logged slate carries its exact propensities (:func:`flair_rec.propensity.sample_slates`).
+Users are stepped ``num_envs`` at a time in RecSim's native vector env; a slot whose
+episode ended is auto-reset by the env at its next step, which is not logged.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flair_rec.errors import UsageError
+from flair_rec.evaluation.targets import TargetPolicy
+from flair_rec.propensity import POOLS, sample_slates
+from flair_rec.utils import atomic_write_json
+
+ENVS = ("recsim",)
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Settings of one collection rollout."""
+
+    env: str = "recsim"
+    """Simulator (only ``recsim``)."""
+    catalog: str | None = None
+    """items.parquet the simulator's items come from (None: the env's generated items)."""
+    episodes: int = 100
+    """Episodes (users) to roll out."""
+    epsilon: float = 0.1
+    """epsilon-mixing exploration of the logging policy (per slate position)."""
+    pool: str = "catalog"
+    """Where exploration draws from: ``catalog`` (every item) or ``candidates``."""
+    m: int = 1
+    """Slate size."""
+    freeze_interests: bool = False
+    """Freeze user interests (a contextual bandit: on-policy value = per-decision truth)."""
+    seed: int = 0
+    """Seed of the users and of the exploration draws."""
+    num_envs: int = 64
+    """Users stepped together (the policy runs on this batch)."""
+    rows_per_part: int = 100_000
+    """Decisions per Parquet part file."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Further RecSim keyword arguments (e.g. ``choice_model``)."""
+
+
+@dataclass
+class CollectSummary:
+    """What a collection wrote."""
+
+    out: str
+    decisions: int
+    episodes: int
+    mean_reward: float
+    """The logging (epsilon-mixed) policy's on-policy mean reward per decision."""
+    mean_return: float
+    parts: list[str]
+    seconds: float
+    config: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def make_env(config: CollectConfig, num_envs: int):
+    """RecSim's native vector env for this collection."""
+    if config.env not in ENVS:
+        raise UsageError(f"--env: unknown simulator {config.env!r} (choose from {', '.join(ENVS)})")
+    from flair_rec.envs.recsim import RecSimVectorEnv
+
+    kwargs = dict(config.env_kwargs)
+    kwargs.update(slate_size=config.m, freeze_interests=config.freeze_interests)
+    if config.catalog is not None:
+        kwargs["catalog_path"] = str(config.catalog)
+    return RecSimVectorEnv(num_envs=num_envs, **kwargs)
+
+
+def _check(policy: TargetPolicy, env, config: CollectConfig) -> None:
+    if not 0.0 <= config.epsilon <= 1.0:
+        raise UsageError(f"--epsilon must be in [0, 1], got {config.epsilon}")
+    if config.pool not in POOLS:
+        raise UsageError(f"--pool must be one of {', '.join(POOLS)}, got {config.pool!r}")
+    if config.episodes < 1:
+        raise UsageError(f"--episodes must be >= 1, got {config.episodes}")
+    if config.m < 1:
+        raise UsageError(f"--m must be >= 1, got {config.m}")
+    obs_dim = int(env.single_observation_space.shape[0])
+    if policy.state_dim and policy.state_dim != obs_dim:
+        raise UsageError(f"policy {policy.name} takes states of {policy.state_dim} values but "
+                         f"the simulator's observations have {obs_dim}")
+    num_items = int(env.action_representations.shape[0])
+    if policy.num_items != num_items:
+        raise UsageError(f"policy {policy.name} has {policy.num_items} items but the simulator "
+                         f"has {num_items} (pass the policy's catalog with --catalog)")
+    if not np.array_equal(np.asarray(env.item_ids), policy.item_ids):
+        raise UsageError(f"policy {policy.name}: its item ids differ from the simulator's "
+                         "catalog (pass the policy's catalog with --catalog)")
+
+
+def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig) -> CollectSummary:
+    """Roll ``policy`` out with epsilon-mixing and log every decision to ``out_dir``."""
+    from flair_rec.logs import DecisionLogWriter, list_parts
+
+    out_dir = Path(out_dir)
+    if out_dir.exists() and list_parts(out_dir):
+        raise UsageError(f"--out: {out_dir} already holds a decision log; choose a new folder")
+    num_envs = min(config.num_envs, config.episodes)
+    env = make_env(config, num_envs)
+    _check(policy, env, config)
+    rng = np.random.default_rng([config.seed, 1])
+    item_ids = policy.item_ids
+    manifest = getattr(policy, "manifest", {}) or {}
+    provenance = {
+        "run_id": str(manifest.get("run_id") or manifest.get("run") or policy.name),
+        "policy_version": str(manifest.get("policy_version", "")),
+        "index_version": str(manifest.get("index_version", "")),
+    }
+
+    start = time.perf_counter()
+    obs, _ = env.reset(seed=config.seed)
+    slot_episode = np.arange(num_envs, dtype=np.int64)  # episode id of each slot
+    slot_step = np.zeros(num_envs, dtype=np.int32)
+    slot_return = np.zeros(num_envs)
+    started = num_envs
+    resetting = np.zeros(num_envs, dtype=bool)  # slot is auto-reset at this step (not logged)
+    active = np.ones(num_envs, dtype=bool)      # slot still has an episode to log
+    decisions, returns, rewards_sum = 0, [], 0.0
+    with DecisionLogWriter(out_dir, rows_per_part=config.rows_per_part) as writer:
+        while active.any():
+            logged = active & ~resetting
+            cands = policy.candidates(np.asarray(obs, dtype=np.float32), config.m)
+            sample = sample_slates(cands.candidate_pos, cands.candidate_scores, m=config.m,
+                                   epsilon=config.epsilon, pool=config.pool,
+                                   num_items=policy.num_items, rng=rng)
+            next_obs, reward, terminated, truncated, info = env.step(
+                env.to_actions(sample.slate))
+            done = terminated | truncated
+            rows = np.flatnonzero(logged)
+            if rows.size:
+                cand = cands.candidate_pos[rows]
+                writer.write({
+                    **provenance,
+                    "episode_id": slot_episode[rows],
+                    "step": slot_step[rows],
+                    "env_index": rows.astype(np.int32),
+                    "timestamp": np.full(rows.size, time.time()),
+                    "state": np.asarray(obs, dtype=np.float32)[rows],
+                    "candidate_ids": np.where(cand >= 0, item_ids[np.maximum(cand, 0)], -1),
+                    "candidate_scores": cands.candidate_scores[rows].astype(np.float32),
+                    "slate_ids": item_ids[sample.slate[rows]],
+                    "slate_pscore": sample.slate_pscore[rows],
+                    "pscore_item_position": sample.pscore_item_position[rows],
+                    "clicks": np.asarray(info["clicks"], dtype=np.int8)[rows],
+                    "reward": np.asarray(reward, dtype=np.float64)[rows],
+                    "terminated": np.asarray(terminated)[rows],
+                    "truncated": np.asarray(truncated)[rows],
+                    "epsilon": np.full(rows.size, config.epsilon, dtype=np.float32),
+                    "query_noise": np.zeros(rows.size, dtype=np.float32),
+                })
+                decisions += rows.size
+                rewards_sum += float(np.asarray(reward)[rows].sum())
+            slot_return[rows] += np.asarray(reward)[rows]
+            slot_step[rows] += 1
+            finished = logged & done
+            for slot in np.flatnonzero(finished):
+                returns.append(float(slot_return[slot]))
+                slot_return[slot], slot_step[slot] = 0.0, 0
+                if started < config.episodes:
+                    slot_episode[slot] = started
+                    started += 1
+                else:
+                    active[slot] = False
+            resetting = done & logged
+            obs = next_obs
+        parts = writer.parts
+    seconds = time.perf_counter() - start
+    summary = CollectSummary(
+        out=str(out_dir), decisions=decisions, episodes=len(returns),
+        mean_reward=rewards_sum / max(decisions, 1),
+        mean_return=float(np.mean(returns)) if returns else 0.0,
+        parts=parts, seconds=seconds, config=asdict(config),
+    )
+    atomic_write_json(out_dir / "collect.json", summary.to_dict())
+    return summary

@@ -1,0 +1,69 @@
+"""Printing an :class:`~flair_rec.evaluation.streaming.EvaluationReport` as a rich table."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from flair_rec.evaluation.estimators import LOGGED
+
+_LABELS = {
+    "ips": "IPS (slate)",
+    "snips": "SNIPS",
+    "dm": "DM (ridge)",
+    "dr": "DR",
+    "iips": "IIPS (independent)",
+    "rips": "RIPS (cascade)",
+    LOGGED: "logging policy (mean reward)",
+}
+
+
+def estimates_table(report: Any, *, on_policy: float | None = None) -> Table:
+    """Estimator rows (value, stderr, 95% CI, ESS) plus the logged value (and on-policy)."""
+    title = (f"{report.policy.get('name', 'target')} on {report.logs}: "
+             f"{report.num_decisions} decisions, m={report.slate_size}"
+             + (f", {report.num_skipped} skipped" if report.num_skipped else ""))
+    table = Table(title=title)
+    for column in ("estimator", "value", "stderr", "95% CI", "ESS"):
+        table.add_column(column, justify="left" if column == "estimator" else "right")
+    for name, est in report.estimates.items():
+        if name == LOGGED:
+            continue
+        table.add_row(_LABELS.get(name, name), f"{est.value:.4f}", f"{est.stderr:.4f}",
+                      f"[{est.ci_low:.4f}, {est.ci_high:.4f}]", f"{est.ess:,.0f}")
+    logged = report.estimates[LOGGED]
+    table.add_row(_LABELS[LOGGED], f"{logged.value:.4f}", f"{logged.stderr:.4f}",
+                  f"[{logged.ci_low:.4f}, {logged.ci_high:.4f}]", "-", style="dim")
+    if on_policy is not None:
+        table.add_row("target on-policy (simulator)", f"{on_policy:.4f}", "", "", "",
+                      style="bold")
+    return table
+
+
+def metrics_table(report: Any) -> Table:
+    table = Table(title="ranking metrics on the logged clicks")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for name, value in report.metrics.items():
+        if value is None:
+            text = "-"
+        elif isinstance(value, float):
+            text = f"{value:.4f}"
+        else:
+            text = f"{value:,}"
+        table.add_row(name, text)
+    return table
+
+
+def print_report(report: Any, console: Console | None = None, *,
+                 on_policy: float | None = None) -> None:
+    console = console or Console()
+    console.print(estimates_table(report, on_policy=on_policy))
+    console.print(metrics_table(report))
+    timings = report.timings
+    if timings:
+        parts = ", ".join(f"{key} {value:.2f}s" for key, value in timings.items()
+                          if key != "total")
+        console.print(f"time {timings.get('total', 0.0):.2f}s ({parts})")
