@@ -1,0 +1,87 @@
+"""DQN oracle: the selection Q-network scores the *whole* catalog (no retrieval).
+
+An upper reference for retrieval agents in discrete envs: acting and the TD target
+``y = r + gamma (1-d) max_{a in catalog} Q_targ(s', c_a)`` both score all N items (in
+chunks of ``oracle_chunk``, the first layer split so the catalog part is computed once
+per chunk). Exploration is ε-greedy over the catalog (ε-mixing with pool "catalog"), so
+every decision has exact propensities. The k best-scored items are reported as the
+decision's candidates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from flair_rec.agents.base import AgentConfig, Decision, EnvSpec
+from flair_rec.agents.selection import SelectionLearner, flat_state
+from flair_rec.errors import ConfigError, UsageError
+from flair_rec.propensity import sample_slates
+from flair_rec.replay import Batch
+from flair_rec.utils import linear_schedule
+
+
+class DQNOracleAgent:
+    """Q-learning over every item of the catalog."""
+
+    name = "dqn-oracle"
+
+    def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
+        if not spec.discrete:
+            raise ConfigError("agent dqn-oracle: needs a discrete env (it scores the catalog)")
+        self.spec, self.config = spec, config
+        self.rng = np.random.default_rng(seed)
+        self.query_shape: tuple[int, ...] | None = None
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            self.selection = SelectionLearner(spec, config)
+        self.representations = torch.from_numpy(spec.representations)  # (N, D)
+        # greedy slates only need the top max(k, m) items (see flair_rec.propensity)
+        self.top = min(max(config.k, spec.slate_size), spec.num_items)
+        self.updates = 0
+
+    def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
+        c = self.config
+        state = flat_state(obs, self.spec.state_dim)
+        with torch.no_grad():
+            scores = self.selection.q.score_catalog(state, self.representations,
+                                                    c.oracle_chunk)  # (B, N)
+            top_scores, top_ids = torch.topk(scores, self.top, dim=1)  # (B, top)
+        epsilon = linear_schedule(c.epsilon_start, c.epsilon_end, c.epsilon_decay, step) \
+            if explore else 0.0
+        candidate_ids = top_ids.numpy().astype(np.int64)
+        candidate_scores = top_scores.numpy().astype(np.float32)
+        sample = sample_slates(candidate_ids, candidate_scores, m=self.spec.slate_size,
+                               epsilon=epsilon, pool="catalog", num_items=self.spec.num_items,
+                               rng=self.rng)
+        return Decision(actions=sample.slate, queries=None, candidate_ids=candidate_ids,
+                        candidate_scores=candidate_scores, slate_pscore=sample.slate_pscore,
+                        pscore_item_position=sample.pscore_item_position, epsilon=epsilon,
+                        query_noise=0.0)
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        state = flat_state(batch.obs, self.spec.state_dim)
+        next_state = flat_state(batch.next_obs, self.spec.state_dim)
+        with torch.no_grad():
+            next_q = self.selection.q_target.score_catalog(
+                next_state, self.representations, self.config.oracle_chunk).max(dim=1).values
+            target = batch.rewards + self.config.gamma * (1.0 - batch.terminated) * next_q
+        items = self.representations[batch.actions.reshape(batch.actions.shape[0], -1)]
+        self.updates += 1
+        return self.selection.update(state, items, target)
+
+    def state_dict(self) -> dict:
+        return {"selection": self.selection.state_dict(), "rng": self.rng.bit_generator.state,
+                "updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.selection.load_state_dict(state["selection"])
+        self.rng.bit_generator.state = state["rng"]
+        self.updates = int(state["updates"])
+
+    def retrieval_module(self) -> torch.nn.Module:
+        raise UsageError("agent dqn-oracle has no retrieval actor (it scores the whole "
+                         "catalog); it cannot be exported as a retrieval bundle")
+
+    def selection_module(self) -> torch.nn.Module:
+        return self.selection.q

@@ -1,0 +1,141 @@
+"""FLAIR: cascaded DDPG retrieval + selection Q (paper §4, Appendix B).
+
+Retrieval: k actors; actor i maps ``(s, E(q_<i))`` to a query ``q_i``; critic i scores
+``(s, E(q_<i), q_i)``; ``E`` is one list encoder shared by actors and critics (trained by
+the critic loss). In discrete envs each query maps to its nearest item (1-NN) and the
+selection Q picks among the k candidates; in continuous envs the k queries are the
+candidates.
+
+Update, top to bottom:
+
+1. TD target ``y = r + gamma (1-d) max_{a' in A'(s')} Q_sel_targ(s', c_a')`` with
+   ``A'(s')`` retrieved by the *target* cascade at ``s'``;
+2. selection Q regresses ``y`` on the executed item(s);
+3. every critic i regresses the same ``y`` (as in cascaded DQN) on the stored,
+   executed queries of the list;
+4. actor i ascends critic i, with the list prefix ``q_<i`` from the current actors
+   (detached), all k actors and critics in one batched op;
+5. polyak update of the target cascade (the critics need no targets: their target is
+   the selection's).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+
+from flair_rec.agents.base import AgentConfig, Decision, EnvSpec
+from flair_rec.agents.selection import RetrievalCore, clip_and_step, flat_state, frozen
+from flair_rec.networks import CascadedActor, CascadedCritic, initialize, make_list_encoder
+from flair_rec.replay import Batch
+from flair_rec.utils import polyak_update
+
+
+class FlairAgent:
+    """Cascaded actor-critic retrieval of k queries + selection Q-network."""
+
+    name = "flair"
+
+    def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
+        self.spec, self.config = spec, config
+        self.rng = np.random.default_rng(seed)
+        k = config.k
+        self.query_shape: tuple[int, ...] | None = (k, spec.action_dim)
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            self.core = RetrievalCore(spec, config, rng=self.rng)
+            encoder = make_list_encoder(config.list_encoder, spec.action_dim, config.encoder_dim)
+            self.actor = CascadedActor(spec, config, k=k, encoder=encoder)
+            self.critic = CascadedCritic(spec, config, k=k, summary_dim=encoder.out_dim)
+            initialize(self.actor, config.init, config.init_std)
+            initialize(self.critic, config.init, config.init_std)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.actor_optimizer = torch.optim.Adam(self.actor.actor_parameters(), lr=config.actor_lr)
+        # the shared list encoder is trained by the critic loss
+        self.critic_params = list(self.critic.parameters()) + list(encoder.parameters())
+        self.critic_optimizer = torch.optim.Adam(self.critic_params, lr=config.critic_lr)
+        self.updates = 0
+
+    # ------------------------------------------------------------------ acting
+
+    def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
+        state = flat_state(obs, self.spec.state_dim)  # (B, S)
+        with torch.no_grad():
+            queries = self.actor(state).numpy()  # (B, k, D)
+        return self.core.act_from_queries(state, queries, explore=explore, step=step)
+
+    # ------------------------------------------------------------------ learning
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        assert batch.queries is not None, "FLAIR needs the executed queries in the replay buffer"
+        state = flat_state(batch.obs, self.spec.state_dim)
+        next_state = flat_state(batch.next_obs, self.spec.state_dim)
+        with torch.no_grad():
+            next_queries = self.actor_target(next_state)  # (B, k, D)
+        target = self.core.next_state_target(batch.rewards, batch.terminated, next_state,
+                                              next_queries)  # (B,)
+        metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
+
+        # critics: all k regress the same target on the executed list
+        queries = batch.queries  # (B, k, D)
+        summaries = self.actor.encoder.encode_prefixes(queries)  # (B, k, E)
+        predicted = self.critic(state, summaries, queries)  # (B, k)
+        critic_losses = ((predicted - target[:, None]) ** 2).mean(dim=0)  # (k,)
+        clip_and_step(self.critic_optimizer, critic_losses.sum(), self.critic_params,
+                      self.config.grad_clip)
+
+        # actors: actor i ascends critic i given the current (detached) list prefix
+        with torch.no_grad():
+            current = self.actor(state)
+            prefix = self.actor.encoder.encode_prefixes(current)  # (B, k, E)
+        with frozen(self.critic):
+            proposed = self.actor.forward_given_prefixes(state, prefix)  # (B, k, D)
+            actor_values = self.critic(state, prefix, proposed)  # (B, k)
+            actor_losses = -actor_values.mean(dim=0)  # (k,)
+            clip_and_step(self.actor_optimizer, actor_losses.sum(),
+                          self.actor.actor_parameters(), self.config.grad_clip)
+        polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.config.tau)
+        self.updates += 1
+
+        for i, value in enumerate(critic_losses.detach().tolist()):
+            metrics[f"losses/critic_{i}"] = value
+        for i, value in enumerate(actor_losses.detach().tolist()):
+            metrics[f"losses/actor_{i}"] = value
+        metrics["charts/critic_mean"] = float(predicted.detach().mean())
+        return metrics
+
+    # ------------------------------------------------------------------ state
+
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "selection": self.core.selection.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.actor_target.load_state_dict(state["actor_target"])
+        self.critic.load_state_dict(state["critic"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.core.selection.load_state_dict(state["selection"])
+        self.rng.bit_generator.state = state["rng"]
+        self.updates = int(state["updates"])
+
+    # ------------------------------------------------------------------ export
+
+    def retrieval_module(self) -> torch.nn.Module:
+        """state (B, S) -> queries (B, k, D): the whole cascade with its list encoder."""
+        return self.actor
+
+    def selection_module(self) -> torch.nn.Module:
+        """state (B, S), items (B, n, D) -> scores (B, n)."""
+        return self.core.selection.q

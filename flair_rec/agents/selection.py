@@ -1,0 +1,287 @@
+"""What every retrieval agent shares: candidate retrieval (faiss), the selection Q-network
+with its TD update, and acting from queries (exploration + exact propensities).
+
+Selection Q TD target (DESIGN §4)::
+
+    y = r + gamma * (1 - d) * max_{a' in A'(s')} Q_sel_targ(s', c_a')
+
+with ``A'(s')`` the candidates retrieved by the agent's *target* actors at ``s'``. The
+same ``y`` is what FLAIR's cascaded critics regress. For slates (m > 1) the selection Q
+scores single items; each slate item is trained towards the slate's ``y`` (the reward of
+the slate is shared by its items -- simple and unbiased for which slate was good, at the
+price of not crediting the clicked position).
+
+Acting (discrete): queries ``(B, q, D)`` -> candidates ``(B, k)`` (1-NN of each query,
+or the k nearest items of one query for the k-NN baselines) -> selection scores ``(B, k)``
+-> ε-mixing slate by ``flair_rec.propensity.sample_slates``. Propensities are exact
+unless Gaussian query noise was added (then ``None``, DESIGN §2). Continuous envs: the
+candidates are the queries themselves, the executed action is the arg-max candidate (or,
+with probability ε, a uniform one); no propensities.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+from collections.abc import Iterator
+
+import numpy as np
+import torch
+from torch import nn
+
+from flair_rec.agents.base import AgentConfig, Decision, EnvSpec
+from flair_rec.errors import ConfigError
+from flair_rec.networks import SelectionQNetwork, initialize
+from flair_rec.propensity import sample_slates
+from flair_rec.utils import linear_schedule, polyak_update
+
+
+@contextlib.contextmanager
+def frozen(module: nn.Module) -> Iterator[None]:
+    """Temporarily stop gradients into ``module`` (an actor loss through a critic)."""
+    flags = [p.requires_grad for p in module.parameters()]
+    for p in module.parameters():
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, flag in zip(module.parameters(), flags, strict=True):
+            p.requires_grad_(flag)
+
+
+def clip_and_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params: list,
+                  max_norm: float) -> None:
+    """zero_grad, backward, optional global-norm clipping, step."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if max_norm > 0:
+        nn.utils.clip_grad_norm_(params, max_norm)
+    optimizer.step()
+
+
+def flat_state(obs: np.ndarray | torch.Tensor, state_dim: int) -> torch.Tensor:
+    """Observations ``(B, *obs_shape)`` -> float32 ``(B, S)`` tensor."""
+    tensor = torch.as_tensor(np.asarray(obs) if not torch.is_tensor(obs) else obs)
+    return tensor.reshape(-1, state_dim).to(torch.float32)
+
+
+class SelectionLearner:
+    """The selection Q-network, its target copy, its optimiser and its TD update."""
+
+    def __init__(self, spec: EnvSpec, config: AgentConfig) -> None:
+        self.config = config
+        self.q = SelectionQNetwork(spec, config)
+        initialize(self.q, config.init, config.init_std)
+        self.q_target = copy.deepcopy(self.q).requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=config.lr)
+
+    @torch.no_grad()
+    def td_target(self, rewards: torch.Tensor, terminated: torch.Tensor,
+                  next_state: torch.Tensor, next_items: torch.Tensor) -> torch.Tensor:
+        """``r + gamma (1 - d) max_n Q_targ(s', items)``; ``next_items (B, n, D)`` -> ``(B,)``."""
+        next_q = self.q_target(next_state, next_items).max(dim=1).values  # (B,)
+        return rewards + self.config.gamma * (1.0 - terminated) * next_q
+
+    def update(self, state: torch.Tensor, action_items: torch.Tensor,
+               target: torch.Tensor) -> dict[str, float]:
+        """Regress ``Q(s, c_a)`` for every executed item ``action_items (B, m, D)`` on ``target
+        (B,)``; then polyak-update the target network."""
+        q = self.q(state, action_items)  # (B, m)
+        loss = nn.functional.mse_loss(q, target[:, None].expand_as(q))
+        clip_and_step(self.optimizer, loss, list(self.q.parameters()), self.config.grad_clip)
+        polyak_update(self.q.parameters(), self.q_target.parameters(), self.config.tau)
+        return {
+            "losses/selection": float(loss.detach()),
+            "charts/q_mean": float(q.detach().mean()),
+            "charts/target_mean": float(target.mean()),
+        }
+
+    def state_dict(self) -> dict:
+        return {"q": self.q.state_dict(), "q_target": self.q_target.state_dict(),
+                "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.q.load_state_dict(state["q"])
+        self.q_target.load_state_dict(state["q_target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+
+
+class CandidateRetriever:
+    """Queries -> catalog positions over ``spec.representations``.
+
+    A faiss ``ItemIndex`` (``config.index_kind``) answers the searches. When that index is
+    exact (``flat``), the same exact nearest neighbours are computed as one chunked torch
+    matmul + arg-min instead: on a few cores ``IndexFlatL2`` spends most of a FLAIR update
+    on the (B*k, N) search, the matmul is ~4x faster and gives the same neighbours (up to
+    exact distance ties).
+    """
+
+    def __init__(self, spec: EnvSpec, config: AgentConfig, *, chunk: int = 256) -> None:
+        from flair_rec.catalog import ItemCatalog
+
+        assert spec.representations is not None
+        self.num_items = spec.num_items
+        self.slate_size = spec.slate_size
+        self.chunk = chunk
+        self.representations = torch.from_numpy(spec.representations)  # (N, D)
+        self.index = ItemCatalog.from_arrays(spec.representations).build_index(config.index_kind)
+        self.exact = self.index.kind == "flat"
+        self._reps_t = self.representations.T.contiguous()  # (D, N)
+        self._sq_norms = (self.representations**2).sum(dim=1)  # (N,)
+
+    def _search(self, queries: np.ndarray, n: int) -> np.ndarray:
+        """``(B, q, D)`` -> ``(B, q, n)`` positions of the n nearest items (L2)."""
+        if not self.exact:
+            return self.index.search_positions(queries, n)[1].astype(np.int64)
+        flat = torch.from_numpy(np.ascontiguousarray(queries, dtype=np.float32)).reshape(
+            -1, queries.shape[-1])
+        out = []
+        with torch.no_grad():
+            for start in range(0, flat.shape[0], self.chunk):
+                # |c|^2 - 2 q.c ranks items like |q - c|^2 (|q|^2 is constant per query)
+                scores = torch.addmm(self._sq_norms, flat[start : start + self.chunk],
+                                     self._reps_t, alpha=-2.0)  # (chunk, N)
+                if n == 1:
+                    out.append(scores.argmin(dim=1, keepdim=True))
+                else:
+                    out.append(torch.topk(scores, n, dim=1, largest=False).indices)
+        return torch.cat(out).numpy().astype(np.int64).reshape(*queries.shape[:-1], n)
+
+    def nearest(self, queries: np.ndarray) -> np.ndarray:
+        """1-NN of every query: ``(B, q, D)`` -> ``(B, q)`` positions, one search call.
+
+        For slates (m > 1) each query takes its nearest item *not already taken by an
+        earlier query of the row*, so a row always has ``q`` distinct candidates (m <= q)."""
+        batch, count, _ = queries.shape
+        if self.slate_size == 1 or count == 1:
+            return self._search(queries, 1)[..., 0]
+        n = min(count, self.num_items)
+        neighbours = self._search(queries, n)  # (B, q, n)
+        chosen = np.full((batch, count), -1, dtype=np.int64)
+        rows = np.arange(batch)
+        for i in range(count):  # k is small; vectorised over the batch
+            taken = (neighbours[:, i, :, None] == chosen[:, None, :i]).any(-1)  # (B, n)
+            first_free = np.argmax(~taken, axis=1)  # n >= q guarantees a free one
+            chosen[:, i] = neighbours[rows, i, first_free]
+        return chosen
+
+    def neighbours(self, queries: np.ndarray, n: int) -> np.ndarray:
+        """The n nearest items of each query: ``(B, q, D)`` -> ``(B, q * n)`` positions."""
+        positions = self._search(queries, min(n, self.num_items))
+        return positions.reshape(queries.shape[0], -1)
+
+    def items(self, positions: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """Positions ``(B, n)`` -> representations ``(B, n, D)`` float32."""
+        return self.representations[torch.as_tensor(positions, dtype=torch.int64)]
+
+
+class RetrievalCore:
+    """Acting and the selection update for an agent whose actor emits queries.
+
+    ``neighbours_per_query`` = 1: each query maps to its nearest item (FLAIR);
+    ``> 1``: each query contributes its n nearest items (Wolpertinger k-NN baselines; in
+    continuous envs, the query plus n-1 Gaussian samples around it).
+    """
+
+    def __init__(self, spec: EnvSpec, config: AgentConfig, *, rng: np.random.Generator,
+                 neighbours_per_query: int = 1) -> None:
+        if spec.discrete and config.k < spec.slate_size:
+            raise ConfigError(
+                f"agent.k={config.k} must be >= the slate size m={spec.slate_size}"
+            )
+        self.spec = spec
+        self.config = config
+        self.rng = rng
+        self.neighbours_per_query = neighbours_per_query
+        self.selection = SelectionLearner(spec, config)
+        self.retriever = CandidateRetriever(spec, config) if spec.discrete else None
+        low, high = spec.query_bounds()
+        self.low, self.high = low, high  # (D,) float32
+
+    # -------------------------------------------------------------- schedules
+
+    def query_noise(self, step: int) -> float:
+        c = self.config
+        return linear_schedule(c.query_noise_start, c.query_noise_end, c.query_noise_decay, step)
+
+    def epsilon(self, step: int) -> float:
+        c = self.config
+        return linear_schedule(c.epsilon_start, c.epsilon_end, c.epsilon_decay, step)
+
+    # -------------------------------------------------------------- candidates
+
+    def candidates(self, queries: np.ndarray, *, noise_rng: np.random.Generator | None = None
+                   ) -> tuple[np.ndarray | None, np.ndarray]:
+        """Queries ``(B, q, D)`` -> (candidate positions ``(B, k)`` or None, candidate
+        representations ``(B, k, D)`` as numpy)."""
+        n = self.neighbours_per_query
+        if self.retriever is not None:
+            if n == 1:
+                positions = self.retriever.nearest(queries)
+            else:
+                positions = self.retriever.neighbours(queries, n)
+            return positions, self.spec.representations[positions]
+        if n == 1:
+            return None, queries
+        # continuous k-NN baseline: the query and n-1 Gaussian samples around it
+        rng = noise_rng or self.rng
+        scale = 0.1 * (self.high - self.low)
+        samples = queries[:, :, None, :] + rng.normal(
+            0.0, 1.0, size=(*queries.shape[:2], n - 1, queries.shape[2])) * scale
+        samples = np.clip(samples, self.low, self.high).astype(np.float32)
+        stacked = np.concatenate([queries[:, :, None, :], samples], axis=2)
+        return None, stacked.reshape(queries.shape[0], -1, queries.shape[2])
+
+    @torch.no_grad()
+    def next_state_target(self, rewards: torch.Tensor, terminated: torch.Tensor,
+                          next_state: torch.Tensor, next_queries: torch.Tensor) -> torch.Tensor:
+        """TD target ``(B,)`` over the candidates retrieved from ``next_queries (B, q, D)``."""
+        _, items = self.candidates(next_queries.numpy())
+        items_t = torch.as_tensor(items, dtype=torch.float32)
+        return self.selection.td_target(rewards, terminated, next_state, items_t)
+
+    def action_items(self, actions: torch.Tensor) -> torch.Tensor:
+        """Executed actions of a batch -> representations ``(B, m, D)`` the selection Q scores."""
+        if self.retriever is not None:
+            return self.retriever.items(actions.reshape(actions.shape[0], -1))
+        return actions.reshape(actions.shape[0], 1, -1).to(torch.float32)
+
+    # ------------------------------------------------------------------ acting
+
+    def act_from_queries(self, state: torch.Tensor, queries: np.ndarray, *, explore: bool,
+                         step: int) -> Decision:
+        """Exploration noise, retrieval, scoring and selection for greedy ``queries``."""
+        noise = self.query_noise(step) if explore else 0.0
+        epsilon = self.epsilon(step) if explore else 0.0
+        if noise > 0:
+            jitter = self.rng.normal(0.0, 1.0, size=queries.shape) * noise * (self.high - self.low)
+            queries = np.clip(queries + jitter, self.low, self.high).astype(np.float32)
+        positions, items = self.candidates(queries)
+        with torch.no_grad():
+            scores = self.selection.q(state, torch.as_tensor(items, dtype=torch.float32))
+        scores_np = scores.numpy().astype(np.float32)  # (B, k)
+        batch = scores_np.shape[0]
+        if positions is None:  # continuous: candidates are actions
+            choice = scores_np.argmax(axis=1)
+            if epsilon > 0:
+                explore_rows = self.rng.random(batch) < epsilon
+                uniform = self.rng.integers(0, scores_np.shape[1], size=batch)
+                choice = np.where(explore_rows, uniform, choice)
+            actions = items[np.arange(batch), choice].astype(np.float32)  # (B, A)
+            return Decision(actions=actions, queries=queries, candidate_ids=None,
+                            candidate_scores=scores_np, slate_pscore=None,
+                            pscore_item_position=None, epsilon=epsilon, query_noise=noise)
+        sample = sample_slates(positions, scores_np, m=self.spec.slate_size, epsilon=epsilon,
+                               pool=self.config.exploration_pool,
+                               num_items=self.spec.num_items, rng=self.rng)
+        exact = noise == 0.0
+        return Decision(
+            actions=sample.slate,
+            queries=queries,
+            candidate_ids=positions,
+            candidate_scores=scores_np,
+            slate_pscore=sample.slate_pscore if exact else None,
+            pscore_item_position=sample.pscore_item_position if exact else None,
+            epsilon=epsilon,
+            query_noise=noise,
+        )

@@ -1,0 +1,411 @@
+"""Network building blocks: MLPs, batched MLPs (k members in one op), the state encoder
+(MineWorld cell embeddings), list encoders, the cascaded actor and critic, and the
+selection Q-network (paper Appendix B).
+
+Every module takes the *flattened* state ``(B, S)`` so that exported graphs have
+one input layout for every env; the state encoder reshapes it when it needs the
+grid. Constants (query bounds, observation scaling) are ``register_buffer``s so
+``state_dict`` and ONNX export carry them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from flair_rec.agents.base import AgentConfig, EnvSpec
+from flair_rec.errors import ConfigError
+
+# --------------------------------------------------------------------------- MLPs
+
+
+def mlp(
+    in_dim: int, hidden: tuple[int, ...], out_dim: int, *, out_act: bool = False
+) -> nn.Sequential:
+    """Linear-ReLU stack ``in -> hidden... -> out``; the last Linear is tagged as an output
+    layer (for the xavier+gaussian init); ReLU after it only when ``out_act``."""
+    layers: list[nn.Module] = []
+    width = in_dim
+    for size in hidden:
+        layers += [nn.Linear(width, size), nn.ReLU()]
+        width = size
+    last = nn.Linear(width, out_dim)
+    last.is_output_layer = True  # type: ignore[attr-defined]
+    layers.append(last)
+    if out_act:
+        layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class BatchedLinear(nn.Module):
+    """``M`` independent linear layers applied in one batched matmul.
+
+    x ``(M, B, in)`` -> ``(M, B, out)``; ``forward_member(i, x)`` applies member i to
+    ``(B, in)``. Used for the k cascaded actors / critics so an update costs one op per
+    layer instead of k.
+    """
+
+    def __init__(self, members: int, in_dim: int, out_dim: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(members, in_dim, out_dim))
+        self.bias = nn.Parameter(torch.zeros(members, 1, out_dim))
+        self.is_output_layer = False
+        bound = 1.0 / math.sqrt(max(in_dim, 1))
+        nn.init.uniform_(self.weight, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+    def forward_member(self, index: int, x: torch.Tensor) -> torch.Tensor:
+        return x @ self.weight[index] + self.bias[index]
+
+
+class BatchedMLP(nn.Module):
+    """``M`` MLPs of the same shape evaluated together (ReLU between layers)."""
+
+    def __init__(self, members: int, in_dim: int, hidden: tuple[int, ...], out_dim: int) -> None:
+        super().__init__()
+        sizes = [in_dim, *hidden, out_dim]
+        self.layers = nn.ModuleList(
+            BatchedLinear(members, a, b) for a, b in zip(sizes[:-1], sizes[1:], strict=True)
+        )
+        self.layers[-1].is_output_layer = True
+        self.members = members
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (M, B, in) -> (M, B, out)
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if i < len(self.layers) - 1:
+                x = torch.relu(x)
+        return x
+
+    def forward_member(self, index: int, x: torch.Tensor) -> torch.Tensor:  # (B, in) -> (B, out)
+        for i, layer in enumerate(self.layers):
+            x = layer.forward_member(index, x)
+            if i < len(self.layers) - 1:
+                x = torch.relu(x)
+        return x
+
+
+def initialize(module: nn.Module, kind: str, std: float = 0.01) -> None:
+    """Initialise every Linear / BatchedLinear in ``module``.
+
+    ``xavier``: Xavier-uniform weights, zero biases; ``gaussian``: N(0, std) weights, zero
+    biases; ``xavier+gaussian``: Xavier hidden layers and N(0, std) output layers (the DDPG
+    convention of small initial outputs). LSTM / attention weights keep torch defaults.
+    """
+    if kind not in ("xavier", "gaussian", "xavier+gaussian"):
+        raise ConfigError(f"agent.init: unknown init {kind!r} (xavier, gaussian, xavier+gaussian)")
+    for sub in module.modules():
+        if isinstance(sub, nn.Linear | BatchedLinear):
+            gaussian = kind == "gaussian" or (
+                kind == "xavier+gaussian" and getattr(sub, "is_output_layer", False)
+            )
+            with torch.no_grad():
+                if gaussian:
+                    sub.weight.normal_(0.0, std)
+                elif isinstance(sub, BatchedLinear):
+                    fan_in, fan_out = sub.weight.shape[1], sub.weight.shape[2]
+                    bound = math.sqrt(6.0 / (fan_in + fan_out))
+                    sub.weight.uniform_(-bound, bound)
+                else:
+                    nn.init.xavier_uniform_(sub.weight)
+                if sub.bias is not None:
+                    sub.bias.zero_()
+
+
+# ------------------------------------------------------------------ state encoder
+
+
+class StateEncoder(nn.Module):
+    """Flat state ``(B, S)`` -> features ``(B, F)``.
+
+    Default: affine scaling by buffers (identity unless set) -- a do-nothing encoder.
+    With ``spec.obs_encoder`` (MineWorld, obs ``(H, W, C)``): each cell's C values are
+    embedded by a 2-layer MLP into ``obs_embed_dim``, the grid is flattened and mapped to
+    ``obs_hidden`` features by a Linear + ReLU.
+    """
+
+    def __init__(self, spec: EnvSpec, config: AgentConfig) -> None:
+        super().__init__()
+        self.obs_shape = tuple(spec.obs_shape)
+        state_dim = spec.state_dim
+        self.register_buffer("offset", torch.zeros(state_dim))
+        self.register_buffer("scale", torch.ones(state_dim))
+        self.use_grid = bool(spec.obs_encoder)
+        if self.use_grid:
+            if len(self.obs_shape) < 2:
+                raise ConfigError(
+                    f"obs_encoder needs a grid observation (H, W, C), got {self.obs_shape}"
+                )
+            cells = int(np.prod(self.obs_shape[:-1]))
+            channels = self.obs_shape[-1]
+            self.cell_embed = mlp(channels, (config.obs_embed_dim,), config.obs_embed_dim,
+                                  out_act=True)
+            self.project = nn.Sequential(
+                nn.Linear(cells * config.obs_embed_dim, config.obs_hidden), nn.ReLU()
+            )
+            self.out_dim = config.obs_hidden
+        else:
+            self.out_dim = state_dim
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        x = (state - self.offset) * self.scale  # (B, S)
+        if not self.use_grid:
+            return x
+        channels = self.obs_shape[-1]
+        cells = x.reshape(x.shape[0], -1, channels)  # (B, H*W, C)
+        embedded = self.cell_embed(cells)  # (B, H*W, e)
+        return self.project(embedded.flatten(1))  # (B, obs_hidden)
+
+
+# ------------------------------------------------------------------- list encoders
+
+
+class ListEncoder(nn.Module):
+    """Summarises a list of representations ``(B, L, D)``, L >= 1, into ``(B, out_dim)``.
+
+    ``encode_prefixes(queries (B, k, D)) -> (B, k, out_dim)`` gives, at column i, the
+    summary of the prefix ``q_<i`` (column 0: the empty list, encoded as zeros).
+    """
+
+    out_dim: int
+
+    def encode_prefixes(self, queries: torch.Tensor) -> torch.Tensor:
+        k = queries.shape[1]
+        empty = torch.zeros_like(queries[:, 0, :1]).expand(-1, self.out_dim)  # (B, E)
+        columns = [empty] + [self(queries[:, :i]) for i in range(1, k)]
+        return torch.stack(columns, dim=1)
+
+
+class IdentityListEncoder(ListEncoder):
+    """No list input (FLAIR w/o cascading): a zero-width summary."""
+
+    def __init__(self, dim: int, width: int) -> None:
+        super().__init__()
+        self.out_dim = 0
+
+    def forward(self, items: torch.Tensor) -> torch.Tensor:
+        return items[:, 0, :0]  # (B, 0)
+
+    def encode_prefixes(self, queries: torch.Tensor) -> torch.Tensor:
+        return queries[:, :, :0]  # (B, k, 0)
+
+
+class DeepSetEncoder(ListEncoder):
+    """phi (2-layer MLP, ReLU) per element, mean pool, rho (2-layer MLP)."""
+
+    def __init__(self, dim: int, width: int) -> None:
+        super().__init__()
+        self.phi = mlp(dim, (width,), width, out_act=True)
+        self.rho = mlp(width, (width,), width)
+        self.out_dim = width
+
+    def forward(self, items: torch.Tensor) -> torch.Tensor:
+        return self.rho(self.phi(items).mean(dim=1))
+
+    def encode_prefixes(self, queries: torch.Tensor) -> torch.Tensor:
+        # all k prefix means from one phi pass: cumulative sums / lengths
+        k = queries.shape[1]
+        features = self.phi(queries)  # (B, k, W)
+        empty = torch.zeros_like(features[:, :1])  # (B, 1, W): summary of the empty list
+        if k == 1:
+            return empty
+        sums = torch.cumsum(features, dim=1)[:, : k - 1]  # prefix sums of lengths 1..k-1
+        lengths = torch.arange(1, k, dtype=features.dtype, device=features.device)
+        encoded = self.rho(sums / lengths[None, :, None])  # (B, k-1, E)
+        return torch.cat([empty, encoded], dim=1)
+
+
+class BiLSTMEncoder(ListEncoder):
+    """phi (2-layer MLP), 2-layer bidirectional LSTM, final states of both directions, rho."""
+
+    def __init__(self, dim: int, width: int) -> None:
+        super().__init__()
+        half = max(1, width // 2)
+        self.phi = mlp(dim, (width,), width, out_act=True)
+        self.lstm = nn.LSTM(width, half, num_layers=2, bidirectional=True, batch_first=True)
+        self.rho = mlp(2 * half, (width,), width)
+        self.out_dim = width
+
+    def forward(self, items: torch.Tensor) -> torch.Tensor:
+        _, (hidden, _) = self.lstm(self.phi(items))  # hidden (layers*2, B, half)
+        return self.rho(torch.cat([hidden[-2], hidden[-1]], dim=-1))
+
+
+class TransformerEncoder(ListEncoder):
+    """phi (2-layer MLP), one self-attention + feed-forward block (residual, layer norm),
+    mean pool, Linear. Attention is written out so it exports to ONNX as plain ops."""
+
+    def __init__(self, dim: int, width: int, heads: int = 4) -> None:
+        super().__init__()
+        while width % heads:
+            heads -= 1
+        self.heads = heads
+        self.phi = mlp(dim, (width,), width, out_act=True)
+        self.qkv = nn.Linear(width, 3 * width)
+        self.attn_out = nn.Linear(width, width)
+        self.norm1 = nn.LayerNorm(width)
+        self.ff = mlp(width, (2 * width,), width)
+        self.norm2 = nn.LayerNorm(width)
+        self.out = nn.Linear(width, width)
+        self.out.is_output_layer = True  # type: ignore[attr-defined]
+        self.out_dim = width
+
+    def forward(self, items: torch.Tensor) -> torch.Tensor:
+        x = self.phi(items)  # (B, L, W)
+        batch, length, width = x.shape
+        head_dim = width // self.heads
+        q, k, v = self.qkv(x).chunk(3, dim=-1)
+
+        def split(t: torch.Tensor) -> torch.Tensor:  # (B, L, W) -> (B, h, L, W/h)
+            return t.reshape(batch, length, self.heads, head_dim).transpose(1, 2)
+
+        weights = torch.softmax(split(q) @ split(k).transpose(-1, -2) / math.sqrt(head_dim), -1)
+        attended = (weights @ split(v)).transpose(1, 2).reshape(batch, length, width)
+        x = self.norm1(x + self.attn_out(attended))
+        x = self.norm2(x + self.ff(x))
+        return self.out(x.mean(dim=1))
+
+
+_ENCODERS: dict[str, type[ListEncoder]] = {
+    "deepset": DeepSetEncoder,
+    "bilstm": BiLSTMEncoder,
+    "transformer": TransformerEncoder,
+    "identity": IdentityListEncoder,
+}
+
+
+def make_list_encoder(kind: str, dim: int, width: int) -> ListEncoder:
+    """Build the list encoder named by ``AgentConfig.list_encoder``."""
+    if kind not in _ENCODERS:
+        raise ConfigError(f"agent.list_encoder: unknown encoder {kind!r} ({', '.join(_ENCODERS)})")
+    return _ENCODERS[kind](dim, width)
+
+
+# ------------------------------------------------------------ actors and critics
+
+
+class QuerySquash(nn.Module):
+    """Maps raw actor outputs into the query box: sigmoid onto ``[low, high]`` (discrete
+    representation range) or tanh around the box centre (continuous actions)."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray, *, tanh: bool) -> None:
+        super().__init__()
+        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32))
+        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32))
+        self.tanh = tanh
+
+    def forward(self, raw: torch.Tensor) -> torch.Tensor:
+        if self.tanh:
+            centre, half = (self.high + self.low) / 2, (self.high - self.low) / 2
+            return centre + half * torch.tanh(raw)
+        return self.low + (self.high - self.low) * torch.sigmoid(raw)
+
+
+class CascadedActor(nn.Module):
+    """k actors; actor i maps ``(s, E(q_<i))`` to ``q_i`` (4-layer MLPs by default).
+
+    ``forward(state (B, S)) -> queries (B, k, D)``, deterministic: this is what
+    ``actor.onnx`` holds (state encoder, every actor and the list encoder inside).
+    With k = 1 and the identity encoder it is a plain DDPG actor.
+    """
+
+    def __init__(self, spec: EnvSpec, config: AgentConfig, *, k: int,
+                 encoder: ListEncoder) -> None:
+        super().__init__()
+        self.k = k
+        self.state_encoder = StateEncoder(spec, config)
+        self.encoder = encoder
+        in_dim = self.state_encoder.out_dim + encoder.out_dim
+        self.actors = BatchedMLP(k, in_dim, config.actor_hidden, spec.action_dim)
+        low, high = spec.query_bounds()
+        self.squash = QuerySquash(low, high, tanh=not spec.discrete)
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:  # (B, S) -> (B, k, D)
+        features = self.state_encoder(state)  # (B, F)
+        queries: list[torch.Tensor] = []
+        for i in range(self.k):
+            if i == 0:
+                summary = torch.zeros_like(features[:, :1]).expand(-1, self.encoder.out_dim)
+            else:
+                summary = self.encoder(torch.stack(queries, dim=1))  # (B, E)
+            raw = self.actors.forward_member(i, torch.cat([features, summary], dim=-1))
+            queries.append(self.squash(raw))
+        return torch.stack(queries, dim=1)
+
+    def forward_given_prefixes(self, state: torch.Tensor, summaries: torch.Tensor
+                               ) -> torch.Tensor:
+        """All k actors at once given prefix summaries ``(B, k, E)`` -> ``(B, k, D)``."""
+        features = self.state_encoder(state)  # (B, F)
+        k = summaries.shape[1]
+        inputs = torch.cat([features[None].expand(k, -1, -1), summaries.transpose(0, 1)], -1)
+        return self.squash(self.actors(inputs)).transpose(0, 1)  # (B, k, D)
+
+    def actor_parameters(self) -> list[nn.Parameter]:
+        """Parameters trained by the actor loss (everything but the shared list encoder)."""
+        encoder_ids = {id(p) for p in self.encoder.parameters()}
+        return [p for p in self.parameters() if id(p) not in encoder_ids]
+
+
+class CascadedCritic(nn.Module):
+    """k critics; critic i scores ``(s, E(q_<i), q_i)`` (2-layer MLPs by default), all k in
+    one batched op: ``forward(state (B, S), summaries (B, k, E), queries (B, k, D)) -> (B, k)``."""
+
+    def __init__(self, spec: EnvSpec, config: AgentConfig, *, k: int, summary_dim: int) -> None:
+        super().__init__()
+        self.state_encoder = StateEncoder(spec, config)
+        in_dim = self.state_encoder.out_dim + summary_dim + spec.action_dim
+        self.critics = BatchedMLP(k, in_dim, config.critic_hidden, 1)
+
+    def forward(self, state: torch.Tensor, summaries: torch.Tensor, queries: torch.Tensor
+                ) -> torch.Tensor:
+        features = self.state_encoder(state)  # (B, F)
+        k = queries.shape[1]
+        inputs = torch.cat(
+            [features[None].expand(k, -1, -1), summaries.transpose(0, 1), queries.transpose(0, 1)],
+            dim=-1,
+        )  # (k, B, F + E + D)
+        return self.critics(inputs).squeeze(-1).transpose(0, 1)  # (B, k)
+
+
+# ----------------------------------------------------------------- selection Q
+
+
+class SelectionQNetwork(nn.Module):
+    """``Q_sel(s, c)``: ``forward(state (B, S), items (B, n, D)) -> scores (B, n)``.
+
+    An MLP over ``concat(state features, item representation)`` (Appendix B.4).
+    ``score_catalog`` scores all N items for each state in chunks, splitting the first
+    layer into a state part and an item part so the catalog part is computed once.
+    """
+
+    def __init__(self, spec: EnvSpec, config: AgentConfig) -> None:
+        super().__init__()
+        self.state_encoder = StateEncoder(spec, config)
+        self.q = mlp(self.state_encoder.out_dim + spec.action_dim, config.selection_hidden, 1)
+
+    def forward(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
+        features = self.state_encoder(state)  # (B, F)
+        n = items.shape[1]
+        inputs = torch.cat([features[:, None].expand(-1, n, -1), items], dim=-1)
+        return self.q(inputs).squeeze(-1)  # (B, n)
+
+    def score_catalog(self, state: torch.Tensor, representations: torch.Tensor,
+                      chunk: int = 65_536) -> torch.Tensor:
+        """``(B, S)``, ``(N, D)`` -> ``(B, N)`` without materialising ``(B, N, F + D)``."""
+        features = self.state_encoder(state)  # (B, F)
+        first: nn.Linear = self.q[0]
+        f_dim = features.shape[1]
+        state_part = features @ first.weight[:, :f_dim].T + first.bias  # (B, H)
+        rest = self.q[1:]
+        outputs = []
+        for start in range(0, representations.shape[0], chunk):
+            items = representations[start : start + chunk]  # (n, D)
+            item_part = items @ first.weight[:, f_dim:].T  # (n, H)
+            hidden = state_part[:, None, :] + item_part[None]  # (B, n, H)
+            outputs.append(rest(hidden).squeeze(-1))
+        return torch.cat(outputs, dim=1)

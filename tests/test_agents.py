@@ -1,0 +1,287 @@
+"""Agents: act/update shapes, which parameters an update moves, propensities, state_dict
+round trips, export modules, EnvSpec from real envs."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from flair_rec.agents import AGENTS, AgentConfig, EnvSpec, make_agent
+from flair_rec.errors import ConfigError, UsageError
+from flair_rec.propensity import slate_probability
+from flair_rec.replay import ReplayBuffer
+
+SMALL = dict(k=4, batch_size=32, selection_hidden=(16, 8), actor_hidden=(16, 16, 16),
+             critic_hidden=(16,), encoder_dim=8)
+
+
+def _spec(kind: str) -> EnvSpec:
+    rng = np.random.default_rng(0)
+    if kind == "continuous":
+        return EnvSpec(obs_shape=(7,), discrete=False, representations=None, action_dim=3,
+                       action_low=(-1.0,) * 3, action_high=(1.0,) * 3)
+    reps = rng.random((60, 5), dtype=np.float32)
+    if kind == "grid":
+        return EnvSpec(obs_shape=(4, 4, 3), discrete=True, representations=reps, action_dim=5,
+                       obs_encoder=True)
+    return EnvSpec(obs_shape=(6,), discrete=True, representations=reps, action_dim=5,
+                   slate_size=3 if kind == "slate" else 1)
+
+
+CASES = [(name, kind) for name in AGENTS for kind in ("m1", "slate", "continuous", "grid")
+         if not (name == "dqn-oracle" and kind == "continuous")]
+
+
+def _agent(name, kind, **changes):
+    spec = _spec(kind)
+    return make_agent(name, spec=spec, config=AgentConfig(**{**SMALL, **changes}), seed=3), spec
+
+
+def _batch(agent, spec, rows: int = 64, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    buffer = ReplayBuffer(1000, spec.obs_shape, spec.action_shape, spec.action_dtype,
+                          query_shape=agent.query_shape)
+    for _ in range(rows // 16):
+        obs = rng.random((16, *spec.obs_shape), dtype=np.float32)
+        decision = agent.act(obs, explore=True, step=0)
+        buffer.add(obs, decision.actions, rng.random(16), rng.random(obs.shape),
+                   rng.random(16) < 0.2, queries=decision.queries)
+    return buffer.sample(32, rng)
+
+
+@pytest.mark.parametrize("name,kind", CASES)
+def test_act_shapes(name, kind):
+    agent, spec = _agent(name, kind)
+    obs = np.random.default_rng(1).random((5, *spec.obs_shape), dtype=np.float32)
+    for explore in (False, True):
+        d = agent.act(obs, explore=explore, step=10)
+        if spec.discrete:
+            assert d.actions.shape == (5, spec.slate_size) and d.actions.dtype == np.int64
+            assert ((d.actions >= 0) & (d.actions < spec.num_items)).all()
+            # slates never repeat an item
+            assert all(len(set(row)) == spec.slate_size for row in d.actions.tolist())
+            assert d.candidate_ids.shape == (5, agent.config.k)
+            assert d.candidate_scores.shape == (5, agent.config.k)
+        else:
+            assert d.actions.shape == (5, spec.action_dim) and d.actions.dtype == np.float32
+            assert np.all(np.abs(d.actions) <= 1.0)
+            assert d.slate_pscore is None and d.pscore_item_position is None
+        if agent.query_shape is None:
+            assert d.queries is None
+        else:
+            assert d.queries.shape == (5, *agent.query_shape)
+        assert (d.epsilon > 0) == explore
+        assert (d.query_noise > 0) == (explore and name != "dqn-oracle")
+
+
+@pytest.mark.parametrize("name,kind", CASES)
+def test_update_metrics_and_targets_move_by_polyak(name, kind):
+    agent, spec = _agent(name, kind, tau=0.1)
+    batch = _batch(agent, spec)
+    selection = agent.selection if name == "dqn-oracle" else agent.core.selection
+    target_before = [p.detach().clone() for p in selection.q_target.parameters()]
+    online_before = [p.detach().clone() for p in selection.q.parameters()]
+    actor_target_before = (None if name == "dqn-oracle"
+                           else [p.detach().clone() for p in agent.actor_target.parameters()])
+    metrics = agent.update(batch)
+    assert "losses/selection" in metrics and "charts/q_mean" in metrics
+    assert all(math.isfinite(v) for v in metrics.values())
+    if name == "flair":
+        assert {f"losses/critic_{i}" for i in range(4)} <= set(metrics)
+        assert {f"losses/actor_{i}" for i in range(4)} <= set(metrics)
+    elif name != "dqn-oracle":
+        assert "losses/actor_0" in metrics
+    # online selection moved; its target moved exactly by polyak towards the new online
+    assert any(_changed(online_before, selection.q.parameters()))
+    for old, new, online in zip(target_before, selection.q_target.parameters(),
+                                selection.q.parameters(), strict=True):
+        torch.testing.assert_close(new, 0.9 * old + 0.1 * online.detach())
+    if actor_target_before is not None:
+        for old, new, online in zip(actor_target_before, agent.actor_target.parameters(),
+                                    agent.actor.parameters(), strict=True):
+            torch.testing.assert_close(new, 0.9 * old + 0.1 * online.detach())
+
+
+def _params(module):
+    return [p.detach().clone() for p in module]
+
+
+def _changed(before, module) -> list[bool]:
+    return [not torch.equal(a, b.detach()) for a, b in zip(before, module, strict=True)]
+
+
+@pytest.mark.parametrize("encoder", ["deepset", "bilstm", "transformer", "identity"])
+def test_flair_update_moves_only_what_it_should(encoder):
+    # actor_lr = 0: only the critics, the shared encoder and the selection Q move
+    agent, spec = _agent("flair", "m1", actor_lr=0.0, list_encoder=encoder)
+    batch = _batch(agent, spec)
+    actor_only = _params(agent.actor.actor_parameters())
+    critic = _params(agent.critic.parameters())
+    enc = _params(agent.actor.encoder.parameters())
+    agent.update(batch)
+    assert not any(_changed(actor_only, agent.actor.actor_parameters()))
+    assert all(_changed(critic, agent.critic.parameters()))
+    if encoder != "identity":
+        assert any(_changed(enc, agent.actor.encoder.parameters()))
+    # critic_lr = 0 and lr = 0: only the actors move (the encoder is the critic's)
+    agent, spec = _agent("flair", "m1", critic_lr=0.0, lr=0.0, list_encoder=encoder)
+    batch = _batch(agent, spec)
+    actor_only = _params(agent.actor.actor_parameters())
+    critic = _params(agent.critic.parameters())
+    enc = _params(agent.actor.encoder.parameters())
+    selection = _params(agent.core.selection.q.parameters())
+    agent.update(batch)
+    assert any(_changed(actor_only, agent.actor.actor_parameters()))
+    assert not any(_changed(critic, agent.critic.parameters()))
+    assert not any(_changed(enc, agent.actor.encoder.parameters()))
+    assert not any(_changed(selection, agent.core.selection.q.parameters()))
+
+
+@pytest.mark.parametrize("name", ["ddpg-knn", "ddpg2-knn"])
+def test_knn_actor_is_trained_through_its_critic(name):
+    agent, spec = _agent(name, "m1", lr=0.0, critic_lr=0.0)
+    batch = _batch(agent, spec)
+    actor = _params(agent.actor.parameters())
+    selection = _params(agent.core.selection.q.parameters())
+    agent.update(batch)
+    assert any(_changed(actor, agent.actor.parameters()))
+    assert not any(_changed(selection, agent.core.selection.q.parameters()))
+    if name == "ddpg2-knn":
+        # with actor_lr = 0 the retrieval critic still learns
+        agent, spec = _agent(name, "m1", actor_lr=0.0)
+        batch = _batch(agent, spec)
+        critic, actor = _params(agent.critic.parameters()), _params(agent.actor.parameters())
+        agent.update(batch)
+        assert all(_changed(critic, agent.critic.parameters()))
+        assert not any(_changed(actor, agent.actor.parameters()))
+
+
+@pytest.mark.parametrize("name", ["flair", "ddpg-knn", "ddpg2-knn", "dqn-oracle"])
+@pytest.mark.parametrize("kind", ["m1", "slate"])
+def test_propensities_none_with_query_noise_exact_without(name, kind):
+    obs = np.random.default_rng(2).random((8, 6), dtype=np.float32)
+    noisy, spec = _agent(name, kind, query_noise_start=0.3, epsilon_start=0.3)
+    d = noisy.act(obs, explore=True, step=0)
+    if name == "dqn-oracle":  # no queries, never noise: always exact
+        assert d.slate_pscore is not None
+    else:
+        assert d.query_noise == pytest.approx(0.3)
+        assert d.slate_pscore is None and d.pscore_item_position is None
+    clean, spec = _agent(name, kind, query_noise_start=0.0, query_noise_end=0.0,
+                         epsilon_start=0.3)
+    d = clean.act(obs, explore=True, step=0)
+    assert d.query_noise == 0.0 and d.epsilon == pytest.approx(0.3)
+    pool = "catalog" if name == "dqn-oracle" else clean.config.exploration_pool
+    expected = slate_probability(d.actions, d.candidate_ids, d.candidate_scores, epsilon=0.3,
+                                 pool=pool, num_items=spec.num_items)
+    np.testing.assert_allclose(d.slate_pscore, expected)
+    assert d.pscore_item_position.shape == (8, spec.slate_size)
+    assert np.all((d.slate_pscore > 0) & (d.slate_pscore <= 1))
+    greedy = clean.act(obs, explore=False)
+    np.testing.assert_allclose(greedy.slate_pscore, 1.0)
+    # the greedy slate is the top-m candidates by selection score
+    order = np.argsort(-greedy.candidate_scores, axis=1, kind="stable")
+    top = np.take_along_axis(greedy.candidate_ids, order, axis=1)
+    for row, slate in zip(top, greedy.actions, strict=True):
+        unique = list(dict.fromkeys(row.tolist()))
+        assert slate.tolist() == unique[: spec.slate_size]
+
+
+def test_query_noise_and_epsilon_decay_linearly():
+    agent, spec = _agent("flair", "m1", query_noise_start=0.4, query_noise_end=0.0,
+                         query_noise_decay=100, epsilon_start=0.5, epsilon_end=0.1,
+                         epsilon_decay=200)
+    obs = np.zeros((2, 6), dtype=np.float32)
+    d = agent.act(obs, explore=True, step=50)
+    assert d.query_noise == pytest.approx(0.2) and d.epsilon == pytest.approx(0.4)
+    d = agent.act(obs, explore=True, step=10_000)
+    assert d.query_noise == 0.0 and d.epsilon == pytest.approx(0.1)
+    assert d.slate_pscore is not None  # noise decayed to 0: exact again
+
+
+@pytest.mark.parametrize("name,kind", [c for c in CASES if c[1] in ("m1", "continuous")])
+def test_retrieval_and_selection_modules_match_act(name, kind):
+    agent, spec = _agent(name, kind)
+    obs = np.random.default_rng(4).random((6, *spec.obs_shape), dtype=np.float32)
+    state = torch.from_numpy(obs.reshape(6, -1))
+    greedy = agent.act(obs, explore=False)
+    selection = agent.selection_module()
+    if name == "dqn-oracle":
+        with pytest.raises(UsageError, match="no retrieval actor"):
+            agent.retrieval_module()
+    else:
+        module = agent.retrieval_module()
+        with torch.no_grad():
+            first, second = module(state), module(state)
+        torch.testing.assert_close(first, second)
+        np.testing.assert_allclose(first.numpy(), greedy.queries, atol=1e-6)
+        assert first.shape == (6, *agent.query_shape)
+    if spec.discrete:
+        items = torch.from_numpy(spec.representations[greedy.candidate_ids])
+    else:
+        items = torch.from_numpy(greedy.queries) if name == "flair" else None
+    if items is not None:
+        with torch.no_grad():
+            scores = selection(state, items)
+        np.testing.assert_allclose(scores.numpy(), greedy.candidate_scores, atol=1e-5)
+
+
+@pytest.mark.parametrize("name,kind", [c for c in CASES if c[1] in ("m1", "continuous")])
+def test_state_dict_round_trip(name, kind):
+    agent, spec = _agent(name, kind)
+    batch = _batch(agent, spec)
+    agent.update(batch)
+    buffer = io.BytesIO()  # through bytes, as a checkpoint: no tensor shared with `agent`
+    torch.save(agent.state_dict(), buffer)
+    buffer.seek(0)
+    copy, _ = _agent(name, kind)
+    copy.load_state_dict(torch.load(buffer, weights_only=False))
+    obs = np.random.default_rng(5).random((4, *spec.obs_shape), dtype=np.float32)
+    a, b = agent.act(obs, explore=True, step=3), copy.act(obs, explore=True, step=3)
+    np.testing.assert_array_equal(a.actions, b.actions)  # same nets and same RNG state
+    ma, mb = agent.update(batch), copy.update(batch)  # same optimiser state
+    assert ma == pytest.approx(mb, rel=1e-6, abs=1e-7)
+
+
+def test_make_agent_errors_and_seeding():
+    spec = _spec("m1")
+    with pytest.raises(ConfigError, match="unknown agent"):
+        make_agent("sac", spec=spec, config=AgentConfig(), seed=0)
+    with pytest.raises(ConfigError, match="discrete"):
+        make_agent("dqn-oracle", spec=_spec("continuous"), config=AgentConfig(), seed=0)
+    with pytest.raises(ConfigError, match="agent.k"):
+        make_agent("flair", spec=_spec("slate"), config=AgentConfig(k=2), seed=0)
+    with pytest.raises(ConfigError, match="agent.list_encoder"):
+        AgentConfig(list_encoder="gru")
+    a = make_agent("flair", spec=spec, config=AgentConfig(**SMALL), seed=1)
+    b = make_agent("flair", spec=spec, config=AgentConfig(**SMALL), seed=1)
+    c = make_agent("flair", spec=spec, config=AgentConfig(**SMALL), seed=2)
+    pa, pb, pc = (next(x.actor.parameters()) for x in (a, b, c))
+    assert torch.equal(pa, pb) and not torch.equal(pa, pc)
+
+
+def test_env_spec_from_real_envs():
+    import gymnasium as gym
+
+    import flair_rec.envs  # noqa: F401  (registers the ids)
+
+    env = gym.make("FlairRec/RecSim-v0", num_items=100, dim=8)
+    spec = EnvSpec.from_env(env)
+    assert spec.discrete and spec.obs_shape == env.observation_space.shape
+    assert spec.representations.shape == (100, 8) and spec.action_dim == 8
+    assert spec.slate_size == 1 and not spec.obs_encoder
+    vec = flair_rec.envs.make_vector("FlairRec/RecSim-v0", 3, seed=0, num_items=100, dim=8,
+                                     slate_size=2)
+    spec = EnvSpec.from_env(vec)
+    assert spec.slate_size == 2 and spec.representations.shape == (100, 8)
+    mine = gym.make("FlairRec/MineWorld-small-v0")
+    spec = EnvSpec.from_env(mine)
+    assert spec.obs_shape == (8, 8, 3) and spec.obs_encoder and spec.num_items == 14
+    agent = make_agent("flair", spec=spec, config=AgentConfig(**SMALL), seed=0)
+    obs, _ = mine.reset(seed=0)
+    d = agent.act(obs[None], explore=True)
+    mine.step(int(d.actions[0, 0]))
