@@ -284,12 +284,45 @@ def _export_onnx(retrieval, selection, directory: Path, *, state_dim: int, k: in
         except Exception as exc:  # torch raises many types; report in one line
             raise BundleError(f"ONNX export failed: {type(exc).__name__}: "
                               f"{str(exc).splitlines()[0] if str(exc) else ''}") from exc
+    feeds = {ACTOR_FILE: {"state": state.numpy()},
+             SELECTION_FILE: {"state": state.numpy(), "items": items.numpy()}}
     for name in (ACTOR_FILE, SELECTION_FILE):
+        _drop_empty_concat_operands(directory / name, feeds[name])
         try:
             onnx.checker.check_model(str(directory / name), full_check=True)
         except onnx.checker.ValidationError as exc:
             raise BundleError(f"{name}: onnx.checker rejects the graph: "
                               f"{str(exc).splitlines()[0]}") from exc
+
+
+def _drop_empty_concat_operands(path: Path, feeds: dict[str, np.ndarray]) -> None:
+    """Remove zero-size operands of ``Concat`` nodes (e.g. the zero-width list summary of an
+    identity list encoder, ``expand(-1, 0)``).
+
+    onnxruntime 1.32 sizes ``Expand`` to a zero-width shape as width 1, so such a Concat
+    fails at run time ("Shape mismatch attempting to re-use buffer"). The operands' sizes
+    come from onnx's reference evaluator on the export inputs; dropping an empty operand
+    does not change the Concat's value.
+    """
+    import onnx
+    from onnx.reference import ReferenceEvaluator
+
+    model = onnx.load(str(path))
+    concats = [node for node in model.graph.node if node.op_type == "Concat"]
+    names = sorted({name for node in concats for name in node.input})
+    if not names:
+        return
+    values = ReferenceEvaluator(model).run(names, feeds)
+    empty = {name for name, value in zip(names, values, strict=True) if value.size == 0}
+    changed = False
+    for node in concats:
+        keep = [name for name in node.input if name not in empty]
+        if keep and len(keep) < len(node.input):
+            del node.input[:]
+            node.input.extend(keep)
+            changed = True
+    if changed:
+        onnx.save(model, str(path))
 
 
 def _check_parity(retrieval, selection, directory: Path, *, state_dim: int, k: int,

@@ -1,0 +1,159 @@
+"""``flair-rec export`` on real (tiny, briefly trained) runs of every exportable agent."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import onnx  # noqa: E402
+import onnxruntime as ort  # noqa: E402
+
+from flair_rec.config import resolve_config  # noqa: E402
+from flair_rec.errors import BundleError, CheckpointError  # noqa: E402
+from flair_rec.export import export_bundle  # noqa: E402
+from flair_rec.serving import Recommender, load_bundle  # noqa: E402
+from flair_rec.threads import onnx_session_options  # noqa: E402
+from flair_rec.training import load_run, train  # noqa: E402
+
+# A tiny RecSim run: 200 items, D = 8; a few hundred steps so the weights leave their init.
+TINY = [
+    "env.num_items=200", "env.dim=8", "num_envs=4", "warmup_steps=64", "eval_every=0",
+    "eval_episodes=4", "eval_envs=4", "reference_episodes=4", "checkpoint_every=0",
+    "buffer_size=2000", "agent.batch_size=32", "agent.actor_hidden=[32, 32]",
+    "agent.critic_hidden=[32]", "agent.encoder_dim=16", "agent.selection_hidden=[32]",
+    "log_decisions=false",
+]
+EXPORTABLE = ["flair", "ddpg-knn", "ddpg2-knn"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    out = {}
+    for agent in [*EXPORTABLE, "dqn-oracle"]:
+        config = resolve_config("recsim", agent=agent, sets=TINY, steps=200, seed=0)
+        train(config, root / agent)
+        out[agent] = root / agent
+    return out
+
+
+def _cli(*argv: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", "from flair_rec.cli.main import main; main()",
+                           *argv], capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("agent", EXPORTABLE)
+def test_export_parity_and_agreement(runs, agent, tmp_path):
+    bundle = export_bundle(runs[agent], tmp_path / "bundle")
+    manifest = load_bundle(bundle).manifest
+    loaded = load_run(runs[agent])
+    assert manifest.agent == agent and manifest.k == 4 and manifest.num_items == 200
+    assert manifest.dim == 8 and manifest.state_dim == loaded.spec.state_dim
+    assert manifest.opset >= 17 and manifest.catalog_sha256 == loaded.catalog_info["sha256"]
+    assert (manifest.num_queries, manifest.neighbours_per_query) == (
+        (4, 1) if agent == "flair" else (1, 4))
+    assert manifest.policy_version and manifest.index_version and manifest.exported_at
+    for name in ("actor.onnx", "selection.onnx"):
+        onnx.checker.check_model(str(bundle / name), full_check=True)
+        graph = onnx.load(str(bundle / name)).graph
+        assert graph.input[0].type.tensor_type.shape.dim[0].dim_param  # dynamic batch axis
+
+    # The trained weights moved away from the init (the run really updated).
+    fresh = type(loaded.agent)(spec=loaded.spec, config=loaded.agent.config, seed=0)
+    moved = [not torch.equal(a, b) for a, b in zip(
+        loaded.agent.retrieval_module().state_dict().values(),
+        fresh.retrieval_module().state_dict().values(), strict=True)]
+    assert any(moved)
+
+    # onnxruntime vs torch on 1000 random states, batch 1 and batch 256.
+    retrieval = loaded.agent.retrieval_module().eval()
+    selection = loaded.agent.selection_module().eval()
+    options = onnx_session_options(1)
+    actor = ort.InferenceSession(str(bundle / "actor.onnx"), options,
+                                 providers=["CPUExecutionProvider"])
+    scorer = ort.InferenceSession(str(bundle / "selection.onnx"), options,
+                                  providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    states = rng.standard_normal((1000, manifest.state_dim)).astype(np.float32)
+    reps = np.load(bundle / "representations.npy")
+    items = reps[rng.integers(0, 200, (1000, 4))]
+    worst = 0.0
+    with torch.no_grad():
+        want_q = retrieval(torch.from_numpy(states)).numpy()
+        want_s = selection(torch.from_numpy(states), torch.from_numpy(items)).numpy()
+    for i in range(1000):
+        got = actor.run(None, {"state": states[i: i + 1]})[0]
+        worst = max(worst, float(np.abs(got - want_q[i: i + 1]).max()))
+        got = scorer.run(None, {"state": states[i: i + 1], "items": items[i: i + 1]})[0]
+        worst = max(worst, float(np.abs(got - want_s[i: i + 1]).max()))
+    for lo in range(0, 1000, 256):
+        hi = min(lo + 256, 1000)
+        got = actor.run(None, {"state": states[lo:hi]})[0]
+        worst = max(worst, float(np.abs(got - want_q[lo:hi]).max()))
+        got = scorer.run(None, {"state": states[lo:hi], "items": items[lo:hi]})[0]
+        worst = max(worst, float(np.abs(got - want_s[lo:hi]).max()))
+    assert worst <= 1e-5
+    # Dynamic n: selection over a different number of items than at export.
+    got = scorer.run(None, {"state": states[:3], "items": reps[None, :7].repeat(3, 0)})[0]
+    assert got.shape == (3, 7)
+
+    # The Recommender's greedy slate is the agent's own greedy action (ε = 0, m = 1).
+    recommender = Recommender(bundle)
+    obs = rng.standard_normal((300, manifest.state_dim)).astype(np.float32)
+    decision = loaded.agent.act(obs, explore=False)
+    out = recommender.recommend(obs, m=1)
+    item_ids = loaded.item_ids[decision.actions[:, 0]]
+    assert (out.item_ids[:, 0] == item_ids).mean() >= 0.99  # float ties aside
+    agent_candidates = loaded.item_ids[decision.candidate_ids]
+    same = [set(agent_candidates[b]) == set(out.candidate_ids[b][out.candidate_ids[b] >= 0])
+            for b in range(300)]
+    assert np.mean(same) >= 0.99
+
+
+def test_export_cli_and_errors(runs, tmp_path):
+    done = _cli("export", str(runs["flair"]), "--out", str(tmp_path / "b"))
+    assert done.returncode == 0, done.stderr
+    assert "onnxruntime vs torch" in done.stdout
+    # A second export to the same place is refused, overwrite replaces it atomically.
+    with pytest.raises(BundleError, match="already exists"):
+        export_bundle(runs["flair"], tmp_path / "b")
+    export_bundle(runs["flair"], tmp_path / "b", overwrite=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b"]  # no temp dirs left
+
+    done = _cli("export", str(runs["dqn-oracle"]), "--out", str(tmp_path / "oracle"))
+    assert done.returncode == 1
+    assert done.stderr.startswith("error: ") and "no retrieval actor" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "oracle").exists()
+
+    empty = tmp_path / "untrained"
+    empty.mkdir()
+    (empty / "config.toml").write_text((runs["flair"] / "config.toml").read_text())
+    with pytest.raises(CheckpointError, match="no checkpoint.pt") as info:
+        export_bundle(empty, tmp_path / "x")
+    assert "\n" not in str(info.value)
+    with pytest.raises(CheckpointError, match="not found"):
+        export_bundle(tmp_path / "missing", tmp_path / "y")
+
+
+def test_export_refuses_mismatched_representations(runs, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(runs["ddpg-knn"], run)
+    reps = np.load(run / "representations.npy")
+    np.save(run / "representations.npy", reps[::-1].copy())
+    with pytest.raises(BundleError, match="does not match"):
+        export_bundle(run, tmp_path / "b")
+    np.save(run / "representations.npy", reps)
+    info = json.loads((run / "catalog.json").read_text())
+    (run / "catalog.json").write_text(json.dumps(dict(info, sha256="0" * 64)))
+    with pytest.raises(BundleError, match="sha256"):
+        export_bundle(run, tmp_path / "b")
+    assert not (tmp_path / "b").exists()
