@@ -180,7 +180,10 @@ class ComplexReacherEnv(gym.Env):
         self.observation_space = spaces.Box(-OBS_HIGH, OBS_HIGH, dtype=np.float64)
         self.switch = 0
         self._steps = 0
-        self._switch_value = np.zeros(1, dtype=np.float64)
+        self._reward_dist_weight = float(reward_dist_weight)
+        self._reward_control_weight = float(reward_control_weight)
+        self._obs = np.zeros(REACHER_OBS_DIM + 1, dtype=np.float64)
+        self._bind()
 
     def torques(self, action: np.ndarray, switch: int) -> np.ndarray:
         """Torques ``(2,)`` (or ``(B, 2)``) that ``action`` maps to under transform ``switch``."""
@@ -193,21 +196,40 @@ class ComplexReacherEnv(gym.Env):
         super().reset(seed=seed)
         # the inner Reacher draws from this env's generator (one RNG for everything)
         self._reacher.np_random = self.np_random
-        self._reacher.reset()  # MujocoEnv.reset without a seed keeps the generator
-        self._reacher.np_random = self.np_random
+        self._reacher.reset()  # MujocoEnv.reset without a seed keeps that generator
         self.switch = int(self.np_random.integers(2))
-        self._switch_value[0] = self.switch
+        self._obs[REACHER_OBS_DIM] = self.switch
         self._steps = 0
-        return self._observation(self._reacher._get_obs()), {"switch": self.switch}
+        self._obs[:REACHER_OBS_DIM] = self._reacher._get_obs()
+        return self._obs.copy(), {"switch": self.switch}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         torques = self.transforms[self.switch].single(action)  # (2,)
-        reacher_obs, reward, _, _, info = self._reacher.step(torques)
+        reacher = self._reacher
+        reacher.do_simulation(torques, reacher.frame_skip)
+        if self.render_mode == "human":
+            reacher.render()
+        # Reacher-v5's observation and reward, from views bound once (``_bind``)
+        # rather than by-name lookups each step; test_reacher checks they match
+        # Reacher-v5's own step exactly.
+        np.cos(self._theta, out=self._obs_cos)
+        np.sin(self._theta, out=self._obs_sin)
+        np.copyto(self._obs_target, self._target_qpos)
+        np.copyto(self._obs_velocity, self._joint_qvel)
+        np.subtract(self._fingertip, self._target, out=self._vec)  # (3,)
+        np.copyto(self._obs_vec, self._vec_xy)
+        reward_dist = -math.sqrt(float(self._vec @ self._vec)) * self._reward_dist_weight
+        t0, t1 = float(torques[0]), float(torques[1])
+        reward_ctrl = -(t0 * t0 + t1 * t1) * self._reward_control_weight
         self._steps += 1
-        info["torques"] = torques
-        info["switch"] = self.switch
+        info = {
+            "reward_dist": reward_dist,
+            "reward_ctrl": reward_ctrl,
+            "torques": torques,
+            "switch": self.switch,
+        }
         truncated = self._steps >= self.max_episode_steps
-        return self._observation(reacher_obs), float(reward), False, truncated, info
+        return self._obs.copy(), reward_dist + reward_ctrl, False, truncated, info
 
     def render(self) -> Any:
         return self._reacher.render()
@@ -215,8 +237,19 @@ class ComplexReacherEnv(gym.Env):
     def close(self) -> None:
         self._reacher.close()
 
-    def _observation(self, reacher_obs: np.ndarray) -> np.ndarray:
-        return np.concatenate((reacher_obs, self._switch_value))  # (11,)
+    def _bind(self) -> None:
+        """Views into MuJoCo's data and the observation buffer (rebuilt on unpickling)."""
+        data = self._reacher.data
+        self._theta = data.qpos[:2]
+        self._target_qpos = data.qpos[2:]
+        self._joint_qvel = data.qvel[:2]
+        self._fingertip = data.body("fingertip").xpos  # (3,) view, updated by mj_step
+        self._target = data.body("target").xpos
+        self._vec = np.zeros(3)
+        self._vec_xy = self._vec[:2]
+        obs = self._obs  # (11,): cos(theta) sin(theta) target qvel fingertip-target switch
+        self._obs_cos, self._obs_sin = obs[0:2], obs[2:4]
+        self._obs_target, self._obs_velocity, self._obs_vec = obs[4:6], obs[6:8], obs[8:10]
 
     # MuJoCo's model/data are rebuilt from the XML on unpickling; keep the
     # simulation state, the RNG and the episode counters so a copy continues
@@ -242,3 +275,4 @@ class ComplexReacherEnv(gym.Env):
             self._reacher.goal = sim["goal"]
         if self._np_random is not None:
             self._reacher.np_random = self._np_random
+        self._bind()

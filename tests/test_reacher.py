@@ -93,9 +93,11 @@ def test_same_as_reacher_v5_on_the_mapped_torques() -> None:
     rng = np.random.default_rng(3)
     for _ in range(20):
         obs, reward, *_, info = env.step(rng.uniform(-1, 1, 50))
-        raw_obs, raw_reward, *_ = raw.step(info["torques"])
-        np.testing.assert_allclose(obs[:10], raw_obs, atol=1e-12)
-        assert reward == pytest.approx(raw_reward)
+        raw_obs, raw_reward, *_, raw_info = raw.step(info["torques"])
+        np.testing.assert_allclose(obs[:10], raw_obs, rtol=0, atol=1e-12)
+        assert reward == pytest.approx(raw_reward, rel=0, abs=1e-12)
+        for key in ("reward_dist", "reward_ctrl"):
+            assert info[key] == pytest.approx(raw_info[key], rel=0, abs=1e-12)
 
 
 def test_truncation_at_max_episode_steps() -> None:
