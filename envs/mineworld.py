@@ -128,7 +128,10 @@ class MineWorldEnv(gym.Env):
     min-max rescaled per dimension to [0, 1]. The default 0.05 is about the
     gap between neighbouring tools (1/19 on dimension 3, 1/10 on dimension 4),
     so neighbouring tools become confusable while moves and tools, and
-    distant tools, stay apart. With ``representation_dim`` != 4 the noisy 4-D
+    distant tools, stay apart: with 100 tools the nearest noisy vector to an
+    action's clean vector is that action for ~21% of actions, one of the 4
+    nearest for ~57%, of the 10 nearest for ~84% (mean over 5 seeds; 0.02 gives
+    58% / 98% / 100%). With ``representation_dim`` != 4 the noisy 4-D
     vectors are lifted by a fixed random map ``tanh((2x - 1) A)``, ``A`` (4, D),
     and rescaled to [0, 1]. Noise and lift come from ``representation_seed``,
     not from the episode RNG: they are fixed for the life of the env.
