@@ -138,3 +138,15 @@ def test_importing_envs_does_not_import_torch_or_mujoco():
     code = ("import sys, flair_rec.envs, gymnasium as gym; gym.make('FlairRec/RecSim-v0', "
             "num_items=50); assert 'torch' not in sys.modules; assert 'mujoco' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_cli_envs_list_names_every_id():
+    from typer.testing import CliRunner
+
+    from flair_rec.cli.main import app
+
+    result = CliRunner().invoke(app, ["envs", "list"])
+    assert result.exit_code == 0, result.output
+    for env_id in ENV_IDS:
+        assert env_id in result.output
+    assert "native vector env" in result.output
