@@ -45,7 +45,7 @@ def evaluate(
     batch_size: Annotated[int, typer.Option(
         "--batch-size", min=1, help="Decisions per record batch.")] = 65_536,
     reservoir: Annotated[int, typer.Option(
-        "--reservoir", min=1, help="Decisions sampled to fit the DM reward model.")] = 100_000,
+        "--reservoir", min=1, help="Decisions sampled to fit the DM reward model.")] = 50_000,
     seed: Annotated[int, typer.Option("--seed", help="Seed of bootstrap / reservoir.")] = 0,
     on_policy: Annotated[float | None, typer.Option(
         "--on-policy", help="The target's on-policy value, printed next to the estimates.")

@@ -182,7 +182,7 @@ class RatioAccumulator:
         size = num.shape[0]
         self.n += size
         self.s_num += float(num.sum())
-        self.s_num2 += float(num @ num)
+        self.s_num2 += float(np.einsum("i,i->", num, num))
         if den is None:
             self.s_den += size
             self.s_den2 += size
@@ -190,13 +190,13 @@ class RatioAccumulator:
         else:
             den = np.asarray(den, dtype=np.float64)
             self.s_den += float(den.sum())
-            self.s_den2 += float(den @ den)
-            self.s_numden += float(num @ den)
+            self.s_den2 += float(np.einsum("i,i->", den, den))
+            self.s_numden += float(np.einsum("i,i->", num, den))
         if weight is not None:
             weight = np.asarray(weight, dtype=np.float64)
             self.has_weights = True
             self.s_w += float(weight.sum())
-            self.s_w2 += float(weight @ weight)
+            self.s_w2 += float(np.einsum("i,i->", weight, weight))
         if boot_sums is not None and self.boot_num.size:
             self.boot_num += boot_sums[0]
             self.boot_den += boot_sums[1]

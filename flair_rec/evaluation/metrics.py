@@ -8,12 +8,15 @@
 * ``coverage``: distinct items in the target's slates / catalog size.
 * ``intra_list_diversity``: mean pairwise Euclidean distance between the representations
   of the items in the target's list -- its slate when m > 1, its candidate list when
-  m = 1 (a single item has no pairs).
+  m = 1 (a single item has no pairs); estimated on the first ``DIVERSITY_ROWS`` decisions
+  of every batch (an unbiased subsample when the log is in random order; it bounds the cost).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+DIVERSITY_ROWS = 4096  # decisions per batch the intra-list diversity is computed on
 
 
 class RankingMetrics:
@@ -51,6 +54,7 @@ class RankingMetrics:
     def _diversity(self, items: np.ndarray) -> None:
         if items.shape[1] < 2:
             return
+        items = items[:DIVERSITY_ROWS]
         valid = items >= 0
         reps = self.representations[np.where(valid, items, 0)].astype(np.float64)  # (B, L, D)
         sq = (reps * reps).sum(axis=2)

@@ -59,7 +59,7 @@ class EvaluationConfig:
     """Skip rows with missing / zero propensities instead of refusing the log."""
     batch_size: int = 65_536
     """Decisions per record batch (the target policy runs on a whole batch at once)."""
-    reservoir_size: int = 100_000
+    reservoir_size: int = 50_000
     """Decisions in the uniform sample the DM reward model is fitted on."""
     ridge_l2: float = 1e-3
     """Ridge penalty of the reward model, relative to the mean diagonal of X^T X."""

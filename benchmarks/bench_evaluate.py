@@ -1,0 +1,256 @@
+"""Offline-evaluation throughput and peak memory (``flair-rec bench evaluate``).
+
+Setup (timed separately, run in a subprocess so its torch import and buffers do not count
+towards the evaluation's memory): the 10 000-item RecSim preset's representations, a
+model bundle exported from fixed linear torch rules (one actor query, k = 10 nearest
+items, exact faiss index), and a generated decision log of N decisions written in
+chunks straight to Parquet with ``DecisionLogWriter`` (uniform logging policy over the
+catalog: exact propensity 1/N per decision, Bernoulli clicks).
+
+Measured:
+(a) end to end ``evaluate_log`` with IPS + SNIPS + DR through the bundle
+    (``BundleTarget`` -> ``Recommender``: actor, faiss look-ups, selection per decision),
+    with the time split the evaluator reports, plus a profile of one batch splitting the
+    bundle's inference into actor / index / selection;
+(b) the estimators alone given the target's actions (weights + DR terms + accumulation).
+Peak memory: the process's RSS high-water mark (psutil sampled every 20 ms, and
+``ru_maxrss``).
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+K = 10
+
+
+def _setup(workdir: Path, num_decisions: int, num_items: int, seed: int = 0) -> dict[str, Any]:
+    """Bundle + log (runs in a child process: imports torch for the export only)."""
+    import torch
+
+    from flair_rec.evaluation.collect import CollectConfig, make_env
+    from flair_rec.export import write_bundle
+    from flair_rec.logs import DecisionLogWriter
+
+    torch.set_num_threads(1)
+    sim = make_env(CollectConfig(env_kwargs={"num_items": num_items}), 1)
+    reps = np.asarray(sim.action_representations, dtype=np.float32)  # (N, D)
+    state_dim = int(sim.single_observation_space.shape[0])
+    dim = reps.shape[1]
+
+    class Actor(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.linear = torch.nn.Linear(state_dim, dim)
+
+        def forward(self, state):  # (B, S) -> (B, 1, D)
+            return torch.sigmoid(self.linear(state)).unsqueeze(1)
+
+    class Selection(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.linear = torch.nn.Linear(state_dim, dim)
+
+        def forward(self, state, items):  # (B, S), (B, n, D) -> (B, n)
+            return (items * self.linear(state).unsqueeze(1)).sum(-1)
+
+    torch.manual_seed(seed)
+    start = time.perf_counter()
+    bundle = write_bundle(workdir / "bundle", retrieval=Actor().eval(),
+                          selection=Selection().eval(), state_dim=state_dim,
+                          item_ids=np.arange(num_items, dtype=np.int64), representations=reps,
+                          agent="bench-rule", k=K, m=1, index_kind="flat", run_id="bench",
+                          overwrite=True)
+    bundle_seconds = time.perf_counter() - start
+
+    rng = np.random.default_rng(seed)
+    chunk = 250_000
+    start = time.perf_counter()
+    with DecisionLogWriter(workdir / "log", rows_per_part=1_000_000,
+                           row_group_size=65_536) as writer:
+        for offset in range(0, num_decisions, chunk):
+            size = min(chunk, num_decisions - offset)
+            states = rng.uniform(-1, 1, size=(size, state_dim)).astype(np.float32)
+            slate = rng.integers(0, num_items, size=(size, 1))
+            affinity = (states * reps[slate[:, 0], :state_dim]).sum(axis=1)
+            clicks = (rng.random(size) < 1 / (1 + np.exp(2 - affinity))).astype(np.int8)
+            writer.write({
+                "episode_id": np.arange(offset, offset + size) // 20,
+                "step": (np.arange(offset, offset + size) % 20).astype(np.int32),
+                "state": states,
+                "slate_ids": slate,
+                "slate_pscore": np.full(size, 1.0 / num_items),
+                "pscore_item_position": np.full((size, 1), 1.0 / num_items),
+                "clicks": clicks[:, None],
+                "reward": clicks.astype(np.float64),
+                "epsilon": np.ones(size, dtype=np.float32),
+                "query_noise": np.zeros(size, dtype=np.float32),
+            })
+    log_seconds = time.perf_counter() - start
+    size_bytes = sum(p.stat().st_size for p in (workdir / "log").glob("part-*.parquet"))
+    info = {"num_decisions": num_decisions, "num_items": num_items, "state_dim": state_dim,
+            "dim": dim, "k": K, "bundle": str(bundle), "bundle_seconds": bundle_seconds,
+            "log_seconds": log_seconds, "log_bytes": size_bytes}
+    (workdir / "setup.json").write_text(json.dumps(info, indent=2))
+    return info
+
+
+class _PeakRss:
+    """Samples this process's RSS with psutil; ``peak`` is the high-water mark in bytes."""
+
+    def __init__(self, interval: float = 0.02):
+        import psutil
+
+        self.process, self.interval, self.peak = psutil.Process(), interval, 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, self.process.memory_info().rss)
+            self._stop.wait(self.interval)
+
+    def __enter__(self) -> _PeakRss:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self.process.memory_info().rss)
+
+
+def _profile_inference(bundle: Path, states: np.ndarray) -> dict[str, float]:
+    """One batch through the bundle's graphs and index, stage by stage (seconds)."""
+    import onnxruntime as ort
+
+    from flair_rec.serving.bundle import load_bundle
+    from flair_rec.threads import onnx_session_options
+
+    loaded = load_bundle(bundle)
+    options = onnx_session_options(1)
+    actor = ort.InferenceSession(str(loaded.actor_path), options,
+                                 providers=["CPUExecutionProvider"])
+    selection = ort.InferenceSession(str(loaded.selection_path), options,
+                                     providers=["CPUExecutionProvider"])
+    start = time.perf_counter()
+    queries = actor.run(None, {actor.get_inputs()[0].name: states})[0]  # (B, 1, D)
+    t_actor = time.perf_counter() - start
+    start = time.perf_counter()
+    _, ids = loaded.index.search(np.ascontiguousarray(queries.reshape(len(states), -1)), K)
+    t_index = time.perf_counter() - start
+    start = time.perf_counter()
+    items = loaded.representations[ids]  # (B, k, D)
+    names = [i.name for i in selection.get_inputs()]
+    selection.run(None, {names[0]: states, names[1]: items})
+    t_selection = time.perf_counter() - start
+    return {"actor": t_actor, "index": t_index, "selection": t_selection,
+            "decisions": len(states)}
+
+
+def _estimators_alone(num_decisions: int, batch_size: int, seed: int = 0) -> dict[str, Any]:
+    """IPS + SNIPS + DR given the target's actions: weights, DR terms, accumulation."""
+    from flair_rec.evaluation.estimators import EstimatorSuite, importance_weights
+
+    rng = np.random.default_rng(seed)
+    num_items = 10_000
+    size = min(batch_size, num_decisions)
+    logged = rng.integers(0, num_items, size=(size, 1))
+    target = np.where(rng.random((size, 1)) < 0.01, logged, rng.integers(0, num_items, (size, 1)))
+    reward = (rng.random(size) < 0.2).astype(np.float64)
+    pscore = np.full(size, 1.0 / num_items)
+    reward_hat_logged = rng.random(size)
+    reward_hat_target = rng.random(size)
+    suite = EstimatorSuite(["ips", "snips", "dr"])
+    done = 0
+    start = time.perf_counter()
+    while done < num_decisions:
+        take = min(size, num_decisions - done)
+        match = (logged[:take] == target[:take]).all(axis=1).astype(np.float64)
+        suite.update(reward=reward[:take], weight=importance_weights(match, pscore[:take]),
+                     reward_hat_logged=reward_hat_logged[:take],
+                     reward_hat_target=reward_hat_target[:take])
+        done += take
+    seconds = time.perf_counter() - start
+    return {"decisions": num_decisions, "seconds": seconds,
+            "decisions_per_s": num_decisions / seconds}
+
+
+def run(*, num_decisions: int = 10_000_000, num_items: int = 10_000,
+        workdir: Path = Path("bench-output/evaluate"), batch_size: int = 65_536,
+        echo=print) -> dict[str, Any]:
+    """Set up (if needed) and run both measurements; returns the figures."""
+    from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log
+    from flair_rec.evaluation.targets import BundleTarget
+    from flair_rec.threads import configure_threads
+
+    workdir = Path(workdir)
+    setup_file = workdir / "setup.json"
+    info = json.loads(setup_file.read_text()) if setup_file.exists() else {}
+    if info.get("num_decisions") != num_decisions or info.get("num_items") != num_items:
+        echo(f"setup: bundle + {num_decisions:,}-decision log in {workdir} (subprocess)")
+        workdir.mkdir(parents=True, exist_ok=True)
+        for old in (workdir / "log").glob("part-*.parquet"):
+            old.unlink()
+        code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+                f"import bench_evaluate as b; from pathlib import Path; "
+                f"b._setup(Path({str(workdir)!r}), {num_decisions}, {num_items})")
+        subprocess.run([sys.executable, "-c", code], check=True)
+        info = json.loads(setup_file.read_text())
+    echo(f"setup: bundle {info['bundle_seconds']:.1f}s, log {info['log_seconds']:.1f}s "
+         f"({info['num_decisions'] / info['log_seconds']:,.0f} decisions/s written, "
+         f"{info['log_bytes'] / 2**20:,.0f} MiB)")
+
+    configure_threads(faiss_threads=1)
+    target = BundleTarget(info["bundle"])
+    config = EvaluationConfig(estimators=("ips", "snips", "dr"), batch_size=batch_size)
+    with _PeakRss() as rss:
+        start = time.perf_counter()
+        report = evaluate_log(workdir / "log", target, config)
+        seconds = time.perf_counter() - start
+    states = np.random.default_rng(1).uniform(
+        -1, 1, size=(batch_size, info["state_dim"])).astype(np.float32)
+    profile = _profile_inference(Path(info["bundle"]), states)
+    alone = _estimators_alone(num_decisions, batch_size)
+    return {
+        "setup": info,
+        "end_to_end": {
+            "decisions": report.num_decisions,
+            "seconds": seconds,
+            "decisions_per_s": report.num_decisions / seconds,
+            "timings": report.timings,
+            "peak_rss_mib": rss.peak / 2**20,
+            "ru_maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "estimates": {name: est.to_dict() for name, est in report.estimates.items()},
+        },
+        "inference_profile": profile,
+        "estimators_alone": alone,
+        "batch_size": batch_size,
+    }
+
+
+def format_results(results: dict[str, Any]) -> str:
+    e2e, alone, prof = results["end_to_end"], results["estimators_alone"], \
+        results["inference_profile"]
+    t = e2e["timings"]
+    lines = [
+        f"end to end (IPS+SNIPS+DR, bundle inference): {e2e['decisions']:,} decisions in "
+        f"{e2e['seconds']:.1f}s = {e2e['decisions_per_s']:,.0f} decisions/s; "
+        f"peak RSS {e2e['peak_rss_mib']:,.0f} MiB (ru_maxrss {e2e['ru_maxrss_mib']:,.0f} MiB)",
+        "  split: " + ", ".join(f"{key} {value:.1f}s" for key, value in t.items()
+                                if key != "total"),
+        f"  one batch of {prof['decisions']:,}: actor {prof['actor'] * 1e3:.0f} ms, "
+        f"index {prof['index'] * 1e3:.0f} ms, selection {prof['selection'] * 1e3:.0f} ms",
+        f"estimators alone: {alone['decisions']:,} decisions in {alone['seconds']:.2f}s = "
+        f"{alone['decisions_per_s']:,.0f} decisions/s",
+    ]
+    return "\n".join(lines)
