@@ -188,8 +188,11 @@ class Recommender:
         if epsilon > 0:
             return self._explore(states, candidate_ids, candidate_scores, m, float(epsilon),
                                  rng, excluded)
-        # Greedy: top-m by score; stable so ties go to the earlier candidate.
-        order = np.argsort(-candidate_scores, axis=1, kind="stable")[:, :m]  # (B, m)
+        # Greedy: top-m by score; ties go to the earlier candidate.
+        if m == 1:
+            order = np.argmax(candidate_scores, axis=1)[:, None]  # (B, 1), first max wins
+        else:
+            order = np.argsort(-candidate_scores, axis=1, kind="stable")[:, :m]  # (B, m)
         return Recommendation(
             item_ids=np.take_along_axis(candidate_ids, order, axis=1),
             scores=np.take_along_axis(candidate_scores, order, axis=1),
@@ -241,8 +244,13 @@ class Recommender:
     def _candidates(self, neighbour_ids: np.ndarray, excluded: list[np.ndarray] | None,
                     m: int) -> np.ndarray:
         """``(B, q, fetch)`` neighbour ids -> ``(B, K)`` unique candidate ids, ``-1`` padded."""
-        batch, q, _ = neighbour_ids.shape
+        batch, q, fetch = neighbour_ids.shape
         npq = self.neighbours_per_query
+        if excluded is None and fetch == npq and q * npq >= m:
+            # Hot path (no exclusions): every neighbour is a candidate; -1 only past the catalog.
+            candidates = _dedupe_rows(neighbour_ids.reshape(batch, q * npq))
+            if q * npq == 1 or (candidates[:, m - 1] >= 0).all():
+                return candidates
         usable = neighbour_ids >= 0  # (B, k, fetch)
         if excluded is not None:
             for b, row in enumerate(excluded):
