@@ -32,6 +32,7 @@ from flair_rec.catalog import (
     sample_queries,
     synthesize_catalog,
 )
+from flair_rec.threads import configure_threads
 
 QUERIES_PER_REQUEST = 4
 MAX_LATENCY_REQUESTS = 500
@@ -99,8 +100,11 @@ def run(
     usable = (num_queries // QUERIES_PER_REQUEST) * QUERIES_PER_REQUEST
     requests = queries[:usable].reshape(-1, QUERIES_PER_REQUEST, dim)[:MAX_LATENCY_REQUESTS]
 
+    configure_threads(faiss_threads=1)  # each phase below sets its own count explicitly
     # Exact ground truth (flat, all cores), reused for every kind's recall.
+    rss_before = process.memory_info().rss
     exact = catalog.build_index("flat")
+    flat_rss_delta = process.memory_info().rss - rss_before
     with faiss_threads(None):
         start = time.perf_counter()
         exact_d, exact_i = exact.search(queries, 1)  # (Q, 1)
@@ -119,7 +123,7 @@ def run(
     for kind in kinds:
         if kind == "flat":
             index = exact  # already built: report its build, do not build twice
-            rss_delta = None
+            rss_delta = flat_rss_delta
         else:
             rss_before = process.memory_info().rss
             index = catalog.build_index(kind)

@@ -158,7 +158,9 @@ def search(
 ) -> None:
     """Print the nearest items (ids and distances) of queries."""
     from flair_rec.catalog import ItemCatalog, ItemIndex, sample_queries
+    from flair_rec.threads import configure_threads
 
+    configure_threads(faiss_threads=1)  # a handful of queries: thread wake-ups cost more
     if (query is None) == (random_queries is None):
         raise UsageError("give exactly one of --query or --random-queries")
     loaded = ItemIndex.load(index_dir)

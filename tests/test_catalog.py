@@ -451,3 +451,13 @@ def test_load_errors(tmp_path):
     (tmp_path / "idx" / "manifest.json").unlink()
     with pytest.raises(CatalogError, match="missing manifest.json"):
         ItemIndex.load(tmp_path / "idx")
+
+
+def test_errors_in_later_row_groups_report_the_file_row(tmp_path):
+    rows = [[0.1] * 4 for _ in range(100)]
+    rows[77] = [0.1] * 3
+    path = tmp_path / "items.parquet"
+    pq.write_table(pa.table({"item_id": np.arange(100), "embedding": rows}), path,
+                   row_group_size=10)
+    with pytest.raises(CatalogError, match="row 77 has 3 values, expected 4"):
+        ItemCatalog.read(path)
