@@ -382,7 +382,7 @@ def test_cli_collect_and_evaluate_a_bundle(tmp_path):
                                  "--epsilon", "0.5", "--pool", "candidates",
                                  "--freeze-interests", "--seed", "3", "--out", str(log_dir)])
     assert result.exit_code == 0, result.output
-    assert "wrote 600 decisions" in result.output
+    assert "wrote 600 decisions (30 episodes, 1 parts)" in result.output
     out = tmp_path / "report.json"
     result = runner.invoke(app, ["evaluate", "--logs", str(log_dir), "--policy", str(bundle),
                                  "--estimators", "ips,snips,dm,dr", "--bootstrap", "20",

@@ -181,7 +181,7 @@ def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig) ->
                     active[slot] = False
             resetting = done & logged
             obs = next_obs
-        parts = writer.parts
+    parts = writer.parts  # after close: the last part is visible too
     seconds = time.perf_counter() - start
     summary = CollectSummary(
         out=str(out_dir), decisions=decisions, episodes=len(returns),
