@@ -87,9 +87,15 @@ def run(
     kinds: list[str] | tuple[str, ...] = ("flat", "hnsw", "ivf"),
     seed: int = 0,
     noise: float = 0.1,
+    ef_search_sweep: list[int] | None = None,
+    nprobe_sweep: list[int] | None = None,
     echo: Callable[[str], None] = print,
 ) -> dict:
-    """Measure every kind in ``kinds``; returns a JSON-able dict of figures."""
+    """Measure every kind in ``kinds``; returns a JSON-able dict of figures.
+
+    ``ef_search_sweep`` / ``nprobe_sweep`` add rows for other search settings of the same
+    built index (build figures repeat).
+    """
     import faiss
 
     process = psutil.Process()
@@ -128,18 +134,30 @@ def run(
             rss_before = process.memory_info().rss
             index = catalog.build_index(kind)
             rss_delta = process.memory_info().rss - rss_before
-        approx_d, approx_i = index.search(queries, 1)
-        row = {
-            "params": index.params,
+        build = {
             "build_s": index.build_seconds,
             "index_mib": _index_bytes(index) / 2**20,
-            "rss_delta_mib": None if rss_delta is None else rss_delta / 2**20,
-            "recall_at_1": recall_of_results(approx_d, approx_i, exact_d, exact_i, queries),
-            "latency": _latency_ms(index, requests, 1),
-            "batched_qps": _batched_qps(index, queries, 1),
+            "rss_delta_mib": rss_delta / 2**20,
         }
-        results["kinds"][kind] = row
-        echo(f"{kind}: {row}")
+        # The default search setting first (labelled by the kind), then any sweep values.
+        settings: list[dict] = [{}]
+        if kind == "hnsw":
+            settings += [{"efSearch": v} for v in (ef_search_sweep or [])]
+        elif kind == "ivf":
+            settings += [{"nprobe": v} for v in (nprobe_sweep or [])]
+        for setting in settings:
+            index.set_search_params(**setting)
+            approx_d, approx_i = index.search(queries, 1)
+            row = {
+                "params": dict(index.params),
+                **build,
+                "recall_at_1": recall_of_results(approx_d, approx_i, exact_d, exact_i, queries),
+                "latency": _latency_ms(index, requests, 1),
+                "batched_qps": _batched_qps(index, queries, 1),
+            }
+            label = kind + "".join(f" ({k}={v})" for k, v in setting.items())
+            results["kinds"][label] = row
+            echo(f"{label}: {row}")
         if index is not exact:
             del index
     return results
@@ -152,7 +170,7 @@ def format_table(results: dict) -> str:
         f"(perturbed items, noise {results['query_noise']}), {results['cores']} cores, "
         f"faiss {results['faiss_version']}",
         "",
-        "| kind | params | build s | index MiB | RSS delta MiB | recall@1 | "
+        "| index | params | build s | index MiB | RSS delta MiB | recall@1 | "
         "p50 ms / request | p99 ms / request | batched QPS |",
         "|---|---|---|---|---|---|---|---|---|",
     ]

@@ -65,6 +65,18 @@ def _parse_floats(option: str, value: str) -> np.ndarray:
         raise UsageError(f"{option} {value!r} is not a comma-separated list of numbers") from None
 
 
+def _parse_ints(option: str, value: str | None) -> list[int] | None:
+    if value is None:
+        return None
+    try:
+        values = [int(v) for v in value.split(",")]
+    except ValueError:
+        raise UsageError(f"{option} {value!r} is not a comma-separated list of integers") from None
+    if min(values) < 1:
+        raise UsageError(f"{option} {value!r}: values must be >= 1")
+    return values
+
+
 @catalog_app.command("synth")
 def synth(
     items: Annotated[int, typer.Option("--items", min=1, help="Number of items N.")],
@@ -207,6 +219,12 @@ def bench_retrieval(
     noise: Annotated[
         float, typer.Option("--noise", min=0.0, help="Query noise, x per-dimension std.")
     ] = 0.1,
+    ef_search: Annotated[
+        str | None, typer.Option("--ef-search", help="Also measure these HNSW efSearch, 'a,b'.")
+    ] = None,
+    nprobe: Annotated[
+        str | None, typer.Option("--nprobe", help="Also measure these IVF nprobe, 'a,b'.")
+    ] = None,
     out_json: Annotated[
         Path | None, typer.Option("--out-json", help="Also write the figures as JSON.")
     ] = None,
@@ -217,8 +235,11 @@ def bench_retrieval(
     for k in kind_list:
         if k not in ("flat", "hnsw", "ivf"):
             raise UsageError(f"--kinds: {k!r} is not one of flat, hnsw, ivf")
-    results = bench.run(num_items=items, dim=dim, num_queries=queries, kinds=kind_list,
-                        seed=seed, noise=noise, echo=typer.echo)
+    results = bench.run(
+        num_items=items, dim=dim, num_queries=queries, kinds=kind_list, seed=seed, noise=noise,
+        ef_search_sweep=_parse_ints("--ef-search", ef_search),
+        nprobe_sweep=_parse_ints("--nprobe", nprobe), echo=typer.echo,
+    )
     typer.echo(bench.format_table(results))
     if out_json is not None:
         from flair_rec.utils import atomic_write_json
