@@ -12,7 +12,12 @@ traceback.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+# numpy's BLAS would start one thread per core for small matrix products and
+# fight torch / faiss for the 2 cores; the libraries set their own counts.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from typing import Annotated
 
 import typer
