@@ -9,7 +9,7 @@ vector steps with one update each) is extrapolated from the per-vector-step
 time. With ``--profile`` the FLAIR run is also profiled with cProfile and the
 top functions by cumulative and own time are printed.
 
-    flair-rec bench train [--steps 8000] [--agents flair,ddpg-knn,dqn-oracle] [--threads 1]
+    flair-rec bench train [--steps 1600] [--agents flair,ddpg-knn,dqn-oracle] [--threads 1]
     python benchmarks/bench_train.py
 """
 
@@ -97,7 +97,7 @@ def _profile_text(profiler: cProfile.Profile, top: int = 18) -> str:
     return out.getvalue()
 
 
-def main(steps: int = 8000, agents: list[str] | None = None, threads: int = 1,
+def main(steps: int = 1600, agents: list[str] | None = None, threads: int = 1,
          profile: bool = True) -> list[dict]:
     """Run the benchmark and print a Markdown table (plus the FLAIR profile)."""
     import platform
@@ -109,18 +109,18 @@ def main(steps: int = 8000, agents: list[str] | None = None, threads: int = 1,
           f"{steps} timed env steps after a 4096-step warm-up, torch {torch.__version__}, "
           f"{threads} torch thread(s), faiss 1 thread, "
           f"{platform.processor() or platform.machine()}")
-    results = []
-    for name in agents:
-        results.append(bench_agent(name, steps, threads, profile=profile and name == "flair"))
     print()
     print("| agent | env steps/s | updates/s | act ms / vector step | update ms | other ms "
-          "| 640k-step budget (min) |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
-    for r in results:
+          "| 640k-step budget (min) |", flush=True)
+    print("|---|---:|---:|---:|---:|---:|---:|", flush=True)
+    results = []
+    for name in agents:  # one row as soon as each agent is measured
+        r = bench_agent(name, steps, threads, profile=profile and name == "flair")
+        results.append(r)
         verdict = " (target <= 30)" if r["agent"] == "flair" else ""
-        print(f"| {r['agent']} | {r['env_steps_per_s']:.0f} | {r['updates_per_s']:.0f} | "
-              f"{r['act_ms']:.2f} | {r['update_ms']:.2f} | {r['other_ms']:.2f} | "
-              f"{r['full_budget_min']:.1f}{verdict} |")
+        print(f"| {r['agent']} | {r['env_steps_per_s']:.0f} | {r['updates_per_s']:.1f} | "
+              f"{r['act_ms']:.1f} | {r['update_ms']:.1f} | {r['other_ms']:.1f} | "
+              f"{r['full_budget_min']:.0f}{verdict} |", flush=True)
     for r in results:
         if "profile" in r:
             print(f"\ncProfile of the {r['agent']} run:\n{r['profile']}")
@@ -131,7 +131,7 @@ if __name__ == "__main__":
     import argparse
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=8000)
+    parser.add_argument("--steps", type=int, default=1600)
     parser.add_argument("--agents", default="flair,ddpg-knn,dqn-oracle")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--no-profile", action="store_true")

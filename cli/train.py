@@ -27,6 +27,8 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"(seed {summary['seed']}), {summary['global_step']} env steps, "
         f"{summary['episodes']} episodes, {summary['updates']} updates",
         f"  final eval return   {num(summary['final_eval_return'])}",
+        f"  best eval return    {num(summary.get('best_eval_return'))} "
+        f"(at step {summary.get('best_eval_step')})",
         f"  random policy       {num(summary['random_return'])}",
         f"  reference ({summary.get('reference') or 'none'})"
         f"{' ' * max(1, 9 - len(summary.get('reference') or 'none'))}"
@@ -93,7 +95,7 @@ def train_command(
 
 
 def bench_train_command(
-    steps: Annotated[int, typer.Option("--steps", help="Measured env steps per agent.")] = 8000,
+    steps: Annotated[int, typer.Option("--steps", help="Measured env steps per agent.")] = 1600,
     agents: Annotated[str, typer.Option(
         "--agents", help="Comma-separated agents.")] = "flair,ddpg-knn,dqn-oracle",
     threads: Annotated[int, typer.Option("--threads", help="torch threads.")] = 1,

@@ -656,6 +656,7 @@ class Trainer:
         final_return = self.eval_history[-1]["return"] if self.eval_history else None
         rnd, ref = refs.get("random_return"), refs.get("reference_return")
         gap = gap_closed(final_return, rnd, ref)
+        best = max(self.eval_history, key=lambda h: h["return"]) if self.eval_history else None
         summary = {
             "run_id": self.run_id, "env": self.config.env, "env_id": self.config.env_id,
             "agent": self.config.agent, "seed": self.config.seed, "finished": final,
@@ -663,6 +664,8 @@ class Trainer:
             "episodes": self.episodes_done, "updates": self.updates,
             "random_return": rnd, "reference_return": ref, "reference": refs.get("reference"),
             "final_eval_return": final_return, "gap_closed_percent": gap,
+            "best_eval_return": best["return"] if best else None,
+            "best_eval_step": best["global_step"] if best else None,
             "eval_history": self.eval_history,
             "recent_train_return": (float(np.mean(self.recent_returns))
                                     if self.recent_returns else None),

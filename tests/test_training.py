@@ -286,12 +286,16 @@ def pq_not(column):  # noqa: ANN001, ANN201 - tiny pyarrow helper
         (["--steps", "0"], 2, "--steps 0: must be > 0"),
     ],
 )
-def test_cli_errors_are_one_line(args: list[str], code: int, fragment: str,
-                                 tmp_path: Path) -> None:
-    done = subprocess.run(_cli("train", "--out", str(tmp_path / "r"), *args), cwd=tmp_path,
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == code, done.stderr
-    lines = done.stderr.strip().splitlines()
+def test_cli_errors_are_one_line(args: list[str], code: int, fragment: str, tmp_path: Path,
+                                 capsys: pytest.CaptureFixture[str],
+                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    from flair_rec.cli.main import main
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as info:
+        main(["train", "--out", str(tmp_path / "r"), *args])
+    assert info.value.code == code
+    lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and fragment in lines[0], lines
 
 
