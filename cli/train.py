@@ -64,7 +64,8 @@ def train_command(
         "--set", help="Override: key=value (TOML literal), e.g. agent.k=3, env.num_items=500, "
                       "steps=1000. Repeatable.")] = None,
     resume: Annotated[bool, typer.Option(
-        "--resume", help="Continue the killed run in --out with its own config.")] = False,
+        "--resume", help="Continue the killed run in --out (same options, or --out alone to "
+                    "reuse its config.toml).")] = False,
     no_progress: Annotated[bool, typer.Option(
         "--no-progress", help="No progress bar (for logs and CI).")] = False,
 ) -> None:
@@ -81,9 +82,17 @@ def train_command(
         raise UsageError(f"--env {env!r}: unknown; valid: {', '.join(ENV_PRESETS)}")
     if steps is not None and steps <= 0:
         raise UsageError(f"--steps {steps}: must be > 0")
-    resolved = resolve_config(env, agent=agent, config_file=config, sets=set_ or [],
-                              steps=steps, seed=seed,
-                              catalog=str(catalog) if catalog is not None else None)
+    shaping = (env, agent, catalog, steps, seed, config, set_ or None)
+    if resume and out is not None and all(v is None for v in shaping) \
+            and (out / "config.toml").is_file():
+        # `train --out RUN --resume` alone: continue with the run's own config.toml
+        from flair_rec.config import config_from_dict, read_toml
+
+        resolved = config_from_dict(read_toml(out / "config.toml"), str(out / "config.toml"))
+    else:
+        resolved = resolve_config(env, agent=agent, config_file=config, sets=set_ or [],
+                                  steps=steps, seed=seed,
+                                  catalog=str(catalog) if catalog is not None else None)
     if out is None:
         out = Path("runs") / f"{resolved.env}-{resolved.agent}-seed{resolved.seed}"
 

@@ -250,8 +250,9 @@ def test_sigkill_then_resume_finishes_without_gaps(tmp_path: Path) -> None:
     proc.wait()
     summary = json.loads((run / "summary.json").read_text())
     assert not summary["finished"]
-    done = subprocess.run(_cli(*args, "--resume"), env=env, capture_output=True, text=True,
-                          timeout=180)
+    # `--out RUN --resume` alone reuses the run's config.toml
+    done = subprocess.run(_cli("train", "--out", str(run), "--no-progress", "--resume"), env=env,
+                          capture_output=True, text=True, timeout=180)
     assert done.returncode == 0, done.stderr
     summary = json.loads((run / "summary.json").read_text())
     assert summary["finished"] and summary["global_step"] == steps
