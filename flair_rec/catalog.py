@@ -580,6 +580,9 @@ def synthesize_catalog(
     feature_centres = rng.standard_normal((num_sub, feature_dim), dtype=np.float32)
     features = feature_centres[subcategory]  # (N, F)
     features += 0.3 * rng.standard_normal((num_items, feature_dim), dtype=np.float32)
+    # Squash into (-1, 1) like the user interests, so RecSim's calibrated score
+    # scale applies unchanged (random policy ~7% of the best-item reference).
+    features = np.tanh(0.8 * features)
 
     popularity = rng.lognormal(0.0, 1.0, size=num_items)
     popularity = (popularity / popularity.max()).astype(np.float32)
