@@ -1,17 +1,23 @@
 """Offline-evaluation throughput and peak memory (``flair-rec bench evaluate``).
 
 Setup (timed separately, run in a subprocess so its torch import and buffers do not count
-towards the evaluation's memory): the 10 000-item RecSim preset's representations, a
-model bundle exported from fixed linear torch rules (one actor query, k = 10 nearest
-items, exact faiss index), and a generated decision log of N decisions written in
-chunks straight to Parquet with ``DecisionLogWriter`` (uniform logging policy over the
-catalog: exact propensity 1/N per decision, Bernoulli clicks).
+towards the evaluation's memory): the 10 000-item RecSim preset's representations, two
+model bundles exported from the same fixed linear torch rules (one actor query, k = 10
+nearest items) that differ only in their faiss index -- ``bundle`` with the exact
+``IndexFlatL2`` and ``bundle-ivf`` with an ``IndexIVFFlat`` (``--nlist`` lists,
+``--nprobe`` probed) -- and a generated decision log of N decisions written in chunks
+straight to Parquet with ``DecisionLogWriter`` (uniform logging policy over the catalog:
+exact propensity 1/N per decision, Bernoulli clicks).
 
 Measured:
-(a) end to end ``evaluate_log`` with IPS + SNIPS + DR through the bundle
-    (``BundleTarget`` -> ``Recommender``: actor, faiss look-ups, selection per decision),
-    with the time split the evaluator reports, plus a profile of one batch splitting the
-    bundle's inference into actor / index / selection;
+(a) end to end ``evaluate_log`` with IPS + SNIPS + DR through a bundle (``--index``;
+    ``BundleTarget`` -> ``Recommender``: actor, faiss look-ups, selection per decision),
+    with the time split the evaluator reports, the process's CPU time next to the wall
+    time and the load average, plus a profile of one batch splitting the bundle's
+    inference into actor / index / selection;
+(a') for an approximate index: its recall@1 / recall@10 against the exact index on a
+    batch of the log's states, and the estimates of both bundles on the log's first
+    ``--compare-decisions`` decisions;
 (b) the estimators alone given the target's actions (weights + DR terms + accumulation).
 Peak memory: the process's RSS high-water mark (psutil sampled every 20 ms, and
 ``ru_maxrss``).
@@ -20,6 +26,7 @@ Peak memory: the process's RSS high-water mark (psutil sampled every 20 ms, and
 from __future__ import annotations
 
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -31,12 +38,15 @@ from typing import Any
 import numpy as np
 
 K = 10
+NLIST, NPROBE = 200, 4  # IVF bundle: recall@10 = 1.0000 vs exact on this benchmark's states
 
 
-def _setup(workdir: Path, num_decisions: int, num_items: int, seed: int = 0) -> dict[str, Any]:
-    """Bundle + log (runs in a child process: imports torch for the export only)."""
+def _setup(workdir: Path, num_decisions: int, num_items: int, seed: int = 0,
+           nlist: int = NLIST, nprobe: int = NPROBE) -> dict[str, Any]:
+    """Bundles + log (runs in a child process: imports torch for the export only)."""
     import torch
 
+    from flair_rec.catalog import ItemIndex
     from flair_rec.evaluation.collect import CollectConfig, make_env
     from flair_rec.export import write_bundle
     from flair_rec.logs import DecisionLogWriter
@@ -64,13 +74,16 @@ def _setup(workdir: Path, num_decisions: int, num_items: int, seed: int = 0) -> 
             return (items * self.linear(state).unsqueeze(1)).sum(-1)
 
     torch.manual_seed(seed)
+    actor, selection = Actor().eval(), Selection().eval()
+    common = dict(retrieval=actor, selection=selection, state_dim=state_dim,
+                  item_ids=np.arange(num_items, dtype=np.int64), representations=reps,
+                  agent="bench-rule", k=K, m=1, run_id="bench", overwrite=True)
     start = time.perf_counter()
-    bundle = write_bundle(workdir / "bundle", retrieval=Actor().eval(),
-                          selection=Selection().eval(), state_dim=state_dim,
-                          item_ids=np.arange(num_items, dtype=np.int64), representations=reps,
-                          agent="bench-rule", k=K, m=1, index_kind="flat", run_id="bench",
-                          overwrite=True)
+    bundle = write_bundle(workdir / "bundle", index_kind="flat", **common)
     bundle_seconds = time.perf_counter() - start
+    # Same graphs, approximate index (faiss stores nlist and nprobe in the index file).
+    ivf = ItemIndex.build(reps, kind="ivf", nlist=nlist, nprobe=nprobe, seed=seed)
+    bundle_ivf = write_bundle(workdir / "bundle-ivf", index=ivf.index, **common)
 
     rng = np.random.default_rng(seed)
     chunk = 250_000
@@ -99,6 +112,7 @@ def _setup(workdir: Path, num_decisions: int, num_items: int, seed: int = 0) -> 
     size_bytes = sum(p.stat().st_size for p in (workdir / "log").glob("part-*.parquet"))
     info = {"num_decisions": num_decisions, "num_items": num_items, "state_dim": state_dim,
             "dim": dim, "k": K, "bundle": str(bundle), "bundle_seconds": bundle_seconds,
+            "bundle_ivf": str(bundle_ivf), "ivf": {"nlist": nlist, "nprobe": nprobe},
             "log_seconds": log_seconds, "log_bytes": size_bytes}
     (workdir / "setup.json").write_text(json.dumps(info, indent=2))
     return info
@@ -129,8 +143,11 @@ class _PeakRss:
         self.peak = max(self.peak, self.process.memory_info().rss)
 
 
-def _profile_inference(bundle: Path, states: np.ndarray) -> dict[str, float]:
-    """One batch through the bundle's graphs and index, stage by stage (seconds)."""
+def _profile_inference(bundle: Path, states: np.ndarray, chunk: int) -> dict[str, float]:
+    """One batch through the bundle's graphs and index, stage by stage (seconds).
+
+    In ``chunk``-row pieces, as ``BundleTarget`` runs it.
+    """
     import onnxruntime as ort
 
     from flair_rec.serving.bundle import load_bundle
@@ -142,19 +159,62 @@ def _profile_inference(bundle: Path, states: np.ndarray) -> dict[str, float]:
                                  providers=["CPUExecutionProvider"])
     selection = ort.InferenceSession(str(loaded.selection_path), options,
                                      providers=["CPUExecutionProvider"])
-    start = time.perf_counter()
-    queries = actor.run(None, {actor.get_inputs()[0].name: states})[0]  # (B, 1, D)
-    t_actor = time.perf_counter() - start
-    start = time.perf_counter()
-    _, ids = loaded.index.search(np.ascontiguousarray(queries.reshape(len(states), -1)), K)
-    t_index = time.perf_counter() - start
-    start = time.perf_counter()
-    items = loaded.representations[ids]  # (B, k, D)
     names = [i.name for i in selection.get_inputs()]
-    selection.run(None, {names[0]: states, names[1]: items})
-    t_selection = time.perf_counter() - start
-    return {"actor": t_actor, "index": t_index, "selection": t_selection,
-            "decisions": len(states)}
+    times = dict.fromkeys(("actor", "index", "selection"), 0.0)
+    for offset in range(0, len(states), chunk):
+        part = states[offset:offset + chunk]
+        start = time.perf_counter()
+        queries = actor.run(None, {actor.get_inputs()[0].name: part})[0]  # (b, 1, D)
+        after_actor = time.perf_counter()
+        _, ids = loaded.index.search(np.ascontiguousarray(queries.reshape(len(part), -1)), K)
+        after_index = time.perf_counter()
+        items = loaded.representations[ids]  # (b, k, D)
+        selection.run(None, {names[0]: part, names[1]: items})
+        times["actor"] += after_actor - start
+        times["index"] += after_index - after_actor
+        times["selection"] += time.perf_counter() - after_index
+    return {**times, "decisions": len(states)}
+
+
+def _recall(exact_bundle: Path, approx_bundle: Path, states: np.ndarray) -> dict[str, float]:
+    """The approximate bundle's candidates against the exact one's on the same states."""
+    from flair_rec.evaluation.targets import BundleTarget
+
+    exact = BundleTarget(exact_bundle).candidates(states, 1)
+    approx = BundleTarget(approx_bundle).candidates(states, 1)
+    # Candidates are in index order (nearest first) before selection scores them.
+    found = (approx.candidate_pos[:, :, None] == exact.candidate_pos[:, None, :]).any(axis=1)
+    return {
+        "states": len(states),
+        "recall_at_1": float((approx.candidate_pos[:, 0] == exact.candidate_pos[:, 0]).mean()),
+        "recall_at_10": float(found.mean()),
+        "same_greedy_slate": float((approx.greedy == exact.greedy).all(axis=1).mean()),
+    }
+
+
+def _compare_estimates(log_dir: Path, bundles: dict[str, Path], config, num_decisions: int
+                       ) -> dict[str, Any]:
+    """Estimates of each bundle on the log's first ``num_decisions`` decisions."""
+    from flair_rec.evaluation.streaming import evaluate_batches
+    from flair_rec.evaluation.targets import BundleTarget
+    from flair_rec.logs import iter_decision_batches
+
+    def source(columns):
+        left = num_decisions
+        for batch in iter_decision_batches(log_dir, columns=list(columns),
+                                           batch_size=config.batch_size):
+            if left <= 0:
+                return
+            yield batch.slice(0, left)
+            left -= batch.num_rows
+
+    out: dict[str, Any] = {}
+    for name, bundle in bundles.items():
+        report = evaluate_batches(source, BundleTarget(bundle), config, where=str(log_dir))
+        out[name] = {"decisions": report.num_decisions,
+                     **{est: {"value": e.value, "stderr": e.stderr}
+                        for est, e in report.estimates.items()}}
+    return out
 
 
 def _estimators_alone(num_decisions: int, batch_size: int, seed: int = 0) -> dict[str, Any]:
@@ -187,52 +247,86 @@ def _estimators_alone(num_decisions: int, batch_size: int, seed: int = 0) -> dic
 
 def run(*, num_decisions: int = 10_000_000, num_items: int = 10_000,
         workdir: Path = Path("bench-output/evaluate"), batch_size: int = 65_536,
-        echo=print) -> dict[str, Any]:
-    """Set up (if needed) and run both measurements; returns the figures."""
+        index: str = "ivf", nlist: int = NLIST, nprobe: int = NPROBE, faiss_threads: int = 1,
+        compare_decisions: int = 200_000, echo=print) -> dict[str, Any]:
+    """Set up (if needed) and run the measurements; returns the figures.
+
+    ``index``: which bundle the end-to-end run uses (``ivf`` or the exact ``flat``);
+    ``compare_decisions``: prefix of the log both bundles are evaluated on (0: skip).
+    """
+    from flair_rec.errors import UsageError
     from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log
-    from flair_rec.evaluation.targets import BundleTarget
+    from flair_rec.evaluation.targets import CHUNK_ROWS, BundleTarget
+    from flair_rec.logs import iter_decision_batches
     from flair_rec.threads import configure_threads
 
+    if index not in ("ivf", "flat"):
+        raise UsageError(f"--index must be ivf or flat, got {index!r}")
     workdir = Path(workdir)
     setup_file = workdir / "setup.json"
     info = json.loads(setup_file.read_text()) if setup_file.exists() else {}
-    if info.get("num_decisions") != num_decisions or info.get("num_items") != num_items:
-        echo(f"setup: bundle + {num_decisions:,}-decision log in {workdir} (subprocess)")
+    if (info.get("num_decisions") != num_decisions or info.get("num_items") != num_items
+            or info.get("ivf") != {"nlist": nlist, "nprobe": nprobe}):
+        echo(f"setup: bundles + {num_decisions:,}-decision log in {workdir} (subprocess)")
         workdir.mkdir(parents=True, exist_ok=True)
         for old in (workdir / "log").glob("part-*.parquet"):
             old.unlink()
         code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
                 f"import bench_evaluate as b; from pathlib import Path; "
-                f"b._setup(Path({str(workdir)!r}), {num_decisions}, {num_items})")
+                f"b._setup(Path({str(workdir)!r}), {num_decisions}, {num_items}, "
+                f"nlist={nlist}, nprobe={nprobe})")
         subprocess.run([sys.executable, "-c", code], check=True)
         info = json.loads(setup_file.read_text())
     echo(f"setup: bundle {info['bundle_seconds']:.1f}s, log {info['log_seconds']:.1f}s "
          f"({info['num_decisions'] / info['log_seconds']:,.0f} decisions/s written, "
          f"{info['log_bytes'] / 2**20:,.0f} MiB)")
+    bundle = Path(info["bundle_ivf"] if index == "ivf" else info["bundle"])
 
-    configure_threads(faiss_threads=1)
-    target = BundleTarget(info["bundle"])
+    configure_threads(faiss_threads=faiss_threads)
+    target = BundleTarget(bundle, faiss_threads=faiss_threads)
     config = EvaluationConfig(estimators=("ips", "snips", "dr"), batch_size=batch_size)
+    load_before = os.getloadavg()
     with _PeakRss() as rss:
+        cpu = time.process_time()
         start = time.perf_counter()
         report = evaluate_log(workdir / "log", target, config)
         seconds = time.perf_counter() - start
-    states = np.random.default_rng(1).uniform(
-        -1, 1, size=(batch_size, info["state_dim"])).astype(np.float32)
-    profile = _profile_inference(Path(info["bundle"]), states)
+        cpu = time.process_time() - cpu
+    load_after = os.getloadavg()
+    echo(f"end to end: {report.num_decisions:,} decisions in {seconds:.1f}s "
+         f"(load {load_before[0]:.1f} -> {load_after[0]:.1f})")
+    first = next(iter_decision_batches(workdir / "log", columns=["state"],
+                                       batch_size=batch_size))
+    states = np.asarray(first.column("state").flatten().to_numpy(), dtype=np.float32).reshape(
+        first.num_rows, -1)
+    profile = _profile_inference(bundle, states, CHUNK_ROWS)
+    recall = estimates = None
+    if index == "ivf":
+        recall = _recall(Path(info["bundle"]), bundle, states)
+        if compare_decisions > 0:
+            estimates = _compare_estimates(
+                workdir / "log", {"flat": Path(info["bundle"]), "ivf": bundle}, config,
+                min(compare_decisions, num_decisions))
     alone = _estimators_alone(num_decisions, batch_size)
     return {
         "setup": info,
+        "index": {"bundle": str(bundle), "kind": index, "faiss_threads": faiss_threads,
+                  **({"nlist": info["ivf"]["nlist"], "nprobe": info["ivf"]["nprobe"]}
+                     if index == "ivf" else {})},
         "end_to_end": {
             "decisions": report.num_decisions,
             "seconds": seconds,
+            "cpu_seconds": cpu,
             "decisions_per_s": report.num_decisions / seconds,
+            "load_average_before_after": [load_before[0], load_after[0]],
             "timings": report.timings,
             "peak_rss_mib": rss.peak / 2**20,
             "ru_maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "estimates": {name: est.to_dict() for name, est in report.estimates.items()},
         },
         "inference_profile": profile,
+        "recall": recall,
+        "estimates_flat_vs_ivf": estimates,
         "estimators_alone": alone,
         "batch_size": batch_size,
     }
@@ -241,7 +335,7 @@ def run(*, num_decisions: int = 10_000_000, num_items: int = 10_000,
 def format_results(results: dict[str, Any]) -> str:
     e2e, alone, prof = results["end_to_end"], results["estimators_alone"], \
         results["inference_profile"]
-    t = e2e["timings"]
+    t, load, idx = e2e["timings"], e2e["load_average_before_after"], results["index"]
     lines = [
         f"end to end (IPS+SNIPS+DR, bundle inference): {e2e['decisions']:,} decisions in "
         f"{e2e['seconds']:.1f}s = {e2e['decisions_per_s']:,.0f} decisions/s; "
@@ -250,7 +344,19 @@ def format_results(results: dict[str, Any]) -> str:
                                 if key != "total"),
         f"  one batch of {prof['decisions']:,}: actor {prof['actor'] * 1e3:.0f} ms, "
         f"index {prof['index'] * 1e3:.0f} ms, selection {prof['selection'] * 1e3:.0f} ms",
-        f"estimators alone: {alone['decisions']:,} decisions in {alone['seconds']:.2f}s = "
-        f"{alone['decisions_per_s']:,.0f} decisions/s",
+        f"  cpu {e2e['cpu_seconds']:.1f}s; load average {load[0]:.1f} -> {load[1]:.1f}; "
+        f"index {idx['kind']} {idx.get('nlist', '')}/{idx.get('nprobe', '')}, "
+        f"faiss threads {idx['faiss_threads']}",
     ]
+    if results.get("recall"):
+        r = results["recall"]
+        lines.append(f"  index vs exact on {r['states']:,} log states: recall@1 "
+                     f"{r['recall_at_1']:.4f}, recall@10 {r['recall_at_10']:.4f}, same slate "
+                     f"{r['same_greedy_slate']:.4f}")
+    for name, est in (results.get("estimates_flat_vs_ivf") or {}).items():
+        lines.append(f"  {name} on the first {est['decisions']:,}: " + ", ".join(
+            f"{key} {value['value']:.5f} +- {value['stderr']:.5f}" for key, value in est.items()
+            if isinstance(value, dict)))
+    lines.append(f"estimators alone: {alone['decisions']:,} decisions in {alone['seconds']:.2f}s"
+                 f" = {alone['decisions_per_s']:,.0f} decisions/s")
     return "\n".join(lines)

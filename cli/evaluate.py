@@ -135,12 +135,25 @@ def bench_evaluate(
         "--workdir", help="Where the generated log and bundle go (reused if present).")
     ] = Path("bench-output/evaluate"),
     batch_size: Annotated[int, typer.Option("--batch-size", min=1024)] = 65_536,
+    index: Annotated[str, typer.Option(
+        "--index", help="Bundle index for the end-to-end run: ivf (approximate, recall "
+        "reported against exact) or flat (exact).")] = "ivf",
+    nlist: Annotated[int, typer.Option("--nlist", min=1, help="IVF lists.")] = 200,
+    nprobe: Annotated[int, typer.Option("--nprobe", min=1, help="IVF lists probed.")] = 4,
+    faiss_threads: Annotated[int, typer.Option(
+        "--faiss-threads", min=1, help="faiss OpenMP threads for the batched searches.")] = 1,
+    compare_decisions: Annotated[int, typer.Option(
+        "--compare-decisions", min=0,
+        help="Evaluate both bundles (flat, ivf) on this prefix of the log (0: skip).")
+    ] = 200_000,
     out_json: Annotated[Path | None, typer.Option("--out", help="Also write JSON here.")] = None,
 ) -> None:
     """Throughput and peak memory of offline evaluation on a generated log."""
     bench = _load_bench_module()
     results = bench.run(num_decisions=decisions, num_items=items, workdir=workdir,
-                        batch_size=batch_size, echo=typer.echo)
+                        batch_size=batch_size, index=index, nlist=nlist, nprobe=nprobe,
+                        faiss_threads=faiss_threads, compare_decisions=compare_decisions,
+                        echo=typer.echo)
     typer.echo(bench.format_results(results))
     if out_json is not None:
         from flair_rec.utils import atomic_write_json

@@ -248,7 +248,9 @@ class Recommender:
         npq = self.neighbours_per_query
         if excluded is None and fetch == npq and q * npq >= m:
             # Hot path (no exclusions): every neighbour is a candidate; -1 only past the catalog.
-            candidates = _dedupe_rows(neighbour_ids.reshape(batch, q * npq))
+            candidates = neighbour_ids.reshape(batch, q * npq)
+            if q > 1:  # one query's neighbours are distinct ids, any -1 padding at the end
+                candidates = _dedupe_rows(candidates)
             if q * npq == 1 or (candidates[:, m - 1] >= 0).all():
                 return candidates
         usable = neighbour_ids >= 0  # (B, k, fetch)

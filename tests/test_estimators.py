@@ -196,3 +196,21 @@ def test_parse_estimators():
         parse_estimators("ips,foo")
     with pytest.raises(UsageError, match="no estimator"):
         parse_estimators(" , ")
+
+
+@pytest.mark.parametrize("state_dim,item_dim,m,max_bilinear", [
+    (6, 5, 1, 1024), (5, 4, 3, 1024), (40, 30, 2, 256)])
+def test_reward_model_catalog_fast_path_equals_features(state_dim, item_dim, m, max_bilinear):
+    """predict_positions (per-item table) == predict_slate on gathered items, projections too."""
+    from flair_rec.evaluation.reward_model import RidgeRewardModel
+
+    rng = np.random.default_rng(state_dim)
+    reps = rng.normal(size=(300, item_dim)).astype(np.float32)
+    states = rng.normal(size=(2000, state_dim)).astype(np.float32)
+    positions = rng.integers(0, 300, size=(2000, m))
+    targets = rng.random((2000, m))
+    model = RidgeRewardModel(state_dim=state_dim, item_dim=item_dim, slate_size=m,
+                             max_bilinear=max_bilinear).fit(states, reps[positions], targets)
+    assert (model.state_proj is not None) == (max_bilinear < state_dim * item_dim)
+    fast = model.predict_positions(states, positions, model.item_table(reps))
+    np.testing.assert_allclose(fast, model.predict_slate(states, reps[positions]), atol=1e-9)

@@ -426,3 +426,16 @@ def test_cli_bad_logs_are_one_line_errors(tmp_path, capsys):
         main(["evaluate", "--logs", str(tmp_path / "log0"), "--policy", str(tmp_path / "none")])
     assert exit_info.value.code == 2
     assert "--policy" in capsys.readouterr().err
+
+
+def test_bundle_target_in_chunks_equals_one_call(tmp_path):
+    from flair_rec.evaluation.targets import BundleTarget
+
+    rng, reps = _world(4)
+    bundle = _tiny_bundle(tmp_path / "bundle", reps, DIM)
+    states = rng.normal(size=(50, DIM)).astype(np.float32)
+    whole = BundleTarget(bundle).candidates(states, 2)
+    chunked = BundleTarget(bundle, chunk_rows=7).candidates(states, 2)
+    for name in ("candidate_pos", "candidate_scores", "greedy"):
+        np.testing.assert_array_equal(getattr(chunked, name), getattr(whole, name))
+    assert whole.greedy.shape == (50, 2)

@@ -17,6 +17,8 @@ representation (used for epsilon-mixing targets). numpy only.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 _FIT_CHUNK = 4096  # decisions per feature chunk while accumulating X^T X
@@ -101,3 +103,51 @@ class RidgeRewardModel:
     def predict_slate(self, states: np.ndarray, items: np.ndarray) -> np.ndarray:
         """Predicted decision reward: the sum over positions. -> (B,)."""
         return self.predict(states, items).sum(axis=1)
+
+    def item_table(self, representations: np.ndarray) -> ItemTable:
+        """Per-item terms of the model over a catalog, for :meth:`predict_positions`.
+
+        Because ``rhat`` is linear in ``c``, ``s^T Theta' c + b^T c`` (``Theta'`` = the
+        bilinear block mapped back through the projections) is ``s . u_c + v_c`` with
+        ``u = reps Theta'^T`` (N, S) and ``v = reps b`` (N,): predicting a catalog item
+        is then a gather and an S-length dot product, no per-batch matrix products.
+        """
+        assert self.coef is not None, "solve() first"
+        coef = self.coef
+        sp, dp = self.proj_state_dim, self.proj_item_dim
+        theta = coef[: sp * dp].reshape(sp, dp)                              # (S', D')
+        if self.state_proj is not None:
+            theta = self.state_proj @ theta                                  # (S, D')
+        if self.item_proj is not None:
+            theta = theta @ self.item_proj.T                                 # (S, D)
+        offset = sp * dp
+        a = coef[offset: offset + self.state_dim]
+        b = coef[offset + self.state_dim: offset + self.state_dim + self.item_dim]
+        e = coef[offset + self.state_dim + self.item_dim:]
+        reps = np.asarray(representations, dtype=np.float64)                 # (N, D)
+        return ItemTable(u=np.ascontiguousarray(reps @ theta.T), v=reps @ b, a=a, e=e)
+
+    def predict_positions(self, states: np.ndarray, positions: np.ndarray,
+                          table: ItemTable) -> np.ndarray:
+        """Decision reward of the catalog items at ``positions`` (B, m): (B,) float64.
+
+        Equal to ``predict_slate(states, reps[positions])`` (``table`` from
+        :meth:`item_table` over ``reps``), without materialising the items.
+        """
+        s = np.asarray(states, dtype=np.float64)                             # (B, S)
+        m = positions.shape[1]
+        # sum_j (s . u_{c_j} + a . s): gather-summed item terms, one S-length dot per row.
+        u = table.u[positions[:, 0]] if m == 1 else table.u[positions].sum(axis=1)  # (B, S)
+        out = np.einsum("bs,bs->b", s, u + m * table.a[None, :])
+        out += table.v[positions].sum(axis=1) + float(table.e[:m].sum())
+        return out
+
+
+@dataclass(frozen=True)
+class ItemTable:
+    """Per-item terms of a fitted :class:`RidgeRewardModel` (see ``item_table``)."""
+
+    u: np.ndarray  # (N, S) float64: Theta c for each item c, in state space
+    v: np.ndarray  # (N,) float64: b . c
+    a: np.ndarray  # (S,) float64: state coefficients
+    e: np.ndarray  # (m_max,) float64: per-position offsets

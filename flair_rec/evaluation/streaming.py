@@ -250,6 +250,7 @@ def evaluate_batches(source: BatchSource, target: TargetPolicy, config: Evaluati
                                  item_dim=target.representations.shape[1],
                                  slate_size=slate_size, l2=config.ridge_l2, seed=config.seed)
         model.fit(states[:keep], target.representations[slates[:keep]], targets[:keep])
+        table = model.item_table(target.representations)  # catalog items: gathers only
         timings["reward_model"] += time.perf_counter() - start
 
     # ---- pass 2: estimation
@@ -299,10 +300,13 @@ def evaluate_batches(source: BatchSource, target: TargetPolicy, config: Evaluati
         after_probabilities = time.perf_counter()
         timings["probabilities"] += after_probabilities - after_inference
         if model is not None:
-            reps = target.representations
-            inputs["reward_hat_logged"] = model.predict_slate(states, reps[logged])
-            inputs["reward_hat_target"] = model.predict_slate(
-                states, target.expected_representations(cands, m))
+            inputs["reward_hat_logged"] = model.predict_positions(states, logged, table)
+            if target.epsilon == 0.0:  # the target's slate is catalog items: E[c] = c
+                inputs["reward_hat_target"] = model.predict_positions(states, cands.greedy,
+                                                                      table)
+            else:
+                inputs["reward_hat_target"] = model.predict_slate(
+                    states, target.expected_representations(cands, m))
         after_model = time.perf_counter()
         timings["reward_model"] += after_model - after_probabilities
         suite.update(**inputs)

@@ -125,15 +125,23 @@ def _check_target_settings(epsilon: float, pool: str) -> None:
         raise UsageError(f"--target-pool must be one of {', '.join(POOLS)}, got {pool!r}")
 
 
+CHUNK_ROWS = 16_384  # rows per Recommender call when a batch is larger
+
+
 class BundleTarget(TargetPolicy):
     """A model bundle served by :class:`flair_rec.serving.Recommender` (no torch)."""
 
     def __init__(self, bundle_dir: str | Path, *, epsilon: float = 0.0, pool: str = "catalog",
-                 intra_op_threads: int = 1):
+                 intra_op_threads: int = 1, faiss_threads: int = 1,
+                 chunk_rows: int = CHUNK_ROWS):
         from flair_rec.serving import Recommender
 
         _check_target_settings(epsilon, pool)
-        self.recommender = Recommender(bundle_dir, intra_op_threads=intra_op_threads)
+        if chunk_rows < 1:
+            raise UsageError(f"chunk_rows must be >= 1, got {chunk_rows}")
+        self.chunk_rows = int(chunk_rows)
+        self.recommender = Recommender(bundle_dir, intra_op_threads=intra_op_threads,
+                                       faiss_threads=faiss_threads)
         self.name = f"bundle:{Path(bundle_dir)}"
         self.item_ids = np.asarray(self.recommender.item_ids, dtype=np.int64)
         self.representations = self.recommender.representations
@@ -143,6 +151,14 @@ class BundleTarget(TargetPolicy):
         self.manifest = self.recommender.manifest.to_dict()
 
     def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
+        if len(states) > self.chunk_rows:
+            # Cache-sized pieces: the (rows, K, D) candidate representations the selection
+            # graph reads stay in cache instead of streaming ~80 MB per 65 536 rows.
+            parts = [self.candidates(states[start:start + self.chunk_rows], m)
+                     for start in range(0, len(states), self.chunk_rows)]
+            return TargetCandidates(*(np.concatenate([getattr(p, name) for p in parts])
+                                      for name in ("candidate_pos", "candidate_scores",
+                                                   "greedy")))
         rec = self.recommender.recommend(states, m)
         cand_ids = rec.candidate_ids
         valid = cand_ids >= 0
