@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from flair_rec.utils import atomic_write_json
+
 STATE_DIM = 32
 
 
@@ -212,7 +214,7 @@ def main(*, items: int = 1_000_000, dim: int = 32, k: int = 4, requests: int = 2
               f"p99 {http['p99_ms']:.2f} ms, {http['errors']} errors of {http['requests']}; "
               f"server RSS {http['rss_before_mib']:.0f} -> {http['rss_after_mib']:.0f} MiB",
               flush=True)
-    (work_dir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    atomic_write_json(work_dir / "results.json", results)
     return results
 
 

@@ -5,7 +5,6 @@ Also registers ``flair-rec bench retrieval`` (the harness is ``benchmarks/bench_
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import time
 from enum import StrEnum
@@ -196,17 +195,6 @@ def search(
     typer.echo(f"({loaded.kind} index, id:{label} distance)")
 
 
-def _load_bench_module():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_retrieval.py"
-    if not path.exists():
-        raise UsageError(f"{path} not found: benchmarks run from a source checkout")
-    spec = importlib.util.spec_from_file_location("flair_rec_bench_retrieval", path)
-    module = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
-    return module
-
-
 def bench_retrieval(
     items: Annotated[int, typer.Option("--items", min=100, help="Catalog size N.")] = 1_000_000,
     dim: Annotated[int, typer.Option("--dim", min=1, help="Dimension D.")] = 32,
@@ -230,7 +218,9 @@ def bench_retrieval(
     ] = None,
 ) -> None:
     """Build time, memory, recall@1, per-request latency and batched QPS per index kind."""
-    bench = _load_bench_module()
+    from flair_rec.utils import atomic_write_json, load_benchmark
+
+    bench = load_benchmark("bench_retrieval")
     kind_list = [k.strip() for k in kinds.split(",") if k.strip()]
     for k in kind_list:
         if k not in ("flat", "hnsw", "ivf"):
@@ -242,8 +232,6 @@ def bench_retrieval(
     )
     typer.echo(bench.format_table(results))
     if out_json is not None:
-        from flair_rec.utils import atomic_write_json
-
         atomic_write_json(out_json, results)
 
 

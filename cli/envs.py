@@ -5,13 +5,10 @@ The harness of the benchmark is ``benchmarks/bench_envs.py``.
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 from typing import Annotated
 
 import typer
-
-from flair_rec.errors import UsageError
 
 envs_app = typer.Typer(help="Registered environments.", no_args_is_help=True)
 
@@ -32,17 +29,6 @@ def list_envs() -> None:
                    f"{spec.max_episode_steps}{vector}{status}")
 
 
-def _load_bench_module():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_envs.py"
-    if not path.exists():
-        raise UsageError(f"{path} not found: benchmarks run from a source checkout")
-    spec = importlib.util.spec_from_file_location("flair_rec_bench_envs", path)
-    module = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
-    return module
-
-
 def bench_envs(
     quick: Annotated[bool, typer.Option("--quick", help="Fewer steps and episodes.")] = False,
     out_json: Annotated[
@@ -50,12 +36,12 @@ def bench_envs(
     ] = None,
 ) -> None:
     """Steps/s of every env and the returns of random and reference policies."""
-    bench = _load_bench_module()
+    from flair_rec.utils import atomic_write_json, load_benchmark
+
+    bench = load_benchmark("bench_envs")
     results = bench.run(quick=quick, echo=typer.echo)
     typer.echo(bench.format_table(results))
     if out_json is not None:
-        from flair_rec.utils import atomic_write_json
-
         atomic_write_json(out_json, results)
 
 

@@ -199,17 +199,11 @@ def bench_serve_command(
     ] = Path("bench-output/serve"),
 ) -> None:
     """Recommend latency (p50/p99, 1M-item HNSW) and HTTP throughput of flair-rec serve."""
-    import importlib.util
+    from flair_rec.utils import load_benchmark
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_serve.py"
-    if not path.is_file():
-        raise UsageError(f"{path}: benchmark script not found (run from a source checkout)")
-    spec = importlib.util.spec_from_file_location("bench_serve", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    module.main(items=items, dim=dim, k=k, requests=requests, duration=duration,
-                concurrency=concurrency, workers=workers, work_dir=work_dir)
+    bench = load_benchmark("bench_serve")
+    bench.main(items=items, dim=dim, k=k, requests=requests, duration=duration,
+               concurrency=concurrency, workers=workers, work_dir=work_dir)
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import copy
 import datetime as _dt
-import hashlib
 import os
 import shutil
 import tempfile
@@ -43,7 +42,7 @@ from flair_rec.serving.bundle import (
     SELECTION_FILE,
     BundleManifest,
 )
-from flair_rec.utils import atomic_write_json, sha256_arrays
+from flair_rec.utils import atomic_write_json, sha256_arrays, sha256_files
 
 DEFAULT_OPSET = 17
 PARITY_TOLERANCE = 1e-5
@@ -420,10 +419,8 @@ def _check_index(index: Any, item_ids: np.ndarray, representations: np.ndarray) 
 
 
 def _files_digest(*paths: Path) -> str:
-    digest = hashlib.sha256()
-    for path in paths:
-        digest.update(path.read_bytes())
-    return digest.hexdigest()[:16]
+    """Short content version of a bundle's files: 16 hex digits of their SHA-256."""
+    return sha256_files(*paths)[:16]
 
 
 def _replace_dir(tmp: Path, target: Path) -> None:

@@ -28,7 +28,7 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from flair_rec.errors import LogError
-from flair_rec.utils import atomic_path
+from flair_rec.utils import atomic_path, replace_synced
 
 DECISION_SCHEMA = pa.schema(
     [
@@ -315,9 +315,7 @@ class DecisionLogWriter:
         self._writer = None
         index = self._next_index
         temp = self.directory / _temp_name(index)
-        with open(temp, "rb+") as handle:
-            os.fsync(handle.fileno())
-        os.replace(temp, self.directory / part_name(index))
+        replace_synced(temp, self.directory / part_name(index))
         self._parts.append(part_name(index))
         self._next_index += 1
         self._written = 0

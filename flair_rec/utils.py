@@ -1,4 +1,5 @@
-"""Shared helpers: atomic file writes, hashing, seeding, polyak averaging.
+"""Shared helpers: atomic file writes, hashing, seeding, polyak averaging, schedules,
+and loading the benchmark scripts behind ``flair-rec bench``.
 
 Each lives here once; agents, training, export and serving call these rather
 than re-implementing them.
@@ -7,13 +8,16 @@ than re-implementing them.
 from __future__ import annotations
 
 import contextlib
+import datetime
 import hashlib
+import importlib.util
 import json
 import os
 import random
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -32,24 +36,36 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
-        with open(tmp_path, "rb+") as handle:
-            os.fsync(handle.fileno())
-        os.replace(tmp_path, path)
+        replace_synced(tmp_path, path)
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
 
 
+def replace_synced(tmp_path: str | os.PathLike, path: str | os.PathLike) -> None:
+    """fsync the finished ``tmp_path`` and rename it onto ``path`` (the commit of a write).
+
+    For files written incrementally under a temporary name (e.g. a Parquet part) that
+    cannot use :func:`atomic_path`'s ``with`` block.
+    """
+    with open(tmp_path, "rb+") as handle:
+        os.fsync(handle.fileno())
+    os.replace(tmp_path, path)
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_path`)."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write UTF-8 ``text`` to ``path`` atomically."""
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Write ``obj`` as indented, key-sorted JSON atomically (numpy scalars/arrays, Paths ok)."""
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
 
 
@@ -60,14 +76,23 @@ def _json_default(obj: Any) -> Any:
         return obj.tolist()
     if isinstance(obj, Path):
         return str(obj)
+    if isinstance(obj, datetime.date | datetime.time):  # TOML dates and times
+        return obj.isoformat()
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
 def sha256_file(path: str | os.PathLike, chunk_size: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes, read in chunks."""
+    return sha256_files(path, chunk_size=chunk_size)
+
+
+def sha256_files(*paths: str | os.PathLike, chunk_size: int = 1 << 20) -> str:
+    """Hex SHA-256 of the files' bytes one after the other (as if concatenated)."""
     digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while chunk := handle.read(chunk_size):
-            digest.update(chunk)
+    for path in paths:
+        with open(path, "rb") as handle:
+            while chunk := handle.read(chunk_size):
+                digest.update(chunk)
     return digest.hexdigest()
 
 
@@ -113,3 +138,25 @@ def linear_schedule(start: float, end: float, duration: int, step: int) -> float
         return end
     fraction = min(max(step, 0) / duration, 1.0)
     return start + fraction * (end - start)
+
+
+BENCHMARKS_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(name: str) -> ModuleType:
+    """Import ``benchmarks/<name>.py`` of the source checkout (the harness of ``flair-rec bench``).
+
+    The benchmark scripts are not part of the installed package; outside a source
+    checkout this raises :class:`~flair_rec.errors.UsageError`.
+    """
+    from flair_rec.errors import UsageError
+
+    path = BENCHMARKS_DIR / f"{name}.py"
+    if not path.is_file():
+        raise UsageError(f"{path}: benchmark script not found (benchmarks run from a source "
+                         f"checkout)")
+    spec = importlib.util.spec_from_file_location(f"flair_rec_{name}", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

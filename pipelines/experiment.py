@@ -28,15 +28,16 @@ from __future__ import annotations
 
 import json
 import os
-import tomllib
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from flair_rec.config import read_toml
 from flair_rec.errors import ConfigError, FlairError
 from flair_rec.pipelines.commands import CommandResult, run_flair_rec, set_args
+from flair_rec.utils import atomic_write_json
 
 EXECUTORS = ("local", "ray")
 
@@ -90,12 +91,7 @@ class RunOutcome:
 
 
 def load_experiment_config(path: Path) -> dict[str, Any]:
-    try:
-        config = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such experiment config") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    config = read_toml(path)
     if "experiment" not in config:
         raise ConfigError(f"{path}: missing [experiment] section")
     unknown = sorted(set(config) - {"experiment", "set", "env", "agent"})
@@ -190,13 +186,8 @@ def run_experiment(
             echo(f"[{run.key}] finished before, skipped")
         else:
             todo.append(run)
-    (exp_dir / "grid.json").write_text(
-        json.dumps(
-            {"runs": [r.key for r in runs], "budget": budget, "config": config},
-            indent=2,
-            default=str,
-        )
-    )
+    atomic_write_json(exp_dir / "grid.json",
+                      {"runs": [r.key for r in runs], "budget": budget, "config": config})
     jobs = [
         (run, run.train_args(exp_dir), str(exp_dir / "logs" / f"{run.key.replace('/', '_')}.log"))
         for run in todo

@@ -18,12 +18,12 @@ import hashlib
 import json
 import shutil
 import time
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from flair_rec.config import read_toml
 from flair_rec.errors import ConfigError, FlairError
 from flair_rec.pipelines.commands import run_flair_rec, set_args
 from flair_rec.utils import atomic_path, atomic_write_json, sha256_file
@@ -179,12 +179,7 @@ class PipelineResult:
 
 def load_pipeline_config(path: Path) -> dict[str, Any]:
     """Read a pipeline TOML; unknown sections are refused with their names."""
-    try:
-        config = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such pipeline config") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    config = read_toml(path)
     unknown = sorted(set(config) - set(STEPS) - {"pipeline"})
     if unknown:
         raise ConfigError(
