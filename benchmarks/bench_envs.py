@@ -12,10 +12,11 @@ or ``python benchmarks/bench_envs.py [--quick]``.
   "nearest representation" heuristic and of the best-item reference (exact
   scan of the catalog), also on the 5 000-item and D = 60 presets and, for
   contrast, with ``complexity="identity"``.
-* MineWorld: steps/s (random actions, made env) and the return of the random
-  policy and of the planner (``flair_rec.envs.mineworld_planner``).
-* Complex Reacher: steps/s next to raw gymnasium ``Reacher-v5`` (both made,
-  random actions; target: ours within 20% of raw) and the random return.
+* MineWorld: steps/s (random actions; made env and ``unwrapped``) and the return
+  of the random policy and of the planner (``flair_rec.envs.mineworld_planner``).
+* Complex Reacher: steps/s next to raw gymnasium ``Reacher-v5`` (random actions;
+  target: ours within 20% of raw), both ``gymnasium.make``-wrapped (order /
+  checker / time-limit wrappers) and ``unwrapped``, and the random return.
 
 Timings are the best of ``repeats`` interleaved runs (least disturbed by other
 load on a shared machine); numpy runs on one thread.
@@ -29,7 +30,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import importlib.util  # noqa: E402
-import json  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from typing import Any  # noqa: E402
@@ -39,6 +39,7 @@ import numpy as np  # noqa: E402
 
 import flair_rec.envs  # noqa: E402,F401 - registers the ids
 from flair_rec.envs import is_available, make_vector  # noqa: E402
+from flair_rec.utils import atomic_write_json  # noqa: E402
 
 RECSIM_USERS = 16
 
@@ -48,6 +49,7 @@ def _best_of(repeats: int, fn: Callable[[], float]) -> float:
 
 
 def _single_env_sps(env: gym.Env, actions: np.ndarray) -> float:
+    """Steps/s of ``env`` over ``actions`` (one per step), resetting on episode end."""
     env.reset(seed=0)
     start = time.perf_counter()
     for action in actions:
@@ -129,8 +131,13 @@ def mineworld(steps: int, episodes: int, repeats: int) -> dict[str, float] | Non
         return None
     env = gym.make("FlairRec/MineWorld-v0")
     actions = np.random.default_rng(0).integers(0, env.action_space.n, size=steps)
+    made_runs, unwrapped_runs = [], []
+    for _ in range(repeats):  # interleaved, so load affects both alike
+        made_runs.append(_single_env_sps(env, actions))
+        unwrapped_runs.append(_single_env_sps(env.unwrapped, actions))
     result = {
-        "steps_per_s": _best_of(repeats, lambda: _single_env_sps(env, actions)),
+        "steps_per_s": max(made_runs),
+        "unwrapped_steps_per_s": max(unwrapped_runs),
         "random_return": _random_return(env, episodes),
     }
     if importlib.util.find_spec("flair_rec.envs.mineworld_planner") is not None:
@@ -152,16 +159,21 @@ def reacher(steps: int, episodes: int, repeats: int) -> dict[str, float] | None:
     rng = np.random.default_rng(0)
     ours_actions = rng.uniform(-1, 1, (steps, *ours.action_space.shape)).astype(np.float32)
     raw_actions = rng.uniform(-1, 1, (steps, 2)).astype(np.float32)
-    ours_runs, raw_runs = [], []
-    for _ in range(repeats):  # interleaved, so load affects both alike
-        raw_runs.append(_single_env_sps(raw, raw_actions))
-        ours_runs.append(_single_env_sps(ours, ours_actions))
-    result = {
-        "steps_per_s": max(ours_runs),
-        "raw_reacher_v5_steps_per_s": max(raw_runs),
-        "random_return": _random_return(ours, episodes),
+    cases = {  # result key -> (env, actions)
+        "raw_reacher_v5_steps_per_s": (raw, raw_actions),
+        "steps_per_s": (ours, ours_actions),
+        "raw_reacher_v5_unwrapped_steps_per_s": (raw.unwrapped, raw_actions),
+        "unwrapped_steps_per_s": (ours.unwrapped, ours_actions),
     }
+    runs: dict[str, list[float]] = {key: [] for key in cases}
+    for _ in range(repeats):  # interleaved, so load affects all alike
+        for key, (env, actions) in cases.items():
+            runs[key].append(_single_env_sps(env, actions))
+    result = {key: max(values) for key, values in runs.items()}
+    result["random_return"] = _random_return(ours, episodes)
     result["speed_vs_raw"] = result["steps_per_s"] / result["raw_reacher_v5_steps_per_s"]
+    result["unwrapped_speed_vs_raw"] = (result["unwrapped_steps_per_s"]
+                                        / result["raw_reacher_v5_unwrapped_steps_per_s"])
     return result
 
 
@@ -215,7 +227,8 @@ def format_table(results: dict[str, Any]) -> str:
     else:
         planner = mine.get("planner_return")
         planner_text = "planner n/a" if planner is None else f"planner {planner:.3f}"
-        lines.append(f"| MineWorld-v0 | {mine['steps_per_s']:,.0f} steps/s | "
+        lines.append(f"| MineWorld-v0 | {mine['steps_per_s']:,.0f} steps/s "
+                     f"({mine['unwrapped_steps_per_s']:,.0f} unwrapped) | "
                      f"{mine['random_return']:.3f} | {planner_text} | |")
     reach = results.get("reacher")
     if reach is None:
@@ -223,8 +236,11 @@ def format_table(results: dict[str, Any]) -> str:
     else:
         lines.append(f"| Reacher-v0 (D = 50) | {reach['steps_per_s']:,.0f} steps/s vs raw "
                      f"Reacher-v5 {reach['raw_reacher_v5_steps_per_s']:,.0f} "
-                     f"({100 * reach['speed_vs_raw']:.0f}%) | {reach['random_return']:.3f} "
-                     f"| | |")
+                     f"({100 * reach['speed_vs_raw']:.0f}%); unwrapped "
+                     f"{reach['unwrapped_steps_per_s']:,.0f} vs "
+                     f"{reach['raw_reacher_v5_unwrapped_steps_per_s']:,.0f} "
+                     f"({100 * reach['unwrapped_speed_vs_raw']:.0f}%) | "
+                     f"{reach['random_return']:.3f} | | |")
     return "\n".join(lines)
 
 
@@ -236,8 +252,7 @@ def main() -> None:
     results = run(quick=args.quick)
     print(format_table(results))
     if args.out_json:
-        with open(args.out_json, "w") as handle:
-            json.dump(results, handle, indent=2)
+        atomic_write_json(args.out_json, results)
 
 
 if __name__ == "__main__":
