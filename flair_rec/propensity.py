@@ -270,13 +270,30 @@ def sample_slates(
     return SlateSample(slate, probability, marginals)
 
 
-def _as_slate(slate: np.ndarray, batch: int) -> np.ndarray:
+def _prepare_given_slate(
+    slate: np.ndarray,
+    candidate_ids: np.ndarray,
+    candidate_scores: np.ndarray,
+    *,
+    epsilon: float,
+    pool: str,
+    num_items: int,
+    exclude: ExcludeLike,
+) -> tuple[_Rows, np.ndarray]:
+    """Checked settings, per-row ranking and the slate as (B, m) int64 (a (B,) slate: m = 1)."""
+    _check_settings(epsilon, pool, num_items)
+    rows = _prepare(
+        candidate_ids, candidate_scores, pool=pool, num_items=num_items, exclude=exclude
+    )
+    batch = rows.ranked.shape[0]
     slate = np.asarray(slate)
     if slate.ndim == 1:
         slate = slate[:, None]
     if slate.ndim != 2 or slate.shape[0] != batch:
         raise UsageError(f"slate must have shape (B={batch}, m), got {slate.shape}")
-    return slate.astype(np.int64, copy=False)
+    slate = slate.astype(np.int64, copy=False)
+    _check_pool(rows, slate.shape[1], pool)
+    return rows, slate
 
 
 def _slate_probability(
@@ -357,12 +374,8 @@ def slate_probability(
 
     A slate with a repeated, excluded or out-of-pool item has probability 0.
     """
-    _check_settings(epsilon, pool, num_items)
-    rows = _prepare(
-        candidate_ids, candidate_scores, pool=pool, num_items=num_items, exclude=exclude
-    )
-    slate = _as_slate(slate, rows.ranked.shape[0])
-    _check_pool(rows, slate.shape[1], pool)
+    rows, slate = _prepare_given_slate(slate, candidate_ids, candidate_scores, epsilon=epsilon,
+                                       pool=pool, num_items=num_items, exclude=exclude)
     return _slate_probability(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
 
 
@@ -381,12 +394,8 @@ def position_marginals(
     Marginal over everything at earlier positions (see the module docstring for the
     chain used); it does not depend on the other items of the given slate.
     """
-    _check_settings(epsilon, pool, num_items)
-    rows = _prepare(
-        candidate_ids, candidate_scores, pool=pool, num_items=num_items, exclude=exclude
-    )
-    slate = _as_slate(slate, rows.ranked.shape[0])
-    _check_pool(rows, slate.shape[1], pool)
+    rows, slate = _prepare_given_slate(slate, candidate_ids, candidate_scores, epsilon=epsilon,
+                                       pool=pool, num_items=num_items, exclude=exclude)
     return _position_marginals(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
 
 
