@@ -14,7 +14,7 @@ from typing import Annotated
 
 import typer
 
-from flair_rec.errors import UsageError
+from flair_rec.errors import FlairError, UsageError
 
 SERVE_CONFIG_ENV = "FLAIR_REC_SERVE_CONFIG"
 
@@ -169,7 +169,8 @@ def serve_command(
                          "writer)")
     settings = {"bundle_dir": str(bundle), "log_dir": None if log_dir is None else str(log_dir),
                 "epsilon": epsilon, "explore_pool": explore_pool, "seed": seed}
-    app = create_app(**settings)  # validates the bundle before binding the port
+    app = create_app(**settings)  # validates the bundle (and log folder) before binding the port
+    _check_bindable(host, port)
     typer.echo(f"serving {bundle} (model {app.state.recommender.manifest.policy_version}) on "
                f"http://{host}:{port} with {workers} worker(s)", err=True)
     options = {"host": host, "port": port, "access_log": access_log, "log_level": "warning",
@@ -180,6 +181,24 @@ def serve_command(
         os.environ[SERVE_CONFIG_ENV] = json.dumps(settings)
         uvicorn.run("flair_rec.serving.app:app_from_env", factory=True, workers=workers,
                     **options)
+
+
+def _check_bindable(host: str, port: int) -> None:
+    """FlairError naming the address when it cannot be bound (in use, no permission, bad host).
+
+    uvicorn would log its own ``ERROR:`` line and exit 3 instead of our one-line error.
+    """
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        family, kind, proto, _, address = infos[0]
+        with socket.socket(family, kind, proto) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does
+            probe.bind(address)
+    except OSError as exc:
+        raise FlairError(f"--host {host} --port {port}: cannot listen there "
+                         f"({exc.strerror or exc})") from None
 
 
 def bench_serve_command(

@@ -204,6 +204,12 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         raise UsageError(f"--epsilon must be in [0, 1], got {epsilon}")
     recommender = Recommender(bundle_dir, explore_pool=explore_pool)
     manifest = recommender.manifest
+    if log_dir is not None:
+        # Fail here, before the server binds its port, not in the lifespan start-up (where
+        # uvicorn would print a traceback): opening a writer creates and checks the folder.
+        from flair_rec.logs import DecisionLogWriter
+
+        DecisionLogWriter(log_dir).close()
     rng = np.random.default_rng(seed)
     state: dict[str, Any] = {"log": None}
 

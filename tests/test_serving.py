@@ -317,3 +317,27 @@ def test_cli_recommend_errors_are_one_line(tiny, tmp_path):
         assert done.stderr.startswith("error: ") and message in done.stderr, done.stderr
         assert len(done.stderr.strip().splitlines()) == 1
     assert callable(main)
+
+
+def test_cli_serve_start_up_errors_are_one_line(tiny, tmp_path):
+    """A bad --log-dir or a busy port: one ``error:`` line and exit 1, before uvicorn starts."""
+    import socket
+
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("")
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        cases = [
+            (["--log-dir", str(not_a_dir / "log")], "cannot create the decision log"),
+            (["--port", str(port)], f"--port {port}: cannot listen there"),
+        ]
+        for extra, message in cases:
+            done = subprocess.run([sys.executable, "-c",
+                                   "from flair_rec.cli.main import main; main()",
+                                   "serve", str(tiny[0]), *extra],
+                                  capture_output=True, text=True, timeout=120)
+            assert done.returncode == 1, done.stderr
+            assert done.stderr.startswith("error: ") and message in done.stderr, done.stderr
+            assert len(done.stderr.strip().splitlines()) == 1, done.stderr
