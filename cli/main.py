@@ -122,6 +122,12 @@ def main(argv: list[str] | None = None) -> None:
         else:
             typer.echo(f"error: {exc.format_message()}", err=True)
         sys.exit(exc.exit_code)
+    except OSError as exc:  # a file the user named cannot be read or written
+        if debug:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        typer.echo(f"error: {where}{exc.strerror or exc}", err=True)
+        sys.exit(1)
     except Exception as exc:  # noqa: BLE001 - last resort: never a traceback without --debug
         if debug:
             raise

@@ -30,8 +30,16 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     A crash mid-write leaves the old file (or nothing) -- never a torn file.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    # On failure, name the file the caller asked for, not the temporary one.
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OSError(exc.errno, f"cannot create its folder {path.parent} ({exc.strerror})",
+                      str(path)) from None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise OSError(exc.errno, f"cannot write there ({exc.strerror})", str(path)) from None
     os.close(fd)
     tmp_path = Path(tmp)
     try:

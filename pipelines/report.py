@@ -22,10 +22,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from flair_rec.errors import FlairError
+from flair_rec.errors import FlairError, LogError
 from flair_rec.utils import atomic_path, atomic_write_text
 
 REFERENCE_FRACTION = 0.8
@@ -59,7 +60,11 @@ def read_curve(run_dir: Path) -> Curve | None:
     path = Path(run_dir) / "episodes.parquet"
     if not path.exists():
         return None
-    table = pq.read_table(path, columns=["global_step", "return", "eval"])
+    try:
+        table = pq.read_table(path, columns=["global_step", "return", "eval"])
+    except (pa.ArrowException, OSError) as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise LogError(f"{path}: not a readable episode log ({reason})") from None
     table = table.filter(pc.equal(table["eval"], True))
     if table.num_rows == 0:
         return None
@@ -97,7 +102,10 @@ def collect_results(exp_dir: Path) -> dict[str, EnvResult]:
         env_result.agents.setdefault(agent, AgentResult(env, agent)).curves[seed] = curve
         summary_path = run_dir / "summary.json"
         if summary_path.exists():
-            summary = json.loads(summary_path.read_text())
+            try:
+                summary = json.loads(summary_path.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                raise FlairError(f"{summary_path}: not valid JSON ({exc})") from None
             random_return = _summary_value(summary, "random_return")
             reference_return = _summary_value(summary, "reference_return")
             if env_result.random_return is None:

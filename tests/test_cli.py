@@ -203,3 +203,15 @@ def test_console_script_has_no_traceback(tmp_path):
     assert proc.returncode == 1
     assert proc.stderr.strip() == (
         f"error: {path}: column 'embedding' row 17 has 29 values, expected 30")
+
+
+def test_unwritable_output_is_one_line_error_naming_it(capsys, tmp_path):
+    """An OSError on a file the user named: ``error: <that file>: ...``, exit 1."""
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    out = blocker / "items.parquet"  # its folder would have to replace a file
+    code, stdout, err = _run_main(capsys, "catalog", "synth", "--items", "10", "--dim", "2",
+                                  "--out", str(out))
+    assert code == 1, (stdout, err)
+    assert err.startswith(f"error: {out}: cannot create its folder {blocker}")
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err + stdout

@@ -10,7 +10,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from flair_rec.errors import ConfigError, FlairError
+from flair_rec.errors import ConfigError, FlairError, LogError
 from flair_rec.pipelines.experiment import expand_grid, run_state
 from flair_rec.pipelines.report import (
     Curve,
@@ -113,3 +113,16 @@ def test_run_state(tmp_path: Path) -> None:
     assert run_state(tmp_path) == "interrupted"
     (tmp_path / "summary.json").write_text(json.dumps({"finished": True}))
     assert run_state(tmp_path) == "finished"
+
+
+def test_report_names_a_corrupt_episode_log_or_summary(tmp_path: Path) -> None:
+    run_dir = tmp_path / "recsim" / "flair" / "seed-0"
+    run_dir.mkdir(parents=True)
+    (run_dir / "episodes.parquet").write_text("junk")
+    with pytest.raises(LogError, match="episodes.parquet: not a readable episode log"):
+        collect_results(tmp_path)
+    pq.write_table(pa.table({"global_step": [1], "return": [1.0], "eval": [True]}),
+                   run_dir / "episodes.parquet")
+    (run_dir / "summary.json").write_text("{")
+    with pytest.raises(FlairError, match="summary.json: not valid JSON"):
+        collect_results(tmp_path)

@@ -63,3 +63,11 @@ def test_load_benchmark_imports_the_script_or_names_it():
     assert callable(module.run) and callable(module.format_table)
     with pytest.raises(UsageError, match="bench_nope.py: benchmark script not found"):
         load_benchmark("bench_nope")
+
+
+def test_atomic_path_errors_name_the_target_not_the_temporary(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(OSError, match="cannot create its folder") as caught:
+        atomic_write_json(blocker / "x.json", {})
+    assert caught.value.filename == str(blocker / "x.json")
