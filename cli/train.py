@@ -113,15 +113,9 @@ def bench_train_command(
     ] = True,
 ) -> None:
     """Env steps/s and updates/s on the RecSim Table 1 preset; extrapolates the full budget."""
-    import importlib.util
+    from flair_rec.utils import load_benchmark
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_train.py"
-    if not path.is_file():
-        raise UsageError(f"{path}: benchmark script not found (run from a source checkout)")
-    spec = importlib.util.spec_from_file_location("bench_train", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_benchmark("bench_train")
     start = time.perf_counter()
     module.main(steps=steps, agents=agents.split(","), threads=threads, profile=profile)
     typer.echo(f"(benchmark wall time {time.perf_counter() - start:.0f} s)")
