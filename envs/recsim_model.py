@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from flair_rec.catalog import nonlinear_item_features
 from flair_rec.errors import ConfigError
 
 COMPLEXITIES = ("identity", "noisy", "nonlinear")
@@ -175,14 +176,7 @@ def derive_features(representations: np.ndarray, complexity: str, *, seed: int,
     if complexity != "nonlinear":
         raise ConfigError(f"RecSim: complexity={complexity!r} is not one of "
                           f"{', '.join(COMPLEXITIES)}")
-    dim = c.shape[1]
-    c_std = (c - c.mean(axis=0)) / np.maximum(c.std(axis=0), 1e-6)
-    w1 = rng.normal(0.0, 1.5 / np.sqrt(dim), size=(dim, hidden))
-    b1 = rng.normal(0.0, 0.5, size=hidden)
-    w2 = rng.normal(0.0, 1.0 / np.sqrt(hidden), size=(hidden, dim))
-    z = np.tanh(c_std @ w1 + b1) @ w2  # (N, D)
-    z = (z - z.mean(axis=0)) / np.maximum(z.std(axis=0), 1e-6)
-    return np.tanh(0.8 * z).astype(np.float32)
+    return nonlinear_item_features(c, seed=seed, hidden=hidden)
 
 
 @dataclass

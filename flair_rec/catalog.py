@@ -107,10 +107,12 @@ class Normalizer:
         return x.copy()
 
     def to_dict(self) -> dict:
+        """JSON-ready ``{"kind", "params"}`` (what index manifests and bundles store)."""
         return {"kind": self.kind, "params": {k: list(v) for k, v in self.params.items()}}
 
     @classmethod
     def from_dict(cls, d: dict) -> Normalizer:
+        """The inverse of :meth:`to_dict`; CatalogError on a malformed record."""
         try:
             kind = d["kind"]
             params = {str(k): [float(v) for v in vs] for k, vs in d.get("params", {}).items()}
@@ -535,6 +537,31 @@ def _read_scalar_column(name: str, col: str, column: pa.ChunkedArray) -> np.ndar
 # ----------------------------------------------------------------------------- synthesis
 
 
+def nonlinear_item_features(
+    representations: np.ndarray, *, seed: int, out_dim: int | None = None, hidden: int = 64
+) -> np.ndarray:
+    """A fixed random non-linear map ``f = g(c)`` of item representations, in (-1, 1).
+
+    ``c`` (N, D) is standardised with its own per-dimension statistics (so any
+    affine normalisation of ``c`` gives the same ``f``), passed through a random
+    2-layer tanh MLP seeded by ``seed``, standardised again and squashed with
+    ``tanh(0.8 z)``. Returns (N, out_dim) float32 (``out_dim`` defaults to D).
+    RecSim uses it for its ``nonlinear`` complexity; ``synthesize_catalog`` for
+    the ``features`` column.
+    """
+    c = np.asarray(representations, dtype=np.float64)  # (N, D)
+    dim = c.shape[1]
+    out_dim = dim if out_dim is None else int(out_dim)
+    rng = np.random.default_rng([seed, 7919])  # independent of any item-generation stream
+    c_std = (c - c.mean(axis=0)) / np.maximum(c.std(axis=0), 1e-6)
+    w1 = rng.normal(0.0, 1.5 / np.sqrt(dim), size=(dim, hidden))
+    b1 = rng.normal(0.0, 0.5, size=hidden)
+    w2 = rng.normal(0.0, 1.0 / np.sqrt(hidden), size=(hidden, out_dim))
+    z = np.tanh(c_std @ w1 + b1) @ w2  # (N, out_dim)
+    z = (z - z.mean(axis=0)) / np.maximum(z.std(axis=0), 1e-6)
+    return np.tanh(0.8 * z).astype(np.float32)
+
+
 def synthesize_catalog(
     num_items: int,
     dim: int,
@@ -577,12 +604,10 @@ def synthesize_catalog(
     embeddings = sub_centres[subcategory]  # (N, D)
     embeddings += 0.25 * rng.standard_normal((num_items, dim), dtype=np.float32)
 
-    feature_centres = rng.standard_normal((num_sub, feature_dim), dtype=np.float32)
-    features = feature_centres[subcategory]  # (N, F)
-    features += 0.3 * rng.standard_normal((num_items, feature_dim), dtype=np.float32)
-    # Squash into (-1, 1) like the user interests, so RecSim's calibrated score
-    # scale applies unchanged (random policy ~7% of the best-item reference).
-    features = np.tanh(0.8 * features)
+    # True attributes: a fixed non-linear function of the embedding (DESIGN §3.1,
+    # "complexity"), so a simulator's users respond to something the agent can
+    # learn from the representation, but not by nearest-neighbour matching.
+    features = nonlinear_item_features(embeddings, seed=seed, out_dim=feature_dim)
 
     popularity = rng.lognormal(0.0, 1.0, size=num_items)
     popularity = (popularity / popularity.max()).astype(np.float32)
@@ -799,6 +824,7 @@ class ItemIndex:
     # -- persistence --------------------------------------------------------------------------
 
     def manifest(self) -> dict:
+        """The ``manifest.json`` record of the index (kind, params, counts, catalog hash)."""
         import faiss
 
         return {
