@@ -127,6 +127,7 @@ def _random_return(env: gym.Env, episodes: int, seed: int = 0) -> float:
 
 
 def mineworld(steps: int, episodes: int, repeats: int) -> dict[str, float] | None:
+    """Steps/s (made and unwrapped), random and planner returns; None without the module."""
     if not is_available("FlairRec/MineWorld-v0"):
         return None
     env = gym.make("FlairRec/MineWorld-v0")
@@ -152,6 +153,7 @@ def mineworld(steps: int, episodes: int, repeats: int) -> dict[str, float] | Non
 
 
 def reacher(steps: int, episodes: int, repeats: int) -> dict[str, float] | None:
+    """Steps/s of ours and raw Reacher-v5 (made and unwrapped), ratios, random return."""
     if not is_available("FlairRec/Reacher-v0"):
         return None
     ours = gym.make("FlairRec/Reacher-v0")
@@ -203,6 +205,7 @@ def run(*, quick: bool = False, echo: Callable[[str], None] = print) -> dict[str
 
 
 def format_table(results: dict[str, Any]) -> str:
+    """The Markdown table of ``benchmarks/RESULTS.md`` from :func:`run`'s figures."""
     speed = results["recsim_speed"]
     lines = [
         "| env | speed | random return | reference return | heuristic return |",

@@ -70,6 +70,7 @@ def build_bundle(work_dir: Path, *, items: int, dim: int, k: int) -> Path:
 
 
 def measure_latency(bundle: Path, requests: int) -> dict:
+    """In-process ``recommend`` latency of one state (p50/p99/mean ms) and of a 256 batch."""
     from flair_rec.serving import Recommender
 
     rec = Recommender(bundle, intra_op_threads=1, faiss_threads=1)
@@ -152,6 +153,7 @@ async def _load(url: str, bodies: list[bytes], duration: float, concurrency: int
 
 
 def measure_http(bundle: Path, *, duration: float, concurrency: int, workers: int) -> dict:
+    """``flair-rec serve`` in a subprocess under ``concurrency`` requests in flight."""
     port = _free_port()
     command = [sys.executable, "-c", "from flair_rec.cli.main import main; main()", "serve",
                str(bundle), "--port", str(port), "--workers", str(workers)]
@@ -193,6 +195,7 @@ def measure_http(bundle: Path, *, duration: float, concurrency: int, workers: in
 def main(*, items: int = 1_000_000, dim: int = 32, k: int = 4, requests: int = 20_000,
          duration: float = 60.0, concurrency: int = 32, workers: int = 1,
          work_dir: Path = Path("bench-output/serve")) -> dict:
+    """Both measurements, printed and written to ``work_dir/results.json``."""
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     bundle = build_bundle(work_dir, items=items, dim=dim, k=k)

@@ -46,9 +46,6 @@ COMMAND_MODULES = [
     "envs",
 ]
 
-_state = {"debug": False}
-
-
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"flair-rec {__version__}")
@@ -62,7 +59,8 @@ def _root(
     ] = False,
     debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks of errors.")] = False,
 ) -> None:
-    _state["debug"] = debug
+    """Declares the global options; ``main`` reads ``--debug`` from argv itself, because it
+    must know it for errors raised while Typer is still parsing."""
 
 
 for _name in COMMAND_MODULES:

@@ -16,8 +16,7 @@ counts on purpose:
 from __future__ import annotations
 
 import os
-
-DEFAULT_THREADS = 1
+import sys
 
 
 def configure_threads(torch_threads: int | None = None, faiss_threads: int = 1) -> None:
@@ -34,22 +33,16 @@ def configure_threads(torch_threads: int | None = None, faiss_threads: int = 1) 
         pass
     if torch_threads is None:
         torch_threads = min(2, cores)
-    import importlib.util
+    # Only touch torch if the caller already uses it: never import it on the serving path.
+    if sys.modules.get("torch") is not None:
+        import torch
 
-    if importlib.util.find_spec("torch") is not None:
-        import sys
-
-        # Only touch torch if the caller already uses it: never import it on
-        # the serving path.
-        if "torch" in sys.modules:
-            import torch
-
-            torch.set_num_threads(max(1, torch_threads))
-            try:
-                torch.set_num_interop_threads(1)
-            except RuntimeError:
-                # Only settable before the first parallel op; keep what is set.
-                pass
+        torch.set_num_threads(max(1, torch_threads))
+        try:
+            torch.set_num_interop_threads(1)
+        except RuntimeError:
+            # Only settable before the first parallel op; keep what is set.
+            pass
 
 
 def onnx_session_options(intra_op_threads: int = 1):

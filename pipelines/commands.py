@@ -20,6 +20,8 @@ from typing import Any
 
 @dataclass(frozen=True)
 class CommandResult:
+    """What one ``flair-rec`` subprocess did: its argv, exit code and captured output."""
+
     args: tuple[str, ...]
     returncode: int
     stdout: str

@@ -55,12 +55,15 @@ class RunSpec:
 
     @property
     def key(self) -> str:
+        """``env/agent/seed-s``: the run's name in logs and outcomes."""
         return f"{self.env}/{self.agent}/seed-{self.seed}"
 
     def folder(self, exp_dir: Path) -> Path:
+        """The run folder ``EXP/<env>/<agent>/seed-<s>``."""
         return Path(exp_dir) / self.env / self.agent / f"seed-{self.seed}"
 
     def train_args(self, exp_dir: Path) -> list[str]:
+        """``flair-rec train`` arguments of the run (``--resume`` when it was interrupted)."""
         args = [
             "train",
             "--env",
@@ -85,12 +88,15 @@ class RunSpec:
 
 @dataclass(frozen=True)
 class RunOutcome:
+    """How one run of the grid ended; ``message`` is the error line of a failed run."""
+
     key: str
     status: str  # "finished" | "skipped" | "failed"
     message: str = ""
 
 
 def load_experiment_config(path: Path) -> dict[str, Any]:
+    """Read an experiment TOML; needs ``[experiment]``, refuses unknown sections by name."""
     config = read_toml(path)
     if "experiment" not in config:
         raise ConfigError(f"{path}: missing [experiment] section")

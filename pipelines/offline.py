@@ -162,6 +162,8 @@ PIPELINE: tuple[Step, ...] = (
 
 @dataclass
 class StepOutcome:
+    """One step of a pipeline run: ran or skipped (unchanged digest), with its timing."""
+
     name: str
     status: str  # "ran" | "skipped"
     seconds: float
@@ -170,10 +172,13 @@ class StepOutcome:
 
 @dataclass
 class PipelineResult:
+    """The outcome of every step of one ``run_pipeline`` call, in step order."""
+
     out_dir: Path
     outcomes: list[StepOutcome] = field(default_factory=list)
 
     def status(self, step: str) -> str:
+        """``"ran"`` or ``"skipped"`` for the step named ``step``."""
         return next(o.status for o in self.outcomes if o.name == step)
 
 

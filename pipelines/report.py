@@ -36,12 +36,14 @@ REFERENCE_FRACTION = 0.8
 class Curve:
     """Evaluation returns of one run: ``returns[i]`` at ``steps[i]``."""
 
-    steps: np.ndarray
-    returns: np.ndarray
+    steps: np.ndarray  # (T,) int64 global steps of the evaluations, increasing
+    returns: np.ndarray  # (T,) float64 mean evaluation return at each step
 
 
 @dataclass
 class AgentResult:
+    """The curves of one agent on one env, one per seed."""
+
     env: str
     agent: str
     curves: dict[int, Curve] = field(default_factory=dict)  # seed -> curve
@@ -49,10 +51,12 @@ class AgentResult:
 
 @dataclass
 class EnvResult:
+    """Every agent's results on one env plus the env's anchors (from the runs' summaries)."""
+
     env: str
     agents: dict[str, AgentResult] = field(default_factory=dict)
-    random_return: float | None = None
-    reference_return: float | None = None
+    random_return: float | None = None  # mean return of the random policy
+    reference_return: float | None = None  # best-item / planner / oracle return
 
 
 def read_curve(run_dir: Path) -> Curve | None:
@@ -137,6 +141,7 @@ def area_under_curve(steps: np.ndarray, returns: np.ndarray) -> float:
 
 
 def steps_to_reach(curve: Curve, target: float) -> int | None:
+    """First evaluation step whose return is >= ``target``; None if never reached."""
     hits = np.nonzero(curve.returns >= target)[0]
     return int(curve.steps[hits[0]]) if len(hits) else None
 
@@ -146,6 +151,7 @@ def _fmt(value: float | None, digits: int = 3) -> str:
 
 
 def render_table(env_result: EnvResult) -> str:
+    """Markdown section of one env: final return, AUC and steps to 80% of the reference."""
     reference = env_result.reference_return
     target = None if reference is None else REFERENCE_FRACTION * reference
     lines = [
@@ -176,6 +182,7 @@ def render_table(env_result: EnvResult) -> str:
 
 
 def plot_env(env_result: EnvResult, out_png: Path) -> None:
+    """Learning curves (mean ± std over seeds on the shared steps) of every agent, as a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -83,6 +83,7 @@ class BundleManifest:
     """Version of flair-rec that wrote the bundle."""
 
     def to_dict(self) -> dict[str, Any]:
+        """The manifest as written to ``manifest.json``."""
         return asdict(self)
 
     @classmethod
