@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from flair_rec.errors import UsageError
 from flair_rec.pipelines.experiment import (
     EXECUTORS,
     expand_grid,
@@ -66,6 +67,8 @@ def experiment_run(
     dry_run: Annotated[bool, typer.Option(help="List the runs and exit.")] = False,
 ) -> None:
     """Run every unfinished run of the grid; finished runs are skipped, interrupted ones resumed."""
+    if executor not in EXECUTORS:
+        raise UsageError(f"--executor {executor!r}: unknown; valid: {', '.join(EXECUTORS)}")
     settings = load_experiment_config(config)
     name = settings["experiment"].get("name", config.stem)
     out = out or Path("runs") / name
@@ -106,5 +109,6 @@ def experiment_report(
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    """Add the ``pipeline`` and ``experiment`` sub-apps to the CLI."""
     app.add_typer(pipeline_app, name="pipeline")
     app.add_typer(experiment_app, name="experiment")

@@ -59,7 +59,7 @@ def train_command(
     out: Annotated[Path | None, typer.Option(
         "--out", help="Run folder (default runs/<env>-<agent>-seed<S>).")] = None,
     config: Annotated[Path | None, typer.Option(
-        "--config", help="TOML file with [run], [env], [agent] tables.")] = None,
+        "--config", help="TOML file with run, env and agent tables (the preset layout).")] = None,
     set_: Annotated[list[str] | None, typer.Option(
         "--set", help="Override: key=value (TOML literal), e.g. agent.k=3, env.num_items=500, "
                       "steps=1000. Repeatable.")] = None,
