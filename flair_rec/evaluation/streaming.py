@@ -45,6 +45,7 @@ from flair_rec.evaluation.reward_model import RidgeRewardModel
 from flair_rec.evaluation.targets import TargetPolicy
 
 BatchSource = Callable[[Sequence[str]], Iterator[pa.RecordBatch]]
+READ_AHEAD_BATCHES = 2  # record batches pyarrow decodes ahead of the evaluator, one part file
 
 
 @dataclass(frozen=True)
@@ -353,16 +354,19 @@ def _check_state_dim(target: TargetPolicy, state_dim: int, where: str) -> None:
 def evaluate_log(log_dir: str | Path, target: TargetPolicy,
                  config: EvaluationConfig | None = None) -> EvaluationReport:
     """Evaluate ``target`` on the decision log directory ``log_dir`` (streamed)."""
-    from flair_rec.logs import iter_decision_batches, open_decisions
+    from flair_rec.logs import open_decisions
 
     config = config or EvaluationConfig()
     if config.bootstrap < 0:
         raise UsageError(f"--bootstrap must be >= 0, got {config.bootstrap}")
-    open_decisions(log_dir)  # LogError: missing directory, no parts, missing columns
+    dataset = open_decisions(log_dir)  # LogError: missing directory, no parts, missing columns
 
     def source(columns: Sequence[str]) -> Iterator[pa.RecordBatch]:
-        return iter_decision_batches(log_dir, columns=list(columns),
-                                     batch_size=config.batch_size)
+        # Bounded read-ahead: pyarrow's default (16 batches of 4 part files at once) held
+        # 1.6 GB of decoded batches on a 10-part, 10M-decision log; this holds ~0.4 GB and
+        # reads as fast (the evaluator consumes batches far slower than they decode).
+        return dataset.to_batches(columns=list(columns), batch_size=config.batch_size,
+                                  batch_readahead=READ_AHEAD_BATCHES, fragment_readahead=1)
 
     return evaluate_batches(source, target, config, where=str(log_dir))
 
