@@ -285,3 +285,26 @@ def test_env_spec_from_real_envs():
     obs, _ = mine.reset(seed=0)
     d = agent.act(obs[None], explore=True)
     mine.step(int(d.actions[0, 0]))
+
+
+@pytest.mark.parametrize("m", [1, 3])
+def test_exact_torch_search_matches_faiss(m):
+    from flair_rec.agents.selection import CandidateRetriever
+
+    rng = np.random.default_rng(0)
+    reps = rng.random((700, 6), dtype=np.float32)
+    spec = EnvSpec(obs_shape=(6,), discrete=True, representations=reps, action_dim=6,
+                   slate_size=m)
+    retriever = CandidateRetriever(spec, AgentConfig(), chunk=64)
+    assert retriever.exact
+    queries = rng.random((100, 4, 6), dtype=np.float32)
+    exact_nearest, exact_knn = retriever.nearest(queries), retriever.neighbours(queries, 5)
+    retriever.exact = False  # through faiss IndexFlatL2
+    np.testing.assert_array_equal(exact_nearest, retriever.nearest(queries))
+    np.testing.assert_array_equal(exact_knn, retriever.neighbours(queries, 5))
+    if m > 1:  # slates get distinct candidates per row
+        assert all(len(set(row)) == 4 for row in exact_nearest.tolist())
+    # brute force
+    distances = ((queries[:, :, None, :] - reps[None, None]) ** 2).sum(-1)  # (B, 4, N)
+    if m == 1:
+        np.testing.assert_array_equal(exact_nearest, distances.argmin(-1))

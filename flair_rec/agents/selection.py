@@ -126,8 +126,11 @@ class CandidateRetriever:
         self.representations = torch.from_numpy(spec.representations)  # (N, D)
         self.index = ItemCatalog.from_arrays(spec.representations).build_index(config.index_kind)
         self.exact = self.index.kind == "flat"
-        self._reps_t = self.representations.T.contiguous()  # (D, N)
-        self._sq_norms = (self.representations**2).sum(dim=1)  # (N,)
+        # [q, 1] @ [-2c; |c|^2] = |c|^2 - 2 q.c ranks items like |q - c|^2 (|q|^2 is constant
+        # per query): one plain matmul, no broadcast add
+        reps = self.representations
+        self._augmented = torch.cat([-2.0 * reps, (reps**2).sum(dim=1, keepdim=True)],
+                                    dim=1).T.contiguous()  # (D + 1, N)
 
     def _search(self, queries: np.ndarray, n: int) -> np.ndarray:
         """``(B, q, D)`` -> ``(B, q, n)`` positions of the n nearest items (L2)."""
@@ -135,14 +138,13 @@ class CandidateRetriever:
             return self.index.search_positions(queries, n)[1].astype(np.int64)
         flat = torch.from_numpy(np.ascontiguousarray(queries, dtype=np.float32)).reshape(
             -1, queries.shape[-1])
+        flat = torch.cat([flat, torch.ones(flat.shape[0], 1)], dim=1)  # (B*q, D + 1)
         out = []
         with torch.no_grad():
             for start in range(0, flat.shape[0], self.chunk):
-                # |c|^2 - 2 q.c ranks items like |q - c|^2 (|q|^2 is constant per query)
-                scores = torch.addmm(self._sq_norms, flat[start : start + self.chunk],
-                                     self._reps_t, alpha=-2.0)  # (chunk, N)
-                if n == 1:
-                    out.append(scores.argmin(dim=1, keepdim=True))
+                scores = flat[start : start + self.chunk] @ self._augmented  # (chunk, N)
+                if n == 1:  # min().indices is ~2x faster than argmin() on CPU
+                    out.append(scores.min(dim=1, keepdim=True).indices)
                 else:
                     out.append(torch.topk(scores, n, dim=1, largest=False).indices)
         return torch.cat(out).numpy().astype(np.int64).reshape(*queries.shape[:-1], n)
