@@ -292,6 +292,8 @@ def run(*, num_decisions: int = 10_000_000, num_items: int = 10_000,
         report = evaluate_log(workdir / "log", target, config)
         seconds = time.perf_counter() - start
         cpu = time.process_time() - cpu
+    # Process high-water mark so far (bundle loading included; the checks below come after).
+    ru_maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     load_after = os.getloadavg()
     echo(f"end to end: {report.num_decisions:,} decisions in {seconds:.1f}s "
          f"(load {load_before[0]:.1f} -> {load_after[0]:.1f})")
@@ -321,7 +323,7 @@ def run(*, num_decisions: int = 10_000_000, num_items: int = 10_000,
             "load_average_before_after": [load_before[0], load_after[0]],
             "timings": report.timings,
             "peak_rss_mib": rss.peak / 2**20,
-            "ru_maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "ru_maxrss_mib": ru_maxrss,
             "estimates": {name: est.to_dict() for name, est in report.estimates.items()},
         },
         "inference_profile": profile,

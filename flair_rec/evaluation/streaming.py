@@ -19,6 +19,8 @@ reward model, estimators, metrics) so that the cost of a large evaluation is vis
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
@@ -28,6 +30,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from flair_rec.errors import LogError, UsageError
 from flair_rec.evaluation.estimators import (
@@ -45,7 +48,7 @@ from flair_rec.evaluation.reward_model import RidgeRewardModel
 from flair_rec.evaluation.targets import TargetPolicy
 
 BatchSource = Callable[[Sequence[str]], Iterator[pa.RecordBatch]]
-READ_AHEAD_BATCHES = 2  # record batches pyarrow decodes ahead of the evaluator, one part file
+READ_AHEAD_BATCHES = 2  # record batches decoded ahead of the evaluator (one reader thread)
 
 
 @dataclass(frozen=True)
@@ -351,6 +354,49 @@ def _check_state_dim(target: TargetPolicy, state_dim: int, where: str) -> None:
                        f"policy ({target.name}) expects {target.state_dim}")
 
 
+def _read_ahead(items: Iterator[Any], depth: int) -> Iterator[Any]:
+    """Iterate ``items`` in a background thread, at most ``depth`` ahead of the consumer.
+
+    Parquet decoding releases the GIL, so reading overlaps the evaluation. Exceptions are
+    re-raised in the consumer; closing the generator early stops the reader.
+    """
+    done = object()
+    buffer: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def put(item: Any) -> bool:
+        while not stop.is_set():
+            try:
+                buffer.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def run() -> None:
+        try:
+            for item in items:
+                if not put(item):
+                    return
+            put(done)
+        except BaseException as exc:  # handed to the consumer
+            put(exc)
+
+    thread = threading.Thread(target=run, name="decision-log-reader", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = buffer.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join()
+
+
 def evaluate_log(log_dir: str | Path, target: TargetPolicy,
                  config: EvaluationConfig | None = None) -> EvaluationReport:
     """Evaluate ``target`` on the decision log directory ``log_dir`` (streamed)."""
@@ -359,14 +405,19 @@ def evaluate_log(log_dir: str | Path, target: TargetPolicy,
     config = config or EvaluationConfig()
     if config.bootstrap < 0:
         raise UsageError(f"--bootstrap must be >= 0, got {config.bootstrap}")
-    dataset = open_decisions(log_dir)  # LogError: missing directory, no parts, missing columns
+    # LogError: missing directory, no parts, a part missing a column or with another type.
+    files = open_decisions(log_dir).files
 
     def source(columns: Sequence[str]) -> Iterator[pa.RecordBatch]:
-        # Bounded read-ahead: pyarrow's default (16 batches of 4 part files at once) held
-        # 1.6 GB of decoded batches on a 10-part, 10M-decision log; this holds ~0.4 GB and
-        # reads as fast (the evaluator consumes batches far slower than they decode).
-        return dataset.to_batches(columns=list(columns), batch_size=config.batch_size,
-                                  batch_readahead=READ_AHEAD_BATCHES, fragment_readahead=1)
+        # Part by part, row group by row group, READ_AHEAD_BATCHES decoded ahead in a thread:
+        # memory is bounded by a few row groups whatever the log's size (the dataset scanner
+        # decoded whole part files ahead: 1.7 GB peak on a 10-part, 10M-decision log).
+        def batches() -> Iterator[pa.RecordBatch]:
+            for path in files:
+                yield from pq.ParquetFile(path).iter_batches(batch_size=config.batch_size,
+                                                             columns=list(columns))
+
+        return _read_ahead(batches(), READ_AHEAD_BATCHES)
 
     return evaluate_batches(source, target, config, where=str(log_dir))
 
