@@ -41,31 +41,21 @@ print(f"{episodes.num_rows} episodes logged, {len(slates)} decision-log parts:",
       ", ".join(slates[:4]), "..." if len(slates) > 4 else "")
 PY
 
-# Export the trained run to a model bundle and recommend from it (no torch on this path).
-RUN=${RUN:-$OUT/run}
-if [ -f "$RUN/checkpoint.pt" ]; then
-  echo "== export: ONNX actor + selection, HNSW/flat index, manifest (parity checked vs torch)"
-  $FLAIR export "$RUN" --out "${BUNDLE:-$OUT/bundle}" --overwrite
-  STATE=$(.venv/bin/python -c "import json,sys; m=json.load(open(sys.argv[1])); print(','.join(['0.1']*m['state_dim']))" \
-    "${BUNDLE:-$OUT/bundle}/manifest.json")
-  echo "== recommend: one slate for a state, excluding items 0 and 1"
-  $FLAIR recommend "${BUNDLE:-$OUT/bundle}" --state "$STATE" --exclude 0,1
-else
-  echo "== export: skipped ($RUN has no checkpoint.pt: the training step did not run)"
-fi
+echo "== 7. export: ONNX actor + selection, faiss index, manifest (parity checked against torch)"
+BUNDLE="$OUT/bundle"
+$FLAIR export "$OUT/run" --out "$BUNDLE" --overwrite
+STATE=$(.venv/bin/python -c "import json,sys; m=json.load(open(sys.argv[1])); print(','.join(['0.1']*m['state_dim']))" \
+  "$BUNDLE/manifest.json")
+echo "== 8. recommend from the bundle (onnxruntime + faiss, no torch): one slate, items 0 and 1 excluded"
+$FLAIR recommend "$BUNDLE" --state "$STATE" --exclude 0,1
 
-# Offline evaluation of the exported bundle on a log it collected with exploration.
-BUNDLE=${BUNDLE:-$OUT/bundle}
-if [ -f "$BUNDLE/manifest.json" ]; then
-  echo "== evaluate: collect an epsilon-mixed log (frozen interests), evaluate the bundle on it"
-  $FLAIR collect "$BUNDLE" --env recsim --catalog "$OUT/items.parquet" --episodes 200 \
-    --epsilon 0.3 --pool candidates --freeze-interests --seed 1 --out "$OUT/eval-log"
-  $FLAIR collect "$BUNDLE" --env recsim --catalog "$OUT/items.parquet" --episodes 200 \
-    --epsilon 0 --freeze-interests --seed 2 --out "$OUT/onpolicy-log"
-  ON_POLICY=$(.venv/bin/python -c "import json,sys; print(json.load(open(sys.argv[1]))['mean_reward'])" \
-    "$OUT/onpolicy-log/collect.json")
-  $FLAIR evaluate --logs "$OUT/eval-log" --policy "$BUNDLE" --estimators ips,snips,dm,dr \
-    --bootstrap 200 --on-policy "$ON_POLICY" --out "$OUT/eval-report.json"
-else
-  echo "== evaluate: skipped ($BUNDLE has no manifest.json: the export step did not run)"
-fi
+echo "== 9. offline evaluation: collect an epsilon-mixed log (frozen interests), evaluate the bundle on it"
+$FLAIR collect "$BUNDLE" --env recsim --catalog "$OUT/items.parquet" --episodes 200 \
+  --epsilon 0.3 --pool candidates --freeze-interests --seed 1 --out "$OUT/eval-log"
+$FLAIR collect "$BUNDLE" --env recsim --catalog "$OUT/items.parquet" --episodes 200 \
+  --epsilon 0 --freeze-interests --seed 2 --out "$OUT/onpolicy-log"
+ON_POLICY=$(.venv/bin/python -c "import json,sys; print(json.load(open(sys.argv[1]))['mean_reward'])" \
+  "$OUT/onpolicy-log/collect.json")
+$FLAIR evaluate --logs "$OUT/eval-log" --policy "$BUNDLE" --estimators ips,snips,dm,dr \
+  --bootstrap 200 --on-policy "$ON_POLICY" --out "$OUT/eval-report.json"
+echo "== done: everything is in $OUT/"
