@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import threading
 from collections.abc import Iterator
 
 import numpy as np
@@ -106,6 +107,20 @@ class SelectionLearner:
         self.optimizer.load_state_dict(state["optimizer"])
 
 
+_BLOCK = 128  # items per block of the exact arg-min
+
+
+def _first_argmin(scores: torch.Tensor) -> torch.Tensor:
+    """Row-wise arg-min ``(c, N')`` -> ``(c,)``, N' a multiple of ``_BLOCK``; the first index
+    of the minimum, like ``argmin``, in about a third of its time on CPU: a vectorised
+    ``amin`` per block, then ``argmin`` over the block minima and inside the winning block."""
+    rows = scores.shape[0]
+    blocks = scores.view(rows, -1, _BLOCK)  # (c, N'/b, b)
+    best = blocks.amin(dim=2).argmin(dim=1)  # (c,) first block holding the row minimum
+    inside = blocks[torch.arange(rows), best].argmin(dim=1)  # (c,)
+    return best * _BLOCK + inside
+
+
 class CandidateRetriever:
     """Queries -> catalog positions over ``spec.representations``.
 
@@ -127,10 +142,19 @@ class CandidateRetriever:
         self.index = ItemCatalog.from_arrays(spec.representations).build_index(config.index_kind)
         self.exact = self.index.kind == "flat"
         # [q, 1] @ [-2c; |c|^2] = |c|^2 - 2 q.c ranks items like |q - c|^2 (|q|^2 is constant
-        # per query): one plain matmul, no broadcast add
+        # per query): one plain matmul, no broadcast add. The columns are padded to whole
+        # blocks of ``_BLOCK`` items with score +inf (never the nearest).
         reps = self.representations
-        self._augmented = torch.cat([-2.0 * reps, (reps**2).sum(dim=1, keepdim=True)],
-                                    dim=1).T.contiguous()  # (D + 1, N)
+        blocks = -(-self.num_items // _BLOCK)
+        augmented = torch.zeros(reps.shape[1] + 1, blocks * _BLOCK)  # (D + 1, N')
+        augmented[:-1, : self.num_items] = -2.0 * reps.T
+        augmented[-1, : self.num_items] = (reps**2).sum(dim=1)
+        augmented[-1, self.num_items :] = float("inf")
+        self._augmented = augmented
+        # one score buffer reused by every search: a fresh (chunk, N) tensor per call costs
+        # more in page faults than the matmul itself
+        self._scores = torch.empty(0)
+        self._lock = threading.Lock()
 
     def _search(self, queries: np.ndarray, n: int) -> np.ndarray:
         """``(B, q, D)`` -> ``(B, q, n)`` positions of the n nearest items (L2)."""
@@ -139,15 +163,21 @@ class CandidateRetriever:
         flat = torch.from_numpy(np.ascontiguousarray(queries, dtype=np.float32)).reshape(
             -1, queries.shape[-1])
         flat = torch.cat([flat, torch.ones(flat.shape[0], 1)], dim=1)  # (B*q, D + 1)
-        out = []
-        with torch.no_grad():
+        out = torch.empty(flat.shape[0], n, dtype=torch.int64)
+        with torch.no_grad(), self._lock:
+            if self._scores.shape[0] < min(self.chunk, flat.shape[0]):
+                self._scores = torch.empty(min(self.chunk, flat.shape[0]),
+                                           self._augmented.shape[1])
             for start in range(0, flat.shape[0], self.chunk):
-                scores = flat[start : start + self.chunk] @ self._augmented  # (chunk, N)
-                if n == 1:  # min().indices is ~2x faster than argmin() on CPU
-                    out.append(scores.min(dim=1, keepdim=True).indices)
+                rows = flat[start : start + self.chunk]
+                scores = self._scores[: rows.shape[0]]  # (c, N')
+                torch.mm(rows, self._augmented, out=scores)
+                if n == 1:
+                    out[start : start + rows.shape[0], 0] = _first_argmin(scores)
                 else:
-                    out.append(torch.topk(scores, n, dim=1, largest=False).indices)
-        return torch.cat(out).numpy().astype(np.int64).reshape(*queries.shape[:-1], n)
+                    out[start : start + rows.shape[0]] = torch.topk(
+                        scores, n, dim=1, largest=False).indices
+        return out.numpy().reshape(*queries.shape[:-1], n)
 
     def nearest(self, queries: np.ndarray) -> np.ndarray:
         """1-NN of every query: ``(B, q, D)`` -> ``(B, q)`` positions, one search call.
