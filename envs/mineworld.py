@@ -156,6 +156,12 @@ class MineWorldEnv(gym.Env):
     (uniform over the placeable types) are drawn too, all from ``np_random``.
     A layout whose goal cannot be reached within ``max_steps`` would be
     re-drawn (it cannot happen with the default sizes; checked cheaply).
+    With ``layout_seed`` set, the agent, goal and mine *cells* are drawn once
+    from that seed and kept for the life of the env; the direction and every
+    mine's type are still re-drawn at each reset (Appendix A: "each time when
+    resetting the environment, the category of each mine will be randomly
+    changed"). A fixed map makes a task learnable in a test budget: with new
+    cells at every reset the agent must generalise over mazes.
 
     ## Episode End
     Terminated when the agent steps onto the goal; truncated after
@@ -164,7 +170,8 @@ class MineWorldEnv(gym.Env):
     ## Arguments
     ``num_tools`` (100; 10 in ``FlairRec/MineWorld-small-v0``), ``num_mines``
     (25), ``action_noise`` (0.05), ``representation_dim`` (4),
-    ``representation_seed`` (0), ``max_steps`` (100).
+    ``representation_seed`` (0), ``max_steps`` (100), ``layout_seed`` (None:
+    new cells at every reset).
     """
 
     metadata = {"render_modes": ["ansi"], "render_fps": 4}
@@ -178,6 +185,7 @@ class MineWorldEnv(gym.Env):
         representation_dim: int = 4,
         representation_seed: int = 0,
         max_steps: int = 100,
+        layout_seed: int | None = None,
         render_mode: str | None = None,
     ) -> None:
         if not 0 <= num_mines <= GRID_SIZE * GRID_SIZE - 2:
@@ -190,6 +198,9 @@ class MineWorldEnv(gym.Env):
             raise ConfigError(f"MineWorld: representation_dim={representation_dim} must be >= 1")
         if max_steps < 1:
             raise ConfigError(f"MineWorld: max_steps={max_steps} must be >= 1")
+        if layout_seed is not None and (isinstance(layout_seed, bool)
+                                        or not isinstance(layout_seed, int) or layout_seed < 0):
+            raise ConfigError(f"MineWorld: layout_seed={layout_seed!r} must be None or an int >= 0")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ConfigError(f"MineWorld: render_mode={render_mode!r} must be None or 'ansi'")
         self.num_tools = num_tools
@@ -198,6 +209,7 @@ class MineWorldEnv(gym.Env):
         self.representation_dim = representation_dim
         self.representation_seed = representation_seed
         self.max_steps = max_steps
+        self.layout_seed = layout_seed
         self.render_mode = render_mode
 
         self.tools = build_toolset(num_tools)
@@ -215,6 +227,10 @@ class MineWorldEnv(gym.Env):
         self.action_representations = self._make_representations()  # (num_actions, D)
 
         n = GRID_SIZE * GRID_SIZE
+        # layout_seed: agent cell, goal cell, then the mine cells, fixed for the env's life
+        self._layout_cells = (
+            None if layout_seed is None else np.random.default_rng(layout_seed).permutation(n)
+        )
         self._mines: list[int] = [-1] * n  # flat cell -> mine id, -1 none
         self._agent = 0
         self._goal = 1
@@ -250,7 +266,7 @@ class MineWorldEnv(gym.Env):
         rng = self.np_random
         n = GRID_SIZE * GRID_SIZE
         for _ in range(_MAX_LAYOUT_DRAWS):
-            cells = rng.permutation(n)
+            cells = rng.permutation(n) if self._layout_cells is None else self._layout_cells
             self._agent = int(cells[0])
             self._goal = int(cells[1])
             self._direction = int(rng.integers(4))

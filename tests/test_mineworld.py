@@ -88,7 +88,8 @@ def test_small_variant_places_only_breakable_mines() -> None:
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{"num_tools": 0}, {"num_tools": 121}, {"num_mines": 63}, {"action_noise": -1.0}]
+    "kwargs", [{"num_tools": 0}, {"num_tools": 121}, {"num_mines": 63}, {"action_noise": -1.0},
+               {"layout_seed": -1}, {"layout_seed": 1.5}]
 )
 def test_bad_arguments(kwargs: dict) -> None:
     with pytest.raises(ConfigError, match="MineWorld"):
@@ -126,6 +127,26 @@ def test_mine_types_redrawn_at_reset() -> None:
     env.reset()
     second = env.mine_grid()
     assert not np.array_equal(first, second)
+
+
+
+def test_layout_seed_fixes_cells_and_redraws_types() -> None:
+    env = MineWorldEnv(num_mines=40, layout_seed=7)
+    grids, cells = [], set()
+    for seed in range(6):
+        env.reset(seed=seed)
+        grids.append(env.mine_grid())
+        cells.add((env.agent_cell, env.goal_cell, tuple(np.flatnonzero(grids[-1] >= 0))))
+    assert len(cells) == 1  # agent, goal and mine cells kept across resets
+    assert len(next(iter(cells))[2]) == 40
+    assert len({g.tobytes() for g in grids}) == 6  # mine types re-drawn at every reset
+    other = MineWorldEnv(num_mines=40, layout_seed=8)
+    other.reset(seed=0)
+    assert (other.agent_cell, other.goal_cell) != next(iter(cells))[:2] or not np.array_equal(
+        other.mine_grid() >= 0, grids[0] >= 0)
+    # the default still draws new cells at every reset
+    free = MineWorldEnv(num_mines=40)
+    assert len({free.reset(seed=s)[0][..., 0].tobytes() for s in range(6)}) == 6
 
 
 # ------------------------------------------------------------------- moves
