@@ -60,7 +60,7 @@ class BatchedLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight)
 
     def forward_member(self, index: int, x: torch.Tensor) -> torch.Tensor:
-        return x @ self.weight[index] + self.bias[index]
+        return torch.addmm(self.bias[index], x, self.weight[index])  # (B, in) -> (B, out)
 
 
 class BatchedMLP(nn.Module):
@@ -344,6 +344,37 @@ class CascadedActor(nn.Module):
         k = summaries.shape[1]
         inputs = torch.cat([features[None].expand(k, -1, -1), summaries.transpose(0, 1)], -1)
         return self.squash(self.actors(inputs)).transpose(0, 1)  # (B, k, D)
+
+    def cascade_detached_prefixes(self, state: torch.Tensor
+                                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The cascade with gradients into each actor's own query only (the actor loss).
+
+        ``q_i = actor_i(s, E(q_<i))`` with the prefix summary ``E(q_<i)`` computed without
+        gradient from the detached earlier queries: the same values as ``forward`` and the
+        same gradients as ``forward_given_prefixes(state, encode_prefixes(forward(state)))``
+        in one pass instead of two. -> queries ``(B, k, D)``, summaries ``(B, k, E)``.
+        """
+        features = self.state_encoder(state)  # (B, F)
+        # member views of the batched weights: one stack in backward instead of k selects
+        weights = [layer.weight.unbind(0) for layer in self.actors.layers]
+        biases = [layer.bias.unbind(0) for layer in self.actors.layers]
+        last = len(weights) - 1
+        queries: list[torch.Tensor] = []
+        summaries: list[torch.Tensor] = []
+        for i in range(self.k):
+            with torch.no_grad():
+                if i == 0:
+                    summary = features.new_zeros(features.shape[0], self.encoder.out_dim)
+                else:
+                    summary = self.encoder(torch.stack(queries, dim=1).detach())  # (B, E)
+            summaries.append(summary)
+            x = torch.cat([features, summary], dim=-1)
+            for layer, (w, b) in enumerate(zip(weights, biases, strict=True)):
+                x = torch.addmm(b[i], x, w[i])
+                if layer < last:
+                    x = torch.relu(x)
+            queries.append(self.squash(x))
+        return torch.stack(queries, dim=1), torch.stack(summaries, dim=1)
 
     def actor_parameters(self) -> list[nn.Parameter]:
         """Parameters trained by the actor loss (everything but the shared list encoder)."""

@@ -86,12 +86,10 @@ class FlairAgent:
         clip_and_step(self.critic_optimizer, critic_losses.sum(), self.critic_params,
                       self.config.grad_clip)
 
-        # actors: actor i ascends critic i given the current (detached) list prefix
-        with torch.no_grad():
-            current = self.actor(state)
-            prefix = self.actor.encoder.encode_prefixes(current)  # (B, k, E)
+        # actors: actor i ascends critic i given the current (detached) list prefix; one
+        # cascade pass gives both the prefix and the queries with their gradients
         with frozen(self.critic):
-            proposed = self.actor.forward_given_prefixes(state, prefix)  # (B, k, D)
+            proposed, prefix = self.actor.cascade_detached_prefixes(state)  # (B,k,D), (B,k,E)
             actor_values = self.critic(state, prefix, proposed)  # (B, k)
             actor_losses = -actor_values.mean(dim=0)  # (k,)
             clip_and_step(self.actor_optimizer, actor_losses.sum(),
