@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 from flair_rec.agents.ddpg_knn import DDPGKnnAgent
-from flair_rec.agents.selection import clip_and_step, frozen
+from flair_rec.agents.selection import adam, clip_and_step, frozen
 from flair_rec.networks import CascadedCritic, initialize
 from flair_rec.replay import Batch
 
@@ -24,8 +24,7 @@ class DDPG2KnnAgent(DDPGKnnAgent):
     def _build_extra(self) -> None:
         self.critic = CascadedCritic(self.spec, self.config, k=1, summary_dim=0)
         initialize(self.critic, self.config.init, self.config.init_std)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(),
-                                                 lr=self.config.critic_lr)
+        self.critic_optimizer = adam(self.critic.parameters(), lr=self.config.critic_lr)
 
     def _update_retrieval(self, state: torch.Tensor, batch: Batch,
                           target: torch.Tensor) -> dict[str, float]:

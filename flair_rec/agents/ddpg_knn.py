@@ -19,7 +19,13 @@ import numpy as np
 import torch
 
 from flair_rec.agents.base import AgentConfig, Decision, EnvSpec
-from flair_rec.agents.selection import RetrievalCore, clip_and_step, flat_state, frozen
+from flair_rec.agents.selection import (
+    RetrievalCore,
+    adam,
+    clip_and_step,
+    flat_state,
+    frozen,
+)
 from flair_rec.networks import CascadedActor, IdentityListEncoder, initialize
 from flair_rec.replay import Batch
 from flair_rec.utils import polyak_update
@@ -44,7 +50,7 @@ class DDPGKnnAgent:
             initialize(self.actor, config.init, config.init_std)
             self._build_extra()
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
+        self.actor_optimizer = adam(self.actor.parameters(), lr=config.actor_lr)
         self.updates = 0
 
     def _build_extra(self) -> None:

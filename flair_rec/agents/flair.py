@@ -27,7 +27,13 @@ import numpy as np
 import torch
 
 from flair_rec.agents.base import AgentConfig, Decision, EnvSpec
-from flair_rec.agents.selection import RetrievalCore, clip_and_step, flat_state, frozen
+from flair_rec.agents.selection import (
+    RetrievalCore,
+    adam,
+    clip_and_step,
+    flat_state,
+    frozen,
+)
 from flair_rec.networks import CascadedActor, CascadedCritic, initialize, make_list_encoder
 from flair_rec.replay import Batch
 from flair_rec.utils import polyak_update
@@ -52,10 +58,10 @@ class FlairAgent:
             initialize(self.actor, config.init, config.init_std)
             initialize(self.critic, config.init, config.init_std)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
-        self.actor_optimizer = torch.optim.Adam(self.actor.actor_parameters(), lr=config.actor_lr)
+        self.actor_optimizer = adam(self.actor.actor_parameters(), lr=config.actor_lr)
         # the shared list encoder is trained by the critic loss
         self.critic_params = list(self.critic.parameters()) + list(encoder.parameters())
-        self.critic_optimizer = torch.optim.Adam(self.critic_params, lr=config.critic_lr)
+        self.critic_optimizer = adam(self.critic_params, lr=config.critic_lr)
         self.updates = 0
 
     # ------------------------------------------------------------------ acting

@@ -60,6 +60,12 @@ def clip_and_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params: 
     optimizer.step()
 
 
+def adam(params, lr: float) -> torch.optim.Optimizer:  # noqa: ANN001 - parameters
+    """Adam with the fused CPU kernel: the same update as the default per-tensor loop, ~3x
+    faster on the k-member weights (it was ~10% of a FLAIR update)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
 def flat_state(obs: np.ndarray | torch.Tensor, state_dim: int) -> torch.Tensor:
     """Observations ``(B, *obs_shape)`` -> float32 ``(B, S)`` tensor."""
     tensor = torch.as_tensor(np.asarray(obs) if not torch.is_tensor(obs) else obs)
@@ -74,7 +80,7 @@ class SelectionLearner:
         self.q = SelectionQNetwork(spec, config)
         initialize(self.q, config.init, config.init_std)
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=config.lr)
+        self.optimizer = adam(self.q.parameters(), lr=config.lr)
 
     @torch.no_grad()
     def td_target(self, rewards: torch.Tensor, terminated: torch.Tensor,
