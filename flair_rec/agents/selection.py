@@ -137,7 +137,7 @@ class CandidateRetriever:
     exact distance ties).
     """
 
-    def __init__(self, spec: EnvSpec, config: AgentConfig, *, chunk: int = 256) -> None:
+    def __init__(self, spec: EnvSpec, config: AgentConfig, *, chunk: int = 64) -> None:
         from flair_rec.catalog import ItemCatalog
 
         assert spec.representations is not None
