@@ -426,17 +426,22 @@ class SelectionQNetwork(nn.Module):
         return self.q(inputs).squeeze(-1)  # (B, n)
 
     def score_catalog(self, state: torch.Tensor, representations: torch.Tensor,
-                      chunk: int = 65_536) -> torch.Tensor:
-        """``(B, S)``, ``(N, D)`` -> ``(B, N)`` without materialising ``(B, N, F + D)``."""
+                      chunk: int = 65_536, *, cache_floats: int = 1 << 18) -> torch.Tensor:
+        """``(B, S)``, ``(N, D)`` -> ``(B, N)`` without materialising ``(B, N, F + D)``.
+
+        ``chunk`` bounds the items per step; steps are further cut so each ``(B, n, H)``
+        hidden block holds at most ``cache_floats`` floats (1 MiB: it stays in cache; a
+        whole-catalog block of 10k items x 256 states was 655 MB of page faults)."""
         features = self.state_encoder(state)  # (B, F)
         first: nn.Linear = self.q[0]
         f_dim = features.shape[1]
         state_part = features @ first.weight[:, :f_dim].T + first.bias  # (B, H)
+        item_part_all = representations @ first.weight[:, f_dim:].T  # (N, H)
         rest = self.q[1:]
+        step = max(1, min(chunk, cache_floats // max(1, state_part.numel())))
         outputs = []
-        for start in range(0, representations.shape[0], chunk):
-            items = representations[start : start + chunk]  # (n, D)
-            item_part = items @ first.weight[:, f_dim:].T  # (n, H)
+        for start in range(0, representations.shape[0], step):
+            item_part = item_part_all[start : start + step]  # (n, H)
             hidden = state_part[:, None, :] + item_part[None]  # (B, n, H)
             outputs.append(rest(hidden).squeeze(-1))
         return torch.cat(outputs, dim=1)
