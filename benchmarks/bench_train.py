@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import cProfile
 import io
+import os
 import pstats
 import shutil
 import tempfile
@@ -111,16 +112,17 @@ def main(steps: int = 1600, agents: list[str] | None = None, threads: int = 1,
           f"{platform.processor() or platform.machine()}")
     print()
     print("| agent | env steps/s | updates/s | act ms / vector step | update ms | other ms "
-          "| 640k-step budget (min) |", flush=True)
-    print("|---|---:|---:|---:|---:|---:|---:|", flush=True)
+          "| 640k-step budget (min) | load avg (1 min) |", flush=True)
+    print("|---|---:|---:|---:|---:|---:|---:|---:|", flush=True)
     results = []
     for name in agents:  # one row as soon as each agent is measured
         r = bench_agent(name, steps, threads, profile=profile and name == "flair")
+        r["load_avg"] = os.getloadavg()[0]  # the machine is shared: figures move with load
         results.append(r)
         verdict = " (target <= 30)" if r["agent"] == "flair" else ""
         print(f"| {r['agent']} | {r['env_steps_per_s']:.0f} | {r['updates_per_s']:.1f} | "
               f"{r['act_ms']:.1f} | {r['update_ms']:.1f} | {r['other_ms']:.1f} | "
-              f"{r['full_budget_min']:.0f}{verdict} |", flush=True)
+              f"{r['full_budget_min']:.0f}{verdict} | {r['load_avg']:.1f} |", flush=True)
     for r in results:
         if "profile" in r:
             print(f"\ncProfile of the {r['agent']} run:\n{r['profile']}")
