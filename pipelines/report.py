@@ -93,6 +93,7 @@ def collect_results(exp_dir: Path) -> dict[str, EnvResult]:
     if not exp_dir.is_dir():
         raise FlairError(f"{exp_dir}: no such experiment folder")
     results: dict[str, EnvResult] = {}
+    anchors: dict[tuple[str, str], list[float]] = {}
     for run_dir in sorted(exp_dir.glob("*/*/seed-*")):
         env, agent = run_dir.parent.parent.name, run_dir.parent.name
         try:
@@ -110,12 +111,21 @@ def collect_results(exp_dir: Path) -> dict[str, EnvResult]:
                 summary = json.loads(summary_path.read_text())
             except (json.JSONDecodeError, UnicodeDecodeError) as exc:
                 raise FlairError(f"{summary_path}: not valid JSON ({exc})") from None
-            random_return = _summary_value(summary, "random_return")
-            reference_return = _summary_value(summary, "reference_return")
-            if env_result.random_return is None:
-                env_result.random_return = random_return
-            if env_result.reference_return is None:
-                env_result.reference_return = reference_return
+            for name, values in (
+                ("random_return", anchors.setdefault((env, "random"), [])),
+                ("reference_return", anchors.setdefault((env, "reference"), [])),
+            ):
+                value = _summary_value(summary, name)
+                if value is not None:
+                    values.append(value)
+    # Each run measures its env's anchors on its own episodes: the report shows their mean.
+    for env, env_result in results.items():
+        random_values, reference_values = (
+            anchors.get((env, "random")),
+            anchors.get((env, "reference")),
+        )
+        env_result.random_return = float(np.mean(random_values)) if random_values else None
+        env_result.reference_return = float(np.mean(reference_values)) if reference_values else None
     if not results:
         raise FlairError(
             f"{exp_dir}: no run with evaluation episodes found (EXP/<env>/<agent>/seed-<s>/)"
