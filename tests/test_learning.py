@@ -1,4 +1,4 @@
-"""Learning tests: tiny configs where the agents must actually learn (marked slow).
+"""Learning tests: tiny configs where the agents must actually learn (default suite).
 
 They use a minimal loop of their own (act -> step -> store -> updates per vector step)
 so that they test the agents, not the training loop. Returns are asserted against the
@@ -109,7 +109,6 @@ RECSIM_CONFIG = AgentConfig(
 )
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("agent_name", ["flair", "dqn-oracle"])
 def test_recsim_closes_half_the_gap(agent_name):
     start = time.perf_counter()
@@ -122,3 +121,62 @@ def test_recsim_closes_half_the_gap(agent_name):
           f"learned {learned:.2f} gap closed {gap:.0%} ({time.perf_counter() - start:.0f}s)")
     assert best_return > random_return + 5.0  # the task is not trivial
     assert gap >= 0.5
+
+
+# MineWorld-small (10 tools = 14 actions, the preset's D = 30 lifted representations) with
+# 10 mines on one fixed map (layout_seed=0: agent (2, 0), goal (4, 4), the mines' types
+# re-drawn at every reset). With new cells at every reset (the paper's setting) nothing
+# learns in a test budget: the agents must generalise over mazes (DQN oracle, no mines at
+# all, 20k steps: 3% of episodes at the goal, random 9%). gamma 0.9 (the route is 6 steps;
+# 0.99 propagated the goal reward too slowly through the no-op tool actions' self-loops),
+# epsilon-greedy over the catalog from 1.0 (random play reaches the goal in ~9% of
+# episodes: that is where the learning signal comes from).
+MINEWORLD = dict(num_mines=10, layout_seed=0, representation_dim=30)
+
+MINEWORLD_CONFIG = AgentConfig(
+    k=4, gamma=0.9, batch_size=64, lr=1e-3, actor_lr=1e-3, critic_lr=1e-3,
+    selection_hidden=(128, 128), actor_hidden=(64, 64, 64), critic_hidden=(64,),
+    encoder_dim=32, query_noise_start=0.2, query_noise_end=0.02, query_noise_decay=9_600,
+    epsilon_start=1.0, epsilon_end=0.02, epsilon_decay=9_600, tau=0.01,
+    exploration_pool="catalog",
+)
+
+
+def mineworld_references(env_kwargs: dict) -> tuple[float, float, float]:
+    """Random policy's return and goal rate, and the optimal planner's mean return."""
+    from flair_rec.envs.mineworld_planner import optimal_return
+
+    rng = np.random.default_rng(7)
+    random_return, random_goal = evaluate(lambda env, obs: rng.integers(0, 14, size=len(obs)),
+                                          "FlairRec/MineWorld-small-v0", env_kwargs)
+    env = flair_rec.envs.make_vector("FlairRec/MineWorld-small-v0", 32, seed=123, **env_kwargs)
+    optimal = float(np.mean([optimal_return(e.unwrapped) for e in env.envs]))
+    env.close()
+    return random_return, float(random_goal.mean()), optimal
+
+
+# FLAIR does not reach the goal reliably here yet (0-100% of episodes by seed and budget:
+# its actors' queries end up nearly state-independent, or saturate in a box corner, so the
+# right move is often not among the k candidates; docs/architecture.md "Agents"). strict:
+# the day it passes, the mark must go.
+FLAIR_MINEWORLD_KNOWN = pytest.mark.xfail(strict=True, reason="FLAIR retrieval on MineWorld "
+                                          "does not learn reliably in a test budget")
+
+
+@pytest.mark.parametrize("agent_name", [
+    "dqn-oracle",
+    pytest.param("flair", marks=[pytest.mark.slow, FLAIR_MINEWORLD_KNOWN]),
+])
+def test_mineworld_reaches_the_goal(agent_name):
+    start = time.perf_counter()
+    random_return, random_goal, optimal = mineworld_references(MINEWORLD)
+    agent = train(agent_name, "FlairRec/MineWorld-small-v0", MINEWORLD, MINEWORLD_CONFIG,
+                  steps=24_000, num_envs=8)
+    learned, ended = evaluate(agent_policy(agent, agent.spec), "FlairRec/MineWorld-small-v0",
+                              MINEWORLD)
+    print(f"{agent_name}: random {random_return:.2f} (goal {random_goal:.0%}) optimal "
+          f"{optimal:.2f} learned {learned:.2f} goal {ended.mean():.0%} "
+          f"({time.perf_counter() - start:.0f}s)")
+    assert random_goal < 0.25  # the task is not trivial
+    assert ended.mean() > 0.5
+    assert learned > random_return + 4.0
