@@ -311,7 +311,10 @@ def _drop_empty_concat_operands(path: Path, feeds: dict[str, np.ndarray]) -> Non
     names = sorted({name for node in concats for name in node.input})
     if not names:
         return
-    values = ReferenceEvaluator(model).run(names, feeds)
+    # Only the operands' shapes matter here; the reference evaluator's float
+    # overflow in saturated sigmoids (random export inputs) is harmless noise.
+    with np.errstate(over="ignore", invalid="ignore"):
+        values = ReferenceEvaluator(model).run(names, feeds)
     empty = {name for name, value in zip(names, values, strict=True) if value.size == 0}
     changed = False
     for node in concats:
