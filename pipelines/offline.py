@@ -30,6 +30,7 @@ from flair_rec.utils import atomic_path, atomic_write_json, sha256_file
 
 STEPS = ("catalog", "validate", "index", "train", "export", "collect", "evaluate")
 DIGEST_FILE = "step.json"
+CATALOG_FILE = "items.parquet"
 
 
 class PipelineError(FlairError):
@@ -47,8 +48,13 @@ class Step:
     build_args: Callable[[dict[str, Any], dict[str, Path]], list[str] | Callable[[], None]]
 
 
+def _catalog_file(dirs: dict[str, Path]) -> Path:
+    """The pipeline's one catalog file, read by every later step."""
+    return dirs["catalog"] / CATALOG_FILE
+
+
 def _catalog_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
-    out = dirs["catalog"] / "items.parquet"
+    out = _catalog_file(dirs)
     if "path" in settings:
         # A user catalog: copied in, so the run folder holds every input it used.
         return lambda: _copy_catalog(Path(settings["path"]), out)
@@ -74,14 +80,14 @@ def _copy_catalog(source: Path, out: Path) -> None:
 
 
 def _validate_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
-    return ["catalog", "validate", str(dirs["catalog"] / "items.parquet")]
+    return ["catalog", "validate", str(_catalog_file(dirs))]
 
 
 def _index_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
     return [
         "catalog",
         "index",
-        str(dirs["catalog"] / "items.parquet"),
+        str(_catalog_file(dirs)),
         "--out",
         str(dirs["index"]),
         "--kind",
@@ -93,7 +99,7 @@ def _train_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
     args = [
         "train",
         "--catalog",
-        str(dirs["catalog"] / "items.parquet"),
+        str(_catalog_file(dirs)),
         "--agent",
         str(settings.get("agent", "flair")),
         "--steps",
@@ -118,7 +124,7 @@ def _collect_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
         "--env",
         "recsim",
         "--catalog",
-        str(dirs["catalog"] / "items.parquet"),
+        str(_catalog_file(dirs)),
         "--episodes",
         str(settings.get("episodes", 50)),
         "--epsilon",
@@ -150,7 +156,7 @@ def _evaluate_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]
 
 
 PIPELINE: tuple[Step, ...] = (
-    Step("catalog", (), ("items.parquet",), _catalog_args),
+    Step("catalog", (), (CATALOG_FILE,), _catalog_args),
     Step("validate", ("catalog",), (), _validate_args),
     Step("index", ("catalog",), ("index.faiss", "manifest.json"), _index_args),
     Step("train", ("catalog",), ("summary.json",), _train_args),
