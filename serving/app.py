@@ -22,8 +22,9 @@ import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
+from pydantic_core import to_json
 
 from flair_rec import __version__
 from flair_rec.errors import FlairError, UsageError
@@ -259,7 +260,7 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         return info
 
     @app.post("/v1/recommend", response_model=RecommendResponse)
-    async def recommend(request: RecommendRequest) -> dict[str, Any]:
+    async def recommend(request: RecommendRequest) -> Response:
         """Slate(s) for one state or a batch of states."""
         if (request.state is None) == (request.states is None):
             raise UsageError("give exactly one of 'state' or 'states'")
@@ -284,7 +285,11 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         rec = recommender.recommend(states, m, exclude, epsilon=epsilon, rng=rng)
         if state["log"] is not None:
             state["log"].add(states, rec)
-        return _response(rec, batched, manifest.policy_version, manifest.index_version)
+        # Serialised here (pydantic-core's JSON encoder): FastAPI would otherwise re-validate
+        # the body against RecommendResponse, which documents it in the OpenAPI schema.
+        return Response(to_json(_response(rec, batched, manifest.policy_version,
+                                          manifest.index_version)),
+                        media_type="application/json")
 
     app.add_middleware(_BodyLimit, max_bytes=max_body_bytes)
     return app

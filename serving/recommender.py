@@ -27,6 +27,7 @@ Never imports torch (tested in a process where ``import torch`` fails).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -179,23 +180,32 @@ class Recommender:
         neighbour_ids = neighbour_ids.reshape(batch, q, fetch)
         candidate_ids = self._candidates(neighbour_ids, excluded, m)  # (B, K), -1 padded
         valid = candidate_ids >= 0
-        candidate_pos = self.positions(np.where(valid, candidate_ids, self.item_ids[0]))
+        padded = not valid.all()
+        candidate_pos = self.positions(np.where(valid, candidate_ids, self.item_ids[0])
+                                       if padded else candidate_ids)
         items = self.representations[candidate_pos]  # (B, K, D)
-        candidate_scores = self._selection.run(
-            [self._sel_output], {self._sel_state: states, self._sel_items: items})[0]
-        candidate_scores = np.where(valid, candidate_scores, -np.inf).astype(np.float32)
+        candidate_scores = np.asarray(self._selection.run(
+            [self._sel_output], {self._sel_state: states, self._sel_items: items})[0],
+            dtype=np.float32)
+        if padded:
+            candidate_scores = np.where(valid, candidate_scores, np.float32(-np.inf))
 
         if epsilon > 0:
             return self._explore(states, candidate_ids, candidate_scores, m, float(epsilon),
                                  rng, excluded)
         # Greedy: top-m by score; ties go to the earlier candidate.
         if m == 1:
-            order = np.argmax(candidate_scores, axis=1)[:, None]  # (B, 1), first max wins
+            rows = np.arange(batch)
+            best = np.argmax(candidate_scores, axis=1)  # first max wins
+            slate_ids = candidate_ids[rows, best][:, None]
+            slate_scores = candidate_scores[rows, best][:, None]
         else:
             order = np.argsort(-candidate_scores, axis=1, kind="stable")[:, :m]  # (B, m)
+            slate_ids = np.take_along_axis(candidate_ids, order, axis=1)
+            slate_scores = np.take_along_axis(candidate_scores, order, axis=1)
         return Recommendation(
-            item_ids=np.take_along_axis(candidate_ids, order, axis=1),
-            scores=np.take_along_axis(candidate_scores, order, axis=1),
+            item_ids=slate_ids,
+            scores=slate_scores,
             candidate_ids=candidate_ids,
             candidate_scores=candidate_scores,
             slate_pscore=np.ones(batch, dtype=np.float64),
@@ -331,14 +341,25 @@ def _check_shape(path: Path, name: str, shape: list, expected: list) -> None:
                               f"(None = any)")
 
 
+@functools.lru_cache(maxsize=8)
+def _earlier_mask(width: int) -> np.ndarray:
+    return np.tri(width, width, -1, dtype=bool)
+
+
 def _dedupe_rows(candidates: np.ndarray) -> np.ndarray:
-    """Drop repeated ids in each row (first occurrence kept); compact valid ids to the left."""
-    order = np.argsort(candidates, axis=1, kind="stable")
-    sorted_ids = np.take_along_axis(candidates, order, axis=1)
-    repeated = np.zeros_like(sorted_ids, dtype=bool)
-    repeated[:, 1:] = sorted_ids[:, 1:] == sorted_ids[:, :-1]
-    duplicate = np.empty_like(repeated)
-    np.put_along_axis(duplicate, order, repeated, axis=1)
+    """Drop repeated ids in each row (first occurrence kept); compact valid ids to the left.
+
+    ``K`` is small (the candidate list length), so an all-pairs comparison is cheaper
+    than sorting; rows without repeats (the common case) are returned as they are.
+    """
+    if candidates.shape[0] == 1:  # one user per request: a set is cheaper than any array op
+        row = candidates[0].tolist()
+        if min(row) >= 0 and len(set(row)) == len(row):
+            return candidates
+    earlier = _earlier_mask(candidates.shape[1])  # [j, i]: i < j
+    duplicate = ((candidates[:, :, None] == candidates[:, None, :]) & earlier).any(axis=2)
+    if not duplicate.any() and (candidates >= 0).all():
+        return candidates
     candidates = np.where(duplicate, -1, candidates)
     keep_order = np.argsort(candidates < 0, axis=1, kind="stable")
     return np.take_along_axis(candidates, keep_order, axis=1)

@@ -341,3 +341,16 @@ def test_cli_serve_start_up_errors_are_one_line(tiny, tmp_path):
             assert done.returncode == 1, done.stderr
             assert done.stderr.startswith("error: ") and message in done.stderr, done.stderr
             assert len(done.stderr.strip().splitlines()) == 1, done.stderr
+
+
+@pytest.mark.parametrize("rows", [
+    [[3, 3, 1, -1]], [[1, 2, 3, 4]], [[5, -1, 5, 2]], [[-1, 4, -1, 3]], [[7, 7, 7, 7]],
+    [[3, 3, 1, -1], [1, 2, 3, 4], [5, -1, 5, 2], [-1, -1, -1, -1], [-1, 4, -1, 3]],
+])
+def test_dedupe_rows_keeps_first_occurrences_in_order(rows):
+    from flair_rec.serving.recommender import _dedupe_rows
+
+    got = _dedupe_rows(np.asarray(rows, dtype=np.int64))
+    for row, out in zip(rows, got.tolist(), strict=True):
+        kept = list(dict.fromkeys(c for c in row if c >= 0))  # first occurrences, in order
+        assert out == kept + [-1] * (len(row) - len(kept))
