@@ -164,9 +164,6 @@ def serve_command(
         raise UsageError(f"--workers {workers}: must be >= 1")
     if not 1 <= port <= 65535:
         raise UsageError(f"--port {port}: must be in 1..65535")
-    if workers > 1 and log_dir is not None:
-        raise UsageError("--log-dir needs --workers 1 (parts of one log directory have one "
-                         "writer)")
     settings = {"bundle_dir": str(bundle), "log_dir": None if log_dir is None else str(log_dir),
                 "epsilon": epsilon, "explore_pool": explore_pool, "seed": seed}
     app = create_app(**settings)  # validates the bundle (and log folder) before binding the port

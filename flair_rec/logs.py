@@ -227,6 +227,11 @@ class DecisionLogWriter:
     name) only when closed -- by rollover, :meth:`close_part` (checkpoints) or
     :meth:`close`. ``start_part=None`` continues after the highest existing part
     (resume); an explicit ``start_part`` refuses to overwrite an existing part.
+
+    ``shared=True``: several writers (e.g. the worker processes of one server) append to
+    the same directory. Each new part claims the lowest free index from its start by
+    creating its temp file exclusively (``O_EXCL``), and skips indices whose temp or
+    final file another writer holds, so parts never collide or overwrite each other.
     """
 
     def __init__(
@@ -236,6 +241,7 @@ class DecisionLogWriter:
         rows_per_part: int = 100_000,
         row_group_size: int = 10_000,
         start_part: int | None = None,
+        shared: bool = False,
     ) -> None:
         if rows_per_part < 1 or row_group_size < 1:
             raise LogError(
@@ -249,6 +255,7 @@ class DecisionLogWriter:
             raise LogError(f"{self.directory}: cannot create the decision log: {exc}") from None
         self.rows_per_part = int(rows_per_part)
         self.row_group_size = int(row_group_size)
+        self.shared = bool(shared)
         existing = list_parts(self.directory)
         if start_part is None:
             start_part = _part_index(existing[-1]) + 1 if existing else 0
@@ -337,9 +344,12 @@ class DecisionLogWriter:
     def _flush(self, rows: int) -> None:
         table = pa.Table.from_batches(self._buffer, schema=DECISION_SCHEMA)
         if self._writer is None:
-            final = self.directory / part_name(self._next_index)
-            if final.exists():
-                raise LogError(f"{final}: part already exists; refusing to overwrite it")
+            if self.shared:
+                self._claim_index()
+            else:
+                final = self.directory / part_name(self._next_index)
+                if final.exists():
+                    raise LogError(f"{final}: part already exists; refusing to overwrite it")
             self._writer = pq.ParquetWriter(
                 self.directory / _temp_name(self._next_index), DECISION_SCHEMA
             )
@@ -348,6 +358,23 @@ class DecisionLogWriter:
         self._buffer = rest.to_batches() if rest.num_rows else []
         self._buffered = rest.num_rows
         self._written += rows
+
+
+    def _claim_index(self) -> None:
+        """Shared mode: make ``_next_index`` an index no other writer holds or has closed."""
+        while True:
+            temp = self.directory / _temp_name(self._next_index)
+            try:
+                os.close(os.open(temp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+            except FileExistsError:  # another writer's open part
+                self._next_index += 1
+                continue
+            # Checked after the claim: a writer that closed this index renamed its temp away.
+            if (self.directory / part_name(self._next_index)).exists():
+                temp.unlink()
+                self._next_index += 1
+                continue
+            return
 
 
 def prune_parts(directory: str | os.PathLike, keep: Iterable[str]) -> None:

@@ -12,6 +12,7 @@ uvicorn) writes the rest and closes the part file.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from contextlib import asynccontextmanager
@@ -74,7 +75,10 @@ class _DecisionLog:
                  epsilon: float, flush_rows: int = LOG_FLUSH_ROWS) -> None:
         from flair_rec.logs import DecisionLogWriter
 
-        self.writer = DecisionLogWriter(directory)
+        # shared: with --workers N every worker process appends parts to the same folder
+        self.writer = DecisionLogWriter(directory, shared=True)
+        # request ids unique across workers: process id x 2^32 + request number in the process
+        self.request_base = os.getpid() << 32
         self.provenance = (run_id, policy_version, index_version)
         self.epsilon = epsilon
         self.flush_rows = flush_rows
@@ -86,9 +90,10 @@ class _DecisionLog:
         now = time.time()  # seconds since the epoch (the log converts to timestamp[us])
         with self.lock:
             self.requests += 1
+            request_id = self.request_base + self.requests
             for b in range(len(rec)):
                 valid = rec.candidate_ids[b] >= 0
-                self.rows.append((now, self.requests, b, states[b], rec.candidate_ids[b][valid],
+                self.rows.append((now, request_id, b, states[b], rec.candidate_ids[b][valid],
                                   rec.candidate_scores[b][valid], rec.item_ids[b],
                                   float(rec.slate_pscore[b]), rec.pscore_item_position[b]))
             if len(self.rows) >= self.flush_rows:
@@ -106,7 +111,7 @@ class _DecisionLog:
             "policy_version": [policy_version] * n,
             "index_version": [index_version] * n,
             "timestamp": np.asarray(columns[0], dtype=np.float64),
-            "episode_id": np.asarray(columns[1], dtype=np.int64),  # request number
+            "episode_id": np.asarray(columns[1], dtype=np.int64),  # request id
             "step": np.zeros(n, dtype=np.int32),
             "env_index": np.asarray(columns[2], dtype=np.int32),  # row in the request
             "state": np.stack(columns[3]).astype(np.float32),  # (n, S)

@@ -158,10 +158,45 @@ def test_http_end_to_end(served):
 def test_serve_refuses_bad_settings(tmp_path):
     cases = [
         (["serve", str(tmp_path / "missing")], "not a bundle directory"),
-        (["serve", str(tmp_path), "--workers", "2", "--log-dir", str(tmp_path / "l")],
-         "--log-dir needs --workers 1"),
+        (["serve", str(tmp_path), "--workers", "0"], "--workers 0: must be >= 1"),
     ]
     for argv, message in cases:
         done = subprocess.run([sys.executable, "-c", "from flair_rec.cli.main import main; main()",
                                *argv], capture_output=True, text=True, timeout=60)
         assert done.returncode in (1, 2) and message in done.stderr, done.stderr
+
+
+def test_two_workers_log_every_slate_to_one_folder(tmp_path):
+    # --workers 2: both processes append parts to the same decision log; SIGTERM to the
+    # supervisor flushes both, and every served slate is there exactly once.
+    path, *_ = make_tiny_bundle(tmp_path / "bundle", m=1)
+    port, log_dir = free_port(), tmp_path / "log"
+    process = subprocess.Popen(
+        [sys.executable, "-c", "from flair_rec.cli.main import main; main()", "serve", str(path),
+         "--port", str(port), "--log-dir", str(log_dir), "--workers", "2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        wait_healthy(base, process)
+        time.sleep(2.0)  # both workers up
+        states = random_states(60, seed=12)
+        served = []
+        for state in states:  # a fresh connection each: uvicorn's workers share the socket
+            with httpx.Client(base_url=base, timeout=10.0) as client:
+                response = client.post("/v1/recommend", json={"state": state.tolist()})
+            assert response.status_code == 200, response.text
+            served.append(response.json()["items"])
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) in (0, -signal.SIGTERM)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    table = open_decisions(log_dir).to_table()
+    assert table.num_rows == len(states)
+    ids = table.column("episode_id").to_pylist()
+    assert len(set(ids)) == len(ids)  # request ids unique across the workers
+    logged = sorted(zip([tuple(np.round(s, 5)) for s in table.column("state").to_pylist()],
+                        table.column("slate_ids").to_pylist(), strict=True))
+    want = sorted(zip([tuple(np.round(s, 5)) for s in states.tolist()], served, strict=True))
+    assert logged == want

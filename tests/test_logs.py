@@ -138,6 +138,24 @@ def test_part_rollover_and_row_groups(tmp_path: Path) -> None:
     assert not [name for name in os.listdir(tmp_path) if name.endswith(".tmp")]
 
 
+def test_shared_writers_claim_distinct_parts(tmp_path: Path) -> None:
+    # Two writers on one folder (the server's worker processes), parts opened and closed
+    # interleaved: no part is overwritten, every row is readable once.
+    first = DecisionLogWriter(tmp_path, rows_per_part=5, row_group_size=5, shared=True)
+    second = DecisionLogWriter(tmp_path, rows_per_part=5, row_group_size=5, shared=True)
+    first.write(_columns(3, start=0))  # row group not flushed yet: no part claimed
+    second.write(_columns(5, start=100))  # claims part 0, closes it
+    first.write(_columns(4, start=3))  # claims part 1 (0 is taken), closes it, opens 2
+    second.write(_columns(2, start=105))  # claims part 3 (2 is open in `first`)
+    first.close()
+    second.close()
+    assert sorted(first.written_parts + second.written_parts) == list_parts(tmp_path)
+    assert len(list_parts(tmp_path)) == 4
+    ids = sorted(open_decisions(tmp_path).to_table().column("episode_id").to_pylist())
+    assert ids == [*range(7), *range(100, 107)]
+    assert not [name for name in os.listdir(tmp_path) if name.endswith(".tmp")]
+
+
 def test_close_part_for_checkpoints_and_resume_continues(tmp_path: Path) -> None:
     writer = DecisionLogWriter(tmp_path, rows_per_part=100, row_group_size=50)
     assert writer.close_part() is None  # nothing written yet
