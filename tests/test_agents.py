@@ -141,6 +141,21 @@ def test_flair_update_moves_only_what_it_should(encoder):
     assert not any(_changed(selection, agent.core.selection.q.parameters()))
 
 
+@pytest.mark.parametrize("kind", ["m1", "slate", "grid"])
+def test_flair_selection_anchor_pulls_queries_onto_items(kind):
+    # the anchor is the selection Q's best item near each query; with the critics and the
+    # selection Q frozen, a strong anchor shrinks the query -> anchor distance
+    agent, spec = _agent("flair", kind, lr=0.0, critic_lr=0.0, actor_lr=1e-2,
+                         selection_anchor=100.0)
+    batch = _batch(agent, spec)
+    distances = [agent.update(batch)["charts/anchor_distance"] for _ in range(100)]
+    assert distances[-1] < 0.5 * distances[0]
+    off, spec = _agent("flair", kind, selection_anchor=0.0)
+    assert "charts/anchor_distance" not in off.update(_batch(off, spec))
+    with pytest.raises(ConfigError, match="agent.selection_anchor"):
+        AgentConfig(selection_anchor=-1.0)
+
+
 @pytest.mark.parametrize("name", ["ddpg-knn", "ddpg2-knn"])
 def test_knn_actor_is_trained_through_its_critic(name):
     agent, spec = _agent(name, "m1", lr=0.0, critic_lr=0.0)

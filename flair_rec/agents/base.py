@@ -246,6 +246,14 @@ class AgentConfig:
     """DQN oracle: catalog items scored per chunk (bounds memory of whole-catalog scoring)."""
     grad_clip: float = 10.0
     """Max global gradient norm of every optimiser step (0 = no clipping)."""
+    selection_anchor: float = 1.0
+    """FLAIR, discrete envs: weight of the selection anchor in actor i's loss, the squared
+    distance from its query to the item the selection Q ranks best among the
+    ``anchor_neighbours`` nearest items of the query, items retrieved by actors < i
+    excluded. It keeps queries on the item manifold and their candidates on the selection
+    Q's choice (critic alone: queries saturate in a box corner). 0 = the paper's actor loss."""
+    anchor_neighbours: int = 16
+    """FLAIR: nearest items of each query the selection anchor ranks (at least k are used)."""
 
     def __post_init__(self) -> None:
         checks = [
@@ -263,6 +271,8 @@ class AgentConfig:
             ("epsilon_end", 0.0 <= self.epsilon_end <= 1.0, self.epsilon_end),
             ("query_noise_start", self.query_noise_start >= 0.0, self.query_noise_start),
             ("query_noise_end", self.query_noise_end >= 0.0, self.query_noise_end),
+            ("selection_anchor", self.selection_anchor >= 0.0, self.selection_anchor),
+            ("anchor_neighbours", self.anchor_neighbours >= 1, self.anchor_neighbours),
         ]
         for name, ok, value in checks:
             if not ok:

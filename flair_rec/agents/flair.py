@@ -14,7 +14,12 @@ Update, top to bottom:
 3. every critic i regresses the same ``y`` (as in cascaded DQN) on the stored,
    executed queries of the list;
 4. actor i ascends critic i, with the list prefix ``q_<i`` from the current actors
-   (detached), all k actors and critics in one batched op;
+   (detached), all k actors and critics in one batched op; in discrete envs its loss also
+   holds the *selection anchor* ``w * |q_i - c*_i|^2``, ``c*_i`` the item the selection Q
+   ranks best among the nearest items of ``q_i`` that are not the 1-NN of an earlier
+   query (``selection_anchor``; 0 = the paper's loss). With the critic alone the queries
+   ran into a corner of the sigmoid box on MineWorld, where their gradient vanished and
+   the candidates froze without the move the selection Q preferred;
 5. polyak update of the target cascade (the critics need no targets: their target is
    the selection's).
 """
@@ -98,6 +103,10 @@ class FlairAgent:
             proposed, prefix = self.actor.cascade_detached_prefixes(state)  # (B,k,D), (B,k,E)
             actor_values = self.critic(state, prefix, proposed)  # (B, k)
             actor_losses = -actor_values.mean(dim=0)  # (k,)
+            if self.config.selection_anchor > 0 and self.spec.discrete:
+                anchor = self._anchor_distances(state, proposed)  # (k,)
+                actor_losses = actor_losses + self.config.selection_anchor * anchor
+                metrics["charts/anchor_distance"] = float(anchor.detach().mean())
             clip_and_step(self.actor_optimizer, actor_losses.sum(),
                           self.actor.actor_parameters(), self.config.grad_clip)
         polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.config.tau)
@@ -109,6 +118,28 @@ class FlairAgent:
             metrics[f"losses/actor_{i}"] = value
         metrics["charts/critic_mean"] = float(predicted.detach().mean())
         return metrics
+
+    def _anchor_distances(self, state: torch.Tensor, proposed: torch.Tensor) -> torch.Tensor:
+        """Mean squared distance ``(k,)`` from each query ``proposed (B, k, D)`` to its
+        anchor: the best item by selection Q among the query's n nearest items, skipping
+        the 1-NN of every earlier query of the row (so the anchors of a row differ)."""
+        batch, k, dim = proposed.shape
+        n = min(self.spec.num_items, max(self.config.anchor_neighbours, k))  # n >= k: one free
+        retriever = self.core.retriever
+        assert retriever is not None
+        with torch.no_grad():
+            positions = torch.from_numpy(
+                retriever.neighbours(proposed.detach().numpy(), n)).reshape(batch, k, n)
+            items = retriever.items(positions.reshape(batch, k * n))  # (B, k*n, D)
+            scores = self.core.selection.q(state, items).reshape(batch, k, n)
+            nearest = positions[:, :, 0]  # (B, k) each query's 1-NN
+            taken = torch.zeros(batch, k, n, dtype=torch.bool)
+            for i in range(1, k):  # k is small; vectorised over the batch
+                taken[:, i] = (positions[:, i, :, None] == nearest[:, None, :i]).any(-1)
+            best = scores.masked_fill(taken, float("-inf")).argmax(dim=-1)  # (B, k)
+            anchors = items.reshape(batch, k, n, dim).gather(
+                2, best[:, :, None, None].expand(-1, -1, 1, dim))[:, :, 0]  # (B, k, D)
+        return ((proposed - anchors) ** 2).sum(dim=-1).mean(dim=0)
 
     # ------------------------------------------------------------------ state
 
