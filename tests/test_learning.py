@@ -155,23 +155,20 @@ def mineworld_references(env_kwargs: dict) -> tuple[float, float, float]:
     return random_return, float(random_goal.mean()), optimal
 
 
-# FLAIR does not reach the goal reliably here yet (0-100% of episodes by seed and budget:
-# its actors' queries end up nearly state-independent, or saturate in a box corner, so the
-# right move is often not among the k candidates; docs/architecture.md "Agents"). strict:
-# the day it passes, the mark must go.
-FLAIR_MINEWORLD_KNOWN = pytest.mark.xfail(strict=True, reason="FLAIR retrieval on MineWorld "
-                                          "does not learn reliably in a test budget")
-
-
+# FLAIR reaches the goal here only with its selection anchor (AgentConfig.selection_anchor,
+# on by default): with the critic alone its queries saturated in a corner of the query box
+# or became state-independent, and the right move was not among the k candidates (0-100%
+# of episodes by seed; docs/architecture.md "MineWorld learning check"). Seed 0 here;
+# seeds 0-4 all reach the goal in every evaluation episode.
 @pytest.mark.parametrize("agent_name", [
     "dqn-oracle",
-    pytest.param("flair", marks=[pytest.mark.slow, FLAIR_MINEWORLD_KNOWN]),
+    pytest.param("flair", marks=pytest.mark.slow),
 ])
 def test_mineworld_reaches_the_goal(agent_name):
     start = time.perf_counter()
     random_return, random_goal, optimal = mineworld_references(MINEWORLD)
     agent = train(agent_name, "FlairRec/MineWorld-small-v0", MINEWORLD, MINEWORLD_CONFIG,
-                  steps=24_000, num_envs=8)
+                  steps=24_000, num_envs=8, seed=0)
     learned, ended = evaluate(agent_policy(agent, agent.spec), "FlairRec/MineWorld-small-v0",
                               MINEWORLD)
     print(f"{agent_name}: random {random_return:.2f} (goal {random_goal:.0%}) optimal "
