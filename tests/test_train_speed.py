@@ -19,6 +19,20 @@ def test_first_argmin_matches_argmin_with_ties_and_padding():
     np.testing.assert_array_equal(_first_argmin(scores), scores[:, : 2 * _BLOCK].argmin(dim=1))
 
 
+@pytest.mark.parametrize("n", [2, 4, 16, 40])
+@pytest.mark.parametrize("blocks", [3, 8, 79])
+def test_blocked_smallest_matches_topk(n, blocks):
+    from flair_rec.agents.selection import _BLOCK, _smallest
+
+    generator = torch.Generator().manual_seed(n * 100 + blocks)
+    scores = torch.rand(64, blocks * _BLOCK, generator=generator)
+    want = torch.topk(scores, n, dim=1, largest=False).indices  # ascending, like _smallest
+    np.testing.assert_array_equal(_smallest(scores, n), want)
+    scores[:, -_BLOCK:] = float("inf")  # padding block: never chosen
+    np.testing.assert_array_equal(_smallest(scores, n),
+                                  torch.topk(scores, n, dim=1, largest=False).indices)
+
+
 @pytest.mark.parametrize("items", [5, 128, 1000])
 def test_exact_search_reuses_its_buffer_across_batch_sizes(items):
     from flair_rec.agents.selection import CandidateRetriever

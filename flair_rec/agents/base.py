@@ -208,8 +208,11 @@ class AgentConfig:
     """Adam learning rate of the retrieval critics and the list encoder ("WOLP critic lr")."""
     selection_hidden: tuple[int, ...] = (64, 32)
     """Hidden sizes of the selection Q MLP (Table 1 "Q-network hidden dimension")."""
-    actor_hidden: tuple[int, ...] = (256, 256, 256)
-    """Hidden sizes of each cascaded actor MLP (3 hidden = the paper's 4-layer MLP)."""
+    actor_hidden: tuple[int, ...] = (128, 128, 128)
+    """Hidden sizes of each cascaded actor MLP (3 hidden = the paper's 4-layer MLP; the paper
+    gives no width). 128: the k cascaded actors are the serving path's largest cost, and at
+    3x256 their 2.6 MB of weights no longer fit a core's L2 next to the ANN search (1M-item
+    recommend p50 0.47 ms against 0.32 ms at 3x128; benchmarks/RESULTS.md "Serving")."""
     critic_hidden: tuple[int, ...] = (256,)
     """Hidden sizes of each cascaded critic MLP (1 hidden = the paper's 2-layer MLP)."""
     list_encoder: str = "deepset"
@@ -254,6 +257,11 @@ class AgentConfig:
     Q's choice (critic alone: queries saturate in a box corner). 0 = the paper's actor loss."""
     anchor_neighbours: int = 16
     """FLAIR: nearest items of each query the selection anchor ranks (at least k are used)."""
+    anchor_rows: int = 64
+    """FLAIR: rows of each batch the selection anchor is computed on (the batch is a uniform
+    sample, so its first rows are one too); 0 = every row. 64 is the batch size it was
+    validated at; at batch 256 the 16-neighbour search for every row would double the
+    update's cost."""
 
     def __post_init__(self) -> None:
         checks = [
@@ -273,6 +281,7 @@ class AgentConfig:
             ("query_noise_end", self.query_noise_end >= 0.0, self.query_noise_end),
             ("selection_anchor", self.selection_anchor >= 0.0, self.selection_anchor),
             ("anchor_neighbours", self.anchor_neighbours >= 1, self.anchor_neighbours),
+            ("anchor_rows", self.anchor_rows >= 0, self.anchor_rows),
         ]
         for name, ok, value in checks:
             if not ok:

@@ -104,7 +104,8 @@ class FlairAgent:
             actor_values = self.critic(state, prefix, proposed)  # (B, k)
             actor_losses = -actor_values.mean(dim=0)  # (k,)
             if self.config.selection_anchor > 0 and self.spec.discrete:
-                anchor = self._anchor_distances(state, proposed)  # (k,)
+                rows = self.config.anchor_rows or state.shape[0]
+                anchor = self._anchor_distances(state[:rows], proposed[:rows])  # (k,)
                 actor_losses = actor_losses + self.config.selection_anchor * anchor
                 metrics["charts/anchor_distance"] = float(anchor.detach().mean())
             clip_and_step(self.actor_optimizer, actor_losses.sum(),

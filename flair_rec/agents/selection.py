@@ -127,6 +127,22 @@ def _first_argmin(scores: torch.Tensor) -> torch.Tensor:
     return best * _BLOCK + inside
 
 
+def _smallest(scores: torch.Tensor, n: int) -> torch.Tensor:
+    """Row-wise indices of the ``n`` smallest of ``(c, N')`` (N' a multiple of ``_BLOCK``), in
+    ascending order: the same items as ``topk(n, largest=False)``, up to exact ties, in a
+    fraction of its time. The n smallest lie in at most n blocks, and those blocks have the
+    n smallest block minima; ``topk`` runs over their ``n * _BLOCK`` items only."""
+    rows, width = scores.shape
+    blocks = scores.view(rows, -1, _BLOCK)  # (c, N'/b, b)
+    if n * _BLOCK >= width:
+        return torch.topk(scores, n, dim=1, largest=False).indices
+    best_blocks = torch.topk(blocks.amin(dim=2), n, dim=1, largest=False).indices  # (c, n)
+    pooled = blocks[torch.arange(rows)[:, None], best_blocks].reshape(rows, -1)  # (c, n*b)
+    inside = torch.topk(pooled, n, dim=1, largest=False).indices  # (c, n) into pooled
+    block_of = best_blocks.gather(1, inside // _BLOCK)
+    return block_of * _BLOCK + inside % _BLOCK
+
+
 class CandidateRetriever:
     """Queries -> catalog positions over ``spec.representations``.
 
@@ -181,8 +197,7 @@ class CandidateRetriever:
                 if n == 1:
                     out[start : start + rows.shape[0], 0] = _first_argmin(scores)
                 else:
-                    out[start : start + rows.shape[0]] = torch.topk(
-                        scores, n, dim=1, largest=False).indices
+                    out[start : start + rows.shape[0]] = _smallest(scores, n)
         return out.numpy().reshape(*queries.shape[:-1], n)
 
     def nearest(self, queries: np.ndarray) -> np.ndarray:
