@@ -164,8 +164,10 @@ def serve_command(
         raise UsageError(f"--workers {workers}: must be >= 1")
     if not 1 <= port <= 65535:
         raise UsageError(f"--port {port}: must be in 1..65535")
+    # The cores are shared by the workers: each one's faiss searches get its share.
     settings = {"bundle_dir": str(bundle), "log_dir": None if log_dir is None else str(log_dir),
-                "epsilon": epsilon, "explore_pool": explore_pool, "seed": seed}
+                "epsilon": epsilon, "explore_pool": explore_pool, "seed": seed,
+                "faiss_threads": max(1, (os.cpu_count() or 1) // workers)}
     app = create_app(**settings)  # validates the bundle (and log folder) before binding the port
     _check_bindable(host, port)
     typer.echo(f"serving {bundle} (model {app.state.recommender.manifest.policy_version}) on "
@@ -208,8 +210,11 @@ def bench_serve_command(
     duration: Annotated[float, typer.Option(
         "--duration", help="Seconds of HTTP load (0 skips it).")] = 60.0,
     concurrency: Annotated[int, typer.Option(
-        "--concurrency", help="Concurrent HTTP requests of the load client.")] = 32,
-    workers: Annotated[int, typer.Option("--workers", help="Server processes.")] = 1,
+        "--concurrency", help="Concurrent HTTP requests of the load client.")] = 16,
+    workers: Annotated[int, typer.Option("--workers", help="Server processes.")] = 2,
+    actor_hidden: Annotated[str | None, typer.Option(
+        "--actor-hidden", help="Actor hidden sizes, e.g. 256,256,256 (default: AgentConfig's)."
+    )] = None,
     work_dir: Annotated[Path, typer.Option(
         "--work-dir", help="Where the synthetic bundle is built (reused if present).")
     ] = Path("bench-output/serve"),
@@ -218,8 +223,15 @@ def bench_serve_command(
     from flair_rec.utils import load_benchmark
 
     bench = load_benchmark("bench_serve")
+    hidden = None
+    if actor_hidden is not None:
+        try:
+            hidden = tuple(int(h) for h in actor_hidden.split(","))
+        except ValueError:
+            raise UsageError(f"--actor-hidden {actor_hidden!r}: expected comma-separated "
+                             f"integers, e.g. 128,128,128") from None
     bench.main(items=items, dim=dim, k=k, requests=requests, duration=duration,
-               concurrency=concurrency, workers=workers, work_dir=work_dir)
+               concurrency=concurrency, workers=workers, actor_hidden=hidden, work_dir=work_dir)
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

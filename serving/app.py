@@ -200,7 +200,8 @@ async def _too_large(send, max_bytes: int) -> None:
 
 def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
                epsilon: float = 0.0, explore_pool: str = "catalog", seed: int | None = None,
-               max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
+               max_body_bytes: int = MAX_BODY_BYTES, faiss_threads: int | None = None
+               ) -> FastAPI:
     """The FastAPI app serving ``bundle_dir``; decisions logged to ``log_dir`` if given.
 
     ``epsilon`` > 0 serves ε-mixing slates (pool ``explore_pool``) drawn from an
@@ -208,7 +209,7 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
     """
     if not 0.0 <= epsilon <= 1.0:
         raise UsageError(f"--epsilon must be in [0, 1], got {epsilon}")
-    recommender = Recommender(bundle_dir, explore_pool=explore_pool)
+    recommender = Recommender(bundle_dir, explore_pool=explore_pool, faiss_threads=faiss_threads)
     manifest = recommender.manifest
     if log_dir is not None:
         # Fail here, before the server binds its port, not in the lifespan start-up (where

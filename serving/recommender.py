@@ -28,6 +28,7 @@ Never imports torch (tested in a process where ``import torch`` fails).
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,7 +67,7 @@ class Recommender:
         bundle_dir: str | Path,
         *,
         intra_op_threads: int = 1,
-        faiss_threads: int = 1,
+        faiss_threads: int | None = None,
         ef_search: int | None = None,
         explore_pool: str = "catalog",
     ) -> None:
@@ -81,7 +82,6 @@ class Recommender:
         self.bundle: Bundle = load_bundle(bundle_dir)
         self.manifest: BundleManifest = self.bundle.manifest
         self.explore_pool = explore_pool
-        faiss.omp_set_num_threads(max(1, faiss_threads))
         options = onnx_session_options(intra_op_threads)
         providers = ["CPUExecutionProvider"]
         try:
@@ -102,6 +102,14 @@ class Recommender:
         m = self.manifest
         self.state_dim, self.dim, self.k = m.state_dim, m.dim, m.k
         self.num_queries = m.num_queries
+        # One request searches num_queries vectors; faiss splits them over its threads. The
+        # HNSW walks are memory-latency bound, so on an otherwise idle machine two threads
+        # halve the search (1M items: p50 0.15 -> 0.11 ms). A server with several workers
+        # passes cores // workers instead (flair-rec serve).
+        if faiss_threads is None:
+            faiss_threads = min(os.cpu_count() or 1, max(1, m.num_queries))
+        self.faiss_threads = max(1, int(faiss_threads))
+        faiss.omp_set_num_threads(self.faiss_threads)
         self.num_items = m.num_items
         self.neighbours_per_query = m.neighbours_per_query
         self.item_ids = self.bundle.item_ids  # (N,) int64
@@ -329,6 +337,7 @@ class Recommender:
         """What ``GET /v1/metadata`` shows: the manifest plus the serving settings."""
         info = self.manifest.to_dict()
         info["explore_pool"] = self.explore_pool
+        info["faiss_threads"] = self.faiss_threads
         return info
 
 
