@@ -159,11 +159,9 @@ def mineworld_references(env_kwargs: dict) -> tuple[float, float, float]:
 # on by default): with the critic alone its queries saturated in a corner of the query box
 # or became state-independent, and the right move was not among the k candidates (0-100%
 # of episodes by seed; docs/architecture.md "MineWorld learning check"). Seed 0 here;
-# seeds 0-4 all reach the goal in every evaluation episode.
-@pytest.mark.parametrize("agent_name", [
-    "dqn-oracle",
-    pytest.param("flair", marks=pytest.mark.slow),
-])
+# seeds 0-4 all reach the goal in every evaluation episode. ~60 s for FLAIR: in the default
+# suite all the same, so CI checks that FLAIR learns MineWorld.
+@pytest.mark.parametrize("agent_name", ["dqn-oracle", "flair"])
 def test_mineworld_reaches_the_goal(agent_name):
     start = time.perf_counter()
     random_return, random_goal, optimal = mineworld_references(MINEWORLD)
