@@ -4,7 +4,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from enum import StrEnum
 from pathlib import Path
@@ -116,17 +115,6 @@ def collect(
                f"mean return {summary.mean_return:.3f}")
 
 
-def _load_bench_module():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_evaluate.py"
-    if not path.exists():
-        raise UsageError(f"{path} not found: benchmarks run from a source checkout")
-    spec = importlib.util.spec_from_file_location("flair_rec_bench_evaluate", path)
-    module = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
-    return module
-
-
 def bench_evaluate(
     decisions: Annotated[int, typer.Option("--decisions", min=1000, help="Logged decisions.")
                          ] = 10_000_000,
@@ -149,7 +137,9 @@ def bench_evaluate(
     out_json: Annotated[Path | None, typer.Option("--out", help="Also write JSON here.")] = None,
 ) -> None:
     """Throughput and peak memory of offline evaluation on a generated log."""
-    bench = _load_bench_module()
+    from flair_rec.utils import load_benchmark
+
+    bench = load_benchmark("bench_evaluate")
     results = bench.run(num_decisions=decisions, num_items=items, workdir=workdir,
                         batch_size=batch_size, index=index, nlist=nlist, nprobe=nprobe,
                         faiss_threads=faiss_threads, compare_decisions=compare_decisions,

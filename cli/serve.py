@@ -26,11 +26,11 @@ def _parse_floats(text: str, option: str) -> list[float]:
         raise UsageError(f"{option} {text!r}: expected comma-separated numbers") from None
 
 
-def _parse_ints(text: str, option: str) -> list[int]:
+def _parse_ints(text: str, option: str, what: str = "integer item ids") -> list[int]:
     try:
         return [int(v) for v in text.replace(" ", "").split(",") if v != ""]
     except ValueError:
-        raise UsageError(f"{option} {text!r}: expected comma-separated integer item ids") from None
+        raise UsageError(f"{option} {text!r}: expected comma-separated {what}") from None
 
 
 def export_command(
@@ -223,13 +223,8 @@ def bench_serve_command(
     from flair_rec.utils import load_benchmark
 
     bench = load_benchmark("bench_serve")
-    hidden = None
-    if actor_hidden is not None:
-        try:
-            hidden = tuple(int(h) for h in actor_hidden.split(","))
-        except ValueError:
-            raise UsageError(f"--actor-hidden {actor_hidden!r}: expected comma-separated "
-                             f"integers, e.g. 128,128,128") from None
+    hidden = None if actor_hidden is None else tuple(
+        _parse_ints(actor_hidden, "--actor-hidden", "integers, e.g. 128,128,128"))
     bench.main(items=items, dim=dim, k=k, requests=requests, duration=duration,
                concurrency=concurrency, workers=workers, actor_hidden=hidden, work_dir=work_dir)
 
