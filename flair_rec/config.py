@@ -74,6 +74,10 @@ class TrainConfig:
     """Write ``checkpoint.pt`` every this many env steps (and at the end); 0 = only at the end."""
     log_decisions: bool = True
     """Write every training and evaluation decision to ``RUN_DIR/slates/``."""
+    diagnostics: bool = True
+    """At each evaluation of an env that knows item values (RecSim), store retrieval
+    diagnostics with it (``flair_rec.diagnostics``: best-candidate value, rank, top-10
+    share, selection hit rate, the selection Q's catalog arg-max value, collapse)."""
     rows_per_part: int = 100_000
     """Decision-log rows per Parquet part file."""
     threads: int = 1

@@ -383,24 +383,43 @@ class CascadedActor(nn.Module):
 
 
 class CascadedCritic(nn.Module):
-    """k critics; critic i scores ``(s, E(q_<i), q_i)`` (2-layer MLPs by default), all k in
-    one batched op: ``forward(state (B, S), summaries (B, k, E), queries (B, k, D)) -> (B, k)``."""
+    """k critics; critic i scores ``(s, E(q_<i), q_i)``, all k in one batched op:
+    ``forward(state (B, S), summaries (B, k, E), queries (B, k, D)) -> (B, k)``.
+
+    ``config.critic_form``: ``mlp`` (the paper's 2-layer MLP on the concatenation) or
+    ``two-tower`` (``<phi_i(s, E), psi_i(q)> + b_i(s, E) + b_i(q)``, see ``TwoTowerScore``).
+    """
 
     def __init__(self, spec: EnvSpec, config: AgentConfig, *, k: int, summary_dim: int) -> None:
         super().__init__()
         self.state_encoder = StateEncoder(spec, config)
-        in_dim = self.state_encoder.out_dim + summary_dim + spec.action_dim
-        self.critics = BatchedMLP(k, in_dim, config.critic_hidden, 1)
+        context_dim = self.state_encoder.out_dim + summary_dim
+        self.two_tower = config.critic_form == "two-tower"
+        if self.two_tower:
+            width = config.tower_dim + 1
+            self.context_tower = BatchedMLP(k, context_dim, config.critic_hidden, width)
+            self.query_tower = BatchedMLP(k, spec.action_dim, config.critic_hidden, width)
+        else:
+            self.critics = BatchedMLP(k, context_dim + spec.action_dim, config.critic_hidden, 1)
 
     def forward(self, state: torch.Tensor, summaries: torch.Tensor, queries: torch.Tensor
                 ) -> torch.Tensor:
         features = self.state_encoder(state)  # (B, F)
         k = queries.shape[1]
-        inputs = torch.cat(
-            [features[None].expand(k, -1, -1), summaries.transpose(0, 1), queries.transpose(0, 1)],
-            dim=-1,
-        )  # (k, B, F + E + D)
+        context = torch.cat([features[None].expand(k, -1, -1), summaries.transpose(0, 1)],
+                            dim=-1)  # (k, B, F + E)
+        if self.two_tower:
+            left = self.context_tower(context)  # (k, B, T + 1)
+            right = self.query_tower(queries.transpose(0, 1))  # (k, B, T + 1)
+            return tower_product(left, right).transpose(0, 1)  # (B, k)
+        inputs = torch.cat([context, queries.transpose(0, 1)], dim=-1)  # (k, B, F + E + D)
         return self.critics(inputs).squeeze(-1).transpose(0, 1)  # (B, k)
+
+
+def tower_product(left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    """Two-tower score of ``(..., T + 1)`` outputs: the inner product of the first T
+    coordinates plus the last coordinate of each side (a context bias and an item bias)."""
+    return (left[..., :-1] * right[..., :-1]).sum(-1) + left[..., -1] + right[..., -1]
 
 
 # ----------------------------------------------------------------- selection Q
@@ -409,21 +428,49 @@ class CascadedCritic(nn.Module):
 class SelectionQNetwork(nn.Module):
     """``Q_sel(s, c)``: ``forward(state (B, S), items (B, n, D)) -> scores (B, n)``.
 
-    An MLP over ``concat(state features, item representation)`` (Appendix B.4).
-    ``score_catalog`` scores all N items for each state in chunks, splitting the first
-    layer into a state part and an item part so the catalog part is computed once.
+    ``config.selection_form``:
+
+    * ``mlp``: an MLP over ``concat(state features, item representation)`` (Appendix B.4);
+    * ``two-tower``: ``<phi(s), psi(c)> + b(s) + b(c)``, a state tower and an item tower
+      (each ``selection_hidden`` then ``tower_dim + 1`` outputs). A user's response in
+      RecSim is an interaction of interest and item features; the factored form learns it
+      from far fewer updates than an MLP on the concatenation, and it scores a whole
+      catalog with one matrix product.
+
+    ``score_catalog`` scores all N items for each state: one matmul (two-tower) or, for the
+    MLP, in chunks with the first layer split into a state part and an item part.
     """
 
     def __init__(self, spec: EnvSpec, config: AgentConfig) -> None:
         super().__init__()
         self.state_encoder = StateEncoder(spec, config)
-        self.q = mlp(self.state_encoder.out_dim + spec.action_dim, config.selection_hidden, 1)
+        self.two_tower = config.selection_form == "two-tower"
+        if self.two_tower:
+            width = config.tower_dim + 1
+            self.state_tower = mlp(self.state_encoder.out_dim, config.selection_hidden, width)
+            self.item_tower = mlp(spec.action_dim, config.selection_hidden, width)
+        else:
+            self.q = mlp(self.state_encoder.out_dim + spec.action_dim, config.selection_hidden,
+                         1)
 
     def forward(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
         features = self.state_encoder(state)  # (B, F)
+        if self.two_tower:
+            left = self.state_tower(features)[:, None, :]  # (B, 1, T + 1)
+            return tower_product(left, self.item_tower(items))  # (B, n)
         n = items.shape[1]
         inputs = torch.cat([features[:, None].expand(-1, n, -1), items], dim=-1)
         return self.q(inputs).squeeze(-1)  # (B, n)
+
+    def item_embeddings(self, representations: torch.Tensor) -> torch.Tensor:
+        """Two-tower: the item tower's outputs ``(N, T + 1)`` (cache them per update)."""
+        return self.item_tower(representations)
+
+    def score_embedded(self, state: torch.Tensor, embedded: torch.Tensor) -> torch.Tensor:
+        """Two-tower: scores ``(B, N)`` of items whose ``item_embeddings`` are ``embedded``."""
+        left = self.state_tower(self.state_encoder(state))  # (B, T + 1)
+        return torch.addmm(left[:, -1:] + embedded[None, :, -1], left[:, :-1],
+                           embedded[:, :-1].T)
 
     def score_catalog(self, state: torch.Tensor, representations: torch.Tensor,
                       chunk: int = 65_536, *, cache_floats: int = 1 << 18) -> torch.Tensor:
@@ -432,6 +479,8 @@ class SelectionQNetwork(nn.Module):
         ``chunk`` bounds the items per step; steps are further cut so each ``(B, n, H)``
         hidden block holds at most ``cache_floats`` floats (1 MiB: it stays in cache; a
         whole-catalog block of 10k items x 256 states was 655 MB of page faults)."""
+        if self.two_tower:
+            return self.score_embedded(state, self.item_embeddings(representations))
         features = self.state_encoder(state)  # (B, F)
         first: nn.Linear = self.q[0]
         f_dim = features.shape[1]

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from flair_rec.config import TrainConfig, config_from_dict, dumps_toml, read_toml
+from flair_rec.diagnostics import RetrievalDiagnostics, item_value_function
 from flair_rec.errors import CheckpointError, ConfigError
 from flair_rec.threads import configure_threads
 from flair_rec.utils import atomic_path, atomic_write_json, atomic_write_text, sha256_arrays
@@ -445,10 +446,14 @@ class Trainer:
         self.next_episode += n
         returns: list[float] = []
         rows: list[dict[str, Any]] = []
+        diagnostics = self._diagnostics()
         while (finished < quota).any():
             decision = self.agent.act(obs, explore=False, step=self.global_step)
             next_obs, _, rewards, terminated, truncated, info = stepper.step(decision.actions)
             active = finished < quota
+            if diagnostics is not None:
+                diagnostics.observe(obs, decision.candidate_ids, decision.candidate_scores,
+                                    decision.queries, active)
             self._log(obs, decision, decision.actions, rewards, terminated, truncated, info,
                       active, ids, lengths, decision.epsilon, decision.query_noise,
                       decision.slate_pscore, decision.pscore_item_position)
@@ -466,8 +471,29 @@ class Trainer:
         self.episode_log.append(rows)
         self.eval_count += 1
         mean = float(np.mean(returns))
-        self.eval_history.append({"global_step": self.global_step, "return": mean})
+        entry: dict[str, Any] = {"global_step": self.global_step, "return": mean}
+        if diagnostics is not None:
+            entry["diagnostics"] = diagnostics.summary()
+        self.eval_history.append(entry)
         return mean
+
+    def _diagnostics(self) -> RetrievalDiagnostics | None:
+        """Retrieval diagnostics for this evaluation, when the eval env knows item values."""
+        values = item_value_function(self.eval_env)
+        if values is None or not self.spec.discrete or not self.config.diagnostics:
+            return None
+        low, high = self.spec.query_bounds()
+        learner = getattr(getattr(self.agent, "core", self.agent), "selection", None)
+        teacher = None
+        if learner is not None and hasattr(learner, "q"):
+            reps = torch.from_numpy(self.spec.representations)
+
+            def teacher(states: np.ndarray) -> np.ndarray:
+                with torch.no_grad():
+                    state = torch.as_tensor(states, dtype=torch.float32).reshape(
+                        len(states), -1)
+                    return learner.q.score_catalog(state, reps).argmax(dim=1).numpy()
+        return RetrievalDiagnostics(values, low, high, teacher)
 
     def _episode_row(self, episode: int, ret: float, length: int, is_eval: bool) -> dict:
         return {"run_id": self.run_id, "agent": self.config.agent, "env": self.config.env,

@@ -215,6 +215,14 @@ class AgentConfig:
     recommend p50 0.47 ms against 0.32 ms at 3x128; benchmarks/RESULTS.md "Serving")."""
     critic_hidden: tuple[int, ...] = (256,)
     """Hidden sizes of each cascaded critic MLP (1 hidden = the paper's 2-layer MLP)."""
+    selection_form: str = "mlp"
+    """Selection Q: mlp (an MLP on [state, item], the paper) | two-tower (state tower . item
+    tower + biases; scores a catalog with one matrix product)."""
+    critic_form: str = "mlp"
+    """Retrieval critics: mlp (an MLP on [state, list summary, query], the paper) | two-tower
+    ([state, summary] tower . query tower + biases: the query gradient depends on the state)."""
+    tower_dim: int = 32
+    """Two-tower forms: width of the inner product."""
     list_encoder: str = "deepset"
     """List encoder shared by actors and critics: deepset | bilstm | transformer | identity
     (identity = FLAIR w/o cascading: no list input)."""
@@ -282,6 +290,9 @@ class AgentConfig:
             ("selection_anchor", self.selection_anchor >= 0.0, self.selection_anchor),
             ("anchor_neighbours", self.anchor_neighbours >= 1, self.anchor_neighbours),
             ("anchor_rows", self.anchor_rows >= 0, self.anchor_rows),
+            ("selection_form", self.selection_form in FORMS, self.selection_form),
+            ("critic_form", self.critic_form in FORMS, self.critic_form),
+            ("tower_dim", self.tower_dim >= 1, self.tower_dim),
         ]
         for name, ok, value in checks:
             if not ok:
@@ -300,6 +311,7 @@ class AgentConfig:
 
 LIST_ENCODERS = ("deepset", "bilstm", "transformer", "identity")
 INITS = ("xavier", "gaussian", "xavier+gaussian")
+FORMS = ("mlp", "two-tower")
 
 
 @runtime_checkable
