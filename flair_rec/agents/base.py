@@ -221,6 +221,10 @@ class AgentConfig:
     critic_form: str = "mlp"
     """Retrieval critics: mlp (an MLP on [state, list summary, query], the paper) | two-tower
     ([state, summary] tower . query tower + biases: the query gradient depends on the state)."""
+    critic_target: str = "td"
+    """FLAIR, discrete envs: what critic i regresses on the stored list: td (the executed
+    action's TD target, the paper) | selection (max over the list's first i+1 candidates of
+    the target selection Q: the list's own value, independent of ε-explored actions)."""
     tower_dim: int = 32
     """Two-tower forms: width of the inner product."""
     list_encoder: str = "deepset"
@@ -293,6 +297,7 @@ class AgentConfig:
             ("selection_form", self.selection_form in FORMS, self.selection_form),
             ("critic_form", self.critic_form in FORMS, self.critic_form),
             ("tower_dim", self.tower_dim >= 1, self.tower_dim),
+            ("critic_target", self.critic_target in ("td", "selection"), self.critic_target),
         ]
         for name, ok, value in checks:
             if not ok:

@@ -11,8 +11,9 @@ Update, top to bottom:
 1. TD target ``y = r + gamma (1-d) max_{a' in A'(s')} Q_sel_targ(s', c_a')`` with
    ``A'(s')`` retrieved by the *target* cascade at ``s'``;
 2. selection Q regresses ``y`` on the executed item(s);
-3. every critic i regresses the same ``y`` (as in cascaded DQN) on the stored,
-   executed queries of the list;
+3. critic i regresses, on the stored queries of the list, either the same ``y`` (as in
+   cascaded DQN; ``critic_target = "td"``, the paper) or the value of the list's first
+   i+1 candidates under the target selection Q (``"selection"``, see ``_critic_targets``);
 4. actor i ascends critic i, with the list prefix ``q_<i`` from the current actors
    (detached), all k actors and critics in one batched op; in discrete envs its loss also
    holds the *selection anchor* ``w * |q_i - c*_i|^2``, ``c*_i`` the item the selection Q
@@ -89,11 +90,11 @@ class FlairAgent:
                                               next_queries)  # (B,)
         metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
 
-        # critics: all k regress the same target on the executed list
         queries = batch.queries  # (B, k, D)
+        critic_targets = self._critic_targets(state, queries, target)  # (B, k)
         summaries = self.actor.encoder.encode_prefixes(queries)  # (B, k, E)
         predicted = self.critic(state, summaries, queries)  # (B, k)
-        critic_losses = ((predicted - target[:, None]) ** 2).mean(dim=0)  # (k,)
+        critic_losses = ((predicted - critic_targets) ** 2).mean(dim=0)  # (k,)
         clip_and_step(self.critic_optimizer, critic_losses.sum(), self.critic_params,
                       self.config.grad_clip)
 
@@ -119,6 +120,23 @@ class FlairAgent:
             metrics[f"losses/actor_{i}"] = value
         metrics["charts/critic_mean"] = float(predicted.detach().mean())
         return metrics
+
+    @torch.no_grad()
+    def _critic_targets(self, state: torch.Tensor, queries: torch.Tensor,
+                        target: torch.Tensor) -> torch.Tensor:
+        """What critic i regresses for the stored list ``queries (B, k, D)`` -> ``(B, k)``.
+
+        ``td`` (the paper): every critic regresses the executed action's TD target ``target
+        (B,)``. Under ε-exploration the executed item was drawn at random, not retrieved by
+        the queries, so those rows teach the critics the value of a random item at the
+        actor's queries. ``selection``: critic i regresses ``max_{j<=i} Q_sel_targ(s,
+        item(q_j))``, the value the selection Q gets from the list's first i+1 candidates:
+        the value of the list itself, whatever was executed."""
+        if self.config.critic_target == "td" or not self.spec.discrete:
+            return target[:, None].expand(-1, queries.shape[1])
+        _, items = self.core.candidates(queries.numpy())  # (B, k, D)
+        values = self.core.selection.q_target(state, torch.as_tensor(items))  # (B, k)
+        return torch.cummax(values, dim=1).values
 
     def _anchor_distances(self, state: torch.Tensor, proposed: torch.Tensor) -> torch.Tensor:
         """Mean squared distance ``(k,)`` from each query ``proposed (B, k, D)`` to its
