@@ -200,7 +200,7 @@ class ItemCatalog:
         normalization: str = "minmax",
         expected_dim: int | None = None,
     ) -> ItemCatalog:
-        """Read and validate ``items.parquet`` (DESIGN §2); ``CatalogError`` names file/column/row.
+        """Read and validate ``items.parquet`` (docs/catalog.md); errors name file, column, row.
 
         ``expected_dim`` (optional) rejects embeddings of another dimension.
         """
@@ -604,7 +604,7 @@ def synthesize_catalog(
     embeddings = sub_centres[subcategory]  # (N, D)
     embeddings += 0.25 * rng.standard_normal((num_items, dim), dtype=np.float32)
 
-    # True attributes: a fixed non-linear function of the embedding (DESIGN §3.1,
+    # True attributes: a fixed non-linear function of the embedding (RecSim's
     # "complexity"), so a simulator's users respond to something the agent can
     # learn from the representation, but not by nearest-neighbour matching.
     features = nonlinear_item_features(embeddings, seed=seed, out_dim=feature_dim)

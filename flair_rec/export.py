@@ -1,4 +1,4 @@
-"""Export a trained run to a model bundle (DESIGN §6) that serving reads without torch.
+"""Export a trained run to a model bundle (docs/bundle.md) that serving reads without torch.
 
 ``export_bundle(run_dir, out_dir)`` loads the run (``flair_rec.training.load_run``),
 takes the agent's ``retrieval_module()`` and ``selection_module()`` and writes,

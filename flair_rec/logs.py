@@ -1,7 +1,7 @@
 """Parquet decision logs (one row per decision) and the episode log.
 
 A decision log is a directory of part files ``part-00000.parquet``,
-``part-00001.parquet``, ... with :data:`DECISION_SCHEMA` (DESIGN §2). A part is
+``part-00001.parquet``, ... with :data:`DECISION_SCHEMA` (docs/logs.md). A part is
 written as ``.part-NNNNN.parquet.tmp`` and renamed when it is closed, so a
 crashed writer leaves only complete, readable visible parts (plus a hidden
 temp file that readers ignore and :func:`prune_parts` removes).

@@ -1,6 +1,6 @@
 """Exact propensities of epsilon-mixing slates (numpy only, no torch).
 
-The acting policy (DESIGN §2) fills slate positions ``j = 0..m-1`` in order:
+The acting policy (docs/propensities.md) fills slate positions ``j = 0..m-1`` in order:
 
 * with probability ``1 - epsilon`` it takes the *greedy* item: the highest-scored
   candidate not yet in the slate;

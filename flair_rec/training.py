@@ -1,4 +1,4 @@
-"""The one training loop for every agent and env (DESIGN §5).
+"""The one training loop for every agent and env (docs/training.md).
 
 Reads top to bottom: build the envs (native vector envs), the agent and the
 replay buffer; measure the random-policy and reference returns; then for every

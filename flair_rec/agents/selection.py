@@ -1,7 +1,7 @@
 """What every retrieval agent shares: candidate retrieval (faiss), the selection Q-network
 with its TD update, and acting from queries (exploration + exact propensities).
 
-Selection Q TD target (DESIGN §4)::
+Selection Q TD target::
 
     y = r + gamma * (1 - d) * max_{a' in A'(s')} Q_sel_targ(s', c_a')
 
@@ -14,7 +14,7 @@ price of not crediting the clicked position).
 Acting (discrete): queries ``(B, q, D)`` -> candidates ``(B, k)`` (1-NN of each query,
 or the k nearest items of one query for the k-NN baselines) -> selection scores ``(B, k)``
 -> ε-mixing slate by ``flair_rec.propensity.sample_slates``. Propensities are exact
-unless Gaussian query noise was added (then ``None``, DESIGN §2). Continuous envs: the
+unless Gaussian query noise was added (then ``None``, docs/propensities.md). Continuous envs: the
 candidates are the queries themselves, the executed action is the arg-max candidate (or,
 with probability ε, a uniform one); no propensities.
 """

@@ -32,7 +32,7 @@ depends only on the item at that position; RIPS when it depends on the items at 
 prefix probability the log does not store). Standard slate IPS needs neither assumption.
 
 These are contextual-bandit estimators: they estimate the target's expected *immediate*
-reward over the logged states (DESIGN section 7).
+reward over the logged states (docs/evaluation.md).
 """
 
 from __future__ import annotations

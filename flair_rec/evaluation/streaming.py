@@ -1,4 +1,4 @@
-"""Streaming off-policy evaluation of a decision log (DESIGN section 7).
+"""Streaming off-policy evaluation of a decision log (docs/evaluation.md).
 
 The log is read in record batches (:func:`flair_rec.logs.iter_decision_batches`) and
 everything is accumulated as sufficient statistics, so memory stays flat whatever the
