@@ -3,7 +3,7 @@
 Pipelines and experiment grids drive the same CLI a user types, one process
 per step or run: each child owns its thread pools (torch, faiss, onnxruntime
 set to one thread where the caller asks), a crash in one run cannot take the
-grid down, and the CLI contract (DESIGN §9) is the only interface they need.
+grid down, and the CLI contract (docs/cli.md) is the only interface they need.
 """
 
 from __future__ import annotations

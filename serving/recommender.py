@@ -165,7 +165,7 @@ class Recommender:
         ``states``: ``(B, S)`` (or one state ``(S,)``), finite floats.
         ``exclude``: item ids never to recommend -- one sequence per row, or one
         flat sequence applied to every row.
-        ``epsilon``: ε-mixing exploration (DESIGN §2) with exact propensities;
+        ``epsilon``: ε-mixing exploration (docs/propensities.md) with exact propensities;
         ``rng`` is required when ``epsilon > 0``.
         """
         states = self._check_states(states)
