@@ -3,7 +3,7 @@
     python benchmarks/calibrate_recsim_catalog.py [--items 10000] [--dim 30] [--users 64]
 
 Rolls out 20-step episodes for ``--users`` users of ``FlairRec/RecSim-v0`` over
-``synthesize_catalog(items, dim)`` and prints the three returns (DESIGN §3.1 calibration).
+``synthesize_catalog(items, dim)`` and prints the three returns (calibration: docs/envs.md).
 """
 
 from __future__ import annotations

@@ -238,7 +238,7 @@ def _returns(envs: RecSimVectorEnv, policy: str, episodes_per_user: int = 1) -> 
 
 
 def test_calibration_on_a_small_catalog():
-    """DESIGN 3.1 on 2 000 items: random <= 15% of best; complexity opens a heuristic gap."""
+    """Calibration (docs/envs.md), 2 000 items: random <= 15% of best; complexity opens a gap."""
     envs = RecSimVectorEnv(200, num_items=2000)
     best, random_, nearest = (_returns(envs, p) for p in ("best", "random", "nearest"))
     assert random_ <= 0.15 * best, (random_, best)
