@@ -397,7 +397,7 @@ class CascadedCritic(nn.Module):
         self.two_tower = config.critic_form == "two-tower"
         if self.two_tower:
             width = config.tower_dim + 1
-            self.context_tower = BatchedMLP(k, context_dim, config.critic_hidden, width)
+            self.context_tower = BatchedMLP(k, context_dim, config.tower_state_hidden, width)
             self.query_tower = BatchedMLP(k, spec.action_dim, config.critic_hidden, width)
         else:
             self.critics = BatchedMLP(k, context_dim + spec.action_dim, config.critic_hidden, 1)
@@ -431,11 +431,12 @@ class SelectionQNetwork(nn.Module):
     ``config.selection_form``:
 
     * ``mlp``: an MLP over ``concat(state features, item representation)`` (Appendix B.4);
-    * ``two-tower``: ``<phi(s), psi(c)> + b(s) + b(c)``, a state tower and an item tower
-      (each ``selection_hidden`` then ``tower_dim + 1`` outputs). A user's response in
-      RecSim is an interaction of interest and item features; the factored form learns it
-      from far fewer updates than an MLP on the concatenation, and it scores a whole
-      catalog with one matrix product.
+    * ``two-tower``: ``<phi(s), psi(c)> + b(s) + b(c)``, a state tower (``tower_state_hidden``,
+      linear by default) and an item tower (``selection_hidden``), each with ``tower_dim + 1``
+      outputs. A user's response in RecSim is an interaction of interest and item features;
+      the factored form learns it from far fewer updates than an MLP on the concatenation
+      (docs/architecture.md "RecSim-10k"), and it scores a whole catalog with one matrix
+      product.
 
     ``score_catalog`` scores all N items for each state: one matmul (two-tower) or, for the
     MLP, in chunks with the first layer split into a state part and an item part.
@@ -447,7 +448,7 @@ class SelectionQNetwork(nn.Module):
         self.two_tower = config.selection_form == "two-tower"
         if self.two_tower:
             width = config.tower_dim + 1
-            self.state_tower = mlp(self.state_encoder.out_dim, config.selection_hidden, width)
+            self.state_tower = mlp(self.state_encoder.out_dim, config.tower_state_hidden, width)
             self.item_tower = mlp(spec.action_dim, config.selection_hidden, width)
         else:
             self.q = mlp(self.state_encoder.out_dim + spec.action_dim, config.selection_hidden,

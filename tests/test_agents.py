@@ -323,3 +323,50 @@ def test_exact_torch_search_matches_faiss(m):
     distances = ((queries[:, :, None, :] - reps[None, None]) ** 2).sum(-1)  # (B, 4, N)
     if m == 1:
         np.testing.assert_array_equal(exact_nearest, distances.argmin(-1))
+
+
+@pytest.mark.parametrize("kind", ["m1", "slate"])
+def test_flair_selection_critic_targets_ignore_explored_actions(kind):
+    """critic_target="selection": critic i regresses max_{j<=i} Q_sel_targ(s, item(q_j)) for
+    the stored list, whatever item was executed (an ε-explored item is not in the list)."""
+    agent, spec = _agent("flair", kind, critic_target="selection")
+    batch = _batch(agent, spec)
+    state = torch.as_tensor(batch.obs).reshape(len(batch.obs), -1)
+    queries = batch.queries
+    targets = agent._critic_targets(state, queries, batch.rewards)
+    positions = agent.core.retriever.nearest(queries.numpy())  # (B, k) the list's items
+    items = torch.as_tensor(spec.representations[positions])
+    with torch.no_grad():
+        values = agent.core.selection.q_target(state, items).numpy()  # (B, k)
+    expected = np.maximum.accumulate(values, axis=1)
+    np.testing.assert_allclose(targets.numpy(), expected, rtol=1e-6, atol=1e-6)
+    # monotone along the list: a later critic's target is never below an earlier one
+    assert (np.diff(targets.numpy(), axis=1) >= 0).all()
+    # independent of the executed (possibly explored) action and of its reward
+    other = agent._critic_targets(state, queries, batch.rewards * 0 + 123.0)
+    np.testing.assert_array_equal(other.numpy(), targets.numpy())
+
+
+def test_flair_td_critic_targets_are_the_executed_td_target():
+    agent, spec = _agent("flair", "m1", critic_target="td")
+    batch = _batch(agent, spec)
+    state = torch.as_tensor(batch.obs).reshape(len(batch.obs), -1)
+    target = torch.arange(len(batch.obs), dtype=torch.float32)
+    out = agent._critic_targets(state, batch.queries, target)
+    assert out.shape == (len(batch.obs), agent.config.k)
+    np.testing.assert_array_equal(out.numpy(), target[:, None].expand(-1, 4).numpy())
+
+
+@pytest.mark.parametrize("name", ["flair", "dqn-oracle"])
+def test_two_tower_forms_score_like_forward(name):
+    agent, spec = _agent(name, "m1", selection_form="two-tower", critic_form="two-tower")
+    q = (agent.core.selection if name == "flair" else agent.selection).q
+    state = torch.rand(3, 6)
+    reps = torch.from_numpy(spec.representations)
+    with torch.no_grad():
+        catalog = q.score_catalog(state, reps)  # (3, N)
+        direct = q(state, reps[None].expand(3, -1, -1))
+    np.testing.assert_allclose(catalog.numpy(), direct.numpy(), rtol=1e-5, atol=1e-5)
+    if name == "flair":  # the two-tower critics train like the MLP ones
+        metrics = agent.update(_batch(agent, spec))
+        assert all(math.isfinite(v) for v in metrics.values())

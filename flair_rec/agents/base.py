@@ -227,6 +227,9 @@ class AgentConfig:
     the target selection Q: the list's own value, independent of ε-explored actions)."""
     tower_dim: int = 32
     """Two-tower forms: width of the inner product."""
+    tower_state_hidden: tuple[int, ...] = ()
+    """Two-tower forms: hidden sizes of the state (critics: state + list summary) tower;
+    () = linear, ``u^T W psi(c)``: on RecSim it ranked items best from the fewest updates."""
     list_encoder: str = "deepset"
     """List encoder shared by actors and critics: deepset | bilstm | transformer | identity
     (identity = FLAIR w/o cascading: no list input)."""
@@ -297,12 +300,13 @@ class AgentConfig:
             ("selection_form", self.selection_form in FORMS, self.selection_form),
             ("critic_form", self.critic_form in FORMS, self.critic_form),
             ("tower_dim", self.tower_dim >= 1, self.tower_dim),
-            ("critic_target", self.critic_target in ("td", "selection"), self.critic_target),
+            ("critic_target", self.critic_target in ("td", "selection", "query"),
+             self.critic_target),
         ]
         for name, ok, value in checks:
             if not ok:
                 raise ConfigError(f"agent.{name}: invalid value {value!r}")
-        for name in ("selection_hidden", "actor_hidden", "critic_hidden"):
+        for name in ("selection_hidden", "actor_hidden", "critic_hidden", "tower_state_hidden"):
             value = getattr(self, name)
             value = tuple(int(v) for v in value)
             if any(v < 1 for v in value):

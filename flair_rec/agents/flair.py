@@ -134,6 +134,8 @@ class FlairAgent:
         the value of the list itself, whatever was executed."""
         if self.config.critic_target == "td" or not self.spec.discrete:
             return target[:, None].expand(-1, queries.shape[1])
+        if self.config.critic_target == "query":
+            return torch.cummax(self.core.selection.q_target(state, queries), dim=1).values
         _, items = self.core.candidates(queries.numpy())  # (B, k, D)
         values = self.core.selection.q_target(state, torch.as_tensor(items))  # (B, k)
         return torch.cummax(values, dim=1).values
