@@ -45,6 +45,7 @@ DECISION_SCHEMA = pa.schema(
         pa.field("slate_ids", pa.list_(pa.int64())),
         pa.field("slate_pscore", pa.float64()),
         pa.field("pscore_item_position", pa.list_(pa.float64())),
+        pa.field("pscore_cascade", pa.list_(pa.float64())),
         pa.field("clicks", pa.list_(pa.int8())),
         pa.field("reward", pa.float64()),
         pa.field("terminated", pa.bool_()),
@@ -53,6 +54,10 @@ DECISION_SCHEMA = pa.schema(
         pa.field("query_noise", pa.float32()),
     ]
 )
+
+# Columns added after the first logs were written: a part without one reads it as null
+# (e.g. ``pscore_cascade``, so an older log still evaluates with every estimator but RIPS).
+OPTIONAL_COLUMNS: frozenset[str] = frozenset({"pscore_cascade"})
 
 EPISODE_SCHEMA = pa.schema(
     [
@@ -291,11 +296,16 @@ class DecisionLogWriter:
         """Append a columnar batch (see :func:`decision_batch`)."""
         if self._closed:
             raise LogError(f"{self.directory}: decision log writer is closed")
+        if isinstance(columns, pa.Table | pa.RecordBatch):
+            unknown = [n for n in columns.schema.names if DECISION_SCHEMA.get_field_index(n) < 0]
+            if unknown:
+                raise LogError(f"decision log has no column {unknown[0]!r}")
         if isinstance(columns, pa.Table):
-            batch = columns.cast(DECISION_SCHEMA).combine_chunks().to_batches()
+            batch = conform(columns).combine_chunks().to_batches()
             batch = batch[0] if batch else None
         elif isinstance(columns, pa.RecordBatch):
-            batch = columns.cast(DECISION_SCHEMA)
+            batch = conform(pa.Table.from_batches([columns])).combine_chunks().to_batches()
+            batch = batch[0] if batch else None
         else:
             batch = decision_batch(columns)
         if batch is None or batch.num_rows == 0:
@@ -391,6 +401,34 @@ def prune_parts(directory: str | os.PathLike, keep: Iterable[str]) -> None:
 # ---------------------------------------------------------------------------- readers
 
 
+def conform(table: pa.Table, names: Sequence[str] | None = None) -> pa.Table:
+    """``table`` with the columns ``names`` (default: all of DECISION_SCHEMA) in schema order and
+    types; an :data:`OPTIONAL_COLUMNS` column it lacks is added as nulls (older parts)."""
+    names = list(DECISION_SCHEMA.names if names is None else names)
+    arrays, fields = [], []
+    for name in names:
+        field = DECISION_SCHEMA.field(name)
+        if table.schema.get_field_index(name) >= 0:
+            column = table.column(name)
+            arrays.append(column if column.type == field.type else column.cast(field.type))
+        elif name in OPTIONAL_COLUMNS:
+            arrays.append(pa.nulls(table.num_rows, type=field.type))
+        else:
+            raise LogError(f"decision log column {name!r} is missing")
+        fields.append(field)
+    return pa.Table.from_arrays(arrays, schema=pa.schema(fields))
+
+
+def read_row_groups(path: str | os.PathLike, row_groups: Sequence[int],
+                    columns: Sequence[str]) -> pa.Table:
+    """Row groups of one part, the given columns (optional ones a part lacks read as null)."""
+    handle = pq.ParquetFile(path)
+    present = set(handle.schema_arrow.names)
+    table = handle.read_row_groups(list(row_groups),
+                                   columns=[name for name in columns if name in present])
+    return conform(table, columns)
+
+
 def open_decisions(directory: str | os.PathLike) -> ds.Dataset:
     """A pyarrow dataset over the visible parts; LogError if missing, empty or mismatched."""
     directory = Path(directory)
@@ -409,6 +447,8 @@ def open_decisions(directory: str | os.PathLike) -> ds.Dataset:
             raise LogError(f"{path}: not a readable Parquet file: {exc}".splitlines()[0]) from None
         for field in DECISION_SCHEMA:
             index = schema.get_field_index(field.name)
+            if index < 0 and field.name in OPTIONAL_COLUMNS:
+                continue
             if index < 0:
                 raise LogError(f"{path}: decision log column {field.name!r} is missing")
             if schema.field(index).type != field.type:
@@ -466,11 +506,9 @@ def to_obp_long(table: pa.Table) -> pa.Table:
     Columns: ``slate_id`` (the decision's row number in ``table``), ``position``
     (0-based), ``action`` (item id), ``reward`` (the click at that position; for
     m = 1 decisions without clicks, the decision reward; else null), ``pscore``
-    (``slate_pscore``, repeated), ``pscore_item_position`` and ``pscore_cascade``.
-    ``pscore_cascade`` at position j is the product of the logged position
-    marginals at positions 0..j -- the standard approximation of the cascade
-    propensity P(s_0..s_j); it is exact for m = 1, not in general, since exact
-    cascade propensities are not logged. Null propensities stay null.
+    (``slate_pscore``, repeated), ``pscore_item_position`` and ``pscore_cascade``
+    (the logged prefix probability P(slate[:j+1]); null where the log has none, as in logs
+    written before the column existed -- never approximated). Null propensities stay null.
     """
     for name in ("slate_ids", "slate_pscore", "pscore_item_position", "clicks", "reward"):
         if table.schema.get_field_index(name) < 0:
@@ -493,10 +531,10 @@ def to_obp_long(table: pa.Table) -> pa.Table:
     slate_pscore = pc.fill_null(table.column("slate_pscore").cast(pa.float64()), np.nan)
     pscore = slate_pscore.to_numpy()[slate_id]
     marginal = _aligned(table, "pscore_item_position", offsets, lengths)
-    cascade = marginal.copy()
-    for j in range(1, int(lengths.max(initial=0))):
-        at = np.flatnonzero(position == j)
-        cascade[at] = cascade[at - 1] * marginal[at]
+    if table.schema.get_field_index("pscore_cascade") >= 0:
+        cascade = _aligned(table, "pscore_cascade", offsets, lengths)
+    else:
+        cascade = np.full(total, np.nan)
 
     def column(values: np.ndarray, dtype: pa.DataType) -> pa.Array:
         return pa.array(values, type=dtype, mask=np.isnan(values))

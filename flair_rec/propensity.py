@@ -27,7 +27,10 @@ share them, so they agree exactly):
   a :class:`~flair_rec.errors.UsageError` is raised.
 
 ``slate_pscore`` is the probability of the whole ordered slate: the product of
-the per-position conditional probabilities. ``pscore_item_position[b, j]`` is
+the per-position conditional probabilities. ``pscore_cascade[b, j]`` is the
+probability of the slate's prefix ``slate[b, :j+1]`` (the product of the first
+``j + 1`` conditionals; its last entry is ``slate_pscore``), what the
+reward-interaction (cascade) estimators need. ``pscore_item_position[b, j]`` is
 the *marginal* probability that item ``slate[b, j]`` sits at position ``j``,
 summed over everything that can happen at positions ``< j`` (what independent /
 position-wise IPS needs). For ``m = 1`` both equal
@@ -72,6 +75,7 @@ class SlateSample(NamedTuple):
     slate: np.ndarray  # (B, m) int64 item ids, in position order
     slate_pscore: np.ndarray  # (B,) float64 probability of the whole ordered slate
     pscore_item_position: np.ndarray  # (B, m) float64 marginal of slate[b, j] at position j
+    pscore_cascade: np.ndarray  # (B, m) float64 probability of the prefix slate[b, :j+1]
 
 
 class _Rows(NamedTuple):
@@ -265,9 +269,9 @@ def sample_slates(
             uniform = _uniform_catalog(rng, forbidden, rows.pool_size - j)
         explore = (rng.random(batch) < epsilon) | (greedy < 0)
         slate[:, j] = np.where(explore, uniform, greedy)
-    probability = _slate_probability(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
+    cascade = _prefix_probabilities(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
     marginals = _position_marginals(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
-    return SlateSample(slate, probability, marginals)
+    return SlateSample(slate, cascade[:, -1].copy(), marginals, cascade)
 
 
 def _prepare_given_slate(
@@ -296,10 +300,12 @@ def _prepare_given_slate(
     return rows, slate
 
 
-def _slate_probability(
+def _prefix_probabilities(
     rows: _Rows, slate: np.ndarray, *, epsilon: float, pool: str, num_items: int
 ) -> np.ndarray:
+    """P(slate[:, :j+1]) for j = 0..m-1: running products of the conditionals. (B, m)"""
     batch, m = slate.shape
+    prefix_probability = np.empty((batch, m), dtype=np.float64)
     probability = np.ones(batch, dtype=np.float64)
     for j in range(m):
         prefix = slate[:, :j]
@@ -311,8 +317,17 @@ def _slate_probability(
         remaining = (rows.pool_size - j).astype(np.float64)  # |pool \ prefix| (prefix in pool)
         uniform_mass = np.where(greedy < 0, 1.0, epsilon)  # fallback: uniform with prob 1
         is_greedy = (greedy >= 0) & (item == greedy)
-        probability *= uniform_mass * allowed / remaining + (1.0 - epsilon) * is_greedy
-    return probability
+        probability = probability * (uniform_mass * allowed / remaining
+                                     + (1.0 - epsilon) * is_greedy)
+        prefix_probability[:, j] = probability
+    return prefix_probability
+
+
+def _slate_probability(
+    rows: _Rows, slate: np.ndarray, *, epsilon: float, pool: str, num_items: int
+) -> np.ndarray:
+    return _prefix_probabilities(rows, slate, epsilon=epsilon, pool=pool,
+                                 num_items=num_items)[:, -1].copy()
 
 
 def _position_marginals(
@@ -377,6 +392,33 @@ def slate_probability(
     rows, slate = _prepare_given_slate(slate, candidate_ids, candidate_scores, epsilon=epsilon,
                                        pool=pool, num_items=num_items, exclude=exclude)
     return _slate_probability(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
+
+
+def prefix_probabilities(
+    slate: np.ndarray,
+    candidate_ids: np.ndarray,
+    candidate_scores: np.ndarray,
+    *,
+    epsilon: float,
+    pool: str = "candidates",
+    num_items: int,
+    exclude: ExcludeLike = None,
+) -> np.ndarray:
+    """Exact probability (B, m) float64 of each prefix ``slate[b, :j+1]`` under epsilon-mixing.
+
+    The product of the first ``j + 1`` per-position conditionals, so it is non-increasing in
+    ``j`` and its last column is :func:`slate_probability` (bit for bit). This is the
+    ``pscore_cascade`` column of a decision log.
+    """
+    rows, slate = _prepare_given_slate(slate, candidate_ids, candidate_scores, epsilon=epsilon,
+                                       pool=pool, num_items=num_items, exclude=exclude)
+    return _prefix_probabilities(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
+
+
+def uniform_prefix_probabilities(num_items: int, m: int, batch: int) -> np.ndarray:
+    """P(prefix) of uniformly random slates of m distinct items: ``prod_{l<=j} 1/(N-l)``. (B, m)"""
+    steps = 1.0 / (int(num_items) - np.arange(int(m), dtype=np.float64))
+    return np.broadcast_to(np.cumprod(steps), (int(batch), int(m))).copy()
 
 
 def position_marginals(

@@ -387,13 +387,50 @@ class Trainer:
                 columns["candidate_scores"] = np.asarray(decision.candidate_scores,
                                                          dtype=np.float32)[rows]
             if slate_pscore is not None:
-                columns["slate_pscore"] = np.asarray(slate_pscore, dtype=np.float64)[rows]
+                slate_pscore = np.asarray(slate_pscore, dtype=np.float64)
+                columns["slate_pscore"] = slate_pscore[rows]
+                cascade = self._pscore_cascade(decision, actions, slate_pscore)
+                if cascade is not None:
+                    columns["pscore_cascade"] = cascade[rows]
             if pscore_item_position is not None:
                 columns["pscore_item_position"] = np.asarray(pscore_item_position,
                                                              dtype=np.float64)[rows]
         if clicks is not None:
             columns["clicks"] = clicks[rows]
         self.writer.write(columns)
+
+    def _pscore_cascade(self, decision: Any, actions: np.ndarray,
+                        slate_pscore: np.ndarray) -> np.ndarray | None:
+        """P(slate[:j+1]) of each logged slate (B, m) for the ``pscore_cascade`` column.
+
+        Warm-up slates are uniform; an agent's epsilon-mixing slate is recomputed from its
+        logged candidates and scores with the pool whose whole-slate probability reproduces
+        ``slate_pscore`` (the DQN oracle always draws from the catalog, the others from
+        ``exploration_pool``). None -- a null column, never a made-up number -- if neither does.
+        """
+        from flair_rec.errors import UsageError
+        from flair_rec.propensity import prefix_probabilities, uniform_prefix_probabilities
+
+        actions = np.asarray(actions, dtype=np.int64).reshape(len(slate_pscore), -1)
+        batch, m = actions.shape
+        if decision is None:
+            return uniform_prefix_probabilities(self.spec.num_items, m, batch)
+        if m == 1:
+            return slate_pscore[:, None]
+        if decision.candidate_ids is None:
+            return None
+        first = self.agent_config.exploration_pool
+        for pool in (first, *(p for p in ("candidates", "catalog") if p != first)):
+            try:
+                prefix = prefix_probabilities(actions, decision.candidate_ids,
+                                              decision.candidate_scores,
+                                              epsilon=decision.epsilon, pool=pool,
+                                              num_items=self.spec.num_items)
+            except UsageError:  # this pool holds fewer than m items: not the one drawn from
+                continue
+            if np.allclose(prefix[:, -1], slate_pscore, rtol=1e-12, atol=0.0):
+                return prefix
+        return None
 
     # ------------------------------------------------------------------ references & eval
 

@@ -95,7 +95,9 @@ class _DecisionLog:
                 valid = rec.candidate_ids[b] >= 0
                 self.rows.append((now, request_id, b, states[b], rec.candidate_ids[b][valid],
                                   rec.candidate_scores[b][valid], rec.item_ids[b],
-                                  float(rec.slate_pscore[b]), rec.pscore_item_position[b]))
+                                  float(rec.slate_pscore[b]), rec.pscore_item_position[b],
+                                  None if rec.pscore_cascade is None
+                                  else rec.pscore_cascade[b]))
             if len(self.rows) >= self.flush_rows:
                 self._flush()
 
@@ -120,6 +122,7 @@ class _DecisionLog:
             "slate_ids": list(columns[6]),
             "slate_pscore": np.asarray(columns[7], dtype=np.float64),
             "pscore_item_position": list(columns[8]),
+            "pscore_cascade": list(columns[9]),  # P(slate[:j+1]), for RIPS
             "epsilon": np.full(n, self.epsilon, dtype=np.float32),
             "query_noise": np.zeros(n, dtype=np.float32),
         })

@@ -50,6 +50,7 @@ class Recommendation:
     slate_pscore: np.ndarray  # (B,) float64 probability of the whole slate
     pscore_item_position: np.ndarray  # (B, m) float64 marginal probability per position
     epsilon: float  # exploration used
+    pscore_cascade: np.ndarray | None = None  # (B, m) float64 P(slate[:j+1]); last = slate_pscore
 
     def __len__(self) -> int:
         return int(self.item_ids.shape[0])
@@ -219,6 +220,7 @@ class Recommender:
             slate_pscore=np.ones(batch, dtype=np.float64),
             pscore_item_position=np.ones((batch, m), dtype=np.float64),
             epsilon=0.0,
+            pscore_cascade=np.ones((batch, m), dtype=np.float64),
         )
 
     def _check_states(self, states) -> np.ndarray:
@@ -323,6 +325,7 @@ class Recommender:
             slate_pscore=sample.slate_pscore,
             pscore_item_position=sample.pscore_item_position,
             epsilon=epsilon,
+            pscore_cascade=sample.pscore_cascade,
         )
 
     def contains(self, item_ids: np.ndarray) -> np.ndarray:

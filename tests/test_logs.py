@@ -240,6 +240,7 @@ def test_obp_long_format_hand_computed() -> None:
                     "reward": np.array([1.0, 1.0, 1.0, 0.5]),
                     "slate_pscore": pa.array([0.1, 0.3, None, 0.2], type=pa.float64()),
                     "pscore_item_position": [[0.5, 0.4], [0.3], None, [0.25, 0.5]],
+                    "pscore_cascade": [[0.5, 0.1], [0.3], None, None],
                 }
             )
         ]
@@ -261,9 +262,33 @@ def test_obp_long_format_hand_computed() -> None:
     assert long.column("reward").to_pylist() == [0.0, 1.0, 1.0, 1.0, 0.0, None, None]
     assert long.column("pscore").to_pylist() == [0.1, 0.1, 0.3, None, None, 0.2, 0.2]
     assert long.column("pscore_item_position").to_pylist() == [0.5, 0.4, 0.3, None, None, 0.25, 0.5]
-    cascade = long.column("pscore_cascade").to_pylist()
-    assert cascade[:3] == [0.5, pytest.approx(0.2), 0.3]
-    assert cascade[3:5] == [None, None] and cascade[5:] == [0.25, 0.125]
+    # the logged prefix probabilities; null where none is logged (never approximated)
+    assert long.column("pscore_cascade").to_pylist() == [0.5, 0.1, 0.3, None, None, None, None]
+
+
+def test_a_part_without_pscore_cascade_reads_it_as_null(tmp_path: Path) -> None:
+    """Logs written before the column existed stay readable (and evaluable, RIPS aside)."""
+    from flair_rec.logs import read_row_groups
+
+    table = pa.Table.from_batches(
+        [_to_batch({"slate_ids": [[1, 2], [3, 4]], "reward": np.array([1.0, 0.0])})]
+    ).drop_columns(["pscore_cascade"])
+    pq.write_table(table, tmp_path / "part-00000.parquet")
+    open_decisions(tmp_path)
+    batches = list(iter_decision_batches(tmp_path, columns=["reward", "pscore_cascade"]))
+    assert sum(b.column("pscore_cascade").null_count for b in batches) == 2
+    part = read_row_groups(tmp_path / "part-00000.parquet", [0], ["slate_ids", "pscore_cascade"])
+    assert part.column_names == ["slate_ids", "pscore_cascade"]
+    assert part.column("pscore_cascade").null_count == 2
+    assert to_obp_long(table).column("pscore_cascade").null_count == 4
+    # appending to such a log writes the new schema; both parts read together
+    with DecisionLogWriter(tmp_path) as writer:
+        writer.write(table)
+        writer.write({"slate_ids": np.array([[5, 6]]), "pscore_cascade": np.array([[0.5, 0.25]])})
+    values = pa.concat_tables(
+        pa.Table.from_batches([b]) for b in iter_decision_batches(tmp_path, ["pscore_cascade"])
+    ).column("pscore_cascade").to_pylist()
+    assert values == [None, None, None, None, [0.5, 0.25]]
 
 
 def test_obp_long_rejects_misaligned_propensities() -> None:

@@ -11,8 +11,10 @@ from flair_rec.errors import UsageError
 from flair_rec.propensity import (
     greedy_slates,
     position_marginals,
+    prefix_probabilities,
     sample_slates,
     slate_probability,
+    uniform_prefix_probabilities,
 )
 
 NUM_ITEMS = 20
@@ -121,6 +123,40 @@ def test_enumerated_slates_sum_to_one_and_marginals_are_exact(pool: str, m: int)
         # each position holds exactly one item
         _, first = np.unique(slates[:, j], return_index=True)
         assert marginals[first, j].sum() == pytest.approx(1.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("pool", ["candidates", "catalog"])
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_prefix_probabilities_are_sums_over_completions(pool: str, m: int) -> None:
+    """P(slate[:j+1]) = sum of P(slate) over every completion; last column = slate_pscore."""
+    num_items = 8
+    ids = np.array([[3, 5, 3, -1, 1]])
+    scores = np.array([[0.5, 0.9, 0.95, 2.0, 0.1]])
+    exclude = [6, 1] if pool == "catalog" else [6]  # catalog: the fallback is exercised
+    items = [1, 3, 5] if pool == "candidates" else [i for i in range(num_items) if i not in exclude]
+    slates = np.array(list(itertools.permutations(items, m)), dtype=np.int64)
+    n = len(slates)
+    kwargs = dict(epsilon=0.3, pool=pool, num_items=num_items, exclude=[exclude] * n)
+    ids_b, scores_b = np.repeat(ids, n, 0), np.repeat(scores, n, 0)
+    probability = slate_probability(slates, ids_b, scores_b, **kwargs)
+    prefix = prefix_probabilities(slates, ids_b, scores_b, **kwargs)
+    assert prefix.shape == (n, m)
+    np.testing.assert_array_equal(prefix[:, -1], probability)
+    assert (np.diff(prefix, axis=1) <= 0).all()
+    for j in range(m):
+        for b in range(n):
+            same = (slates[:, : j + 1] == slates[b, : j + 1]).all(axis=1)
+            assert prefix[b, j] == pytest.approx(probability[same].sum(), abs=1e-14)
+    rng = np.random.default_rng(3)
+    sample = sample_slates(ids_b, scores_b, m=m, rng=rng, **kwargs)
+    np.testing.assert_array_equal(sample.pscore_cascade[:, -1], sample.slate_pscore)
+    np.testing.assert_array_equal(
+        sample.pscore_cascade, prefix_probabilities(sample.slate, ids_b, scores_b, **kwargs))
+
+
+def test_uniform_prefix_probabilities() -> None:
+    prefix = uniform_prefix_probabilities(10, 3, batch=2)
+    np.testing.assert_allclose(prefix, [[1 / 10, 1 / 90, 1 / 720]] * 2, rtol=1e-15)
 
 
 def test_single_item_formula() -> None:

@@ -159,6 +159,7 @@ def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig) ->
                     "slate_ids": item_ids[sample.slate[rows]],
                     "slate_pscore": sample.slate_pscore[rows],
                     "pscore_item_position": sample.pscore_item_position[rows],
+                    "pscore_cascade": sample.pscore_cascade[rows],
                     "clicks": np.asarray(info["clicks"], dtype=np.int8)[rows],
                     "reward": np.asarray(reward, dtype=np.float64)[rows],
                     "terminated": np.asarray(terminated)[rows],
