@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import json
+import math
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
@@ -23,11 +24,17 @@ class Env(StrEnum):
     recsim = "recsim"
 
 
+class Executor(StrEnum):
+    local = "local"
+    ray = "ray"
+
+
 def evaluate(
     logs: Annotated[Path, typer.Option("--logs", help="Decision log directory (part-*.parquet).")],
     policy: Annotated[Path, typer.Option("--policy", help="Model bundle or training run folder.")],
     estimators: Annotated[str, typer.Option(
-        "--estimators", help="Comma-separated: ips, snips, dm, dr, iips, rips (sips = ips).")
+        "--estimators", help="Comma-separated: ips, snips, dm, dr, iips, rips, cascade-dr "
+        "(sips = ips, cdr = cascade-dr).")
     ] = "ips,snips,dm,dr",
     bootstrap: Annotated[int, typer.Option(
         "--bootstrap", min=0, help="Poisson bootstrap replicates for the 95% CIs (0: normal).")
@@ -50,8 +57,19 @@ def evaluate(
         "--on-policy", help="The target's on-policy value, printed next to the estimates.")
     ] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Write the JSON report here.")] = None,
+    executor: Annotated[Executor, typer.Option(
+        "--executor", help="local: this process; ray: the log's row groups split over Ray "
+        "tasks (same numbers).")] = Executor.local,
+    ray_address: Annotated[str | None, typer.Option(
+        "--ray-address", help="Ray cluster to join (default: start a local one).")] = None,
+    ray_tasks: Annotated[int, typer.Option(
+        "--ray-tasks", min=0, help="Ray tasks the log is split into (0: one per cluster CPU).")
+    ] = 0,
 ) -> None:
-    """Estimate a target policy's value from a logged decision log (IPS, SNIPS, DM, DR, ...)."""
+    """Estimate a target policy's value from a logged decision log (IPS, SNIPS, DM, DR, ...).
+
+    POLICY kinds: a model bundle folder (manifest.json + actor.onnx) or a training run folder
+    (config.toml + checkpoint.pt)."""
     from flair_rec.evaluation.estimators import parse_estimators
     from flair_rec.evaluation.report import print_report
     from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log
@@ -65,12 +83,13 @@ def evaluate(
         skip_missing_pscore=skip_missing_pscore, batch_size=batch_size,
         reservoir_size=reservoir, seed=seed)
     target = load_target(policy, epsilon=target_epsilon, pool=target_pool.value)
-    report = evaluate_log(logs, target, config)
+    report = evaluate_log(logs, target, config, executor=executor.value,
+                          ray_address=ray_address, ray_tasks=ray_tasks)
     print_report(report, on_policy=on_policy)
     if out is not None:
         data = report.to_dict()
         if on_policy is not None:
-            data["on_policy"] = on_policy
+            data["on_policy"] = on_policy if math.isfinite(on_policy) else None
         atomic_write_json(out, data)
         typer.echo(f"wrote {out}")
 
@@ -80,7 +99,8 @@ def collect(
     out: Annotated[Path, typer.Option("--out", help="New decision log directory.")],
     env: Annotated[Env, typer.Option("--env", help="Simulator.")] = Env.recsim,
     catalog: Annotated[Path | None, typer.Option(
-        "--catalog", help="items.parquet of the simulator (the policy's catalog).")] = None,
+        "--catalog", help="items.parquet of the simulator (the policy's catalog; a run "
+        "folder's own by default).")] = None,
     episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes to roll out.")
                         ] = 100,
     epsilon: Annotated[float, typer.Option(
@@ -95,8 +115,11 @@ def collect(
     num_envs: Annotated[int, typer.Option("--num-envs", min=1, help="Users stepped together.")
                         ] = 64,
 ) -> None:
-    """Roll a policy out in a simulator with epsilon-mixing and log exact propensities."""
-    from flair_rec.evaluation.collect import CollectConfig
+    """Roll a policy out in a simulator with epsilon-mixing and log exact propensities.
+
+    POLICY kinds: a model bundle folder (its simulator catalog with --catalog) or a training
+    run folder (rolled out in the RecSim it was trained on unless --catalog is given)."""
+    from flair_rec.evaluation.collect import CollectConfig, simulator_of_run
     from flair_rec.evaluation.collect import collect as run_collect
     from flair_rec.evaluation.targets import load_target
     from flair_rec.threads import configure_threads
@@ -105,9 +128,12 @@ def collect(
     if catalog is not None and not catalog.exists():
         raise UsageError(f"--catalog: {catalog} does not exist")
     target = load_target(policy)
-    config = CollectConfig(env=env.value, catalog=None if catalog is None else str(catalog),
-                           episodes=episodes, epsilon=epsilon, pool=pool.value, m=m,
-                           freeze_interests=freeze_interests, seed=seed, num_envs=num_envs)
+    # a run folder brings its own RecSim settings; a bundle's catalog comes with --catalog
+    sim_catalog, env_kwargs = simulator_of_run(target, None if catalog is None else str(catalog))
+    config = CollectConfig(env=env.value, catalog=sim_catalog, episodes=episodes,
+                           epsilon=epsilon, pool=pool.value, m=m,
+                           freeze_interests=freeze_interests, seed=seed, num_envs=num_envs,
+                           env_kwargs=env_kwargs)
     summary = run_collect(target, out, config)
     typer.echo(f"wrote {summary.decisions} decisions ({summary.episodes} episodes, "
                f"{len(summary.parts)} parts) to {out} in {summary.seconds:.1f}s; "

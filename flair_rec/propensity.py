@@ -415,6 +415,54 @@ def prefix_probabilities(
     return _prefix_probabilities(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
 
 
+def conditional_expectations(
+    values: np.ndarray,
+    slate: np.ndarray,
+    candidate_ids: np.ndarray,
+    candidate_scores: np.ndarray,
+    *,
+    epsilon: float,
+    pool: str = "candidates",
+    num_items: int,
+) -> np.ndarray:
+    """``E[values[a_j] | slate[:, :j]]`` under epsilon-mixing, for every position j: (B, m, V).
+
+    ``values``: (N, V) per catalog item (e.g. representations); the item at j is drawn given
+    that the earlier positions hold the given ``slate[:, :j]`` -- greedy with 1 - epsilon, a
+    uniform draw from the pool minus the prefix with epsilon, the uniform draw alone where no
+    greedy item is left (the fallback). The prefix items are assumed to be in the pool (a
+    prefix outside it has probability 0, so what is returned for it does not matter).
+    Works in (B, V) pieces: no (B, k, V) array.
+    """
+    rows, slate = _prepare_given_slate(slate, candidate_ids, candidate_scores, epsilon=epsilon,
+                                       pool=pool, num_items=num_items, exclude=None)
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 2 or values.shape[0] != num_items:
+        raise UsageError(f"values must have shape (num_items={num_items}, V), got {values.shape}")
+    batch, m = slate.shape
+    valid = rows.ranked >= 0  # (B, k)
+    if pool == "catalog":
+        pool_sum = np.broadcast_to(values.sum(axis=0), (batch, values.shape[1])).copy()
+    else:
+        pool_sum = np.zeros((batch, values.shape[1]))
+        for column in range(rows.ranked.shape[1]):
+            pool_sum += valid[:, column, None] * values[np.maximum(rows.ranked[:, column], 0)]
+    out = np.empty((batch, m, values.shape[1]))
+    for j in range(m):
+        if j:  # the item at j - 1 is no longer in the pool
+            previous = slate[:, j - 1]
+            in_pool = _in_pool(rows, previous, pool, num_items)
+            pool_sum -= in_pool[:, None] * values[np.clip(previous, 0, num_items - 1)]
+        greedy = _greedy(rows, slate[:, :j])
+        has_greedy = greedy >= 0
+        remaining = (rows.pool_size - j).astype(np.float64)[:, None]
+        uniform_mass = np.where(has_greedy, epsilon, 1.0)[:, None]
+        greedy_mass = ((1.0 - epsilon) * has_greedy)[:, None]
+        out[:, j] = (greedy_mass * values[np.maximum(greedy, 0)]
+                     + uniform_mass * pool_sum / np.maximum(remaining, 1.0))
+    return out
+
+
 def uniform_prefix_probabilities(num_items: int, m: int, batch: int) -> np.ndarray:
     """P(prefix) of uniformly random slates of m distinct items: ``prod_{l<=j} 1/(N-l)``. (B, m)"""
     steps = 1.0 / (int(num_items) - np.arange(int(m), dtype=np.float64))

@@ -165,6 +165,9 @@ def test_slate_estimators_unbiased_under_their_assumptions(cascade: bool):
             names, reward=reward,
             weight=target_position.prod(axis=1) / logging_position.prod(axis=1),
             position_weight=target_position / logging_position,
+            # independent positions: the prefix probability is the product of marginals
+            cascade_weight=(target_position.cumprod(axis=1)
+                            / logging_position.cumprod(axis=1)),
             position_reward=position_rewards(reward, clicks),
         )
         for name in names:

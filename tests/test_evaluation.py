@@ -62,6 +62,7 @@ def _log_columns(rng, reps, n, m, epsilon=0.5, pool="catalog", k=10):
         "slate_ids": sample.slate,
         "slate_pscore": sample.slate_pscore,
         "pscore_item_position": sample.pscore_item_position,
+        "pscore_cascade": sample.pscore_cascade,
         "clicks": clicks,
         "reward": clicks.sum(axis=1).astype(np.float64),
         "epsilon": np.full(n, epsilon, dtype=np.float32),
@@ -247,7 +248,8 @@ def test_missing_column_and_unknown_items(small_log):
     slates[5, 0] = NUM_ITEMS + 7
     log_dir = _write(tmp_path / "log", {**columns, "slate_ids": slates})
     with pytest.raises(LogError, match=f"1 logged slate items are not in the policy's catalog "
-                                       f"\\(first: item id {NUM_ITEMS + 7}\\)"):
+                                       f"\\(first: item id {NUM_ITEMS + 7} in column "
+                                       f"'slate_ids' at row 5 \\(part-00000.parquet\\)\\)"):
         evaluate_log(log_dir, target, EvaluationConfig(estimators=("ips",)))
 
 

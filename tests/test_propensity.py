@@ -9,6 +9,7 @@ import pytest
 
 from flair_rec.errors import UsageError
 from flair_rec.propensity import (
+    conditional_expectations,
     greedy_slates,
     position_marginals,
     prefix_probabilities,
@@ -152,6 +153,32 @@ def test_prefix_probabilities_are_sums_over_completions(pool: str, m: int) -> No
     np.testing.assert_array_equal(sample.pscore_cascade[:, -1], sample.slate_pscore)
     np.testing.assert_array_equal(
         sample.pscore_cascade, prefix_probabilities(sample.slate, ids_b, scores_b, **kwargs))
+
+
+@pytest.mark.parametrize("pool", ["candidates", "catalog"])
+def test_conditional_expectations_by_enumeration(pool: str) -> None:
+    """E[v(a_j) | slate[:j]] = sum_a P(slate[:j] + a) v(a) / P(slate[:j]), by enumeration."""
+    num_items, m = 7, 3
+    ids = np.array([[3, 5, 3, -1]])
+    scores = np.array([[0.5, 0.9, 0.95, 2.0]])  # two valid candidates: the catalog falls back
+    values = np.random.default_rng(0).normal(size=(num_items, 2))
+    items = [3, 5] if pool == "candidates" else list(range(num_items))
+    size = min(m, len(items))
+    slates = np.array(list(itertools.permutations(items, size)), dtype=np.int64)
+    n = len(slates)
+    kwargs = dict(epsilon=0.3, pool=pool, num_items=num_items)
+    ids_b, scores_b = np.repeat(ids, n, 0), np.repeat(scores, n, 0)
+    prefix = prefix_probabilities(slates, ids_b, scores_b, **kwargs)
+    got = conditional_expectations(values, slates, ids_b, scores_b, **kwargs)
+    for b in range(n):
+        for j in range(size):
+            same = (slates[:, :j] == slates[b, :j]).all(axis=1)
+            # rows sharing the prefix slate[:j]: one per choice at j (first occurrence)
+            _, first = np.unique(slates[same, j], return_index=True)
+            rows = np.flatnonzero(same)[first]
+            before = 1.0 if j == 0 else prefix[b, j - 1]
+            expected = (prefix[rows, j, None] * values[slates[rows, j]]).sum(axis=0) / before
+            np.testing.assert_allclose(got[b, j], expected, atol=1e-12)
 
 
 def test_uniform_prefix_probabilities() -> None:

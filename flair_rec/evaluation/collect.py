@@ -84,6 +84,26 @@ def make_env(config: CollectConfig, num_envs: int):
     return RecSimVectorEnv(num_envs=num_envs, **kwargs)
 
 
+def simulator_of_run(policy: TargetPolicy, catalog: str | None) -> tuple[str | None, dict]:
+    """A run's own simulator settings: ``(catalog path, env kwargs)`` for :class:`CollectConfig`.
+
+    A run folder knows the RecSim it was trained on (``config.toml``); a bundle does not
+    (its catalog comes with ``--catalog``). An explicit ``catalog`` wins over the run's.
+    """
+    config = getattr(policy, "config", None)
+    if config is None or not hasattr(config, "env_kwargs"):
+        return catalog, {}
+    if "recsim" not in str(config.env_id).lower():
+        raise UsageError(f"policy {policy.name} was trained on {config.env_id}; collect rolls "
+                         "policies out in RecSim only")
+    if catalog is not None:
+        return catalog, {}
+    # the slate size and interest dynamics are collect's own options (--m, --freeze-interests)
+    kwargs = {key: value for key, value in config.env_kwargs.items()
+              if key not in ("slate_size", "freeze_interests")}
+    return (config.catalog or None), kwargs
+
+
 def _check(policy: TargetPolicy, env, config: CollectConfig) -> None:
     if not 0.0 <= config.epsilon <= 1.0:
         raise UsageError(f"--epsilon must be in [0, 1], got {config.epsilon}")

@@ -11,25 +11,35 @@ delta-method standard error, and a Poisson bootstrap whose replicate sums are
 accumulated batch by batch -- so a log of any size is evaluated in flat memory.
 
 Per-decision terms (``w_i = pi_t(slate_i | s_i) / pi_0(slate_i | s_i)``, whole-slate
-propensities; ``w_ij`` the same ratio of position marginals; ``W_ij = prod_{l<=j} w_il``):
+propensities; ``w_ij`` the same ratio of position marginals; ``W_ij = pi_t(slate_i[:j+1]) /
+pi_0(slate_i[:j+1])`` the ratio of *prefix* probabilities, ``W_i,-1 = 1``):
 
-=========  ==========================================  =========  ===================
-name       num_i                                       den_i      ESS weights
-=========  ==========================================  =========  ===================
-ips        w_i r_i (m > 1: standard slate IPS)         1          w_i
-snips      w_i r_i                                     w_i        w_i
-dm         q_t(s_i) = E_{a ~ pi_t} rhat(s_i, a)        1          (none: ESS = n)
-dr         q_t(s_i) + w_i (r_i - rhat(s_i, slate_i))   1          w_i
-iips       sum_j w_ij y_ij    (independent IPS)        1          mean_j w_ij
-rips       sum_j W_ij y_ij    (reward-interaction)     1          mean_j W_ij
-=========  ==========================================  =========  ===================
+==========  ===================================================  ===  ===============
+name        num_i                                                den  ESS weights
+==========  ===================================================  ===  ===============
+ips         w_i r_i (m > 1: standard slate IPS)                  1    w_i
+snips       w_i r_i                                              w_i  w_i
+dm          q_t(s_i) = E_{a ~ pi_t} rhat(s_i, a)                 1    (none: ESS = n)
+dr          q_t(s_i) + w_i (r_i - rhat(s_i, slate_i))            1    w_i
+iips        sum_j w_ij y_ij    (independent IPS)                 1    mean_j w_ij
+rips        sum_j W_ij y_ij    (reward-interaction IPS)          1    mean_j W_ij
+cascade-dr  sum_j W_ij (y_ij - qhat_j(s_i, slate_i[:j+1]))       1    mean_j W_ij
+            + W_i,j-1 E_{a ~ pi_t(. | s_i, slate_i[:j])} qhat_j
+==========  ===================================================  ===  ===============
 
 ``y_ij`` is the reward credited to position ``j`` (the click at ``j`` times the decision's
 reward per click, :func:`position_rewards`). IIPS is unbiased when each position's reward
 depends only on the item at that position; RIPS when it depends on the items at positions
-``<= j`` (cascade) and the prefix propensity factorises into the per-position marginals
-(exactly so for independent positions; an approximation for epsilon-mixing slates, whose
-prefix probability the log does not store). Standard slate IPS needs neither assumption.
+``<= j`` (cascade). RIPS uses the logged prefix propensity ``pscore_cascade`` and the
+target's exact prefix probability -- never a product of marginals. Cascade-DR (Kiyohara et
+al., "Doubly Robust Off-Policy Evaluation for Ranking Policies under the Cascade Behavior
+Model", WSDM 2022) adds a per-position reward model ``qhat_j`` as a control variate: under
+the cascade assumption it is unbiased whatever ``qhat`` is (each position's correction has
+mean zero given the prefix), and its variance falls as ``qhat`` improves. For m = 1 it is DR.
+Standard slate IPS needs no assumption on the reward.
+
+Weights of a decision are also summarised as the share of decisions whose ESS weight is 0
+and the largest ESS weight (:class:`Estimate`).
 
 These are contextual-bandit estimators: they estimate the target's expected *immediate*
 reward over the logged states (DESIGN section 7).
@@ -45,10 +55,13 @@ import numpy as np
 from flair_rec.errors import UsageError
 
 # Public estimator names, in report order. "sips" is accepted as an alias of "ips".
-ESTIMATORS: tuple[str, ...] = ("ips", "snips", "dm", "dr", "iips", "rips")
-SLATE_ESTIMATORS: frozenset[str] = frozenset({"iips", "rips"})
-MODEL_ESTIMATORS: frozenset[str] = frozenset({"dm", "dr"})
-ALIASES: dict[str, str] = {"sips": "ips", "slate-ips": "ips"}
+ESTIMATORS: tuple[str, ...] = ("ips", "snips", "dm", "dr", "iips", "rips", "cascade-dr")
+SLATE_ESTIMATORS: frozenset[str] = frozenset({"iips", "rips", "cascade-dr"})  # need clicks
+CASCADE_ESTIMATORS: frozenset[str] = frozenset({"rips", "cascade-dr"})  # need pscore_cascade
+MODEL_ESTIMATORS: frozenset[str] = frozenset({"dm", "dr", "cascade-dr"})
+ALIASES: dict[str, str] = {"sips": "ips", "slate-ips": "ips", "cdr": "cascade-dr",
+                           "cascade_dr": "cascade-dr"}
+BOOTSTRAP_BLOCK = 1024  # decisions per seeded block of Poisson bootstrap weights
 LOGGED = "logged"  # the logging policy's own value: the mean logged reward
 
 _Z_95 = 1.959963984540054
@@ -59,7 +72,8 @@ class Estimate:
     """One estimator's result."""
 
     name: str
-    """Estimator name (``ips``, ``snips``, ``dm``, ``dr``, ``iips``, ``rips`` or ``logged``)."""
+    """Estimator name (``ips``, ``snips``, ``dm``, ``dr``, ``iips``, ``rips``, ``cascade-dr``
+    or ``logged``)."""
     value: float
     """Estimated value of the policy (mean immediate reward per decision)."""
     stderr: float
@@ -72,6 +86,10 @@ class Estimate:
     """Effective sample size ``(sum w)^2 / sum w^2`` of the importance weights (n without)."""
     n: int = 0
     """Number of decisions the estimate used."""
+    zero_weight_share: float | None = None
+    """Share of the decisions whose (ESS) importance weight is 0 (None without weights)."""
+    max_weight: float | None = None
+    """Largest (ESS) importance weight of a decision (None without weights)."""
 
     def to_dict(self) -> dict[str, float | int | str]:
         return asdict(self)
@@ -90,7 +108,7 @@ def parse_estimators(names: str | Iterable[str]) -> list[str]:
         if name not in ESTIMATORS:
             raise UsageError(
                 f"--estimators: unknown estimator '{raw.strip()}' "
-                f"(choose from {', '.join(ESTIMATORS)}; 'sips' = ips)"
+                f"(choose from {', '.join(ESTIMATORS)}; 'sips' = ips, 'cdr' = cascade-dr)"
             )
         chosen.add(name)
     if not chosen:
@@ -124,15 +142,21 @@ def estimator_terms(
     reward: np.ndarray,
     weight: np.ndarray | None = None,
     position_weight: np.ndarray | None = None,
+    cascade_weight: np.ndarray | None = None,
     position_reward: np.ndarray | None = None,
     reward_hat_logged: np.ndarray | None = None,
     reward_hat_target: np.ndarray | None = None,
+    position_reward_hat_logged: np.ndarray | None = None,
+    position_reward_hat_target: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Per-decision ``(num, den, ess_weight)`` of one estimator (``den=None`` means 1).
 
-    reward (n,); weight (n,) whole-slate ratio; position_weight / position_reward (n, m);
-    reward_hat_logged (n,) the reward model at the logged slate; reward_hat_target (n,) the
-    reward model's expectation under the target policy.
+    reward (n,); weight (n,) whole-slate ratio; position_weight (n, m) ratio of position
+    marginals; cascade_weight (n, m) ratio of prefix probabilities ``W_ij``; position_reward
+    (n, m); reward_hat_logged (n,) the reward model at the logged slate; reward_hat_target (n,)
+    its expectation under the target; position_reward_hat_logged (n, m) the per-position model
+    ``qhat_j`` at the logged prefix; position_reward_hat_target (n, m) its expectation over the
+    target's item at ``j`` given the logged prefix ``slate[:j]``.
     """
     reward = np.asarray(reward, dtype=np.float64)
     if name in ("ips", "snips", "dr") and weight is None:
@@ -141,7 +165,7 @@ def estimator_terms(
         return weight * reward, None, weight
     if name == "snips":
         return weight * reward, weight, weight
-    if name in MODEL_ESTIMATORS and reward_hat_target is None:
+    if name in ("dm", "dr") and reward_hat_target is None:
         raise ValueError(f"{name} needs a reward model")
     if name == "dm":
         return np.asarray(reward_hat_target, dtype=np.float64), None, None
@@ -149,12 +173,46 @@ def estimator_terms(
         if reward_hat_logged is None:
             raise ValueError("dr needs the reward model at the logged slates")
         return reward_hat_target + weight * (reward - reward_hat_logged), None, weight
-    if name in SLATE_ESTIMATORS:
-        if position_weight is None or position_reward is None:
-            raise ValueError(f"{name} needs per-position weights and rewards")
-        w = position_weight if name == "iips" else np.cumprod(position_weight, axis=1)
-        return (w * position_reward).sum(axis=1), None, w.mean(axis=1)
+    if name in SLATE_ESTIMATORS and position_reward is None:
+        raise ValueError(f"{name} needs per-position rewards")
+    if name == "iips":
+        if position_weight is None:
+            raise ValueError("iips needs per-position weights")
+        return (position_weight * position_reward).sum(axis=1), None, position_weight.mean(axis=1)
+    if name in CASCADE_ESTIMATORS and cascade_weight is None:
+        raise ValueError(f"{name} needs prefix (cascade) weights")
+    if name == "rips":
+        return (cascade_weight * position_reward).sum(axis=1), None, cascade_weight.mean(axis=1)
+    if name == "cascade-dr":
+        if position_reward_hat_logged is None or position_reward_hat_target is None:
+            raise ValueError("cascade-dr needs the per-position reward model")
+        before = np.ones_like(cascade_weight)  # W_i,j-1, with W_i,-1 = 1
+        before[:, 1:] = cascade_weight[:, :-1]
+        num = (cascade_weight * (position_reward - position_reward_hat_logged)
+               + before * position_reward_hat_target).sum(axis=1)
+        return num, None, cascade_weight.mean(axis=1)
     raise ValueError(f"unknown estimator {name}")
+
+
+def bootstrap_weights(seed: int, rows: np.ndarray, replicates: int) -> np.ndarray:
+    """Poisson(1) bootstrap weights (len(rows), replicates) of the decisions ``rows`` of a log.
+
+    ``rows``: increasing row numbers. Row ``r``'s weights depend only on ``(seed, r)``: they
+    are drawn in blocks of :data:`BOOTSTRAP_BLOCK` rows, block ``b`` from a generator seeded
+    ``[seed, b]``. So any split of a log -- into batches, files, or shards evaluated on other
+    machines -- gives every decision the same weights, and merged shards the same replicates.
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    if rows.size == 0 or replicates == 0:
+        return np.empty((rows.size, replicates), dtype=np.float64)
+    first, last = int(rows[0]), int(rows[-1]) + 1
+    span = np.empty((last - first, replicates), dtype=np.float64)
+    for block in range(first // BOOTSTRAP_BLOCK, (last - 1) // BOOTSTRAP_BLOCK + 1):
+        start = block * BOOTSTRAP_BLOCK
+        draws = np.random.default_rng([seed, block]).poisson(1.0, (BOOTSTRAP_BLOCK, replicates))
+        lo, hi = max(first, start), min(last, start + BOOTSTRAP_BLOCK)
+        span[lo - first:hi - first] = draws[lo - start:hi - start]
+    return span if span.shape[0] == rows.size else span[rows - first]
 
 
 class RatioAccumulator:
@@ -171,6 +229,8 @@ class RatioAccumulator:
         self.s_numden = 0.0
         self.s_w = 0.0
         self.s_w2 = 0.0
+        self.n_zero_weight = 0
+        self.max_weight = 0.0
         self.has_weights = False
         self.boot_num = np.zeros(num_bootstrap)  # (B,)
         self.boot_den = np.zeros(num_bootstrap)  # (B,)
@@ -197,23 +257,30 @@ class RatioAccumulator:
             self.has_weights = True
             self.s_w += float(weight.sum())
             self.s_w2 += float(np.einsum("i,i->", weight, weight))
+            self.n_zero_weight += int(np.count_nonzero(weight == 0.0))
+            if size:
+                self.max_weight = max(self.max_weight, float(weight.max()))
         if boot_sums is not None and self.boot_num.size:
             self.boot_num += boot_sums[0]
             self.boot_den += boot_sums[1]
 
     def merge(self, other: RatioAccumulator) -> None:
         """Fold another accumulator of the same estimator into this one (parallel shards)."""
-        for field in ("n", "s_num", "s_den", "s_num2", "s_den2", "s_numden", "s_w", "s_w2"):
+        for field in ("n", "s_num", "s_den", "s_num2", "s_den2", "s_numden", "s_w", "s_w2",
+                      "n_zero_weight"):
             setattr(self, field, getattr(self, field) + getattr(other, field))
+        self.max_weight = max(self.max_weight, other.max_weight)
         self.has_weights = self.has_weights or other.has_weights
         self.boot_num = self.boot_num + other.boot_num
         self.boot_den = self.boot_den + other.boot_den
 
     def result(self) -> Estimate:
         n = self.n
+        zero_share = self.n_zero_weight / n if self.has_weights and n else None
+        max_weight = self.max_weight if self.has_weights and n else None
         if n == 0 or self.s_den == 0.0:
             nan = float("nan")
-            return Estimate(self.name, nan, nan, nan, nan, 0.0, n)
+            return Estimate(self.name, nan, nan, nan, nan, 0.0, n, zero_share, max_weight)
         value = self.s_num / self.s_den
         # Residuals e_i = num_i - value * den_i; Var(value) ~ sum e^2 / (n (n-1)) / mean(den)^2.
         sum_e2 = self.s_num2 - 2.0 * value * self.s_numden + value * value * self.s_den2
@@ -234,39 +301,46 @@ class RatioAccumulator:
             ess = self.s_w**2 / self.s_w2 if self.s_w2 > 0 else 0.0
         else:
             ess = float(n)
-        return Estimate(self.name, float(value), stderr, ci_low, ci_high, float(ess), n)
+        return Estimate(self.name, float(value), stderr, ci_low, ci_high, float(ess), n,
+                        zero_share, max_weight)
 
 
 class EstimatorSuite:
     """Accumulates several estimators (and the logged value) over batches of decisions.
 
-    One Poisson(1) bootstrap matrix is drawn per batch and shared by all estimators,
-    row-major over decisions, so splitting a log into batches differently draws the
-    same replicate weights (the estimates do not depend on the batch size).
+    Bootstrap replicates use :func:`bootstrap_weights` -- decision ``r`` of the log gets the
+    same Poisson weights in every estimator and however the log is split -- so estimates do
+    not depend on the batch size, and suites of disjoint shards :meth:`merge` into the suite
+    of the whole log.
     """
 
     def __init__(self, names: Sequence[str], *, num_bootstrap: int = 0, seed: int = 0):
         self.names = list(names)
         self.num_bootstrap = int(num_bootstrap)
-        self._rng = np.random.default_rng(seed)
+        self.seed = int(seed)
+        self.next_row = 0  # first row of the next batch when update() is not told
         self.accumulators = {
             name: RatioAccumulator(name, num_bootstrap=self.num_bootstrap,
                                    self_normalised=(name == "snips"))
             for name in [*self.names, LOGGED]
         }
 
-    def update(self, **inputs: np.ndarray | None) -> None:
-        """Add one batch; keyword arguments as :func:`estimator_terms`."""
+    def update(self, *, rows: np.ndarray | None = None, **inputs: np.ndarray | None) -> None:
+        """Add one batch; ``rows``: the decisions' increasing row numbers in the log (default:
+        the rows after the last batch); other keyword arguments as :func:`estimator_terms`."""
         reward = np.asarray(inputs["reward"], dtype=np.float64)
         size = reward.shape[0]
+        if rows is None:
+            rows = self.next_row + np.arange(size, dtype=np.int64)
         if size == 0:
             return
+        self.next_row = int(rows[-1]) + 1
         terms = {name: estimator_terms(name, **inputs) for name in self.names}
         terms[LOGGED] = (reward, None, None)
         boot: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         if self.num_bootstrap:
             # (n, B) Poisson(1) weights: row i multiplies decision i in every replicate.
-            poisson = self._rng.poisson(1.0, size=(size, self.num_bootstrap)).astype(np.float64)
+            poisson = bootstrap_weights(self.seed, rows, self.num_bootstrap)
             stacked = np.empty((size, 2 * len(terms)))
             for column, (num, den, _) in enumerate(terms.values()):
                 stacked[:, 2 * column] = num
@@ -276,6 +350,11 @@ class EstimatorSuite:
                 boot[name] = (sums[:, 2 * column], sums[:, 2 * column + 1])
         for name, (num, den, weight) in terms.items():
             self.accumulators[name].update(num, den, weight, boot.get(name))
+
+    def merge(self, other: EstimatorSuite) -> None:
+        """Fold the suite of another shard of the same log into this one."""
+        for name, accumulator in self.accumulators.items():
+            accumulator.merge(other.accumulators[name])
 
     def results(self) -> dict[str, Estimate]:
         """Estimates by name, the logging policy's value last under ``"logged"``."""

@@ -68,6 +68,15 @@ class RankingMetrics:
         self.diversity_sum += float(per_row.sum())
         self.diversity_count += int(ok.sum())
 
+    def merge(self, other: RankingMetrics) -> None:
+        """Fold the metrics of another shard of the same log into these."""
+        self.shown = self.shown | other.shown  # not in place: merged states may be read-only
+        self.clicked_decisions += other.clicked_decisions
+        self.hits += other.hits
+        self.dcg += other.dcg
+        self.diversity_sum += other.diversity_sum
+        self.diversity_count += other.diversity_count
+
     def result(self) -> dict[str, float | int | None]:
         clicked = self.clicked_decisions
         return {

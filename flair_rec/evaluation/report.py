@@ -16,28 +16,39 @@ _LABELS = {
     "dr": "DR",
     "iips": "IIPS (independent)",
     "rips": "RIPS (cascade)",
+    "cascade-dr": "Cascade-DR",
     LOGGED: "logging policy (mean reward)",
 }
 
 
+def _share(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1%}"
+
+
+def _weight(value: float | None) -> str:
+    return "-" if value is None else f"{value:,.4g}"
+
+
 def estimates_table(report: Any, *, on_policy: float | None = None) -> Table:
-    """Estimator rows (value, stderr, 95% CI, ESS) plus the logged value (and on-policy)."""
+    """Estimator rows (value, stderr, 95% CI, ESS, zero-weight share, max weight) plus the
+    logged value (and the on-policy value when given)."""
     title = (f"{report.policy.get('name', 'target')} on {report.logs}: "
              f"{report.num_decisions} decisions, m={report.slate_size}"
              + (f", {report.num_skipped} skipped" if report.num_skipped else ""))
     table = Table(title=title)
-    for column in ("estimator", "value", "stderr", "95% CI", "ESS"):
+    for column in ("estimator", "value", "stderr", "95% CI", "ESS", "w = 0", "max w"):
         table.add_column(column, justify="left" if column == "estimator" else "right")
     for name, est in report.estimates.items():
         if name == LOGGED:
             continue
         table.add_row(_LABELS.get(name, name), f"{est.value:.4f}", f"{est.stderr:.4f}",
-                      f"[{est.ci_low:.4f}, {est.ci_high:.4f}]", f"{est.ess:,.0f}")
+                      f"[{est.ci_low:.4f}, {est.ci_high:.4f}]", f"{est.ess:,.0f}",
+                      _share(est.zero_weight_share), _weight(est.max_weight))
     logged = report.estimates[LOGGED]
     table.add_row(_LABELS[LOGGED], f"{logged.value:.4f}", f"{logged.stderr:.4f}",
-                  f"[{logged.ci_low:.4f}, {logged.ci_high:.4f}]", "-", style="dim")
+                  f"[{logged.ci_low:.4f}, {logged.ci_high:.4f}]", "-", "-", "-", style="dim")
     if on_policy is not None:
-        table.add_row("target on-policy (simulator)", f"{on_policy:.4f}", "", "", "",
+        table.add_row("target on-policy (simulator)", f"{on_policy:.4f}", "", "", "", "", "",
                       style="bold")
     return table
 
@@ -62,8 +73,14 @@ def print_report(report: Any, console: Console | None = None, *,
     console = console or Console()
     console.print(estimates_table(report, on_policy=on_policy))
     console.print(metrics_table(report))
+    for line in getattr(report, "warnings", []):
+        console.print(f"warning: {line}", style="yellow", soft_wrap=True)
     timings = report.timings
     if timings:
         parts = ", ".join(f"{key} {value:.2f}s" for key, value in timings.items()
-                          if key != "total")
-        console.print(f"time {timings.get('total', 0.0):.2f}s ({parts})")
+                          if key not in ("total", "wall"))
+        executor = getattr(report, "executor", {}) or {}
+        where = (f" on ray ({executor.get('tasks')} tasks)" if executor.get("kind") == "ray"
+                 else "")
+        console.print(f"time {timings.get('wall', timings.get('total', 0.0)):.2f}s{where} "
+                      f"(summed stages: {parts})")

@@ -13,6 +13,10 @@ equations, accumulated batch by batch (:meth:`RidgeRewardModel.partial_fit`), an
 predictions never materialise the feature matrix. Because the model is linear in the
 item representation, its mean over any item distribution is its value at the mean
 representation (used for epsilon-mixing targets). numpy only.
+
+:class:`CascadeRewardModel` is the per-position model of Cascade-DR: position ``j`` has its
+own ridge model of the reward at ``j`` on the state augmented with the mean representation
+of the items above it (``slate[:j]``), still linear in the item at ``j``.
 """
 
 from __future__ import annotations
@@ -151,3 +155,48 @@ class ItemTable:
     v: np.ndarray  # (N,) float64: b . c
     a: np.ndarray  # (S,) float64: state coefficients
     e: np.ndarray  # (m_max,) float64: per-position offsets
+
+
+class CascadeRewardModel:
+    """``qhat_j(s, slate[:j], c)``: one :class:`RidgeRewardModel` per slate position.
+
+    Position j's model sees ``[s, mean_{l<j} c_l]`` as its state (``s`` alone at j = 0) and
+    the item at j; it is fitted on that position's credited rewards only. Being linear in
+    the item at j, its mean over the target's item distribution at j is its value at the
+    mean representation (:meth:`predict` with expected items).
+    """
+
+    def __init__(self, *, state_dim: int, item_dim: int, slate_size: int, l2: float = 1e-3,
+                 seed: int = 0):
+        self.models = [RidgeRewardModel(state_dim=state_dim + (item_dim if j else 0),
+                                        item_dim=item_dim, slate_size=1, l2=l2, seed=seed)
+                       for j in range(slate_size)]
+
+    @staticmethod
+    def _context(states: np.ndarray, prefix_items: np.ndarray, j: int) -> np.ndarray:
+        """Position j's model state: (B, S) or (B, S + D)."""
+        if j == 0:
+            return np.asarray(states, dtype=np.float64)
+        return np.concatenate([np.asarray(states, dtype=np.float64),
+                               prefix_items[:, :j].astype(np.float64).mean(axis=1)], axis=1)
+
+    def fit(self, states: np.ndarray, items: np.ndarray,
+            targets: np.ndarray) -> CascadeRewardModel:
+        """states (n, S); items (n, m, D) the logged slates' representations; targets (n, m)."""
+        for j, model in enumerate(self.models):
+            model.fit(self._context(states, items, j), items[:, j:j + 1], targets[:, j:j + 1])
+        return self
+
+    def predict(self, states: np.ndarray, prefix_items: np.ndarray,
+                items: np.ndarray) -> np.ndarray:
+        """``qhat_j`` at every position: (B, m) float64.
+
+        ``prefix_items`` (B, m, D): the logged slate (its first j items are position j's
+        context); ``items`` (B, m, D): the item at each position, or its expectation.
+        """
+        m = items.shape[1]
+        out = np.empty((items.shape[0], m))
+        for j, model in enumerate(self.models[:m]):
+            out[:, j] = model.predict(self._context(states, prefix_items, j),
+                                      items[:, j:j + 1])[:, 0]
+        return out

@@ -1,24 +1,36 @@
 """Streaming off-policy evaluation of a decision log (DESIGN section 7).
 
-The log is read in record batches (:func:`flair_rec.logs.iter_decision_batches`) and
-everything is accumulated as sufficient statistics, so memory stays flat whatever the
-log's size:
+The log is cut into *slices* -- consecutive row groups of one part file, at most
+``batch_size`` rows (:func:`plan_slices`) -- and read slice by slice. Everything is
+accumulated as sufficient statistics, so memory stays flat whatever the log's size:
 
-1. **Scan pass** (cheap columns): counts rows whose propensities are missing, zero or
-   not finite -- refused with their count unless ``skip_missing_pscore`` -- and, when DM
-   or DR is asked for, fills a bounded uniform *reservoir sample* of decisions (Algorithm
-   R) on which the ridge reward model (:mod:`flair_rec.evaluation.reward_model`) is fitted.
-2. **Estimation pass**: per batch, the target policy runs once on all states (a large
-   batch: actor, index look-ups, selection), its probabilities of the logged slates are
-   computed exactly (:mod:`flair_rec.evaluation.targets`), and the estimator suite and
-   ranking metrics are updated.
+1. **Scan pass** (cheap columns): checks every propensity and reward -- a probability above
+   1 or below 0, a prefix probability that grows along the slate or does not end in
+   ``slate_pscore``, a non-finite reward are refused with one line naming column and row --
+   counts rows whose propensities are missing or zero (refused with their count unless
+   ``skip_missing_pscore``), and, when a model-based estimator is asked for, keeps a bounded
+   uniform sample of decisions (the ``reservoir_size`` with the smallest seeded keys) on which
+   the reward models (:mod:`flair_rec.evaluation.reward_model`) are fitted.
+2. **Estimation pass**: per batch, the target policy runs once on all states (a large batch:
+   actor, index look-ups, selection), its probabilities of the logged slates and prefixes are
+   computed exactly (:mod:`flair_rec.evaluation.targets`), and the estimator suite and ranking
+   metrics are updated.
 
-Time spent in each stage is reported (``timings``: read, inference, probabilities,
-reward model, estimators, metrics) so that the cost of a large evaluation is visible.
+Both passes are functions of a stream of ``(first_row, batch)`` pairs (:func:`scan_shard`,
+:func:`estimate_shard`) whose results merge, and whose random draws (reservoir keys,
+bootstrap weights) depend only on each decision's row number in the log. So a log split
+into shards -- evaluated here one after the other, or on Ray workers
+(:mod:`flair_rec.evaluation.distributed`) -- gives the numbers of the whole log, up to the
+order of floating-point sums.
+
+Rows in messages are numbered from 0 over the whole log (parts in order), with the part file
+and the row inside it. Time spent in each stage is reported (``timings``).
 """
 
 from __future__ import annotations
 
+import contextlib
+import math
 import queue
 import threading
 import time
@@ -30,12 +42,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from flair_rec.errors import LogError, UsageError
 from flair_rec.evaluation.estimators import (
+    CASCADE_ESTIMATORS,
     LOGGED,
-    MODEL_ESTIMATORS,
     SLATE_ESTIMATORS,
     Estimate,
     EstimatorSuite,
@@ -44,11 +55,17 @@ from flair_rec.evaluation.estimators import (
     position_rewards,
 )
 from flair_rec.evaluation.metrics import RankingMetrics
-from flair_rec.evaluation.reward_model import RidgeRewardModel
+from flair_rec.evaluation.reward_model import CascadeRewardModel, RidgeRewardModel
 from flair_rec.evaluation.targets import TargetPolicy
 
 BatchSource = Callable[[Sequence[str]], Iterator[pa.RecordBatch]]
+Stream = Callable[[Sequence[str]], Iterator[tuple[int, pa.RecordBatch]]]
 READ_AHEAD_BATCHES = 2  # record batches decoded ahead of the evaluator (one reader thread)
+PROBABILITY_SLACK = 1e-9  # relative rounding allowed on "a probability is at most 1"
+KEY_BLOCK = 1024  # decisions per seeded block of reservoir keys
+RESERVOIR_STREAM = 7  # reservoir keys come from generators seeded [seed, 7, block]
+FEW_DECISIONS_SHARE = 0.01  # warn when an estimate's ESS is below this share of n
+EXECUTORS = ("local", "ray")
 
 
 @dataclass(frozen=True)
@@ -56,7 +73,7 @@ class EvaluationConfig:
     """Settings of one offline evaluation."""
 
     estimators: tuple[str, ...] = ("ips", "snips", "dm", "dr")
-    """Estimators to compute (``ips, snips, dm, dr, iips, rips``; ``sips`` = ``ips``)."""
+    """Estimators to compute (``ips, snips, dm, dr, iips, rips, cascade-dr``; ``sips`` = ips)."""
     bootstrap: int = 0
     """Poisson bootstrap replicates for the confidence intervals (0: normal intervals)."""
     skip_missing_pscore: bool = False
@@ -64,9 +81,9 @@ class EvaluationConfig:
     batch_size: int = 65_536
     """Decisions per record batch (the target policy runs on a whole batch at once)."""
     reservoir_size: int = 50_000
-    """Decisions in the uniform sample the DM reward model is fitted on."""
+    """Decisions in the uniform sample the reward models are fitted on."""
     ridge_l2: float = 1e-3
-    """Ridge penalty of the reward model, relative to the mean diagonal of X^T X."""
+    """Ridge penalty of the reward models, relative to the mean diagonal of X^T X."""
     seed: int = 0
     """Seed of the bootstrap and reservoir draws."""
 
@@ -84,13 +101,17 @@ class EvaluationReport:
     logs: str
     config: dict[str, Any]
     timings: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    """One line each: e.g. an estimate that rests on few decisions (ESS < 1% of n)."""
+    executor: dict[str, Any] = field(default_factory=lambda: {"kind": "local"})
 
     @property
     def logged_value(self) -> float:
         return self.estimates[LOGGED].value
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        """JSON-ready: non-finite numbers become null, so the report is always valid JSON."""
+        return _json_safe({
             "logs": self.logs,
             "policy": self.policy,
             "num_decisions": self.num_decisions,
@@ -99,243 +120,152 @@ class EvaluationReport:
             "logged_value": self.estimates[LOGGED].to_dict(),
             "estimates": {name: est.to_dict() for name, est in self.estimates.items()
                           if name != LOGGED},
+            "warnings": list(self.warnings),
             "metrics": self.metrics,
             "config": self.config,
+            "executor": self.executor,
             "timings": self.timings,
-        }
+        })
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {key: _json_safe(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(item) for item in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+# ------------------------------------------------------------------------- slices
+
+
+@dataclass(frozen=True)
+class LogSlice:
+    """Consecutive row groups of one part file: the unit a shard of the log is made of."""
+
+    path: str
+    row_groups: tuple[int, ...]
+    first_row: int  # row number of its first decision in the whole log
+    num_rows: int
+
+
+def plan_slices(files: Sequence[str | Path], batch_size: int) -> list[LogSlice]:
+    """Cut the parts into slices of whole row groups, at most ``batch_size`` rows each (a row
+    group larger than that is a slice of its own, read in ``batch_size`` batches)."""
+    import pyarrow.parquet as pq
+
+    slices: list[LogSlice] = []
+    row = 0
+    for path in files:
+        metadata = pq.ParquetFile(path).metadata
+        groups: list[int] = []
+        count = 0
+        for index in range(metadata.num_row_groups):
+            rows = metadata.row_group(index).num_rows
+            if groups and count + rows > batch_size:
+                slices.append(LogSlice(str(path), tuple(groups), row, count))
+                row, groups, count = row + count, [], 0
+            groups.append(index)
+            count += rows
+        if groups:
+            slices.append(LogSlice(str(path), tuple(groups), row, count))
+            row += count
+    return slices
+
+
+def slice_batches(slices: Sequence[LogSlice], columns: Sequence[str],
+                  batch_size: int) -> Iterator[tuple[int, pa.RecordBatch]]:
+    """``(first_row, batch)`` for every slice, one batch per slice (``batch_size`` at most)."""
+    from flair_rec.logs import read_row_groups
+
+    for part in slices:
+        table = read_row_groups(part.path, part.row_groups, columns).combine_chunks()
+        offset = 0
+        for batch in table.to_batches(max_chunksize=batch_size):
+            if batch.num_rows:
+                yield part.first_row + offset, batch
+            offset += batch.num_rows
+
+
+def slice_stream(slices: Sequence[LogSlice], batch_size: int) -> Stream:
+    """A :data:`Stream` over ``slices``, decoded ahead in a reader thread."""
+    def stream(columns: Sequence[str]) -> Iterator[tuple[int, pa.RecordBatch]]:
+        return _read_ahead(slice_batches(slices, columns, batch_size), READ_AHEAD_BATCHES)
+
+    return stream
+
+
+def _numbered(source: BatchSource) -> Stream:
+    """Number the batches of a plain batch source consecutively from row 0."""
+    def stream(columns: Sequence[str]) -> Iterator[tuple[int, pa.RecordBatch]]:
+        row = 0
+        for batch in source(columns):
+            yield row, batch
+            row += batch.num_rows
+
+    return stream
+
+
+# ------------------------------------------------------------------------- problems
+
+
+class RowProblem(Exception):
+    """An impossible or malformed value at a row of the log (``{row}`` in the message is
+    filled in by the driver with the row's place in the log)."""
+
+    def __init__(self, row: int, template: str):
+        super().__init__(template)
+        self.row, self.template = int(row), template
+
+
+def _first_problem(*candidates: tuple[np.ndarray, Callable[[int], str]],
+                   first_row: int) -> None:
+    """Raise the problem at the smallest row: each candidate is (bad rows mask, message)."""
+    best: tuple[int, str] | None = None
+    for mask, message in candidates:
+        bad = np.flatnonzero(mask)
+        if bad.size and (best is None or bad[0] < best[0]):
+            best = (int(bad[0]), message(int(bad[0])))
+    if best is not None:
+        raise RowProblem(first_row + best[0], best[1])
 
 
 # ------------------------------------------------------------------------- decoding
 
 
-def _list_matrix(batch: pa.RecordBatch, name: str, dtype, where: str,
+def _list_matrix(batch: pa.RecordBatch, name: str, dtype, rows: np.ndarray,
                  width: int | None = None) -> np.ndarray:
-    """A list column of constant length -> (B, w) array; LogError on nulls / ragged rows."""
+    """A list column of constant length -> (B, w) array; RowProblem on nulls / ragged rows.
+
+    ``rows`` (B,): the log row number of each batch row (for the messages)."""
     column = batch.column(name)
     if column.null_count:
-        first = int(np.flatnonzero(column.is_null().to_numpy(zero_copy_only=False))[0])
-        raise LogError(f"{where}: column '{name}' has {column.null_count} null rows in a batch "
-                       f"(first at batch row {first})")
+        row = int(np.flatnonzero(column.is_null().to_numpy(zero_copy_only=False))[0])
+        raise RowProblem(rows[row], f"column '{name}' row {{row}} is null")
     lengths = pc.list_value_length(column).to_numpy(zero_copy_only=False)
     expected = int(lengths[0]) if width is None else width
     bad = np.flatnonzero(lengths != expected)
     if bad.size:
         row = int(bad[0])
-        raise LogError(f"{where}: column '{name}' has {int(lengths[row])} values at batch row "
-                       f"{row}, expected {expected}")
+        raise RowProblem(rows[row], f"column '{name}' has {int(lengths[row])} values at "
+                                    f"row {{row}}, expected {expected}")
     values = pc.list_flatten(column)
     if values.null_count:
-        raise LogError(f"{where}: column '{name}' has null values inside its lists")
+        parents = pc.list_parent_indices(column).to_numpy(zero_copy_only=False)
+        row = int(parents[np.flatnonzero(values.is_null().to_numpy(zero_copy_only=False))[0]])
+        raise RowProblem(rows[row], f"column '{name}' row {{row}} has a null value")
     return values.to_numpy(zero_copy_only=False).astype(dtype, copy=False).reshape(
         len(column), expected)
 
 
-def _scalar(batch: pa.RecordBatch, name: str, where: str) -> np.ndarray:
+def _nullable(batch: pa.RecordBatch, name: str) -> np.ndarray:
+    """A float column as float64 with NaN for nulls. (B,)"""
     column = batch.column(name)
-    if column.null_count:
-        raise LogError(f"{where}: column '{name}' has {column.null_count} null rows")
-    return column.to_numpy(zero_copy_only=False).astype(np.float64, copy=False)
-
-
-def _pscore_ok(batch: pa.RecordBatch, need_positions: bool) -> np.ndarray:
-    """Rows whose propensities are present, finite and > 0. (B,) bool"""
-    pscore = pc.fill_null(batch.column("slate_pscore"), 0.0).to_numpy(zero_copy_only=False)
-    ok = np.isfinite(pscore) & (pscore > 0)
-    if need_positions:
-        column = batch.column("pscore_item_position")
-        present = ~column.is_null().to_numpy(zero_copy_only=False)
-        ok &= present
-        if present.any():
-            values = pc.fill_null(pc.list_flatten(column), 0.0).to_numpy(zero_copy_only=False)
-            parents = pc.list_parent_indices(column).to_numpy(zero_copy_only=False)
-            bad = ~(np.isfinite(values) & (values > 0))
-            ok[np.unique(parents[bad])] = False
-    return ok
-
-
-# --------------------------------------------------------------------------- passes
-
-
-def _position_targets(reward: np.ndarray, clicks: np.ndarray | None, m: int) -> np.ndarray:
-    """What the reward model regresses at each position. (B, m)"""
-    if m == 1:
-        return reward[:, None]
-    if clicks is not None:
-        return position_rewards(reward, clicks)
-    return np.repeat(reward[:, None] / m, m, axis=1)
-
-
-class _Reservoir:
-    """Uniform sample of at most ``size`` decisions (Algorithm R, vectorised per batch)."""
-
-    def __init__(self, size: int, rng: np.random.Generator):
-        self.size, self.rng, self.seen = size, rng, 0
-        self.states: np.ndarray | None = None
-        self.slates: np.ndarray | None = None
-        self.targets: np.ndarray | None = None
-
-    def add(self, states: np.ndarray, slates: np.ndarray, targets: np.ndarray) -> None:
-        if self.states is None:
-            self.states = np.empty((self.size, states.shape[1]), dtype=np.float32)
-            self.slates = np.empty((self.size, slates.shape[1]), dtype=np.int64)
-            self.targets = np.empty((self.size, targets.shape[1]), dtype=np.float64)
-        count = len(states)
-        index = self.seen + np.arange(count)  # global row numbers
-        slot = np.where(index < self.size, index, self.rng.integers(0, index + 1))
-        take = slot < self.size
-        self.states[slot[take]] = states[take]
-        self.slates[slot[take]] = slates[take]
-        self.targets[slot[take]] = targets[take]
-        self.seen += count
-
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        used = min(self.seen, self.size)
-        return self.states[:used], self.slates[:used], self.targets[:used]
-
-
-def _logged_positions(target: TargetPolicy, slate_ids: np.ndarray, where: str) -> np.ndarray:
-    positions, known = target.positions(slate_ids)
-    if not known.all():
-        missing = slate_ids[~known]
-        raise LogError(f"{where}: {missing.size} logged slate items are not in the policy's "
-                       f"catalog (first: item id {int(missing[0])})")
-    return positions
-
-
-def evaluate_batches(source: BatchSource, target: TargetPolicy, config: EvaluationConfig,
-                     *, where: str = "decision log") -> EvaluationReport:
-    """Evaluate ``target`` on the decisions that ``source(columns)`` streams (see module doc)."""
-    names = parse_estimators(config.estimators)
-    need_positions = any(name in SLATE_ESTIMATORS for name in names)
-    need_model = any(name in MODEL_ESTIMATORS for name in names)
-    rng = np.random.default_rng(config.seed)
-    timings = dict.fromkeys(("scan", "read", "inference", "probabilities", "reward_model",
-                             "estimators", "metrics"), 0.0)
-
-    # ---- pass 1: propensity check (+ reservoir for the reward model)
-    start = time.perf_counter()
-    scan_columns = ["slate_pscore"] + (["pscore_item_position"] if need_positions else [])
-    if need_model:
-        scan_columns += ["state", "slate_ids", "reward", "clicks"]
-    total = missing = 0
-    reservoir = _Reservoir(config.reservoir_size, rng) if need_model else None
-    slate_size = state_dim = None
-    for batch in source(scan_columns):
-        if batch.num_rows == 0:
-            continue
-        total += batch.num_rows
-        ok = _pscore_ok(batch, need_positions)
-        missing += int((~ok).sum())
-        if reservoir is not None:
-            states = _list_matrix(batch, "state", np.float32, where, state_dim)
-            slates = _list_matrix(batch, "slate_ids", np.int64, where, slate_size)
-            state_dim, slate_size = states.shape[1], slates.shape[1]
-            _check_state_dim(target, state_dim, where)
-            reward = _scalar(batch, "reward", where)
-            clicks = _optional_clicks(batch, slate_size)
-            reservoir.add(states, _logged_positions(target, slates, where),
-                          _position_targets(reward, clicks, slate_size))
-    timings["scan"] = time.perf_counter() - start
-    if total == 0:
-        raise LogError(f"{where}: the decision log is empty (0 decisions)")
-    if missing and not config.skip_missing_pscore:
-        what = "slate_pscore / pscore_item_position" if need_positions else "slate_pscore"
-        raise LogError(f"{where}: {missing} of {total} decisions have missing or zero "
-                       f"propensities ({what}); pass --skip-missing-pscore to skip them")
-    if missing == total:
-        raise LogError(f"{where}: all {total} decisions lack propensities; nothing to evaluate")
-
-    model = None
-    if reservoir is not None:
-        start = time.perf_counter()
-        states, slates, targets = reservoir.arrays()
-        keep = targets.shape[0]
-        model = RidgeRewardModel(state_dim=states.shape[1],
-                                 item_dim=target.representations.shape[1],
-                                 slate_size=slate_size, l2=config.ridge_l2, seed=config.seed)
-        model.fit(states[:keep], target.representations[slates[:keep]], targets[:keep])
-        table = model.item_table(target.representations)  # catalog items: gathers only
-        timings["reward_model"] += time.perf_counter() - start
-
-    # ---- pass 2: estimation
-    suite = EstimatorSuite(names, num_bootstrap=config.bootstrap, seed=config.seed + 1)
-    metrics = RankingMetrics(target.num_items, target.representations)
-    columns = ["state", "slate_ids", "slate_pscore", "reward", "clicks"]
-    if need_positions:
-        columns.append("pscore_item_position")
-    used = 0
-    start = time.perf_counter()
-    for batch in source(columns):
-        if batch.num_rows == 0:
-            continue
-        ok = _pscore_ok(batch, need_positions)
-        if not ok.all():
-            batch = batch.filter(pa.array(ok))
-            if batch.num_rows == 0:
-                continue
-        states = _list_matrix(batch, "state", np.float32, where, state_dim)
-        state_dim = states.shape[1]
-        _check_state_dim(target, state_dim, where)
-        slate_ids = _list_matrix(batch, "slate_ids", np.int64, where, slate_size)
-        slate_size = m = slate_ids.shape[1]
-        reward = _scalar(batch, "reward", where)
-        logging_pscore = _scalar(batch, "slate_pscore", where)
-        clicks = _optional_clicks(batch, m)
-        logged = _logged_positions(target, slate_ids, where)
-        position_pscore = (_list_matrix(batch, "pscore_item_position", np.float64, where, m)
-                           if need_positions else None)
-        if need_positions and clicks is None:
-            raise LogError(f"{where}: {', '.join(n for n in names if n in SLATE_ESTIMATORS)} "
-                           "need the per-position 'clicks' column, which is null")
-        now = time.perf_counter()
-        timings["read"] += now - start
-
-        cands = target.candidates(states, m)
-        after_inference = time.perf_counter()
-        timings["inference"] += after_inference - now
-        target_slate_prob, target_position_prob = target.probabilities(cands, logged)
-        inputs: dict[str, np.ndarray | None] = {
-            "reward": reward,
-            "weight": importance_weights(target_slate_prob, logging_pscore),
-        }
-        if need_positions:
-            inputs["position_weight"] = importance_weights(target_position_prob, position_pscore)
-            inputs["position_reward"] = position_rewards(reward, clicks)
-        after_probabilities = time.perf_counter()
-        timings["probabilities"] += after_probabilities - after_inference
-        if model is not None:
-            inputs["reward_hat_logged"] = model.predict_positions(states, logged, table)
-            if target.epsilon == 0.0:  # the target's slate is catalog items: E[c] = c
-                inputs["reward_hat_target"] = model.predict_positions(states, cands.greedy,
-                                                                      table)
-            else:
-                inputs["reward_hat_target"] = model.predict_slate(
-                    states, target.expected_representations(cands, m))
-        after_model = time.perf_counter()
-        timings["reward_model"] += after_model - after_probabilities
-        suite.update(**inputs)
-        after_estimators = time.perf_counter()
-        timings["estimators"] += after_estimators - after_model
-        metrics.update(target_slate=cands.greedy, target_ranking=cands.candidate_pos,
-                       logged_slate=logged, clicks=clicks)
-        used += len(reward)
-        start = time.perf_counter()
-        timings["metrics"] += start - after_estimators
-    timings["read"] += time.perf_counter() - start
-    timings["total"] = sum(timings.values())
-
-    return EvaluationReport(
-        estimates=suite.results(),
-        metrics=metrics.result(),
-        num_decisions=used,
-        num_skipped=missing,
-        slate_size=int(slate_size or 0),
-        policy={"name": target.name, "epsilon": target.epsilon, "pool": target.pool,
-                **getattr(target, "manifest", {})},
-        logs=where,
-        config={**asdict(config), "estimators": names},
-        timings=timings,
-    )
+    return pc.fill_null(column.cast(pa.float64()), math.nan).to_numpy(zero_copy_only=False)
 
 
 def _optional_clicks(batch: pa.RecordBatch, m: int) -> np.ndarray | None:
@@ -348,10 +278,568 @@ def _optional_clicks(batch: pa.RecordBatch, m: int) -> np.ndarray | None:
     return pc.list_flatten(column).to_numpy(zero_copy_only=False).reshape(len(column), m)
 
 
-def _check_state_dim(target: TargetPolicy, state_dim: int, where: str) -> None:
-    if target.state_dim and state_dim != target.state_dim:
-        raise LogError(f"{where}: column 'state' has {state_dim} values per decision but the "
-                       f"policy ({target.name}) expects {target.state_dim}")
+def _position_targets(reward: np.ndarray, clicks: np.ndarray | None, m: int) -> np.ndarray:
+    """What the reward models regress at each position. (B, m)"""
+    if m == 1:
+        return reward[:, None]
+    if clicks is not None:
+        return position_rewards(reward, clicks)
+    return np.repeat(reward[:, None] / m, m, axis=1)
+
+
+def _block_uniforms(key: Sequence[int], first_row: int, size: int) -> np.ndarray:
+    """Uniforms (size,) of rows ``first_row ..``: row r's value depends on (key, r) only."""
+    out = np.empty(size)
+    last = first_row + size
+    for block in range(first_row // KEY_BLOCK, (last - 1) // KEY_BLOCK + 1 if size else 0):
+        start = block * KEY_BLOCK
+        draws = np.random.default_rng([*key, block]).random(KEY_BLOCK)
+        lo, hi = max(first_row, start), min(last, start + KEY_BLOCK)
+        out[lo - first_row:hi - first_row] = draws[lo - start:hi - start]
+    return out
+
+
+# ------------------------------------------------------------------------- what is needed
+
+
+@dataclass(frozen=True)
+class Needs:
+    """Which columns and models the chosen estimators need."""
+
+    names: tuple[str, ...]
+
+    @property
+    def marginals(self) -> bool:  # pscore_item_position
+        return "iips" in self.names
+
+    @property
+    def cascade(self) -> bool:  # pscore_cascade
+        return any(name in CASCADE_ESTIMATORS for name in self.names)
+
+    @property
+    def clicks(self) -> bool:
+        return any(name in SLATE_ESTIMATORS for name in self.names)
+
+    @property
+    def model(self) -> bool:  # the shared whole-slate ridge model
+        return "dm" in self.names or "dr" in self.names
+
+    @property
+    def cascade_model(self) -> bool:
+        return "cascade-dr" in self.names
+
+    @property
+    def reservoir(self) -> bool:
+        return self.model or self.cascade_model
+
+    def propensity_columns(self) -> list[str]:
+        return (["slate_pscore"] + (["pscore_item_position"] if self.marginals else [])
+                + (["pscore_cascade"] if self.cascade else []))
+
+
+# ------------------------------------------------------------------------- pass 1: scan
+
+
+class Reservoir:
+    """A uniform sample of at most ``size`` decisions: those with the smallest keys, a key
+    being a seeded uniform of the row number -- the same sample however the log is split."""
+
+    def __init__(self, size: int, seed: int):
+        self.size, self.seed = int(size), int(seed)
+        self.keys = np.empty(0)
+        self.rows = np.empty(0, dtype=np.int64)
+        self.states: np.ndarray | None = None  # (n, S) float32
+        self.slates: np.ndarray | None = None  # (n, m) int64 item ids
+        self.targets: np.ndarray | None = None  # (n, m) float64
+
+    def add(self, first_row: int, states: np.ndarray, slates: np.ndarray,
+            targets: np.ndarray) -> None:
+        keys = _block_uniforms([self.seed, RESERVOIR_STREAM], first_row, len(states))
+        rows = first_row + np.arange(len(states), dtype=np.int64)
+        if len(self.keys) >= self.size:
+            take = keys < self.keys.max()
+            keys, rows, states, slates, targets = (x[take] for x in (keys, rows, states, slates,
+                                                                     targets))
+        self._extend(keys, rows, states, slates, targets)
+
+    def merge(self, other: Reservoir) -> None:
+        if other.states is not None:
+            self._extend(other.keys, other.rows, other.states, other.slates, other.targets)
+
+    def _extend(self, keys, rows, states, slates, targets) -> None:
+        if len(keys) == 0:
+            return
+        if self.states is None:
+            self.states, self.slates, self.targets = states, slates, targets
+            self.keys, self.rows = keys, rows
+        else:
+            if states.shape[1] != self.states.shape[1] or slates.shape[1] != self.slates.shape[1]:
+                raise RowProblem(int(rows[0]), f"row {{row}} has {states.shape[1]} state and "
+                                 f"{slates.shape[1]} slate values; earlier rows "
+                                 f"{self.states.shape[1]} and {self.slates.shape[1]}")
+            self.keys = np.concatenate([self.keys, keys])
+            self.rows = np.concatenate([self.rows, rows])
+            self.states = np.concatenate([self.states, states])
+            self.slates = np.concatenate([self.slates, slates])
+            self.targets = np.concatenate([self.targets, targets])
+        if len(self.keys) > self.size:
+            keep = np.argpartition(self.keys, self.size - 1)[:self.size]
+            self.keys, self.rows, self.states, self.slates, self.targets = (
+                x[keep] for x in (self.keys, self.rows, self.states, self.slates, self.targets))
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(states, slate item ids, position targets) in log order."""
+        order = np.argsort(self.rows, kind="stable")
+        return self.states[order], self.slates[order], self.targets[order]
+
+
+@dataclass
+class ScanState:
+    """What the scan pass of one shard found; shards :meth:`merge` into the whole log's."""
+
+    total: int = 0
+    missing: int = 0
+    cascade_rows: int = 0  # rows with a logged pscore_cascade
+    slate_size: int | None = None
+    first_row: int | None = None  # first row of the shard (for cross-shard messages)
+    problem: tuple[int, str] | None = None
+    reservoir: Reservoir | None = None
+    seconds: float = 0.0
+
+    def merge(self, other: ScanState) -> None:
+        self.total += other.total
+        self.missing += other.missing
+        self.cascade_rows += other.cascade_rows
+        self.seconds += other.seconds
+        self.problem = _earlier(self.problem, other.problem)
+        if other.slate_size is not None:
+            if self.slate_size is not None and other.slate_size != self.slate_size:
+                self.problem = _earlier(self.problem, (
+                    other.first_row, f"column 'slate_ids' has {other.slate_size} values at "
+                    f"row {{row}}, expected {self.slate_size}"))
+            self.slate_size = self.slate_size or other.slate_size
+        if other.first_row is not None:
+            self.first_row = (other.first_row if self.first_row is None
+                              else min(self.first_row, other.first_row))
+        if self.reservoir is not None and other.reservoir is not None:
+            try:
+                self.reservoir.merge(other.reservoir)
+            except RowProblem as exc:
+                self.problem = _earlier(self.problem, (exc.row, exc.template))
+
+
+def _earlier(a: tuple[int, str] | None, b: tuple[int, str] | None) -> tuple[int, str] | None:
+    if a is None:
+        return b
+    if b is None:
+        return a
+    return a if a[0] <= b[0] else b
+
+
+@dataclass(frozen=True)
+class ScanPlan:
+    """Everything a scan shard needs (small and picklable)."""
+
+    needs: Needs
+    config: EvaluationConfig
+
+    def columns(self) -> list[str]:
+        columns = ["slate_ids", "reward", *self.needs.propensity_columns()]
+        if self.needs.reservoir:
+            columns += ["state", "clicks"]
+        return columns
+
+
+def scan_shard(stream: Stream, plan: ScanPlan) -> ScanState:
+    """The scan pass over one stream of batches (see the module docstring)."""
+    start = time.perf_counter()
+    state = ScanState()
+    if plan.needs.reservoir:
+        state.reservoir = Reservoir(plan.config.reservoir_size, plan.config.seed)
+    batches = stream(plan.columns())
+    with contextlib.closing(batches):
+        for first_row, batch in batches:
+            if batch.num_rows == 0:
+                continue
+            if state.first_row is None:
+                state.first_row = first_row
+            try:
+                _scan_batch(state, first_row, batch, plan)
+            except RowProblem as exc:
+                state.problem = (exc.row, exc.template)
+                break
+    state.seconds = time.perf_counter() - start
+    return state
+
+
+def _scan_batch(state: ScanState, first_row: int, batch: pa.RecordBatch, plan: ScanPlan) -> None:
+    needs = plan.needs
+    slates = batch.column("slate_ids")
+    lengths = pc.fill_null(pc.list_value_length(slates), -1).to_numpy(zero_copy_only=False)
+    width = state.slate_size if state.slate_size is not None else int(lengths[0])
+    reward = _nullable(batch, "reward")
+    reward_valid = batch.column("reward").is_valid().to_numpy(zero_copy_only=False)
+    pscore = _nullable(batch, "slate_pscore")
+    present = batch.column("slate_pscore").is_valid().to_numpy(zero_copy_only=False)
+    checks: list[tuple[np.ndarray, Callable[[int], str]]] = [
+        (lengths < 0, lambda r: "column 'slate_ids' row {row} is null"),
+        ((lengths >= 0) & (lengths != width),
+         lambda r: f"column 'slate_ids' has {int(lengths[r])} values at row {{row}}, "
+                   f"expected {width}"),
+        (~reward_valid, lambda r: "column 'reward' row {row} is null"),
+        (reward_valid & ~np.isfinite(reward),
+         lambda r: f"column 'reward' row {{row}} is {float(reward[r])}; rewards must be finite"),
+        (present & ~((pscore >= 0) & (pscore <= 1.0 + PROBABILITY_SLACK)),
+         lambda r: f"column 'slate_pscore' row {{row}} is {float(pscore[r])!r}; a probability is "
+                   "between 0 and 1"),
+    ]
+    ok = present & (pscore > 0)
+    for name in needs.propensity_columns()[1:]:
+        column = batch.column(name)
+        has = column.is_valid().to_numpy(zero_copy_only=False)
+        ok &= has
+        if name == "pscore_cascade":
+            state.cascade_rows += int(has.sum())
+        if not has.any():
+            continue
+        list_lengths = pc.fill_null(pc.list_value_length(column), -1).to_numpy(
+            zero_copy_only=False)
+        checks.append((has & (list_lengths != lengths), lambda r, name=name, ll=list_lengths: (
+            f"column '{name}' has {int(ll[r])} values at row {{row}} but the slate has "
+            f"{int(lengths[r])}")))
+        values = pc.fill_null(pc.list_flatten(column).cast(pa.float64()), math.nan).to_numpy(
+            zero_copy_only=False)
+        parents = pc.list_parent_indices(column).to_numpy(zero_copy_only=False)
+        impossible = ~((values >= 0) & (values <= 1.0 + PROBABILITY_SLACK))  # NaN too
+        row_bad = np.zeros(batch.num_rows, dtype=bool)
+        row_bad[parents[impossible]] = True
+        first_value = np.full(batch.num_rows, math.nan)
+        first_value[parents[impossible][::-1]] = values[impossible][::-1]
+        checks.append((row_bad, lambda r, name=name, v=first_value: (
+            f"column '{name}' row {{row}} holds {float(v[r])!r}; a probability is between 0 "
+            "and 1")))
+        ok[np.unique(parents[values == 0])] = False
+        if name == "pscore_cascade":
+            checks.extend(_cascade_checks(values, parents, has, list_lengths, pscore, present,
+                                          batch.num_rows))
+    _first_problem(*checks, first_row=first_row)
+    state.slate_size = width
+    state.total += batch.num_rows
+    state.missing += int((~ok).sum())
+    if state.reservoir is not None:
+        rows = first_row + np.arange(batch.num_rows, dtype=np.int64)
+        states = _list_matrix(batch, "state", np.float32, rows)
+        slate_ids = _list_matrix(batch, "slate_ids", np.int64, rows, width)
+        clicks = _optional_clicks(batch, width)
+        state.reservoir.add(first_row, states, slate_ids,
+                            _position_targets(reward, clicks, width))
+
+
+def _cascade_checks(values, parents, has, list_lengths, pscore, present, rows):
+    """pscore_cascade must not grow along the slate and must end in slate_pscore."""
+    same_row = np.zeros(len(values), dtype=bool)
+    same_row[1:] = parents[1:] == parents[:-1]
+    grows = same_row.copy()
+    grows[1:] &= values[1:] > values[:-1] * (1.0 + PROBABILITY_SLACK)
+    grows[0] = False
+    grows_row = np.zeros(rows, dtype=bool)
+    grows_row[parents[grows]] = True
+    ends = np.cumsum(np.where(has, np.maximum(list_lengths, 0), 0)) - 1  # last value index
+    last = np.full(rows, math.nan)
+    full = has & (list_lengths > 0)
+    last[full] = values[ends[full]]
+    differs = full & present & ~(np.abs(last - pscore)
+                                 <= PROBABILITY_SLACK * np.maximum(np.abs(pscore), 1e-300))
+    return [
+        (grows_row, lambda r: "column 'pscore_cascade' row {row} grows along the slate; "
+                              "prefix probabilities cannot"),
+        (differs, lambda r: f"column 'pscore_cascade' row {{row}} ends in {float(last[r])!r} but "
+                            f"slate_pscore is {float(pscore[r])!r}; they are the same probability"),
+    ]
+
+
+# ------------------------------------------------------------------------- pass 2: estimate
+
+
+@dataclass
+class EstimateState:
+    """The estimation pass of one shard; shards :meth:`merge` into the whole log's."""
+
+    suite: EstimatorSuite
+    metrics: RankingMetrics
+    used: int = 0
+    problem: tuple[int, str] | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def merge(self, other: EstimateState) -> None:
+        self.suite.merge(other.suite)
+        self.metrics.merge(other.metrics)
+        self.used += other.used
+        self.problem = _earlier(self.problem, other.problem)
+        for key, value in other.timings.items():
+            self.timings[key] = self.timings.get(key, 0.0) + value
+
+
+@dataclass(frozen=True)
+class EstimatePlan:
+    """Everything an estimation shard needs besides its target (small and picklable)."""
+
+    needs: Needs
+    config: EvaluationConfig
+    slate_size: int
+    skip_missing: bool
+    model: RidgeRewardModel | None = None
+    cascade_model: CascadeRewardModel | None = None
+
+    def columns(self) -> list[str]:
+        return ["state", "slate_ids", "reward", "clicks", *self.needs.propensity_columns()]
+
+
+def estimate_shard(stream: Stream, target: TargetPolicy, plan: EstimatePlan) -> EstimateState:
+    """The estimation pass over one stream of batches (see the module docstring)."""
+    config, needs = plan.config, plan.needs
+    state = EstimateState(
+        suite=EstimatorSuite(needs.names, num_bootstrap=config.bootstrap, seed=config.seed + 1),
+        metrics=RankingMetrics(target.num_items, target.representations),
+        timings=dict.fromkeys(("read", "inference", "probabilities", "reward_model",
+                               "estimators", "metrics"), 0.0))
+    table = plan.model.item_table(target.representations) if plan.model is not None else None
+    timings = state.timings
+    batches = stream(plan.columns())
+    start = time.perf_counter()
+    with contextlib.closing(batches):
+        for first_row, batch in batches:
+            try:
+                start = _estimate_batch(state, first_row, batch, target, plan, table, start)
+            except RowProblem as exc:
+                state.problem = (exc.row, exc.template)
+                break
+    timings["read"] += time.perf_counter() - start
+    return state
+
+
+def _estimate_batch(state: EstimateState, first_row: int, batch: pa.RecordBatch,
+                    target: TargetPolicy, plan: EstimatePlan, table, start: float) -> float:
+    """One batch of the estimation pass; returns the time it ended (the next read starts)."""
+    needs, timings, m = plan.needs, state.timings, plan.slate_size
+    rows = first_row + np.arange(batch.num_rows, dtype=np.int64)
+    if plan.skip_missing:
+        ok = _pscore_ok(batch, needs)
+        if not ok.all():
+            batch, rows = batch.filter(pa.array(ok)), rows[ok]
+    if batch.num_rows == 0:
+        return start
+    states = _list_matrix(batch, "state", np.float32, rows)
+    row0 = int(rows[0])
+    if target.state_dim and states.shape[1] != target.state_dim:
+        raise RowProblem(row0, f"column 'state' has {states.shape[1]} values per decision "
+                               f"but the policy ({target.name}) expects {target.state_dim} "
+                               "(from row {row})")
+    bad_state = ~np.isfinite(states).all(axis=1)
+    if bad_state.any():
+        raise RowProblem(int(rows[np.argmax(bad_state)]),
+                         "column 'state' row {row} has NaN or infinite values")
+    slate_ids = _list_matrix(batch, "slate_ids", np.int64, rows, m)
+    reward = _nullable(batch, "reward")
+    logging_pscore = _nullable(batch, "slate_pscore")
+    clicks = _optional_clicks(batch, m)
+    logged, known = target.positions(slate_ids)
+    if not known.all():
+        unknown = slate_ids[~known]
+        raise RowProblem(int(rows[np.argmax(~known.all(axis=1))]),
+                         f"{unknown.size} logged slate items are not in the policy's catalog "
+                         f"(first: item id {int(unknown[0])} in column 'slate_ids' at row "
+                         "{row})")
+    if needs.clicks and clicks is None:
+        slate_names = ", ".join(n for n in needs.names if n in SLATE_ESTIMATORS)
+        raise RowProblem(row0, f"{slate_names} need the per-position 'clicks' column, which is "
+                               "null (from row {row})")
+    now = time.perf_counter()
+    timings["read"] += now - start
+
+    cands = target.candidates(states, m)
+    after_inference = time.perf_counter()
+    timings["inference"] += after_inference - now
+    probabilities = target.probabilities(cands, logged, positions=needs.marginals)
+    inputs: dict[str, np.ndarray | None] = {
+        "reward": reward,
+        "weight": importance_weights(probabilities.slate, logging_pscore),
+    }
+    if needs.marginals:
+        inputs["position_weight"] = importance_weights(
+            probabilities.position,
+            _list_matrix(batch, "pscore_item_position", np.float64, rows, m))
+    if needs.cascade:
+        inputs["cascade_weight"] = importance_weights(
+            probabilities.prefix, _list_matrix(batch, "pscore_cascade", np.float64, rows, m))
+    if needs.clicks:
+        inputs["position_reward"] = position_rewards(reward, clicks)
+    after_probabilities = time.perf_counter()
+    timings["probabilities"] += after_probabilities - after_inference
+    if plan.model is not None:
+        inputs["reward_hat_logged"] = plan.model.predict_positions(states, logged, table)
+        if target.epsilon == 0.0:  # the target's slate is catalog items: E[c] = c
+            inputs["reward_hat_target"] = plan.model.predict_positions(states, cands.greedy,
+                                                                       table)
+        else:
+            inputs["reward_hat_target"] = plan.model.predict_slate(
+                states, target.expected_representations(cands, m))
+    if plan.cascade_model is not None:
+        logged_items = target.representations[logged]  # (B, m, D)
+        inputs["position_reward_hat_logged"] = plan.cascade_model.predict(
+            states, logged_items, logged_items)
+        inputs["position_reward_hat_target"] = plan.cascade_model.predict(
+            states, logged_items, target.conditional_representations(cands, logged))
+    after_model = time.perf_counter()
+    timings["reward_model"] += after_model - after_probabilities
+    state.suite.update(rows=rows, **inputs)
+    after_estimators = time.perf_counter()
+    timings["estimators"] += after_estimators - after_model
+    state.metrics.update(target_slate=cands.greedy, target_ranking=cands.candidate_pos,
+                         logged_slate=logged, clicks=clicks)
+    state.used += len(reward)
+    end = time.perf_counter()
+    timings["metrics"] += end - after_estimators
+    return end
+
+
+def _pscore_ok(batch: pa.RecordBatch, needs: Needs) -> np.ndarray:
+    """Rows whose propensities are present and > 0 (the scan refused impossible ones). (B,)"""
+    pscore = pc.fill_null(batch.column("slate_pscore"), 0.0).to_numpy(zero_copy_only=False)
+    ok = pscore > 0
+    for name in needs.propensity_columns()[1:]:
+        column = batch.column(name)
+        present = column.is_valid().to_numpy(zero_copy_only=False)
+        ok &= present
+        if present.any():
+            values = pc.fill_null(pc.list_flatten(column), 0.0).to_numpy(zero_copy_only=False)
+            parents = pc.list_parent_indices(column).to_numpy(zero_copy_only=False)
+            ok[np.unique(parents[~(values > 0)])] = False
+    return ok
+
+
+# ------------------------------------------------------------------------- the driver
+
+
+class LocalExecutor:
+    """Runs both passes in this process, over one stream of the whole log."""
+
+    kind = "local"
+
+    def __init__(self, stream: Stream):
+        self.stream = stream
+
+    def scan(self, plan: ScanPlan) -> ScanState:
+        return scan_shard(self.stream, plan)
+
+    def estimate(self, plan: EstimatePlan, target: TargetPolicy) -> EstimateState:
+        return estimate_shard(self.stream, target, plan)
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": self.kind}
+
+    def close(self) -> None:
+        pass
+
+
+def _raise_problem(problem: tuple[int, str] | None, where: str,
+                   locate: Callable[[int], str]) -> None:
+    if problem is not None:
+        row, template = problem
+        raise LogError(f"{where}: {template.replace('{row}', locate(row))}")
+
+
+def run_evaluation(executor, target: TargetPolicy, config: EvaluationConfig, *,
+                   where: str, locate: Callable[[int], str] = str) -> EvaluationReport:
+    """Both passes through ``executor`` (local or Ray), the models fitted here in between."""
+    if config.bootstrap < 0:
+        raise UsageError(f"--bootstrap must be >= 0, got {config.bootstrap}")
+    names = tuple(parse_estimators(config.estimators))
+    needs = Needs(names)
+    start = time.perf_counter()
+
+    # ---- pass 1: checks, counts, reservoir
+    scan = executor.scan(ScanPlan(needs, config))
+    _raise_problem(scan.problem, where, locate)
+    total, missing = scan.total, scan.missing
+    if total == 0:
+        raise LogError(f"{where}: the decision log is empty (0 decisions)")
+    if needs.cascade and scan.cascade_rows == 0:
+        cascade_names = [n for n in names if n in CASCADE_ESTIMATORS]
+        verb = "needs" if len(cascade_names) == 1 else "need"
+        raise LogError(f"{where}: {' and '.join(cascade_names)} {verb} the logged prefix "
+                       "propensities "
+                       "'pscore_cascade', which this log does not have (it predates them); "
+                       "use ips or iips, or re-collect the log")
+    if missing and not config.skip_missing_pscore:
+        what = " / ".join(needs.propensity_columns())
+        raise LogError(f"{where}: {missing} of {total} decisions have missing or zero "
+                       f"propensities ({what}); pass --skip-missing-pscore to skip them")
+    if missing == total:
+        raise LogError(f"{where}: all {total} decisions lack propensities; nothing to evaluate")
+    slate_size = int(scan.slate_size)
+
+    model = cascade_model = None
+    fit_seconds = 0.0
+    if scan.reservoir is not None and scan.reservoir.states is not None:
+        fit_start = time.perf_counter()
+        states, slate_ids, targets = scan.reservoir.arrays()
+        if target.state_dim and states.shape[1] != target.state_dim:
+            raise LogError(f"{where}: column 'state' has {states.shape[1]} values per decision "
+                           f"but the policy ({target.name}) expects {target.state_dim}")
+        positions, known = target.positions(slate_ids)
+        if not known.all():
+            unknown = slate_ids[~known]
+            raise LogError(f"{where}: {unknown.size} logged slate items are not in the "
+                           f"policy's catalog (first: item id {int(unknown[0])})")
+        items = target.representations[positions]  # (n, m, D)
+        if needs.model:
+            model = RidgeRewardModel(state_dim=states.shape[1], item_dim=items.shape[2],
+                                     slate_size=slate_size, l2=config.ridge_l2, seed=config.seed)
+            model.fit(states, items, targets)
+        if needs.cascade_model:
+            cascade_model = CascadeRewardModel(state_dim=states.shape[1], item_dim=items.shape[2],
+                                               slate_size=slate_size, l2=config.ridge_l2,
+                                               seed=config.seed).fit(states, items, targets)
+        fit_seconds = time.perf_counter() - fit_start
+
+    # ---- pass 2: estimation
+    plan = EstimatePlan(needs, config, slate_size, skip_missing=bool(missing), model=model,
+                        cascade_model=cascade_model)
+    estimated = executor.estimate(plan, target)
+    _raise_problem(estimated.problem, where, locate)
+    timings = {"scan": scan.seconds, **estimated.timings}
+    timings["reward_model"] = timings.get("reward_model", 0.0) + fit_seconds
+    timings["total"] = sum(timings.values())
+    timings["wall"] = time.perf_counter() - start
+    estimates = estimated.suite.results()
+    return EvaluationReport(
+        estimates=estimates,
+        metrics=estimated.metrics.result(),
+        num_decisions=estimated.used,
+        num_skipped=missing,
+        slate_size=slate_size,
+        policy={"name": target.name, "epsilon": target.epsilon, "pool": target.pool,
+                **getattr(target, "manifest", {})},
+        logs=where,
+        config={**asdict(config), "estimators": list(names)},
+        timings=timings,
+        warnings=_warnings(estimates, estimated.used),
+        executor=executor.describe(),
+    )
+
+
+def _warnings(estimates: dict[str, Estimate], used: int) -> list[str]:
+    """One line when weighted estimates rest on few decisions (ESS < 1% of n)."""
+    few = [(name, est) for name, est in estimates.items()
+           if name != LOGGED and est.max_weight is not None and used
+           and est.ess < FEW_DECISIONS_SHARE * used]
+    if not few:
+        return []
+    worst = min(est.ess for _, est in few)
+    return [f"{', '.join(name for name, _ in few)} rest on few decisions: effective sample "
+            f"size {worst:,.1f} of {used:,} decisions (< {FEW_DECISIONS_SHARE:.0%}); their "
+            "intervals are not to be trusted"]
 
 
 def _read_ahead(items: Iterator[Any], depth: int) -> Iterator[Any]:
@@ -397,37 +885,69 @@ def _read_ahead(items: Iterator[Any], depth: int) -> Iterator[Any]:
         thread.join()
 
 
-def evaluate_log(log_dir: str | Path, target: TargetPolicy,
-                 config: EvaluationConfig | None = None) -> EvaluationReport:
-    """Evaluate ``target`` on the decision log directory ``log_dir`` (streamed)."""
+def log_slices(log_dir: str | Path, batch_size: int) -> tuple[list[LogSlice], Callable[[int], str]]:
+    """The slices of a decision log directory and a function naming a row's place in it."""
     from flair_rec.logs import open_decisions
 
-    config = config or EvaluationConfig()
-    if config.bootstrap < 0:
-        raise UsageError(f"--bootstrap must be >= 0, got {config.bootstrap}")
     # LogError: missing directory, no parts, a part missing a column or with another type.
     files = open_decisions(log_dir).files
+    slices = plan_slices(files, batch_size)
+    starts = [(part.first_row, Path(part.path).name) for part in slices
+              if part.row_groups[0] == 0]
 
-    def source(columns: Sequence[str]) -> Iterator[pa.RecordBatch]:
-        # Part by part, row group by row group, READ_AHEAD_BATCHES decoded ahead in a thread:
-        # memory is bounded by a few row groups whatever the log's size (the dataset scanner
-        # decoded whole part files ahead: 1.7 GB peak on a 10-part, 10M-decision log).
-        def batches() -> Iterator[pa.RecordBatch]:
-            for path in files:
-                yield from pq.ParquetFile(path).iter_batches(batch_size=config.batch_size,
-                                                             columns=list(columns))
+    def locate(row: int) -> str:
+        index = max(i for i, (first, _) in enumerate(starts) if first <= row) if starts else -1
+        if index < 0:
+            return str(row)
+        first, name = starts[index]
+        return f"{row} ({name})" if first == 0 else f"{row} (row {row - first} of {name})"
 
-        return _read_ahead(batches(), READ_AHEAD_BATCHES)
+    return slices, locate
 
-    return evaluate_batches(source, target, config, where=str(log_dir))
+
+def evaluate_log(log_dir: str | Path, target: TargetPolicy,
+                 config: EvaluationConfig | None = None, *, executor: str = "local",
+                 ray_address: str | None = None, ray_tasks: int = 0) -> EvaluationReport:
+    """Evaluate ``target`` on the decision log directory ``log_dir`` (streamed).
+
+    ``executor="ray"`` splits the log's slices over Ray tasks (``ray_tasks``, default: one
+    per CPU of the cluster), on the cluster at ``ray_address`` or a local one
+    (:mod:`flair_rec.evaluation.distributed`); the numbers are those of the local run.
+    """
+    config = config or EvaluationConfig()
+    if executor not in EXECUTORS:
+        raise UsageError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if config.batch_size < 1:
+        raise UsageError(f"--batch-size must be >= 1, got {config.batch_size}")
+    slices, locate = log_slices(log_dir, config.batch_size)
+    if executor == "ray":
+        from flair_rec.evaluation.distributed import RayExecutor
+
+        runner = RayExecutor(slices, config.batch_size, target, address=ray_address,
+                             tasks=ray_tasks)
+    else:
+        runner = LocalExecutor(slice_stream(slices, config.batch_size))
+    try:
+        return run_evaluation(runner, target, config, where=str(log_dir), locate=locate)
+    finally:
+        runner.close()
+
+
+def evaluate_batches(source: BatchSource, target: TargetPolicy, config: EvaluationConfig,
+                     *, where: str = "decision log") -> EvaluationReport:
+    """Evaluate ``target`` on the decisions that ``source(columns)`` streams (rows numbered
+    from 0 in the order they come)."""
+    return run_evaluation(LocalExecutor(_numbered(source)), target, config, where=where)
 
 
 def evaluate_table(table: pa.Table, target: TargetPolicy,
                    config: EvaluationConfig | None = None) -> EvaluationReport:
     """In-memory evaluation of a decision table (one batch per ``config.batch_size`` rows)."""
+    from flair_rec.logs import conform
+
     config = config or EvaluationConfig()
 
     def source(columns: Sequence[str]) -> Iterator[pa.RecordBatch]:
-        return iter(table.select(list(columns)).to_batches(max_chunksize=config.batch_size))
+        return iter(conform(table, columns).to_batches(max_chunksize=config.batch_size))
 
     return evaluate_batches(source, target, config, where="decision table")

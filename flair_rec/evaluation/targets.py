@@ -17,13 +17,21 @@ direct method) -- follows exactly from :mod:`flair_rec.propensity`, in catalog
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from flair_rec.errors import CheckpointError, UsageError
-from flair_rec.propensity import POOLS, position_marginals, slate_probability
+from flair_rec.propensity import (
+    POOLS,
+    conditional_expectations,
+    greedy_slates,
+    position_marginals,
+    prefix_probabilities,
+)
 
 
 @dataclass
@@ -35,8 +43,21 @@ class TargetCandidates:
     greedy: np.ndarray  # (B, m) int64 positions: the epsilon = 0 slate
 
 
+@dataclass
+class TargetProbabilities:
+    """The target's probabilities of a batch of B logged slates (m positions)."""
+
+    slate: np.ndarray  # (B,) float64 P(whole slate)
+    position: np.ndarray | None  # (B, m) float64 P(item j at position j), None if not asked
+    prefix: np.ndarray  # (B, m) float64 P(slate[:j+1]); prefix[:, -1] == slate
+
+
 class TargetPolicy:
-    """Base class: subclasses set the catalog and implement :meth:`candidates`."""
+    """Base class: subclasses set the catalog and implement :meth:`candidates`.
+
+    :meth:`factory` returns a picklable zero-argument callable that builds the same target
+    again, so that other processes (Ray workers) can evaluate shards of a log with it.
+    """
 
     name: str = "target"
     item_ids: np.ndarray  # (N,) int64
@@ -71,21 +92,40 @@ class TargetPolicy:
         return np.where(known, self._order[where], -1), known
 
     # ----------------------------------------------------------- probabilities
-    def probabilities(self, cands: TargetCandidates, logged: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray]:
-        """Probability of each logged slate (B,) and of each logged item at its position (B, m).
+    def probabilities(self, cands: TargetCandidates, logged: np.ndarray, *,
+                      positions: bool = True) -> TargetProbabilities:
+        """The target's probabilities of the logged slates ``logged`` (B, m positions).
 
-        ``logged``: (B, m) positions. Deterministic target: indicators of matching the greedy
-        slate; epsilon > 0: exact epsilon-mixing probabilities.
+        Deterministic target: indicators of matching the greedy slate (prefix: matching its
+        first j + 1 items); epsilon > 0: the exact epsilon-mixing probabilities
+        (:mod:`flair_rec.propensity`). ``positions=False`` skips the per-position marginals.
         """
         if self.epsilon == 0.0:
             match = logged == cands.greedy  # (B, m)
-            return match.all(axis=1).astype(np.float64), match.astype(np.float64)
+            prefix = np.cumprod(match, axis=1).astype(np.float64)
+            return TargetProbabilities(prefix[:, -1].copy(),
+                                       match.astype(np.float64) if positions else None, prefix)
         kwargs = dict(epsilon=self.epsilon, pool=self.pool, num_items=self.num_items)
-        slate = slate_probability(logged, cands.candidate_pos, cands.candidate_scores, **kwargs)
-        marginal = position_marginals(logged, cands.candidate_pos, cands.candidate_scores,
+        prefix = prefix_probabilities(logged, cands.candidate_pos, cands.candidate_scores,
                                       **kwargs)
-        return slate, marginal
+        marginal = (position_marginals(logged, cands.candidate_pos, cands.candidate_scores,
+                                       **kwargs) if positions else None)
+        return TargetProbabilities(prefix[:, -1].copy(), marginal, prefix)
+
+    def conditional_representations(self, cands: TargetCandidates,
+                                    logged: np.ndarray) -> np.ndarray:
+        """E[c_{a_j} | the logged prefix logged[:, :j]] under the target: (B, m, D) float64.
+
+        What Cascade-DR's per-position reward model is averaged over (it is linear in c).
+        A deterministic target's item at j is its greedy choice given the logged prefix.
+        """
+        return conditional_expectations(self.representations, logged, cands.candidate_pos,
+                                        cands.candidate_scores, epsilon=self.epsilon,
+                                        pool=self.pool, num_items=self.num_items)
+
+    def factory(self) -> Callable[[], TargetPolicy]:
+        """A picklable callable that rebuilds this target (in another process)."""
+        raise NotImplementedError(f"{type(self).__name__} cannot be rebuilt elsewhere")
 
     def expected_representations(self, cands: TargetCandidates, m: int) -> np.ndarray:
         """E[c_{a_j}] under the target at each position j: (B, m, D) float64.
@@ -140,6 +180,10 @@ class BundleTarget(TargetPolicy):
         if chunk_rows < 1:
             raise UsageError(f"chunk_rows must be >= 1, got {chunk_rows}")
         self.chunk_rows = int(chunk_rows)
+        self._rebuild = functools.partial(
+            BundleTarget, str(bundle_dir), epsilon=float(epsilon), pool=pool,
+            intra_op_threads=intra_op_threads, faiss_threads=faiss_threads,
+            chunk_rows=int(chunk_rows))
         self.recommender = Recommender(bundle_dir, intra_op_threads=intra_op_threads,
                                        faiss_threads=faiss_threads)
         self.name = f"bundle:{Path(bundle_dir)}"
@@ -149,6 +193,9 @@ class BundleTarget(TargetPolicy):
         self.k = int(self.recommender.k)
         self.epsilon, self.pool = float(epsilon), pool
         self.manifest = self.recommender.manifest.to_dict()
+
+    def factory(self) -> Callable[[], TargetPolicy]:
+        return self._rebuild
 
     def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
         if len(states) > self.chunk_rows:
@@ -180,26 +227,32 @@ class RunTarget(TargetPolicy):
             from flair_rec.training import load_run
         except ImportError as exc:  # pragma: no cover - training ships with the package
             raise CheckpointError(f"{run_dir}: cannot load runs ({exc})") from exc
-        self.agent, self.config, catalog = load_run(run_dir)
+        run = load_run(run_dir)
+        spec = run.spec
+        if not getattr(spec, "discrete", True) or run.representations is None:
+            raise CheckpointError(f"{run_dir}: only discrete (catalog) runs can be evaluated "
+                                  "(this run has no item representations)")
+        self.agent, self.config = run.agent, run.config
         self.name = f"run:{Path(run_dir)}"
-        reps_path = Path(run_dir) / "representations.npy"
-        if reps_path.exists():
-            self.representations = np.load(reps_path).astype(np.float32)
-        elif catalog is not None:
-            self.representations = catalog.representations
-        else:
-            raise CheckpointError(f"{run_dir}: no representations.npy and no catalog: "
-                                  "only discrete (catalog) runs can be evaluated")
-        if catalog is not None and len(catalog.item_ids) == len(self.representations):
-            self.item_ids = np.asarray(catalog.item_ids, dtype=np.int64)
+        self.representations = np.asarray(run.representations, dtype=np.float32)
+        if run.item_ids is not None and len(run.item_ids) == len(self.representations):
+            self.item_ids = np.asarray(run.item_ids, dtype=np.int64)
         else:
             self.item_ids = np.arange(len(self.representations), dtype=np.int64)
-        spec = getattr(self.agent, "spec", None)
         self.state_dim = int(getattr(spec, "state_dim", 0) or 0)
         self.epsilon, self.pool = float(epsilon), pool
-        self.manifest = {"run": str(run_dir)}
+        self._rebuild = functools.partial(RunTarget, str(run_dir), epsilon=float(epsilon),
+                                          pool=pool)
+        self.manifest = {"run": str(run_dir), "run_id": run.run_id,
+                         "policy_version": f"{run.run_id}@{run.global_step}",
+                         "index_version": str(run.catalog_info.get("sha256", ""))}
+
+    def factory(self) -> Callable[[], TargetPolicy]:
+        return self._rebuild
 
     def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
+        if not states.flags.writeable:  # arrow-backed: torch wants writable memory
+            states = states.copy()
         decision = self.agent.act(states, explore=False)
         if decision.candidate_ids is None:
             raise CheckpointError(f"{self.name}: the agent retrieves no discrete candidates")
@@ -207,10 +260,10 @@ class RunTarget(TargetPolicy):
         scores = np.asarray(decision.candidate_scores, dtype=np.float64)
         greedy = np.asarray(decision.actions, dtype=np.int64).reshape(len(states), -1)
         if greedy.shape[1] != m:
-            # The agent's own slate size differs from the log's: take the top-m candidates.
-            order = np.argsort(-np.where(cand_pos >= 0, scores, -np.inf), axis=1,
-                               kind="stable")[:, :m]
-            greedy = np.take_along_axis(cand_pos, order, axis=1)
+            # The agent's own slate size differs from the log's: its epsilon = 0 slate of m
+            # items (the top m distinct candidates; several queries may retrieve one item).
+            greedy = greedy_slates(cand_pos, scores, m=m, pool=self.pool,
+                                   num_items=self.num_items)
         return TargetCandidates(cand_pos, scores, greedy)
 
 
@@ -232,6 +285,13 @@ class ScoringTarget(TargetPolicy):
         self.state_dim, self.k = int(state_dim), int(k)
         self.epsilon, self.pool, self.name = float(epsilon), pool, name
         self.manifest = {"rule": name}
+
+    def factory(self) -> Callable[[], TargetPolicy]:
+        # the score function travels by value (cloudpickle under Ray): a rule, not a file
+        return functools.partial(ScoringTarget, self.score_fn,
+                                 representations=self.representations, item_ids=self.item_ids,
+                                 state_dim=self.state_dim, k=self.k, epsilon=self.epsilon,
+                                 pool=self.pool, name=self.name)
 
     def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
         scores = np.asarray(self.score_fn(states, self.representations), dtype=np.float64)
