@@ -18,9 +18,14 @@ Measured:
 (a') for an approximate index: its recall@1 / recall@10 against the exact index on a
     batch of the log's states, and the estimates of both bundles on the log's first
     ``--compare-decisions`` decisions;
-(b) the estimators alone given the target's actions (weights + DR terms + accumulation).
-Peak memory: the process's RSS high-water mark (psutil sampled every 20 ms, and
-``ru_maxrss``).
+(b) the estimators alone given the target's actions (weights + DR terms + accumulation);
+(c) ``--executor ray`` (or ``both``): the same end-to-end evaluation split over Ray tasks on
+    a local Ray started here (``ray.init(num_cpus=...)``; ``--ray-address`` joins a running
+    cluster instead), its cluster start-up timed apart, and its estimates compared with the
+    local run's.
+Peak memory: each process's RSS high-water mark (psutil sampled every 20 ms) -- this
+process (the driver) and, for Ray, every Ray worker process; plus ``ru_maxrss``.
+The log's size is ``--decisions`` (the issue's 100 M is ``--decisions 100000000``, ~12 GB).
 """
 
 from __future__ import annotations
@@ -103,6 +108,7 @@ def _setup(workdir: Path, num_decisions: int, num_items: int, seed: int = 0,
                 "slate_ids": slate,
                 "slate_pscore": np.full(size, 1.0 / num_items),
                 "pscore_item_position": np.full((size, 1), 1.0 / num_items),
+                "pscore_cascade": np.full((size, 1), 1.0 / num_items),
                 "clicks": clicks[:, None],
                 "reward": clicks.astype(np.float64),
                 "epsilon": np.ones(size, dtype=np.float32),
@@ -113,24 +119,51 @@ def _setup(workdir: Path, num_decisions: int, num_items: int, seed: int = 0,
     info = {"num_decisions": num_decisions, "num_items": num_items, "state_dim": state_dim,
             "dim": dim, "k": K, "bundle": str(bundle), "bundle_seconds": bundle_seconds,
             "bundle_ivf": str(bundle_ivf), "ivf": {"nlist": nlist, "nprobe": nprobe},
-            "log_seconds": log_seconds, "log_bytes": size_bytes}
+            "log_seconds": log_seconds, "log_bytes": size_bytes, "pscore_cascade": True}
     (workdir / "setup.json").write_text(json.dumps(info, indent=2))
     return info
 
 
 class _PeakRss:
-    """Samples this process's RSS with psutil; ``peak`` is the high-water mark in bytes."""
+    """Samples RSS with psutil: ``peak`` is this process's high-water mark in bytes; with
+    ``ray_workers`` also each Ray worker process's (``worker_peaks``, by pid)."""
 
-    def __init__(self, interval: float = 0.02):
+    def __init__(self, interval: float = 0.02, ray_workers: bool = False):
         import psutil
 
+        self.psutil = psutil
         self.process, self.interval, self.peak = psutil.Process(), interval, 0
+        self.ray_workers = ray_workers
+        self.worker_peaks: dict[int, int] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
+    def _workers(self):
+        for process in self.psutil.process_iter(["name", "cmdline"]):
+            try:
+                name = process.info["name"] or ""
+                cmdline = " ".join(process.info["cmdline"] or [])
+            except (self.psutil.Error, TypeError):
+                continue
+            # task workers (ray::IDLE, ray::_estimate_task, ...), not Ray's own agents
+            title = name if name.startswith("ray::") else cmdline
+            if (title.startswith("ray::") or "default_worker.py" in cmdline) \
+                    and "Agent" not in title:
+                yield process
+
+    def _sample(self) -> None:
+        self.peak = max(self.peak, self.process.memory_info().rss)
+        if self.ray_workers:
+            for process in self._workers():
+                try:
+                    rss = process.memory_info().rss
+                except self.psutil.Error:
+                    continue
+                self.worker_peaks[process.pid] = max(self.worker_peaks.get(process.pid, 0), rss)
+
     def _run(self) -> None:
         while not self._stop.is_set():
-            self.peak = max(self.peak, self.process.memory_info().rss)
+            self._sample()
             self._stop.wait(self.interval)
 
     def __enter__(self) -> _PeakRss:
@@ -140,7 +173,7 @@ class _PeakRss:
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join()
-        self.peak = max(self.peak, self.process.memory_info().rss)
+        self._sample()
 
 
 def _profile_inference(bundle: Path, states: np.ndarray, chunk: int) -> dict[str, float]:
@@ -245,14 +278,68 @@ def _estimators_alone(num_decisions: int, batch_size: int, seed: int = 0) -> dic
             "decisions_per_s": num_decisions / seconds}
 
 
+def _evaluate_ray(log_dir: Path, bundle: Path, config, *, tasks: int, cpus: int,
+                  address: str | None, local_report) -> dict[str, Any]:
+    """End to end through ``--executor ray`` on a local Ray of ``cpus`` CPUs (or ``address``)."""
+    import logging
+
+    import ray
+
+    from flair_rec.evaluation.streaming import evaluate_log
+    from flair_rec.evaluation.targets import BundleTarget
+
+    start = time.perf_counter()
+    if address:
+        ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
+    else:
+        ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False,
+                 logging_level=logging.WARNING,
+                 runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+    startup = time.perf_counter() - start
+    try:
+        load_before = os.getloadavg()
+        with _PeakRss(ray_workers=True) as rss:
+            cpu = time.process_time()
+            start = time.perf_counter()
+            report = evaluate_log(log_dir, BundleTarget(bundle), config, executor="ray",
+                                  ray_tasks=tasks)
+            seconds = time.perf_counter() - start
+            cpu = time.process_time() - cpu
+        load_after = os.getloadavg()
+    finally:
+        ray.shutdown()
+    differences = {
+        name: abs(est.value - local_report.estimates[name].value)
+        for name, est in report.estimates.items()} if local_report is not None else None
+    peaks = sorted(rss.worker_peaks.values(), reverse=True)
+    return {
+        "decisions": report.num_decisions,
+        "startup_seconds": startup,
+        "seconds": seconds,
+        "decisions_per_s": report.num_decisions / seconds,
+        "decisions_per_s_with_startup": report.num_decisions / (seconds + startup),
+        "driver_cpu_seconds": cpu,
+        "load_average_before_after": [load_before[0], load_after[0]],
+        "executor": report.executor,
+        "timings_summed_over_tasks": report.timings,
+        "driver_peak_rss_mib": rss.peak / 2**20,
+        "worker_peak_rss_mib": [peak / 2**20 for peak in peaks],
+        "max_abs_difference_vs_local": differences,
+        "estimates": {name: est.to_dict() for name, est in report.estimates.items()},
+    }
+
+
 def run(*, num_decisions: int = 10_000_000, num_items: int = 10_000,
         workdir: Path = Path("bench-output/evaluate"), batch_size: int = 65_536,
         index: str = "ivf", nlist: int = NLIST, nprobe: int = NPROBE, faiss_threads: int = 1,
-        compare_decisions: int = 200_000, echo=print) -> dict[str, Any]:
+        compare_decisions: int = 200_000, executor: str = "local", ray_tasks: int = 0,
+        ray_cpus: int = 0, ray_address: str | None = None, echo=print) -> dict[str, Any]:
     """Set up (if needed) and run the measurements; returns the figures.
 
     ``index``: which bundle the end-to-end run uses (``ivf`` or the exact ``flat``);
-    ``compare_decisions``: prefix of the log both bundles are evaluated on (0: skip).
+    ``compare_decisions``: prefix of the log both bundles are evaluated on (0: skip);
+    ``executor``: ``local``, ``ray`` or ``both`` (local first, then Ray on the same log:
+    ``ray_cpus`` CPUs, default all, split into ``ray_tasks`` tasks, default one per CPU).
     """
     from flair_rec.errors import UsageError
     from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log
@@ -262,11 +349,14 @@ def run(*, num_decisions: int = 10_000_000, num_items: int = 10_000,
 
     if index not in ("ivf", "flat"):
         raise UsageError(f"--index must be ivf or flat, got {index!r}")
+    if executor not in ("local", "ray", "both"):
+        raise UsageError(f"--executor must be local, ray or both, got {executor!r}")
     workdir = Path(workdir)
     setup_file = workdir / "setup.json"
     info = json.loads(setup_file.read_text()) if setup_file.exists() else {}
     if (info.get("num_decisions") != num_decisions or info.get("num_items") != num_items
-            or info.get("ivf") != {"nlist": nlist, "nprobe": nprobe}):
+            or info.get("ivf") != {"nlist": nlist, "nprobe": nprobe}
+            or not info.get("pscore_cascade")):
         echo(f"setup: bundles + {num_decisions:,}-decision log in {workdir} (subprocess)")
         workdir.mkdir(parents=True, exist_ok=True)
         for old in (workdir / "log").glob("part-*.parquet"):
@@ -283,27 +373,47 @@ def run(*, num_decisions: int = 10_000_000, num_items: int = 10_000,
     bundle = Path(info["bundle_ivf"] if index == "ivf" else info["bundle"])
 
     configure_threads(faiss_threads=faiss_threads)
-    target = BundleTarget(bundle, faiss_threads=faiss_threads)
     config = EvaluationConfig(estimators=("ips", "snips", "dr"), batch_size=batch_size)
-    load_before = os.getloadavg()
-    with _PeakRss() as rss:
-        cpu = time.process_time()
-        start = time.perf_counter()
-        report = evaluate_log(workdir / "log", target, config)
-        seconds = time.perf_counter() - start
-        cpu = time.process_time() - cpu
-    # Process high-water mark so far (bundle loading included; the checks below come after).
-    ru_maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    load_after = os.getloadavg()
-    echo(f"end to end: {report.num_decisions:,} decisions in {seconds:.1f}s "
-         f"(load {load_before[0]:.1f} -> {load_after[0]:.1f})")
+    end_to_end = report = None
+    if executor in ("local", "both"):
+        target = BundleTarget(bundle, faiss_threads=faiss_threads)
+        load_before = os.getloadavg()
+        with _PeakRss() as rss:
+            cpu = time.process_time()
+            start = time.perf_counter()
+            report = evaluate_log(workdir / "log", target, config)
+            seconds = time.perf_counter() - start
+            cpu = time.process_time() - cpu
+        # Process high-water mark so far (bundle loading included; the checks below come after).
+        ru_maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        load_after = os.getloadavg()
+        echo(f"end to end: {report.num_decisions:,} decisions in {seconds:.1f}s "
+             f"(load {load_before[0]:.1f} -> {load_after[0]:.1f})")
+        end_to_end = {
+            "decisions": report.num_decisions,
+            "seconds": seconds,
+            "cpu_seconds": cpu,
+            "decisions_per_s": report.num_decisions / seconds,
+            "load_average_before_after": [load_before[0], load_after[0]],
+            "timings": report.timings,
+            "peak_rss_mib": rss.peak / 2**20,
+            "ru_maxrss_mib": ru_maxrss,
+            "estimates": {name: est.to_dict() for name, est in report.estimates.items()},
+        }
+    ray_results = None
+    if executor in ("ray", "both"):
+        ray_results = _evaluate_ray(workdir / "log", bundle, config, tasks=ray_tasks,
+                                    cpus=ray_cpus or os.cpu_count() or 1, address=ray_address,
+                                    local_report=report)
+        echo(f"ray: {ray_results['decisions']:,} decisions in {ray_results['seconds']:.1f}s "
+             f"(+ {ray_results['startup_seconds']:.1f}s cluster start-up)")
     first = next(iter_decision_batches(workdir / "log", columns=["state"],
                                        batch_size=batch_size))
     states = np.asarray(first.column("state").flatten().to_numpy(), dtype=np.float32).reshape(
         first.num_rows, -1)
     profile = _profile_inference(bundle, states, CHUNK_ROWS)
     recall = estimates = None
-    if index == "ivf":
+    if index == "ivf" and executor != "ray":
         recall = _recall(Path(info["bundle"]), bundle, states)
         if compare_decisions > 0:
             estimates = _compare_estimates(
@@ -315,17 +425,8 @@ def run(*, num_decisions: int = 10_000_000, num_items: int = 10_000,
         "index": {"bundle": str(bundle), "kind": index, "faiss_threads": faiss_threads,
                   **({"nlist": info["ivf"]["nlist"], "nprobe": info["ivf"]["nprobe"]}
                      if index == "ivf" else {})},
-        "end_to_end": {
-            "decisions": report.num_decisions,
-            "seconds": seconds,
-            "cpu_seconds": cpu,
-            "decisions_per_s": report.num_decisions / seconds,
-            "load_average_before_after": [load_before[0], load_after[0]],
-            "timings": report.timings,
-            "peak_rss_mib": rss.peak / 2**20,
-            "ru_maxrss_mib": ru_maxrss,
-            "estimates": {name: est.to_dict() for name, est in report.estimates.items()},
-        },
+        "end_to_end": end_to_end,
+        "ray": ray_results,
         "inference_profile": profile,
         "recall": recall,
         "estimates_flat_vs_ivf": estimates,
@@ -337,19 +438,37 @@ def run(*, num_decisions: int = 10_000_000, num_items: int = 10_000,
 def format_results(results: dict[str, Any]) -> str:
     e2e, alone, prof = results["end_to_end"], results["estimators_alone"], \
         results["inference_profile"]
-    t, load, idx = e2e["timings"], e2e["load_average_before_after"], results["index"]
-    lines = [
-        f"end to end (IPS+SNIPS+DR, bundle inference): {e2e['decisions']:,} decisions in "
-        f"{e2e['seconds']:.1f}s = {e2e['decisions_per_s']:,.0f} decisions/s; "
-        f"peak RSS {e2e['peak_rss_mib']:,.0f} MiB (ru_maxrss {e2e['ru_maxrss_mib']:,.0f} MiB)",
-        "  split: " + ", ".join(f"{key} {value:.1f}s" for key, value in t.items()
-                                if key != "total"),
-        f"  one batch of {prof['decisions']:,}: actor {prof['actor'] * 1e3:.0f} ms, "
-        f"index {prof['index'] * 1e3:.0f} ms, selection {prof['selection'] * 1e3:.0f} ms",
-        f"  cpu {e2e['cpu_seconds']:.1f}s; load average {load[0]:.1f} -> {load[1]:.1f}; "
-        f"index {idx['kind']} {idx.get('nlist', '')}/{idx.get('nprobe', '')}, "
-        f"faiss threads {idx['faiss_threads']}",
-    ]
+    idx = results["index"]
+    lines = []
+    if e2e is not None:
+        t, load = e2e["timings"], e2e["load_average_before_after"]
+        lines += [
+            f"end to end (IPS+SNIPS+DR, bundle inference): {e2e['decisions']:,} decisions in "
+            f"{e2e['seconds']:.1f}s = {e2e['decisions_per_s']:,.0f} decisions/s; "
+            f"peak RSS {e2e['peak_rss_mib']:,.0f} MiB (ru_maxrss {e2e['ru_maxrss_mib']:,.0f} MiB)",
+            "  split: " + ", ".join(f"{key} {value:.1f}s" for key, value in t.items()
+                                    if key not in ("total", "wall")),
+            f"  cpu {e2e['cpu_seconds']:.1f}s; load average {load[0]:.1f} -> {load[1]:.1f}; "
+            f"index {idx['kind']} {idx.get('nlist', '')}/{idx.get('nprobe', '')}, "
+            f"faiss threads {idx['faiss_threads']}",
+        ]
+    ray = results.get("ray")
+    if ray is not None:
+        load = ray["load_average_before_after"]
+        workers = ", ".join(f"{peak:,.0f}" for peak in ray["worker_peak_rss_mib"])
+        lines += [
+            f"ray ({ray['executor']['tasks']} tasks, {ray['executor']['cluster_cpus']} CPUs): "
+            f"{ray['decisions']:,} decisions in {ray['seconds']:.1f}s = "
+            f"{ray['decisions_per_s']:,.0f} decisions/s ({ray['decisions_per_s_with_startup']:,.0f}"
+            f"/s with the {ray['startup_seconds']:.1f}s cluster start-up); load {load[0]:.1f} -> "
+            f"{load[1]:.1f}",
+            f"  peak RSS: driver {ray['driver_peak_rss_mib']:,.0f} MiB, workers [{workers}] MiB",
+        ]
+        if ray["max_abs_difference_vs_local"]:
+            lines.append("  |ray - local|: " + ", ".join(
+                f"{name} {diff:.1e}" for name, diff in ray["max_abs_difference_vs_local"].items()))
+    lines.append(f"  one batch of {prof['decisions']:,}: actor {prof['actor'] * 1e3:.0f} ms, "
+                 f"index {prof['index'] * 1e3:.0f} ms, selection {prof['selection'] * 1e3:.0f} ms")
     if results.get("recall"):
         r = results["recall"]
         lines.append(f"  index vs exact on {r['states']:,} log states: recall@1 "

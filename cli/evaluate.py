@@ -160,16 +160,26 @@ def bench_evaluate(
         "--compare-decisions", min=0,
         help="Evaluate both bundles (flat, ivf) on this prefix of the log (0: skip).")
     ] = 200_000,
+    executor: Annotated[str, typer.Option(
+        "--executor", help="local, ray (a local Ray of --ray-cpus CPUs) or both, one after "
+        "the other on the same log.")] = "local",
+    ray_tasks: Annotated[int, typer.Option("--ray-tasks", min=0,
+                                           help="Ray tasks (0: one per CPU).")] = 0,
+    ray_cpus: Annotated[int, typer.Option("--ray-cpus", min=0,
+                                          help="CPUs of the local Ray (0: all).")] = 0,
+    ray_address: Annotated[str | None, typer.Option(
+        "--ray-address", help="Join this Ray cluster instead of starting one.")] = None,
     out_json: Annotated[Path | None, typer.Option("--out", help="Also write JSON here.")] = None,
 ) -> None:
-    """Throughput and peak memory of offline evaluation on a generated log."""
+    """Throughput and peak memory of offline evaluation on a generated log (--decisions)."""
     from flair_rec.utils import load_benchmark
 
     bench = load_benchmark("bench_evaluate")
     results = bench.run(num_decisions=decisions, num_items=items, workdir=workdir,
                         batch_size=batch_size, index=index, nlist=nlist, nprobe=nprobe,
                         faiss_threads=faiss_threads, compare_decisions=compare_decisions,
-                        echo=typer.echo)
+                        executor=executor, ray_tasks=ray_tasks, ray_cpus=ray_cpus,
+                        ray_address=ray_address, echo=typer.echo)
     typer.echo(bench.format_results(results))
     if out_json is not None:
         from flair_rec.utils import atomic_write_json

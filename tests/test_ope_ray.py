@@ -56,7 +56,7 @@ def ray_cluster():
                 break
             except OSError:
                 if head.poll() is not None or time.monotonic() > deadline:
-                    raise AssertionError(f"ray head did not start: {head.stdout.read()}")
+                    raise AssertionError(f"ray head did not start: {head.stdout.read()}") from None
                 time.sleep(0.2)
         yield address
     finally:
