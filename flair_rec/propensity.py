@@ -27,7 +27,10 @@ share them, so they agree exactly):
   a :class:`~flair_rec.errors.UsageError` is raised.
 
 ``slate_pscore`` is the probability of the whole ordered slate: the product of
-the per-position conditional probabilities. ``pscore_item_position[b, j]`` is
+the per-position conditional probabilities. ``pscore_cascade[b, j]`` is the
+probability of the slate's prefix ``slate[b, :j+1]`` (the product of the first
+``j + 1`` conditionals; its last entry is ``slate_pscore``), what the
+reward-interaction (cascade) estimators need. ``pscore_item_position[b, j]`` is
 the *marginal* probability that item ``slate[b, j]`` sits at position ``j``,
 summed over everything that can happen at positions ``< j`` (what independent /
 position-wise IPS needs). For ``m = 1`` both equal
@@ -72,6 +75,7 @@ class SlateSample(NamedTuple):
     slate: np.ndarray  # (B, m) int64 item ids, in position order
     slate_pscore: np.ndarray  # (B,) float64 probability of the whole ordered slate
     pscore_item_position: np.ndarray  # (B, m) float64 marginal of slate[b, j] at position j
+    pscore_cascade: np.ndarray  # (B, m) float64 probability of the prefix slate[b, :j+1]
 
 
 class _Rows(NamedTuple):
@@ -265,9 +269,9 @@ def sample_slates(
             uniform = _uniform_catalog(rng, forbidden, rows.pool_size - j)
         explore = (rng.random(batch) < epsilon) | (greedy < 0)
         slate[:, j] = np.where(explore, uniform, greedy)
-    probability = _slate_probability(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
+    cascade = _prefix_probabilities(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
     marginals = _position_marginals(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
-    return SlateSample(slate, probability, marginals)
+    return SlateSample(slate, cascade[:, -1].copy(), marginals, cascade)
 
 
 def _prepare_given_slate(
@@ -296,10 +300,12 @@ def _prepare_given_slate(
     return rows, slate
 
 
-def _slate_probability(
+def _prefix_probabilities(
     rows: _Rows, slate: np.ndarray, *, epsilon: float, pool: str, num_items: int
 ) -> np.ndarray:
+    """P(slate[:, :j+1]) for j = 0..m-1: running products of the conditionals. (B, m)"""
     batch, m = slate.shape
+    prefix_probability = np.empty((batch, m), dtype=np.float64)
     probability = np.ones(batch, dtype=np.float64)
     for j in range(m):
         prefix = slate[:, :j]
@@ -311,8 +317,17 @@ def _slate_probability(
         remaining = (rows.pool_size - j).astype(np.float64)  # |pool \ prefix| (prefix in pool)
         uniform_mass = np.where(greedy < 0, 1.0, epsilon)  # fallback: uniform with prob 1
         is_greedy = (greedy >= 0) & (item == greedy)
-        probability *= uniform_mass * allowed / remaining + (1.0 - epsilon) * is_greedy
-    return probability
+        probability = probability * (uniform_mass * allowed / remaining
+                                     + (1.0 - epsilon) * is_greedy)
+        prefix_probability[:, j] = probability
+    return prefix_probability
+
+
+def _slate_probability(
+    rows: _Rows, slate: np.ndarray, *, epsilon: float, pool: str, num_items: int
+) -> np.ndarray:
+    return _prefix_probabilities(rows, slate, epsilon=epsilon, pool=pool,
+                                 num_items=num_items)[:, -1].copy()
 
 
 def _position_marginals(
@@ -377,6 +392,81 @@ def slate_probability(
     rows, slate = _prepare_given_slate(slate, candidate_ids, candidate_scores, epsilon=epsilon,
                                        pool=pool, num_items=num_items, exclude=exclude)
     return _slate_probability(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
+
+
+def prefix_probabilities(
+    slate: np.ndarray,
+    candidate_ids: np.ndarray,
+    candidate_scores: np.ndarray,
+    *,
+    epsilon: float,
+    pool: str = "candidates",
+    num_items: int,
+    exclude: ExcludeLike = None,
+) -> np.ndarray:
+    """Exact probability (B, m) float64 of each prefix ``slate[b, :j+1]`` under epsilon-mixing.
+
+    The product of the first ``j + 1`` per-position conditionals, so it is non-increasing in
+    ``j`` and its last column is :func:`slate_probability` (bit for bit). This is the
+    ``pscore_cascade`` column of a decision log.
+    """
+    rows, slate = _prepare_given_slate(slate, candidate_ids, candidate_scores, epsilon=epsilon,
+                                       pool=pool, num_items=num_items, exclude=exclude)
+    return _prefix_probabilities(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
+
+
+def conditional_expectations(
+    values: np.ndarray,
+    slate: np.ndarray,
+    candidate_ids: np.ndarray,
+    candidate_scores: np.ndarray,
+    *,
+    epsilon: float,
+    pool: str = "candidates",
+    num_items: int,
+) -> np.ndarray:
+    """``E[values[a_j] | slate[:, :j]]`` under epsilon-mixing, for every position j: (B, m, V).
+
+    ``values``: (N, V) per catalog item (e.g. representations); the item at j is drawn given
+    that the earlier positions hold the given ``slate[:, :j]`` -- greedy with 1 - epsilon, a
+    uniform draw from the pool minus the prefix with epsilon, the uniform draw alone where no
+    greedy item is left (the fallback). The prefix items are assumed to be in the pool (a
+    prefix outside it has probability 0, so what is returned for it does not matter).
+    Works in (B, V) pieces: no (B, k, V) array.
+    """
+    rows, slate = _prepare_given_slate(slate, candidate_ids, candidate_scores, epsilon=epsilon,
+                                       pool=pool, num_items=num_items, exclude=None)
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 2 or values.shape[0] != num_items:
+        raise UsageError(f"values must have shape (num_items={num_items}, V), got {values.shape}")
+    batch, m = slate.shape
+    valid = rows.ranked >= 0  # (B, k)
+    if pool == "catalog":
+        pool_sum = np.broadcast_to(values.sum(axis=0), (batch, values.shape[1])).copy()
+    else:
+        pool_sum = np.zeros((batch, values.shape[1]))
+        for column in range(rows.ranked.shape[1]):
+            pool_sum += valid[:, column, None] * values[np.maximum(rows.ranked[:, column], 0)]
+    out = np.empty((batch, m, values.shape[1]))
+    for j in range(m):
+        if j:  # the item at j - 1 is no longer in the pool
+            previous = slate[:, j - 1]
+            in_pool = _in_pool(rows, previous, pool, num_items)
+            pool_sum -= in_pool[:, None] * values[np.clip(previous, 0, num_items - 1)]
+        greedy = _greedy(rows, slate[:, :j])
+        has_greedy = greedy >= 0
+        remaining = (rows.pool_size - j).astype(np.float64)[:, None]
+        uniform_mass = np.where(has_greedy, epsilon, 1.0)[:, None]
+        greedy_mass = ((1.0 - epsilon) * has_greedy)[:, None]
+        out[:, j] = (greedy_mass * values[np.maximum(greedy, 0)]
+                     + uniform_mass * pool_sum / np.maximum(remaining, 1.0))
+    return out
+
+
+def uniform_prefix_probabilities(num_items: int, m: int, batch: int) -> np.ndarray:
+    """P(prefix) of uniformly random slates of m distinct items: ``prod_{l<=j} 1/(N-l)``. (B, m)"""
+    steps = 1.0 / (int(num_items) - np.arange(int(m), dtype=np.float64))
+    return np.broadcast_to(np.cumprod(steps), (int(batch), int(m))).copy()
 
 
 def position_marginals(
