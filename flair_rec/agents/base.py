@@ -270,6 +270,11 @@ class AgentConfig:
     ``anchor_neighbours`` nearest items of the query, items retrieved by actors < i
     excluded. It keeps queries on the item manifold and their candidates on the selection
     Q's choice (critic alone: queries saturate in a box corner). 0 = the paper's actor loss."""
+    selection_ascent: float = 0.0
+    """FLAIR: weight of ``-Q_sel(s, q_i)`` in actor i's loss: each query also climbs the
+    selection Q evaluated at the query itself (as Wolpertinger's actor does). With a
+    two-tower selection Q this gradient is state-dependent from the first updates, while
+    the cascaded critics still have to learn the landscape. 0 = the paper's actor loss."""
     anchor_neighbours: int = 16
     """FLAIR: nearest items of each query the selection anchor ranks (at least k are used)."""
     anchor_rows: int = 64
@@ -295,6 +300,7 @@ class AgentConfig:
             ("query_noise_start", self.query_noise_start >= 0.0, self.query_noise_start),
             ("query_noise_end", self.query_noise_end >= 0.0, self.query_noise_end),
             ("selection_anchor", self.selection_anchor >= 0.0, self.selection_anchor),
+            ("selection_ascent", self.selection_ascent >= 0.0, self.selection_ascent),
             ("anchor_neighbours", self.anchor_neighbours >= 1, self.anchor_neighbours),
             ("anchor_rows", self.anchor_rows >= 0, self.anchor_rows),
             ("selection_form", self.selection_form in FORMS, self.selection_form),

@@ -104,6 +104,10 @@ class FlairAgent:
             proposed, prefix = self.actor.cascade_detached_prefixes(state)  # (B,k,D), (B,k,E)
             actor_values = self.critic(state, prefix, proposed)  # (B, k)
             actor_losses = -actor_values.mean(dim=0)  # (k,)
+            if self.config.selection_ascent > 0:
+                with frozen(self.core.selection.q):
+                    teacher = self.core.selection.q(state, proposed)  # (B, k)
+                actor_losses = actor_losses - self.config.selection_ascent * teacher.mean(dim=0)
             if self.config.selection_anchor > 0 and self.spec.discrete:
                 rows = self.config.anchor_rows or state.shape[0]
                 anchor = self._anchor_distances(state[:rows], proposed[:rows])  # (k,)
