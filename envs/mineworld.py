@@ -384,6 +384,28 @@ class MineWorldEnv(gym.Env):
         """(8, 8) int64 mine type per cell, -1 where there is no mine."""
         return np.array(self._mines, dtype=np.int64).reshape(GRID_SIZE, GRID_SIZE)
 
+    def state_dict(self) -> dict[str, Any]:
+        """The episode's mutable state as arrays and numbers (no pickle needed).
+
+        With :meth:`load_state_dict` on an env built with the same arguments (and the
+        generator state of ``np_random``), the copy continues exactly where this one is.
+        """
+        return {"mines": np.array(self._mines, dtype=np.int64), "agent": self._agent,
+                "goal": self._goal, "direction": self._direction, "steps": self._steps,
+                "obs": self._obs.copy()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`."""
+        mines = np.asarray(state["mines"], dtype=np.int64)
+        obs = np.asarray(state["obs"], dtype=np.float32)
+        if mines.shape != (len(self._mines),) or obs.shape != self._obs.shape:
+            raise ConfigError(f"MineWorld state: mines {mines.shape} / obs {obs.shape} do not "
+                              f"fit the {GRID_SIZE}x{GRID_SIZE} grid")
+        self._mines = [int(m) for m in mines]
+        self._agent, self._goal = int(state["agent"]), int(state["goal"])
+        self._direction, self._steps = int(state["direction"]), int(state["steps"])
+        self._obs[...] = obs
+
     def set_state(
         self,
         *,

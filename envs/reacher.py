@@ -251,6 +251,31 @@ class ComplexReacherEnv(gym.Env):
         self._obs_cos, self._obs_sin = obs[0:2], obs[2:4]
         self._obs_target, self._obs_velocity, self._obs_vec = obs[4:6], obs[6:8], obs[8:10]
 
+    def state_dict(self) -> dict[str, Any]:
+        """The simulation and episode state as arrays and numbers (no pickle needed).
+
+        With :meth:`load_state_dict` on an env built with the same arguments (and the
+        generator state of ``np_random``), the copy continues exactly where this one is.
+        """
+        reacher = self._reacher
+        return {"qpos": reacher.data.qpos.copy(), "qvel": reacher.data.qvel.copy(),
+                "time": float(reacher.data.time),
+                "goal": None if not hasattr(reacher, "goal") else np.copy(reacher.goal),
+                "switch": self.switch, "steps": self._steps, "obs": self._obs.copy()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`."""
+        reacher = self._reacher
+        reacher.set_state(np.asarray(state["qpos"], dtype=np.float64),
+                          np.asarray(state["qvel"], dtype=np.float64))
+        reacher.data.time = float(state["time"])
+        if state["goal"] is not None:
+            reacher.goal = np.asarray(state["goal"], dtype=np.float64)
+        self.switch, self._steps = int(state["switch"]), int(state["steps"])
+        self._obs[...] = np.asarray(state["obs"], dtype=np.float64)  # in place: _bind's views
+        if self._np_random is not None:
+            reacher.np_random = self._np_random
+
     # MuJoCo's model/data are rebuilt from the XML on unpickling; keep the
     # simulation state, the RNG and the episode counters so a copy continues
     # exactly where the original is.

@@ -174,6 +174,18 @@ class RecSimEnv(_RecSimApi, gym.Env):
                 False, info)
 
 
+def _generator(state: dict[str, Any]) -> np.random.Generator:
+    """A numpy Generator in the ``bit_generator.state`` ``state``."""
+    kinds = {"PCG64": np.random.PCG64, "PCG64DXSM": np.random.PCG64DXSM,
+             "MT19937": np.random.MT19937, "Philox": np.random.Philox, "SFC64": np.random.SFC64}
+    kind = state.get("bit_generator")
+    if kind not in kinds:
+        raise ConfigError(f"RecSim state: unknown bit generator {kind!r}")
+    bit_generator = kinds[kind]()
+    bit_generator.state = state
+    return np.random.Generator(bit_generator)
+
+
 def _interests_option(value: Any, dim: int, batch: int | None = None) -> np.ndarray:
     interests = np.asarray(value, dtype=np.float32)
     shape = (dim,) if batch is None else (batch, dim)
@@ -237,6 +249,44 @@ class RecSimVectorEnv(_RecSimApi, VectorEnv):
     def get_attr(self, name: str) -> tuple[Any, ...]:
         """Attribute of every sub-env (they share one item set), as SyncVectorEnv."""
         return tuple(getattr(self, name) for _ in range(self.num_envs))
+
+    def state_dict(self) -> dict[str, Any]:
+        """The users' mutable state as arrays and generator states (no pickle needed).
+
+        With :meth:`load_state_dict` on an env built with the same arguments, the
+        copy continues exactly where this one is (checkpoints of a training run).
+        """
+        return {
+            "interests": self._interests.copy(),
+            "budgets": self._budgets.copy(),
+            "elapsed": self._elapsed.copy(),
+            "autoreset": self._autoreset.copy(),
+            "uniforms": self._uniforms.copy(),
+            "user_rngs": (None if self._user_rngs is None
+                          else [rng.bit_generator.state for rng in self._user_rngs]),
+            "np_random": None if self._np_random is None else self._np_random.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` (same ``num_envs`` and item set)."""
+        arrays = {"interests": self._interests, "budgets": self._budgets,
+                  "elapsed": self._elapsed, "autoreset": self._autoreset,
+                  "uniforms": self._uniforms}
+        for name, target in arrays.items():
+            value = np.asarray(state[name])
+            if value.shape != target.shape:
+                raise ConfigError(f"RecSim state: {name!r} has shape {value.shape}, this env "
+                                  f"has {target.shape}")
+            target[...] = value
+        if state["user_rngs"] is None:
+            self._user_rngs = None
+        else:
+            if len(state["user_rngs"]) != self.num_envs:
+                raise ConfigError(f"RecSim state: {len(state['user_rngs'])} users, this env "
+                                  f"has {self.num_envs}")
+            self._user_rngs = [_generator(rng_state) for rng_state in state["user_rngs"]]
+        if state["np_random"] is not None:
+            self.np_random = _generator(state["np_random"])
 
     def _reset_user(self, i: int) -> None:
         assert self._user_rngs is not None

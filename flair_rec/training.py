@@ -8,12 +8,16 @@ agent), step the envs, store the transitions, log every decision, run
 separate eval vector env with its own seed) and checkpoint (atomically).
 
 Resume: the checkpoint holds the agent, the replay buffer, every RNG state,
-the pickled training vector env (so episodes in flight continue exactly; where
-an env cannot be pickled, e.g. MuJoCo, its episodes in flight restart from a
-reset seeded by ``(seed, global_step)``), the global step, the closed
-decision-log parts and the episode counter. ``resume=True`` prunes decision-log
-parts and episode rows written after the checkpoint and runs the same
-remaining schedule of vector steps, evaluations and checkpoints.
+the training vector env's state (as arrays, ``flair_rec.checkpoints.env_state``, so
+episodes in flight continue exactly; where an env does not expose its state, its
+episodes in flight restart from a reset seeded by ``(seed, global_step)``), the
+global step, the closed decision-log parts and the episode counter. It is plain
+data and loads with ``torch.load(weights_only=True)``: nothing in a run folder is
+unpickled. ``resume=True`` first checks the run's catalog (absolute path and
+content hash, ``catalog.json``) and loads the checkpoint into the agent, the
+buffer and the envs, then prunes decision-log parts and episode rows written
+after the checkpoint and runs the same remaining schedule of vector steps,
+evaluations and checkpoints. A refused resume changes no file of the run.
 """
 
 from __future__ import annotations
@@ -21,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import pickle
 import random
 import shutil
 import time
@@ -35,13 +38,26 @@ from typing import Any
 import numpy as np
 import torch
 
+from flair_rec.checkpoints import (
+    env_state,
+    global_rng_states,
+    load_env_state,
+    read_checkpoint,
+    save_checkpoint,
+    set_global_rng_states,
+)
 from flair_rec.config import TrainConfig, config_from_dict, dumps_toml, read_toml
 from flair_rec.diagnostics import RetrievalDiagnostics, item_value_function
 from flair_rec.errors import CheckpointError, ConfigError
 from flair_rec.threads import configure_threads
 from flair_rec.utils import atomic_path, atomic_write_json, atomic_write_text, sha256_arrays
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2  # 2: plain data only (weights_only); 1 pickled the env
+CHECKPOINT_KEYS = ("format", "config", "run_id", "spec", "global_step", "vector_step", "agent",
+                   "replay", "rng", "global_rngs", "env_state", "obs", "episode_ids",
+                   "episode_returns", "episode_lengths", "next_episode", "episodes_done",
+                   "eval_count", "eval_history", "recent_returns", "updates", "log_parts",
+                   "references")
 EVAL_SEED_OFFSET = 1_000_003
 REFERENCE_SEED_OFFSET = 2_000_003
 
@@ -79,29 +95,80 @@ def load_run(run_dir: str | Path) -> LoadedRun:
         raise CheckpointError(f"{run_dir}: not a run folder (needs config.toml and checkpoint.pt)")
     config = config_from_dict(read_toml(run_dir / "config.toml"), str(run_dir / "config.toml"))
     ckpt = _read_checkpoint(ckpt_path)
-    spec = EnvSpec(**ckpt["spec"])
+    try:
+        spec = EnvSpec(**ckpt["spec"])
+    except TypeError as exc:
+        raise CheckpointError(f"{ckpt_path}: entry 'spec' does not describe an env ({exc})"
+                              ) from None
     agent = make_agent(config.agent, spec=spec, config=_agent_config(AgentConfig, config),
                        seed=config.seed)
-    agent.load_state_dict(ckpt["agent"])
+    _load_into(ckpt_path, "agent", agent, ckpt["agent"])
     info: dict[str, Any] = {}
     item_ids = representations = None
     if (run_dir / "catalog.json").is_file():
-        info = json.loads((run_dir / "catalog.json").read_text())
-        item_ids = np.load(run_dir / "item_ids.npy")
-        representations = np.load(run_dir / "representations.npy")
+        info = read_catalog_info(run_dir / "catalog.json")
+        item_ids = _load_npy(run_dir / "item_ids.npy")
+        representations = _load_npy(run_dir / "representations.npy")
     return LoadedRun(agent=agent, config=config, spec=spec, item_ids=item_ids,
                      representations=representations, catalog_info=info,
                      global_step=int(ckpt["global_step"]), run_id=str(ckpt["run_id"]))
 
 
 def _read_checkpoint(path: Path) -> dict[str, Any]:
+    """The checkpoint as plain data (``weights_only=True``: never unpickles an object)."""
+    return read_checkpoint(path, required=CHECKPOINT_KEYS, format_version=CHECKPOINT_FORMAT)
+
+
+def _load_into(path: Path, entry: str, target: Any, state: Any) -> None:
+    """``target.load_state_dict(state)``; one-line CheckpointError when it does not fit."""
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is a user-facing error
-        raise CheckpointError(f"{path}: cannot read checkpoint ({type(exc).__name__})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: not a flair-rec checkpoint (format {CHECKPOINT_FORMAT})")
-    return ckpt
+        target.load_state_dict(state)
+    except CheckpointError as exc:
+        raise CheckpointError(f"{path}: entry {entry!r}: {exc}") from None
+    except (RuntimeError, KeyError, ValueError, TypeError, IndexError, AttributeError,
+            AssertionError) as exc:
+        lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
+        detail = "; ".join(lines[:2])[:300] if lines else type(exc).__name__
+        if isinstance(exc, KeyError):
+            detail = f"missing key {exc}"
+        raise CheckpointError(f"{path}: entry {entry!r} does not fit this run's "
+                              f"{type(target).__name__} ({detail})") from None
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    try:
+        return np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: cannot be read as a .npy array "
+                              f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
+                              ) from None
+
+
+CATALOG_INFO_FIELDS = {"sha256": str, "num_items": int, "dim": int, "normalizer": dict}
+
+
+def read_catalog_info(path: Path) -> dict[str, Any]:
+    """``RUN_DIR/catalog.json``, with its fields type-checked (CheckpointError naming one)."""
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{path}: cannot be read as JSON ({exc})".splitlines()[0]
+                              ) from None
+    if not isinstance(info, dict):
+        raise CheckpointError(f"{path}: expected a JSON object, got {type(info).__name__}")
+    for name, kind in CATALOG_INFO_FIELDS.items():
+        if name not in info:
+            raise CheckpointError(f"{path}: missing field {name!r}")
+        value = info[name]
+        if not isinstance(value, kind) or isinstance(value, bool) or (
+                kind is int and value < 1):
+            raise CheckpointError(f"{path}: field {name!r} must be "
+                                  f"{'a positive integer' if kind is int else kind.__name__}, "
+                                  f"got {value!r}")
+    source = info.get("source")
+    if source is not None and not isinstance(source, str):
+        raise CheckpointError(f"{path}: field 'source' must be a path or null, got {source!r}")
+    return info
 
 
 def _agent_config(cls: type, config: TrainConfig) -> Any:
@@ -200,11 +267,14 @@ class Trainer:
         from flair_rec.logs import DecisionLogWriter, EpisodeLog, prune_parts
         from flair_rec.replay import ReplayBuffer
 
+        if config.catalog:  # the run records (and resumes on) the catalog by absolute path
+            config = dataclasses.replace(config, catalog=str(Path(config.catalog).resolve()))
         self.config = config
         self.run_dir = Path(run_dir)
         self.show_progress = progress
         self.ckpt_path = self.run_dir / "checkpoint.pt"
         saved = self._prepare_run_dir(resume)
+        self.resuming = saved is not None
 
         configure_threads(torch_threads=config.threads, faiss_threads=1)
         random.seed(config.seed)
@@ -213,6 +283,8 @@ class Trainer:
         self.rng = np.random.default_rng(config.seed)
 
         self.catalog = self._read_catalog()
+        if self.resuming:
+            self._check_resume_catalog()
         self.env = make_envs(config, config.num_envs, config.seed, self.catalog)
         self.eval_env = make_envs(config, min(config.eval_envs, config.eval_episodes),
                                   config.seed + EVAL_SEED_OFFSET, self.catalog)
@@ -245,9 +317,9 @@ class Trainer:
         if saved is not None:
             self.run_id = str(saved["run_id"])
             self.references = dict(saved["references"])
+            self.obs = self._restore(saved)  # first: a checkpoint that does not fit changes no file
             prune_parts(slates, saved["log_parts"]) if slates.exists() else None
             self.episode_log.truncate(int(saved["global_step"]))
-            self.obs = self._restore(saved)
             start_part = len(saved["log_parts"])
         else:
             self.run_id = f"{self.run_dir.name}-{uuid.uuid4().hex[:8]}"
@@ -268,6 +340,12 @@ class Trainer:
         text = dumps_toml(self.config.to_dict())
         if resume and config_path.is_file():
             saved_config = config_from_dict(read_toml(config_path), str(config_path))
+            if saved_config.catalog:
+                # the catalog the run started on, by absolute path (older runs stored it as
+                # given; catalog.json records where that resolved to)
+                recorded = self._recorded_catalog_source() or str(
+                    Path(saved_config.catalog).resolve())
+                saved_config = dataclasses.replace(saved_config, catalog=recorded)
             if saved_config != self.config:
                 diff = _config_diff(saved_config, self.config)
                 raise CheckpointError(f"{self.run_dir}: --resume needs the run's own config; "
@@ -297,11 +375,34 @@ class Trainer:
 
         return ItemCatalog.read(self.config.catalog)
 
+    def _recorded_catalog_source(self) -> str | None:
+        path = self.run_dir / "catalog.json"
+        return read_catalog_info(path).get("source") if path.is_file() else None
+
+    def _check_resume_catalog(self) -> None:
+        """Resume: the catalog must be the run's own, by path and by content (catalog.json)."""
+        path = self.run_dir / "catalog.json"
+        if not path.is_file():
+            return
+        info = read_catalog_info(path)
+        if self.catalog is None:
+            return  # generated items: checked against representations_sha256 below
+        if info.get("source") and str(info["source"]) != self.config.catalog:
+            raise CheckpointError(f"{self.run_dir}: --resume needs the run's catalog "
+                                  f"{info['source']}, got {self.config.catalog}")
+        if self.catalog.sha256 != info["sha256"]:
+            raise CheckpointError(
+                f"{self.config.catalog}: catalog changed since the run started (sha256 "
+                f"{self.catalog.sha256[:12]} != {path.name} {str(info['sha256'])[:12]}); "
+                f"--resume needs the catalog the run was trained on")
+
     def _write_catalog_files(self) -> tuple[np.ndarray | None, str]:
         """representations.npy, item_ids.npy, catalog.json (discrete envs); index version."""
         reps = self.spec.representations
         if reps is None:
             return None, ""
+        if self.resuming and (self.run_dir / "catalog.json").is_file():
+            return self._check_catalog_files(reps)
         if self.catalog is not None:
             item_ids = np.asarray(self.catalog.item_ids, dtype=np.int64)
             info = {"source": str(Path(self.config.catalog).resolve()),
@@ -324,6 +425,21 @@ class Trainer:
                 np.save(handle, item_ids)
         atomic_write_json(self.run_dir / "catalog.json", info)
         return item_ids, str(info["sha256"])
+
+    def _check_catalog_files(self, reps: np.ndarray) -> tuple[np.ndarray, str]:
+        """Resume: the run's catalog files must describe these representations (not rewritten)."""
+        path = self.run_dir / "catalog.json"
+        info = read_catalog_info(path)
+        recorded = info.get("representations_sha256")
+        if (int(info["num_items"]), int(info["dim"])) != tuple(reps.shape) or (
+                recorded and recorded != sha256_arrays(reps)):
+            raise CheckpointError(
+                f"{path}: the run was trained on {info['num_items']} items of dimension "
+                f"{info['dim']} (representations sha256 {str(recorded)[:12]}), this env has "
+                f"{reps.shape[0]} of dimension {reps.shape[1]} (sha256 "
+                f"{sha256_arrays(reps)[:12]}); --resume needs the run's catalog")
+        item_ids = _load_npy(self.run_dir / "item_ids.npy")
+        return np.asarray(item_ids, dtype=np.int64), str(info["sha256"])
 
     # ------------------------------------------------------------------ acting
 
@@ -509,10 +625,6 @@ class Trainer:
             self.writer.close_part()
             self.log_parts = list(self.writer.parts)
         self.episode_log.flush()
-        try:
-            env_state = pickle.dumps(self.env)
-        except Exception:  # noqa: BLE001 - e.g. MuJoCo handles: episodes restart on resume
-            env_state = None
         state = {
             "format": CHECKPOINT_FORMAT,
             "config": self.config.to_dict(),
@@ -523,10 +635,8 @@ class Trainer:
             "agent": self.agent.state_dict(),
             "replay": self.buffer.state_dict(),
             "rng": self.rng.bit_generator.state,
-            "np_global_rng": np.random.get_state(),
-            "py_rng": random.getstate(),
-            "torch_rng": torch.get_rng_state(),
-            "env_state": env_state,
+            "global_rngs": global_rng_states(),
+            "env_state": env_state(self.env),
             "obs": np.asarray(self.obs).copy(),
             "episode_ids": self.episode_ids.copy(),
             "episode_returns": self.episode_returns.copy(),
@@ -541,18 +651,17 @@ class Trainer:
             "references": dict(self.references),
         }
         with atomic_path(self.ckpt_path) as tmp:
-            torch.save(state, tmp)
+            save_checkpoint(tmp, state)
 
     def _restore(self, saved: dict[str, Any]) -> np.ndarray:
         """Load a checkpoint's state into this trainer; returns the obs to act on."""
+        path = self.ckpt_path
         self.global_step = int(saved["global_step"])
         self.vector_step = int(saved["vector_step"])
-        self.agent.load_state_dict(saved["agent"])
-        self.buffer.load_state_dict(saved["replay"])
-        self.rng.bit_generator.state = saved["rng"]
-        np.random.set_state(saved["np_global_rng"])
-        random.setstate(saved["py_rng"])
-        torch.set_rng_state(saved["torch_rng"])
+        _load_into(path, "agent", self.agent, saved["agent"])
+        _load_into(path, "replay", self.buffer, saved["replay"])
+        _load_into(path, "rng", _BitGeneratorState(self.rng), saved["rng"])
+        _load_into(path, "global_rngs", _GlobalRngs(), saved["global_rngs"])
         self.next_episode = int(saved["next_episode"])
         self.episodes_done = int(saved["episodes_done"])
         self.eval_count = int(saved["eval_count"])
@@ -560,14 +669,13 @@ class Trainer:
         self.recent_returns.extend(saved["recent_returns"])
         self.updates = int(saved["updates"])
         if saved["env_state"] is not None:
-            self.env.close()
-            self.env = pickle.loads(saved["env_state"])
-            self.stepper = _Stepper(self.env)
+            _load_into(path, "env_state", _EnvState(self.env), saved["env_state"])
             self.episode_ids = np.asarray(saved["episode_ids"]).copy()
             self.episode_returns = np.asarray(saved["episode_returns"]).copy()
             self.episode_lengths = np.asarray(saved["episode_lengths"]).copy()
             return np.asarray(saved["obs"]).copy()
-        # The env could not be pickled: episodes in flight restart (same remaining schedule).
+        # The env does not expose its state: episodes in flight restart (same remaining
+        # schedule).
         n = self.config.num_envs
         self.episode_ids = self.next_episode + np.arange(n, dtype=np.int64)
         self.next_episode += n
@@ -718,6 +826,33 @@ def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False,
 
 
 # ----------------------------------------------------------------------------- helpers
+
+class _BitGeneratorState:
+    """``load_state_dict`` adapter: a numpy Generator's ``bit_generator.state``."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rng.bit_generator.state = state
+
+
+class _GlobalRngs:
+    """``load_state_dict`` adapter: python's, numpy's and torch's global RNGs."""
+
+    def load_state_dict(self, state: dict) -> None:
+        set_global_rng_states(state)
+
+
+class _EnvState:
+    """``load_state_dict`` adapter: the training vector env (``checkpoints.env_state``)."""
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+
+    def load_state_dict(self, state: dict) -> None:
+        load_env_state(self.env, state)
+
 
 def _config_diff(a: TrainConfig, b: TrainConfig) -> str:
     da, db = a.to_dict(), b.to_dict()

@@ -82,6 +82,35 @@ def test_same_seed_same_trajectory(env_id):
 
 
 @pytest.mark.parametrize("env_id", FLAIR_IDS)
+def test_vector_env_state_continues_identically_without_pickle(env_id, tmp_path):
+    """The checkpointed env state (plain data, weights_only) continues the same episodes."""
+    import torch
+
+    from flair_rec.checkpoints import env_state, load_env_state, read_checkpoint, save_checkpoint
+
+    if not is_available(env_id):
+        pytest.skip(f"{env_id}: module {entry_module(env_id)} does not exist yet")
+    kwargs = FAST_KWARGS.get(env_id, {})
+    env = make_vector(env_id, 2, seed=3, **kwargs)
+    env.action_space.seed(3)
+    for _ in range(5):
+        env.step(env.action_space.sample())
+    state = env_state(env)
+    assert state is not None
+    save_checkpoint(tmp_path / "env.pt", {"env": state})
+    torch.load(tmp_path / "env.pt", weights_only=True)  # plain data only
+    clone = make_vector(env_id, 2, seed=99, **kwargs)  # another seed: all state comes from the file
+    load_env_state(clone, read_checkpoint(tmp_path / "env.pt")["env"])
+    for _ in range(30):
+        action = env.action_space.sample()
+        a, b = env.step(action), clone.step(action)
+        for x, y in zip(a[:4], b[:4], strict=True):
+            np.testing.assert_array_equal(x, y)
+    env.close()
+    clone.close()
+
+
+@pytest.mark.parametrize("env_id", FLAIR_IDS)
 def test_pickled_env_continues_identically(env_id):
     env = _make(env_id)
     env.reset(seed=3)
