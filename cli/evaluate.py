@@ -105,6 +105,8 @@ def collect(
     if catalog is not None and not catalog.exists():
         raise UsageError(f"--catalog: {catalog} does not exist")
     target = load_target(policy)
+    if catalog is not None:
+        _check_catalog_matches(catalog, policy)
     config = CollectConfig(env=env.value, catalog=None if catalog is None else str(catalog),
                            episodes=episodes, epsilon=epsilon, pool=pool.value, m=m,
                            freeze_interests=freeze_interests, seed=seed, num_envs=num_envs)
@@ -113,6 +115,29 @@ def collect(
                f"{len(summary.parts)} parts) to {out} in {summary.seconds:.1f}s; "
                f"logging policy mean reward {summary.mean_reward:.4f}, "
                f"mean return {summary.mean_return:.3f}")
+
+
+def _check_catalog_matches(catalog: Path, policy: Path) -> None:
+    """Refuse a simulator catalog whose content hash is not the policy's catalog's
+    (``manifest.json`` field ``catalog_sha256`` of a bundle, ``catalog.json`` of a run)."""
+    from flair_rec.catalog import ItemCatalog
+
+    recorded, where = "", ""
+    for name, field in (("manifest.json", "catalog_sha256"), ("catalog.json", "sha256")):
+        if (policy / name).is_file():
+            try:
+                recorded = str(json.loads((policy / name).read_text()).get(field) or "")
+            except (OSError, ValueError, AttributeError):
+                recorded = ""
+            where = f"{policy / name} field '{field}'"
+            break
+    if not recorded:
+        return
+    sha = ItemCatalog.read(catalog).sha256
+    if sha != recorded:
+        raise UsageError(f"--catalog {catalog}: content sha256 {sha[:12]} differs from the "
+                         f"policy's catalog ({where}: {recorded[:12]}); collect needs the "
+                         f"catalog the policy was trained on")
 
 
 def bench_evaluate(

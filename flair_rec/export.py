@@ -10,6 +10,14 @@ atomically (a temporary directory renamed into place),
 * ``item_ids.npy``, ``representations.npy`` and ``manifest.json``
   (:class:`flair_rec.serving.bundle.BundleManifest`).
 
+The manifest records the sha256 of every other file of the bundle (``files``);
+serving verifies them at load. ``--overwrite`` replaces only a folder that is a
+bundle (its ``manifest.json`` reads as one), never the run folder or a folder that
+contains it. The temporary folder is named ``.<BUNDLE>.pid<PID>-*.tmp`` beside the
+bundle; one left by a killed export (its process gone) is removed by the next export
+to the same place. The bundle's files and folder get the modes a plain ``open()`` /
+``mkdir()`` would give them (the umask applies).
+
 Both graphs are checked with ``onnx.checker`` and onnxruntime is compared with
 torch on random states, batch 1 and batch 256 (``max |ort - torch| <= 1e-5``,
 else :class:`BundleError`). The graphs are exported with the TorchScript-based
@@ -22,6 +30,7 @@ from __future__ import annotations
 import copy
 import datetime as _dt
 import os
+import re
 import shutil
 import tempfile
 import warnings
@@ -34,6 +43,7 @@ from flair_rec import __version__
 from flair_rec.errors import BundleError, CheckpointError, FlairError
 from flair_rec.serving.bundle import (
     ACTOR_FILE,
+    BUNDLE_FILES,
     BUNDLE_FORMAT_VERSION,
     INDEX_FILE,
     ITEM_IDS_FILE,
@@ -41,8 +51,15 @@ from flair_rec.serving.bundle import (
     REPRESENTATIONS_FILE,
     SELECTION_FILE,
     BundleManifest,
+    read_manifest,
 )
-from flair_rec.utils import atomic_write_json, sha256_arrays, sha256_files
+from flair_rec.utils import (
+    atomic_write_json,
+    current_umask,
+    sha256_arrays,
+    sha256_file,
+    sha256_files,
+)
 
 DEFAULT_OPSET = 17
 PARITY_TOLERANCE = 1e-5
@@ -61,6 +78,7 @@ def export_bundle(run_dir: str | Path, out_dir: str | Path, *, overwrite: bool =
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise CheckpointError(f"{run_dir}: run directory not found")
+    check_bundle_target(out_dir, overwrite=overwrite, protected=(run_dir,))
     if not (run_dir / "checkpoint.pt").is_file():
         raise CheckpointError(f"{run_dir}: no checkpoint.pt; train the run (flair-rec train "
                               f"--out {run_dir}) before exporting it")
@@ -106,7 +124,34 @@ def export_bundle(run_dir: str | Path, out_dir: str | Path, *, overwrite: bool =
         index_kind=index_kind,
         opset=opset,
         overwrite=overwrite,
+        protected=(run_dir,),
     )
+
+
+def check_bundle_target(out_dir: str | Path, *, overwrite: bool,
+                        protected: tuple[Path, ...] = ()) -> None:
+    """Refuse an ``--out`` that must not be written: an existing folder without
+    ``--overwrite``, anything but a bundle with it, or a ``protected`` folder (the run)
+    or a folder containing one."""
+    out_dir = Path(out_dir)
+    target = out_dir.resolve()
+    for folder in protected:
+        folder = Path(folder).resolve()
+        if folder == target or target in folder.parents:
+            raise BundleError(f"--out {out_dir}: is the run folder {folder} or contains it; "
+                              f"write the bundle to another folder")
+    if not out_dir.exists() and not out_dir.is_symlink():
+        return
+    if not overwrite:
+        raise BundleError(f"{out_dir}: already exists (pass --overwrite to replace it)")
+    if not out_dir.is_dir() or out_dir.is_symlink():
+        raise BundleError(f"{out_dir}: is not a bundle folder; --overwrite replaces only a "
+                          f"bundle written by flair-rec export")
+    try:
+        read_manifest(out_dir)
+    except BundleError as exc:
+        raise BundleError(f"{out_dir}: is not a flair-rec bundle, refusing to replace it with "
+                          f"--overwrite ({exc})") from None
 
 
 def _check_catalog(run_dir: Path, info: dict[str, Any], item_ids: np.ndarray,
@@ -171,19 +216,20 @@ def write_bundle(
     opset: int = DEFAULT_OPSET,
     overwrite: bool = False,
     parity_seed: int = 0,
+    protected: tuple[Path, ...] = (),
 ) -> Path:
     """Write a bundle from torch modules and the item table (what ``export_bundle`` uses).
 
     ``retrieval``: ``state (B,S) -> queries (B,q,D)``; ``selection``:
     ``state (B,S), items (B,n,D) -> scores (B,n)``; ``item_ids`` ``(N,)`` int64;
     ``representations`` ``(N, D)`` float32. ``index`` is an optional prebuilt faiss
-    index whose ids are the item ids (else one of ``index_kind`` is built).
+    index whose ids are the item ids (else one of ``index_kind`` is built). ``overwrite``
+    replaces an existing bundle only (never a ``protected`` folder or one containing it).
     """
     import torch
 
     out_dir = Path(out_dir)
-    if out_dir.exists() and not overwrite:
-        raise BundleError(f"{out_dir}: already exists (pass --overwrite to replace it)")
+    check_bundle_target(out_dir, overwrite=overwrite, protected=protected)
     item_ids = np.ascontiguousarray(item_ids, dtype=np.int64)
     representations = np.ascontiguousarray(representations, dtype=np.float32)
     if representations.ndim != 2 or item_ids.shape != (representations.shape[0],):
@@ -210,8 +256,11 @@ def write_bundle(
         raise BundleError(f"m={m}: slate size must be in 1..k={k}")
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    _remove_stale_temporaries(out_dir)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.pid{os.getpid()}-", suffix=".tmp",
+                                dir=out_dir.parent))
     try:
+        os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes it 0700
         _export_onnx(retrieval, selection, tmp, state_dim=state_dim, k=k, dim=dim, opset=opset)
         parity = _check_parity(retrieval, selection, tmp, state_dim=state_dim, k=k,
                                representations=representations, seed=parity_seed)
@@ -244,6 +293,8 @@ def write_bundle(
             policy_version=_files_digest(tmp / ACTOR_FILE, tmp / SELECTION_FILE),
             index_version=_files_digest(tmp / INDEX_FILE, tmp / ITEM_IDS_FILE),
             representations_sha256=sha256_arrays(item_ids, representations),
+            files={name: sha256_file(tmp / name) for name in BUNDLE_FILES
+                   if name != MANIFEST_FILE},
             index=index_info,
             run_id=run_id,
             parity_max_abs_diff=parity,
@@ -419,6 +470,31 @@ def _check_index(index: Any, item_ids: np.ndarray, representations: np.ndarray) 
     known = np.isin(found[:, 0], item_ids)
     if not known.all():
         raise BundleError(f"index returns id {int(found[~known][0, 0])}, which is not an item id")
+
+
+def _remove_stale_temporaries(out_dir: Path) -> None:
+    """Delete ``.<name>.pid<PID>-*.tmp`` / ``.<name>.old-<PID>`` folders beside ``out_dir``
+    that a killed export left (their process is gone; other live exports are kept)."""
+    pattern = re.compile(rf"^\.{re.escape(out_dir.name)}\.(?:pid(\d+)-.*\.tmp|old-(\d+)|"
+                         rf"[^.]+\.tmp)$")
+    for entry in out_dir.parent.iterdir():
+        found = pattern.match(entry.name)
+        if not found or not entry.is_dir() or entry.is_symlink():
+            continue
+        pid = found.group(1) or found.group(2)
+        if pid is not None and int(pid) != os.getpid() and _alive(int(pid)):
+            continue
+        shutil.rmtree(entry, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _files_digest(*paths: Path) -> str:

@@ -28,7 +28,7 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from flair_rec.errors import LogError
-from flair_rec.utils import atomic_path, replace_synced
+from flair_rec.utils import atomic_path, replace_synced, write_error
 
 DECISION_SCHEMA = pa.schema(
     [
@@ -318,11 +318,14 @@ class DecisionLogWriter:
             self._flush(self._buffered)
         if self._writer is None:
             return None
-        self._writer.close()
-        self._writer = None
         index = self._next_index
         temp = self.directory / _temp_name(index)
-        replace_synced(temp, self.directory / part_name(index))
+        try:
+            self._writer.close()
+            self._writer = None
+            replace_synced(temp, self.directory / part_name(index))
+        except OSError as exc:
+            raise (write_error(exc, self.directory / part_name(index), temp) or exc) from None
         self._parts.append(part_name(index))
         self._next_index += 1
         self._written = 0
@@ -353,7 +356,12 @@ class DecisionLogWriter:
             self._writer = pq.ParquetWriter(
                 self.directory / _temp_name(self._next_index), DECISION_SCHEMA
             )
-        self._writer.write_table(table.slice(0, rows), row_group_size=rows)
+        try:
+            self._writer.write_table(table.slice(0, rows), row_group_size=rows)
+        except OSError as exc:
+            final = self.directory / part_name(self._next_index)
+            raise (write_error(exc, final, self.directory / _temp_name(self._next_index))
+                   or exc) from None
         rest = table.slice(rows)
         self._buffer = rest.to_batches() if rest.num_rows else []
         self._buffered = rest.num_rows

@@ -9,12 +9,16 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import errno
 import hashlib
 import importlib.util
 import json
 import os
 import random
+import re
+import shutil
 import tempfile
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
@@ -27,9 +31,15 @@ import numpy as np
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
 
-    A crash mid-write leaves the old file (or nothing) -- never a torn file.
+    A crash mid-write leaves the old file (or nothing) -- never a torn file. The file
+    ends with the mode a plain ``open()`` would give it (``0o666`` less the umask), not
+    ``mkstemp``'s 0600. Errors name ``path`` (not the temporary file), with the errno
+    name, e.g. ``OSError: items.parquet: No space left on device (ENOSPC)``.
     """
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a directory; give the path of a file to "
+                                "write", str(path))
     # On failure, name the file the caller asked for, not the temporary one.
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -40,14 +50,68 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as exc:
         raise OSError(exc.errno, f"cannot write there ({exc.strerror})", str(path)) from None
-    os.close(fd)
     tmp_path = Path(tmp)
     try:
-        yield tmp_path
-        replace_synced(tmp_path, path)
+        os.fchmod(fd, 0o666 & ~current_umask())
+        os.close(fd)
+        try:
+            yield tmp_path
+            replace_synced(tmp_path, path)
+        except (OSError, RuntimeError) as exc:
+            named = write_error(exc, path, tmp_path)
+            if named is None:
+                raise
+            raise named from None
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def current_umask() -> int:
+    """The process umask (read without changing it where /proc allows)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    with _UMASK_LOCK:  # os.umask can only be read by setting it
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return mask
+
+
+_UMASK_LOCK = threading.Lock()
+_LOW_SPACE = 1 << 20  # bytes: a failed write with less free space than this was ENOSPC
+
+
+def write_error(exc: BaseException, path: str | os.PathLike,
+                tmp_path: str | os.PathLike | None = None) -> OSError | None:
+    """``exc`` of a write to ``path`` (or its temporary ``tmp_path``) as an OSError naming
+    ``path`` and the errno name, e.g. ``No space left on device (ENOSPC)``; None when
+    ``exc`` is about another file or not about writing (leave it as it is)."""
+    path = Path(path)
+    filename = getattr(exc, "filename", None)
+    if filename is not None and Path(filename) not in (path, Path(tmp_path or path)):
+        return None
+    code = getattr(exc, "errno", None)
+    if code is None:
+        found = re.search(r"\[errno (\d+)\]", str(exc), flags=re.IGNORECASE)
+        code = int(found.group(1)) if found else None
+    if code is None:
+        # numpy and torch report a short write without its errno: a full disk shows
+        # as (almost) no free space left where the file was being written
+        try:
+            if shutil.disk_usage(path.parent).free < _LOW_SPACE:
+                code = errno.ENOSPC
+        except OSError:
+            pass
+    if code is None:
+        if isinstance(exc, OSError):
+            return OSError(None, f"cannot be written ({exc})".splitlines()[0], str(path))
+        return None
+    return OSError(code, f"{os.strerror(code)} ({errno.errorcode.get(code, code)})", str(path))
 
 
 def replace_synced(tmp_path: str | os.PathLike, path: str | os.PathLike) -> None:

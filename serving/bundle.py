@@ -16,6 +16,7 @@ This module imports numpy and faiss only (onnxruntime is opened by
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,12 @@ REPRESENTATIONS_FILE = "representations.npy"
 MANIFEST_FILE = "manifest.json"
 BUNDLE_FILES = (ACTOR_FILE, SELECTION_FILE, INDEX_FILE, ITEM_IDS_FILE, REPRESENTATIONS_FILE,
                 MANIFEST_FILE)
+MAX_MANIFEST_INT = 2**40  # sizes beyond this are not a real bundle
+# manifest field annotation -> the JSON type it must have (ints are checked separately)
+_FIELD_TYPES: dict[str, type | tuple[type, ...]] = {
+    "str": str, "float": (int, float), "dict[str, Any]": dict, "dict[str, str]": dict}
+_TYPE_WORDS = {"str": "a string", "float": "a number", "dict[str, Any]": "a JSON object",
+               "dict[str, str]": "a JSON object"}
 
 
 @dataclass(frozen=True)
@@ -73,6 +80,10 @@ class BundleManifest:
     """Content hash of the index and the item table (first 16 hex digits)."""
     representations_sha256: str = ""
     """``sha256_arrays(item_ids, representations)``, checked on load when set."""
+    files: dict[str, str] = field(default_factory=dict)
+    """sha256 (hex) of every other file of the bundle, verified once at load; bundles
+    written before it was recorded are verified by ``policy_version``, ``index_version``
+    and ``representations_sha256``."""
     index: dict[str, Any] = field(default_factory=dict)
     """Index description: ``kind``, ``metric`` and its parameters (e.g. ``efSearch``)."""
     run_id: str = ""
@@ -107,6 +118,23 @@ class BundleManifest:
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise BundleError(f"{source}: field '{name}' must be a positive integer, "
                                   f"got {value!r}")
+            if value > MAX_MANIFEST_INT:
+                raise BundleError(f"{source}: field '{name}' is {value}, larger than "
+                                  f"{MAX_MANIFEST_INT}")
+        for f in fields(cls):
+            kind = _FIELD_TYPES.get(f.type)
+            if f.name not in data or kind is None:
+                continue
+            value = data[f.name]
+            if not isinstance(value, kind) or isinstance(value, bool):
+                raise BundleError(f"{source}: field '{f.name}' must be {_TYPE_WORDS[f.type]}, "
+                                  f"got {value!r}"[:300])
+            if f.type == "float" and not math.isfinite(value):
+                raise BundleError(f"{source}: field '{f.name}' must be finite, got {value!r}")
+        for name, digest in data.get("files", {}).items():
+            if name not in BUNDLE_FILES or name == MANIFEST_FILE or not isinstance(digest, str):
+                raise BundleError(f"{source}: field 'files' entry {name!r}: {digest!r} is not "
+                                  f"the sha256 of a bundle file"[:300])
         return cls(**{name: value for name, value in data.items() if name in known})
 
 
@@ -170,6 +198,8 @@ def load_bundle(bundle_dir: str | Path, *, verify_hash: bool = True) -> Bundle:
                           f"got {representations.shape} {representations.dtype}")
     if len(np.unique(item_ids)) != n:
         raise BundleError(f"{bundle_dir / ITEM_IDS_FILE}: item ids are not unique")
+    if verify_hash:
+        _verify_files(bundle_dir, manifest)
     if verify_hash and manifest.representations_sha256:
         from flair_rec.utils import sha256_arrays
 
@@ -186,6 +216,36 @@ def load_bundle(bundle_dir: str | Path, *, verify_hash: bool = True) -> Bundle:
                           f"{index.d}, manifest says {n} of dimension {d}")
     return Bundle(directory=bundle_dir, manifest=manifest, item_ids=item_ids,
                   representations=representations, index=index)
+
+
+def _verify_files(bundle_dir: Path, manifest: BundleManifest) -> None:
+    """Every part's sha256 against the manifest: one line naming the first changed file."""
+    from flair_rec.utils import sha256_file, sha256_files
+
+    where = bundle_dir / MANIFEST_FILE
+    if manifest.files:
+        for name in BUNDLE_FILES:
+            if name == MANIFEST_FILE:
+                continue
+            want = manifest.files.get(name)
+            if want is None:
+                raise BundleError(f"{where}: field 'files' has no sha256 of {name}; re-export "
+                                  f"the bundle")
+            got = sha256_file(bundle_dir / name)
+            if got != want:
+                raise BundleError(f"{bundle_dir / name}: sha256 {got[:12]} does not match "
+                                  f"{MANIFEST_FILE} ({want[:12]}); the file changed after "
+                                  f"export: re-export the bundle")
+        return
+    # bundles exported before 'files' was recorded: the versions are digests of the parts
+    for version, names in (("policy_version", (ACTOR_FILE, SELECTION_FILE)),
+                           ("index_version", (INDEX_FILE, ITEM_IDS_FILE))):
+        want = getattr(manifest, version)
+        got = sha256_files(*(bundle_dir / name for name in names))[: len(want)]
+        if got != want:
+            raise BundleError(f"{bundle_dir / names[0]} / {names[1]}: sha256 {got} does not "
+                              f"match {MANIFEST_FILE} field '{version}' ({want}); the files "
+                              f"changed after export: re-export the bundle")
 
 
 def _load_npy(path: Path) -> np.ndarray:

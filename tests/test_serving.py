@@ -246,7 +246,7 @@ def test_bundle_validation(tmp_path):
     (path / "manifest.json").write_text(json.dumps(manifest))
     reps = np.load(path / "representations.npy")
     np.save(path / "representations.npy", reps + 1)
-    with pytest.raises(BundleError, match="representations_sha256"):
+    with pytest.raises(BundleError, match=r"representations.npy: sha256 .* does not match"):
         Recommender(path)
     np.save(path / "representations.npy", reps)
     (path / "index.faiss").unlink()
