@@ -93,13 +93,14 @@ def recommend_command(
     for b in range(len(rec)):
         valid = rec.candidate_ids[b] >= 0
         row = {"row": b, "items": rec.item_ids[b].tolist(),
-               "scores": [round(float(v), 6) for v in rec.scores[b]],
+               "scores": [round(float(v), 6) if np.isfinite(v) else None
+                          for v in rec.scores[b]],
                "candidates": rec.candidate_ids[b][valid].tolist(),
                "slate_pscore": float(rec.slate_pscore[b])}
         if as_json:
             typer.echo(json.dumps(row))
         else:
-            scores = ", ".join(f"{v:.4f}" for v in row["scores"])
+            scores = ", ".join("null" if v is None else f"{v:.4f}" for v in row["scores"])
             typer.echo(f"row {b}: items {row['items']} scores [{scores}] candidates "
                        f"{row['candidates']} pscore {row['slate_pscore']:.4g}")
 
@@ -154,26 +155,44 @@ def serve_command(
                     ] = None,
     access_log: Annotated[bool, typer.Option(
         "--access-log/--no-access-log", help="uvicorn's per-request access log.")] = False,
+    header_timeout: Annotated[float, typer.Option(
+        "--header-timeout", help="Seconds a connection may take to send its request headers "
+                                 "(idle and slow-trickle connections are closed).")] = 10.0,
+    body_timeout: Annotated[float, typer.Option(
+        "--body-timeout", help="Seconds a request may take to send its body (else 408).")
+    ] = 10.0,
+    log_flush_seconds: Annotated[float, typer.Option(
+        "--log-flush-seconds", help="The decision log closes a part this often (a crash "
+                                    "loses at most this interval).")] = 1.0,
 ) -> None:
     """Serve a bundle over HTTP: POST /v1/recommend, GET /healthz, GET /v1/metadata."""
+    import math
+
     import uvicorn
 
     from flair_rec.serving.app import create_app
+    from flair_rec.serving.timeouts import HEADER_TIMEOUT_ENV
 
     if workers < 1:
         raise UsageError(f"--workers {workers}: must be >= 1")
     if not 1 <= port <= 65535:
         raise UsageError(f"--port {port}: must be in 1..65535")
+    if not (math.isfinite(header_timeout) and header_timeout > 0):
+        raise UsageError(f"--header-timeout {header_timeout}: must be a positive number of "
+                         "seconds")
     # The cores are shared by the workers: each one's faiss searches get its share.
     settings = {"bundle_dir": str(bundle), "log_dir": None if log_dir is None else str(log_dir),
                 "epsilon": epsilon, "explore_pool": explore_pool, "seed": seed,
-                "faiss_threads": max(1, (os.cpu_count() or 1) // workers)}
+                "faiss_threads": max(1, (os.cpu_count() or 1) // workers),
+                "body_timeout": body_timeout, "log_flush_seconds": log_flush_seconds}
     app = create_app(**settings)  # validates the bundle (and log folder) before binding the port
     _check_bindable(host, port)
     typer.echo(f"serving {bundle} (model {app.state.recommender.manifest.policy_version}) on "
                f"http://{host}:{port} with {workers} worker(s)", err=True)
+    os.environ[HEADER_TIMEOUT_ENV] = str(header_timeout)  # read by each worker's connections
     options = {"host": host, "port": port, "access_log": access_log, "log_level": "warning",
-               "timeout_graceful_shutdown": 10}
+               "timeout_graceful_shutdown": 10,
+               "http": "flair_rec.serving.timeouts:HeaderTimeoutProtocol"}
     if workers == 1:
         uvicorn.run(app, **options)
     else:

@@ -331,6 +331,23 @@ class DecisionLogWriter:
         self._written = 0
         return part_name(index)
 
+    def abort_part(self) -> int:
+        """Discard the open part after a failed write (e.g. a full disk): close its file,
+        delete it and forget its rows. Returns how many rows were dropped."""
+        dropped = self.rows_pending
+        if self._writer is not None:
+            try:
+                self._writer.close()
+            except Exception:  # noqa: BLE001 - the part is dropped either way
+                pass
+            self._writer = None
+        try:
+            (self.directory / _temp_name(self._next_index)).unlink(missing_ok=True)
+        except OSError:
+            self._next_index += 1  # could not free it: never reuse that index
+        self._buffer, self._buffered, self._written = [], 0, 0
+        return dropped
+
     def close(self) -> None:
         """Close the open part (if any); further writes are refused."""
         if not self._closed:

@@ -4,15 +4,33 @@
 process. Requests are validated before they reach it -- wrong state
 dimension, NaN/inf, missing fields, ``m`` outside ``1..k``, bodies over
 ``max_body_bytes`` (413) -- and every error is a 4xx with a one-line
-``detail``. With ``log_dir`` every served slate is a row of the decision log
-(``flair_rec.logs.DecisionLogWriter``) with its propensities; rows are
-buffered and written in batches, and the lifespan shutdown (SIGTERM under
-uvicorn) writes the rest and closes the part file.
+``detail``.
+
+Limits per request (422 beyond them): at most :data:`MAX_BATCH` states, at most
+:data:`MAX_EXCLUDE` ids in one ``exclude`` list, and at most
+:data:`MAX_NEIGHBOURS` neighbours fetched from the index, counted as
+``states x queries x (max(neighbours_per_query, m) + len(exclude))``. A body not
+received within ``body_timeout`` seconds is answered 408; request headers have
+their own deadline in the server (``flair_rec.serving.timeouts``).
+
+With ``log_dir`` every served slate is a row of the decision log
+(``flair_rec.logs.DecisionLogWriter``) with its propensities. A background
+thread writes the buffered rows and closes the part every ``log_flush_seconds``
+(1 s), and a part is closed at :data:`LOG_PART_ROWS` rows, so a crash (kill -9)
+loses at most the rows of the last interval; the lifespan shutdown (SIGTERM
+under uvicorn) writes the rest. Logging never fails a request: rows that cannot
+be written (a full disk) are dropped and counted in ``GET /healthz``
+(``decision_log.rows_dropped``, per worker process), and the error is printed
+at most once per interval. Non-finite scores are written as null, in the
+response and in the log.
 """
 
 from __future__ import annotations
 
+import asyncio
+import math
 import os
+import sys
 import threading
 import time
 from contextlib import asynccontextmanager
@@ -33,9 +51,18 @@ from flair_rec.serving.recommender import Recommendation, Recommender
 
 MAX_BODY_BYTES = 1 << 20  # 1 MiB
 MAX_BATCH = 1024
-LOG_FLUSH_ROWS = 512
+MAX_EXCLUDE = 1024
+"""Most item ids in one ``exclude`` list."""
+MAX_NEIGHBOURS = 1 << 18
+"""Most neighbours one request may fetch from the index (states x queries x fetched)."""
+BODY_TIMEOUT_S = 10.0
+LOG_FLUSH_SECONDS = 1.0
+LOG_PART_ROWS = 10_000
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+# exact int64 ids: strict (no floats, which hold ids exactly only up to 2^53)
+ItemId = Annotated[int, Field(strict=True, ge=-(2**63), le=2**63 - 1)]
+ExcludeList = Annotated[list[ItemId], Field(max_length=MAX_EXCLUDE)]
 
 
 class RecommendRequest(BaseModel):
@@ -50,18 +77,20 @@ class RecommendRequest(BaseModel):
         max_length=MAX_BATCH)
     m: int | None = Field(default=None, ge=1, description="Slate size (1..k; default: the "
                                                          "bundle's m).")
-    exclude: list[int] | list[list[int]] | None = Field(
-        default=None, description="Item ids not to recommend: one list for `state`, or one "
-                                  "list per row of `states` (or one list for every row).")
+    exclude: ExcludeList | list[ExcludeList] | None = Field(
+        default=None, description="Item ids (integers) not to recommend: one list for "
+                                  "`state`, or one list per row of `states` (or one list for "
+                                  f"every row); at most {MAX_EXCLUDE} per list.")
 
 
 class RecommendResponse(BaseModel):
     """The slate(s); lists of lists when the request had ``states``."""
 
     items: list[int] | list[list[int]]
-    scores: list[float] | list[list[float]]
+    scores: list[float | None] | list[list[float | None]]
+    """Selection Q of each slate item; null where the network gave no finite score."""
     candidates: list[int] | list[list[int]]
-    candidate_scores: list[float] | list[list[float]]
+    candidate_scores: list[float | None] | list[list[float | None]]
     slate_pscore: float | list[float]
     pscore_item_position: list[float] | list[list[float]]
     model_version: str
@@ -69,44 +98,102 @@ class RecommendResponse(BaseModel):
 
 
 class _DecisionLog:
-    """Buffers served decisions and writes them to a DecisionLogWriter in batches."""
+    """Buffers served decisions; a thread writes them every ``flush_seconds`` (sooner at
+    ``part_rows`` rows) and closes the part, so a crash loses at most one interval.
+
+    ``add`` never raises: rows that cannot be written are dropped and counted.
+    """
 
     def __init__(self, directory: Path, *, run_id: str, policy_version: str, index_version: str,
-                 epsilon: float, flush_rows: int = LOG_FLUSH_ROWS) -> None:
+                 epsilon: float, flush_seconds: float = LOG_FLUSH_SECONDS,
+                 part_rows: int = LOG_PART_ROWS) -> None:
         from flair_rec.logs import DecisionLogWriter
 
         # shared: with --workers N every worker process appends parts to the same folder
-        self.writer = DecisionLogWriter(directory, shared=True)
+        self.directory = directory
+        self.writer = DecisionLogWriter(directory, shared=True, rows_per_part=part_rows,
+                                        row_group_size=part_rows)
         # request ids unique across workers: process id x 2^32 + request number in the process
         self.request_base = os.getpid() << 32
         self.provenance = (run_id, policy_version, index_version)
         self.epsilon = epsilon
-        self.flush_rows = flush_rows
+        self.flush_seconds = float(flush_seconds)
+        self.part_rows = int(part_rows)
         self.rows: list[tuple] = []
         self.requests = 0
-        self.lock = threading.Lock()
+        self.rows_logged = 0  # rows in closed (visible) parts
+        self.rows_dropped = 0
+        self.last_error: str | None = None
+        self._last_report = -math.inf
+        self.lock = threading.Lock()  # self.rows
+        self.write_lock = threading.Lock()  # the writer
+        self._wake = threading.Event()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name="decision-log", daemon=True)
+        self._thread.start()
 
     def add(self, states: np.ndarray, rec: Recommendation) -> None:
         now = time.time()  # seconds since the epoch (the log converts to timestamp[us])
-        with self.lock:
-            self.requests += 1
-            request_id = self.request_base + self.requests
-            for b in range(len(rec)):
-                valid = rec.candidate_ids[b] >= 0
-                self.rows.append((now, request_id, b, states[b], rec.candidate_ids[b][valid],
-                                  rec.candidate_scores[b][valid], rec.item_ids[b],
-                                  float(rec.slate_pscore[b]), rec.pscore_item_position[b]))
-            if len(self.rows) >= self.flush_rows:
-                self._flush()
+        try:
+            with self.lock:
+                self.requests += 1
+                request_id = self.request_base + self.requests
+                for b in range(len(rec)):
+                    valid = rec.candidate_ids[b] >= 0
+                    self.rows.append((now, request_id, b, states[b],
+                                      rec.candidate_ids[b][valid],
+                                      _nullable(rec.candidate_scores[b][valid]), rec.item_ids[b],
+                                      float(rec.slate_pscore[b]), rec.pscore_item_position[b]))
+                if len(self.rows) >= self.part_rows:
+                    self._wake.set()
+        except Exception as exc:  # noqa: BLE001 - logging never fails a request
+            self._failed(exc, len(rec))
 
-    def _flush(self) -> None:
-        if not self.rows:
-            return
-        rows, self.rows = self.rows, []
+    def stats(self) -> dict[str, Any]:
+        """What ``GET /healthz`` reports about this worker's decision log."""
+        return {"rows_logged": self.rows_logged, "rows_dropped": self.rows_dropped,
+                "rows_pending": len(self.rows), "last_error": self.last_error,
+                "flush_seconds": self.flush_seconds}
+
+    def _run(self) -> None:
+        while not self._stop:
+            self._wake.wait(self.flush_seconds)
+            self._wake.clear()
+            if not self._stop:
+                self.flush()
+
+    def flush(self) -> None:
+        """Write the buffered rows and close the part (a visible part-*.parquet)."""
+        with self.lock:
+            rows, self.rows = self.rows, []
+        with self.write_lock:
+            for start in range(0, len(rows), self.part_rows):
+                chunk = rows[start: start + self.part_rows]
+                try:
+                    self.writer.write(self._columns(chunk))
+                    self.writer.close_part()
+                except Exception as exc:  # noqa: BLE001 - e.g. ENOSPC: drop, count, go on
+                    self.writer.abort_part()
+                    self._failed(exc, len(rows) - start)
+                    return
+                self.rows_logged += len(chunk)
+
+    def _failed(self, exc: BaseException, dropped: int) -> None:
+        self.rows_dropped += dropped
+        message = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
+        self.last_error = message
+        now = time.monotonic()
+        if now - self._last_report >= self.flush_seconds:  # once per interval
+            self._last_report = now
+            print(f"flair-rec serve: decision log {self.directory}: {message}; dropped "
+                  f"{self.rows_dropped} rows so far (serving goes on)", file=sys.stderr,
+                  flush=True)
+
+    def _columns(self, rows: list[tuple]) -> dict[str, Any]:
         n = len(rows)
         run_id, policy_version, index_version = self.provenance
         columns = list(zip(*rows, strict=True))
-        self.writer.write({
+        return {
             "run_id": [run_id] * n,
             "policy_version": [policy_version] * n,
             "index_version": [index_version] * n,
@@ -122,20 +209,36 @@ class _DecisionLog:
             "pscore_item_position": list(columns[8]),
             "epsilon": np.full(n, self.epsilon, dtype=np.float32),
             "query_noise": np.zeros(n, dtype=np.float32),
-        })
+        }
 
     def close(self) -> None:
-        with self.lock:
-            self._flush()
-            self.writer.close()
+        self._stop = True
+        self._wake.set()
+        self._thread.join(timeout=30)
+        self.flush()
+        with self.write_lock:
+            try:
+                self.writer.close()
+            except Exception as exc:  # noqa: BLE001 - shutting down: report, do not raise
+                self._failed(exc, self.writer.abort_part())
+
+
+def _nullable(scores: np.ndarray) -> list:
+    """Scores as a list, None for the non-finite ones (null in JSON and in the log)."""
+    values = scores.tolist()
+    if np.isfinite(scores).all():
+        return values
+    return [v if math.isfinite(v) else None for v in values]
 
 
 class _BodyLimit:
-    """ASGI middleware: 413 for bodies over ``max_bytes`` (by header, or while streaming)."""
+    """ASGI middleware: 413 for bodies over ``max_bytes`` (by header, or while streaming),
+    408 for a body not received within ``timeout`` seconds (slow trickle)."""
 
-    def __init__(self, app: Any, max_bytes: int) -> None:
+    def __init__(self, app: Any, max_bytes: int, timeout: float = BODY_TIMEOUT_S) -> None:
         self.app = app
         self.max_bytes = max_bytes
+        self.timeout = timeout
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http":
@@ -151,14 +254,18 @@ class _BodyLimit:
                     await _too_large(send, self.max_bytes)
                     return
                 break
-        else:  # chunked: count while reading; read it all here (bounded by max_bytes)
-            if scope.get("method") in ("POST", "PUT", "PATCH"):
-                body = await self._read_limited(receive)
-                if body is None:
-                    await _too_large(send, self.max_bytes)
-                    return
-                await self.app(scope, _replay(body, receive), send)
+        if scope.get("method") in ("POST", "PUT", "PATCH"):
+            # read it all here: bounded by max_bytes (chunked bodies too) and by the deadline
+            try:
+                body = await asyncio.wait_for(self._read_limited(receive), self.timeout)
+            except TimeoutError:
+                await _reply(send, 408, f"request body not received within {self.timeout:g} s")
                 return
+            if body is None:
+                await _too_large(send, self.max_bytes)
+                return
+            await self.app(scope, _replay(body, receive), send)
+            return
         await self.app(scope, receive, send)
 
     async def _read_limited(self, receive) -> bytes | None:
@@ -191,17 +298,23 @@ def _replay(body: bytes, receive):
 
 
 async def _too_large(send, max_bytes: int) -> None:
-    body = (b'{"detail":"request body is larger than %d bytes"}' % max_bytes)
-    await send({"type": "http.response.start", "status": 413,
+    await _reply(send, 413, f"request body is larger than {max_bytes} bytes")
+
+
+async def _reply(send, status: int, detail: str) -> None:
+    body = to_json({"detail": detail})
+    await send({"type": "http.response.start", "status": status,
                 "headers": [(b"content-type", b"application/json"),
-                            (b"content-length", str(len(body)).encode())]})
+                            (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close")]})
     await send({"type": "http.response.body", "body": body})
 
 
 def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
                epsilon: float = 0.0, explore_pool: str = "catalog", seed: int | None = None,
-               max_body_bytes: int = MAX_BODY_BYTES, faiss_threads: int | None = None
-               ) -> FastAPI:
+               max_body_bytes: int = MAX_BODY_BYTES, faiss_threads: int | None = None,
+               body_timeout: float = BODY_TIMEOUT_S,
+               log_flush_seconds: float = LOG_FLUSH_SECONDS) -> FastAPI:
     """The FastAPI app serving ``bundle_dir``; decisions logged to ``log_dir`` if given.
 
     ``epsilon`` > 0 serves ε-mixing slates (pool ``explore_pool``) drawn from an
@@ -209,6 +322,10 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
     """
     if not 0.0 <= epsilon <= 1.0:
         raise UsageError(f"--epsilon must be in [0, 1], got {epsilon}")
+    for name, value in (("--body-timeout", body_timeout),
+                        ("--log-flush-seconds", log_flush_seconds)):
+        if not (math.isfinite(value) and value > 0):
+            raise UsageError(f"{name} {value}: must be a positive number of seconds")
     recommender = Recommender(bundle_dir, explore_pool=explore_pool, faiss_threads=faiss_threads)
     manifest = recommender.manifest
     if log_dir is not None:
@@ -225,7 +342,8 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         if log_dir is not None:
             state["log"] = _DecisionLog(Path(log_dir), run_id=manifest.run_id,
                                         policy_version=manifest.policy_version,
-                                        index_version=manifest.index_version, epsilon=epsilon)
+                                        index_version=manifest.index_version, epsilon=epsilon,
+                                        flush_seconds=log_flush_seconds)
         try:
             yield
         finally:
@@ -254,9 +372,13 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         return JSONResponse(status_code=422, content={"detail": str(exc)})
 
     @app.get("/healthz")
-    async def healthz() -> dict[str, str]:
-        """Liveness: the bundle is loaded."""
-        return {"status": "ok", "model_version": manifest.policy_version}
+    async def healthz() -> dict[str, Any]:
+        """Liveness: the bundle is loaded; with a decision log, this worker's log counters
+        (rows logged, rows dropped because they could not be written, last error)."""
+        body: dict[str, Any] = {"status": "ok", "model_version": manifest.policy_version}
+        if state["log"] is not None:
+            body["decision_log"] = state["log"].stats()
+        return body
 
     @app.get("/v1/metadata")
     async def metadata() -> dict[str, Any]:
@@ -288,6 +410,17 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         states = np.asarray(rows, dtype=np.float32)
         if not np.isfinite(states).all():  # finite doubles can overflow float32
             raise UsageError("state values must fit in float32")
+        nested = bool(exclude) and isinstance(exclude[0], list)
+        if nested and batched and len(exclude) != len(rows):
+            raise UsageError(f"'exclude' has {len(exclude)} lists for {len(rows)} states")
+        most_excluded = max((len(e) for e in exclude), default=0) if nested else len(
+            exclude or [])
+        work = len(rows) * recommender.num_queries * recommender.fetch_size(m, most_excluded)
+        if work > MAX_NEIGHBOURS:
+            raise UsageError(f"request fetches {work} neighbours (states {len(rows)} x queries "
+                             f"{recommender.num_queries} x (max(neighbours per query, m) + "
+                             f"excluded)); the limit is {MAX_NEIGHBOURS}: send fewer states "
+                             f"or exclusions per request")
         rec = recommender.recommend(states, m, exclude, epsilon=epsilon, rng=rng)
         if state["log"] is not None:
             state["log"].add(states, rec)
@@ -297,7 +430,7 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
                                           manifest.index_version)),
                         media_type="application/json")
 
-    app.add_middleware(_BodyLimit, max_bytes=max_body_bytes)
+    app.add_middleware(_BodyLimit, max_bytes=max_body_bytes, timeout=body_timeout)
     return app
 
 
@@ -305,11 +438,11 @@ def _response(rec: Recommendation, batched: bool, model_version: str,
               index_version: str) -> dict[str, Any]:
     valid = rec.candidate_ids >= 0
     candidates = [row[ok].tolist() for row, ok in zip(rec.candidate_ids, valid, strict=True)]
-    candidate_scores = [row[ok].tolist()
+    candidate_scores = [_nullable(row[ok].astype(np.float64))
                         for row, ok in zip(rec.candidate_scores, valid, strict=True)]
     out = {
         "items": rec.item_ids.tolist(),
-        "scores": rec.scores.tolist(),
+        "scores": [_nullable(row) for row in rec.scores.astype(np.float64)],
         "candidates": candidates,
         "candidate_scores": candidate_scores,
         "slate_pscore": rec.slate_pscore.tolist(),

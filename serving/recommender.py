@@ -22,6 +22,24 @@ padded with id ``-1`` / score ``-inf``. If de-duplication leaves fewer than
 ``m`` candidates, further neighbours are added in order of (rank, query) until
 the slate can be filled.
 
+Fill rule. A query with a non-finite value (NaN / inf from the actor) retrieves
+nothing. If a row still has fewer than ``m`` candidates (the index ran out of
+non-excluded neighbours, or its queries were not finite), it is filled with the
+catalog's first items in bundle order (row order of ``item_ids.npy``) that are
+neither excluded nor candidates already, until it has ``m``. The rule is
+deterministic given the state and ``exclude``, so the filled items are candidates
+like the others: scored by the selection graph, and the propensities (1 for a
+greedy slate; the ε-mixing ones otherwise) stay exact. When the catalog less
+``exclude`` holds fewer than ``m`` items, ``recommend`` raises ``UsageError``.
+So a slate never holds the padding id ``-1``.
+
+Scores. A non-finite selection score ranks below every finite one; the arrays
+keep it as ``-inf`` / NaN, and the HTTP app, the decision log and the CLI write it
+as null (JSON and Parquet never get a non-finite number).
+
+Item ids stay int64 end to end: ``exclude`` is parsed as integers (never through
+float64, which cannot tell ids apart above 2^53).
+
 Never imports torch (tested in a process where ``import torch`` fails).
 """
 
@@ -178,13 +196,19 @@ class Recommender:
             raise UsageError("epsilon > 0 needs an rng (numpy Generator) for exploration")
         excluded = self._check_exclude(exclude, batch)
         max_excluded = max((len(row) for row in excluded), default=0) if excluded else 0
+        self._check_enough_items(excluded, m)
 
         queries = self._actor.run([self._actor_output], {self._actor_input: states})[0]
         # queries: (B, q, D) float32
         q = self.num_queries
-        fetch = min(max(self.neighbours_per_query, m) + max_excluded, self.num_items)
+        fetch = self.fetch_size(m, max_excluded)
         flat = np.ascontiguousarray(queries.reshape(batch * q, self.dim))
+        finite = np.isfinite(flat).all(axis=1)  # (B*q,)
+        if not finite.all():
+            flat = np.where(finite[:, None], flat, np.float32(0.0))
         _, neighbour_ids = self.index.search(flat, fetch)  # (B*q, fetch) item ids, -1 = none
+        if not finite.all():
+            neighbour_ids[~finite] = -1  # a non-finite query retrieves nothing
         neighbour_ids = neighbour_ids.reshape(batch, q, fetch)
         candidate_ids = self._candidates(neighbour_ids, excluded, m)  # (B, K), -1 padded
         valid = candidate_ids >= 0
@@ -197,12 +221,20 @@ class Recommender:
             dtype=np.float32)
         if padded:
             candidate_scores = np.where(valid, candidate_scores, np.float32(-np.inf))
+        finite_scores = bool(np.isfinite(candidate_scores[valid]).all()) if padded else bool(
+            np.isfinite(candidate_scores).all())
 
         if epsilon > 0:
             return self._explore(states, candidate_ids, candidate_scores, m, float(epsilon),
                                  rng, excluded)
         # Greedy: top-m by score; ties go to the earlier candidate.
-        if m == 1:
+        if not finite_scores:  # non-finite scores rank last, padding after them
+            key = np.where(np.isfinite(candidate_scores), -candidate_scores.astype(np.float64),
+                           np.finfo(np.float64).max)
+            order = np.argsort(np.where(valid, key, np.inf), axis=1, kind="stable")[:, :m]
+            slate_ids = np.take_along_axis(candidate_ids, order, axis=1)
+            slate_scores = np.take_along_axis(candidate_scores, order, axis=1)
+        elif m == 1:
             rows = np.arange(batch)
             best = np.argmax(candidate_scores, axis=1)  # first max wins
             slate_ids = candidate_ids[rows, best][:, None]
@@ -220,6 +252,23 @@ class Recommender:
             pscore_item_position=np.ones((batch, m), dtype=np.float64),
             epsilon=0.0,
         )
+
+    def fetch_size(self, m: int, max_excluded: int = 0) -> int:
+        """Neighbours asked from the index per query for slate size ``m`` when a row
+        excludes ``max_excluded`` ids: the work of a request is ``B * q * fetch_size``."""
+        return min(max(self.neighbours_per_query, m) + max_excluded, self.num_items)
+
+    def _check_enough_items(self, excluded: list[np.ndarray] | None, m: int) -> None:
+        """UsageError when the catalog less a row's exclusions has fewer than ``m`` items."""
+        if self.num_items < m:
+            raise UsageError(f"m={m} is larger than the catalog's {self.num_items} items")
+        if excluded is None or self.num_items - max(len(row) for row in excluded) >= m:
+            return
+        for b, row in enumerate(excluded):
+            left = self.num_items - int(self.contains(row).sum())
+            if left < m:
+                raise UsageError(f"exclude row {b} leaves {left} of the catalog's "
+                                 f"{self.num_items} items, fewer than m={m}")
 
     def _check_states(self, states) -> np.ndarray:
         try:
@@ -248,16 +297,7 @@ class Recommender:
             rows = [rows] * batch
         if len(rows) != batch:
             raise UsageError(f"exclude has {len(rows)} rows, states have {batch}")
-        out = []
-        for i, row in enumerate(rows):
-            try:
-                values = np.asarray(row, dtype=np.float64)
-            except (TypeError, ValueError) as exc:
-                raise UsageError(f"exclude row {i} must be integer item ids") from exc
-            if values.ndim != 1 or not np.isfinite(values).all() or (values % 1 != 0).any():
-                raise UsageError(f"exclude row {i} must be a flat list of integer item ids")
-            out.append(np.unique(values.astype(np.int64)))
-        return out
+        return [np.unique(_int64_ids(row, i)) for i, row in enumerate(rows)]
 
     def _candidates(self, neighbour_ids: np.ndarray, excluded: list[np.ndarray] | None,
                     m: int) -> np.ndarray:
@@ -269,7 +309,7 @@ class Recommender:
             candidates = neighbour_ids.reshape(batch, q * npq)
             if q > 1:  # one query's neighbours are distinct ids, any -1 padding at the end
                 candidates = _dedupe_rows(candidates)
-            if q * npq == 1 or (candidates[:, m - 1] >= 0).all():
+            if (candidates[:, m - 1] >= 0).all():
                 return candidates
         usable = neighbour_ids >= 0  # (B, k, fetch)
         if excluded is not None:
@@ -293,9 +333,22 @@ class Recommender:
                     break
                 if item not in have:
                     have.append(int(item))
+            if len(have) < m:  # rarer: the index ran out; the catalog's first free items
+                have += self._catalog_fill(have, None if excluded is None else excluded[b],
+                                           m - len(have))
             candidates[b] = -1
             candidates[b, : len(have)] = have
         return candidates
+
+    def _catalog_fill(self, have: list[int], excluded: np.ndarray | None,
+                      count: int) -> list[int]:
+        """The first ``count`` item ids in bundle order not in ``have`` nor ``excluded``."""
+        banned = np.asarray(have, dtype=np.int64)
+        if excluded is not None and len(excluded):
+            banned = np.concatenate([banned, excluded])
+        head = self.item_ids[: min(self.num_items, count + len(banned))]
+        free = head[~np.isin(head, banned)]
+        return [int(item) for item in free[:count]]
 
     def _explore(self, states, candidate_ids, candidate_scores, m, epsilon, rng, excluded):
         """ε-mixing slates with exact propensities (``flair_rec.propensity``, in positions)."""
@@ -307,7 +360,8 @@ class Recommender:
         exclude_pos = None
         if excluded is not None:
             exclude_pos = [self.positions(row[self.contains(row)]) for row in excluded]
-        sample = sample_slates(candidate_pos, candidate_scores, m=m, epsilon=epsilon,
+        ranking_scores = np.where(np.isfinite(candidate_scores), candidate_scores, -np.inf)
+        sample = sample_slates(candidate_pos, ranking_scores, m=m, epsilon=epsilon,
                                pool=self.explore_pool, num_items=self.num_items, rng=rng,
                                exclude=exclude_pos)
         slate_pos = sample.slate  # (B, m) positions
@@ -339,6 +393,43 @@ class Recommender:
         info["explore_pool"] = self.explore_pool
         info["faiss_threads"] = self.faiss_threads
         return info
+
+
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+
+
+def _int64_ids(row, i: int) -> np.ndarray:
+    """One row of ``exclude`` as exact int64 ids (UsageError naming the row otherwise).
+
+    Python ints and integer arrays are taken as they are; floats only when they are
+    integers that float64 holds exactly (|x| <= 2^53): above that, a float cannot say
+    which id it means.
+    """
+    if isinstance(row, np.ndarray) and row.dtype.kind in "iu":
+        values = row
+    else:
+        items = list(row) if not isinstance(row, np.ndarray) else row.tolist()
+        out = []
+        for item in items:
+            if isinstance(item, bool) or not isinstance(item, int | float | np.integer |
+                                                        np.floating):
+                raise UsageError(f"exclude row {i} must be a flat list of integer item ids, "
+                                 f"got {item!r}"[:200])
+            if isinstance(item, float | np.floating):
+                if not (np.isfinite(item) and float(item).is_integer()
+                        and abs(item) <= 2**53):
+                    raise UsageError(f"exclude row {i}: {item!r} is not an integer item id "
+                                     "(give ids as integers; floats are exact only to 2^53)")
+                item = int(item)
+            if not INT64_MIN <= int(item) <= INT64_MAX:
+                raise UsageError(f"exclude row {i}: {int(item)} is outside int64")
+            out.append(int(item))
+        values = np.asarray(out, dtype=np.int64)
+    if values.ndim != 1:
+        raise UsageError(f"exclude row {i} must be a flat list of integer item ids")
+    if values.dtype == np.uint64 and len(values) and values.max() > INT64_MAX:
+        raise UsageError(f"exclude row {i}: {int(values.max())} is outside int64")
+    return values.astype(np.int64)
 
 
 def _check_shape(path: Path, name: str, shape: list, expected: list) -> None:

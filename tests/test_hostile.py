@@ -12,13 +12,15 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
-from test_serving import make_tiny_bundle  # noqa: E402
+from test_serving import make_tiny_bundle, random_states  # noqa: E402
 
 from flair_rec.catalog import synthesize_catalog, write_table  # noqa: E402
 from flair_rec.errors import BundleError, CheckpointError  # noqa: E402
@@ -368,7 +370,6 @@ def test_disk_full_names_the_file_and_enospc(trained, tmp_path):
 
 def test_killed_export_leaves_a_temporary_folder_the_next_export_removes(trained, tmp_path):
     import signal
-    import time
 
     run, _ = trained
     out = tmp_path / "bundle"
@@ -388,3 +389,267 @@ def test_killed_export_leaves_a_temporary_folder_the_next_export_removes(trained
     done = cli("export", run, "--out", out)
     assert done.returncode == 0, done.stderr
     assert [p.name for p in tmp_path.glob(".bundle.*")] == [live.name]
+
+
+# ----------------------------------------------------------------------------- HTTP: 5, 6, 7, 11
+
+BIG = 2**62  # ids near 2^62: float64 cannot tell 2^62 + 1 from 2^62
+
+
+class NanActor(torch.nn.Module):
+    """Queries in [0,1]; NaN queries for states with state[0] < 0 (a broken actor)."""
+
+    def __init__(self, state_dim: int, num_queries: int, dim: int) -> None:
+        super().__init__()
+        self.shape = (num_queries, dim)
+        self.net = torch.nn.Linear(state_dim, num_queries * dim)
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        broken = torch.log(state[:, :1]) * 0.0  # NaN where state[0] < 0, else 0
+        return (torch.sigmoid(self.net(state)) + broken).reshape(-1, *self.shape)
+
+
+class NanSelection(torch.nn.Module):
+    """Scores; NaN scores for states with state[1] < 0 (a broken selection network)."""
+
+    def __init__(self, state_dim: int, dim: int) -> None:
+        super().__init__()
+        self.net = torch.nn.Linear(state_dim + dim, 1)
+
+    def forward(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
+        expanded = state.unsqueeze(1).expand(-1, items.shape[1], -1)
+        broken = torch.log(state[:, 1:2]) * 0.0
+        return self.net(torch.cat([expanded, items], dim=-1)).squeeze(-1) + broken
+
+
+def make_hostile_bundle(out: Path, *, state_dim: int = 6, num_items: int = 200, k: int = 4,
+                        m: int = 2) -> tuple[Path, np.ndarray]:
+    from flair_rec.export import write_bundle
+
+    torch.manual_seed(0)
+    ids = BIG + np.arange(num_items, dtype=np.int64)
+    reps = np.random.default_rng(0).random((num_items, 5), dtype=np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        path = write_bundle(out, retrieval=NanActor(state_dim, k, 5).eval(),
+                            selection=NanSelection(state_dim, 5).eval(), state_dim=state_dim,
+                            item_ids=ids, representations=reps, agent="tiny", k=k, m=m,
+                            index_kind="flat", run_id="hostile", parity_seed=0)
+    return path, ids
+
+
+def start_server(bundle: Path, *args: str, prefix: list[str] | None = None):
+    """``flair-rec serve`` on a free 127.0.0.1 port; returns (process, base url)."""
+    from test_http import free_port, wait_healthy
+
+    port = free_port()
+    argv = [sys.executable, "-m", "flair_rec.cli.main", "serve", str(bundle), "--port",
+            str(port), *args]
+    if prefix is not None:  # prefix ends with a shell script to which the command is appended
+        argv = [*prefix[:-1], prefix[-1] + " " + " ".join(f"'{a}'" for a in argv)]
+    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    base = f"http://127.0.0.1:{port}"
+    wait_healthy(base, process)
+    return process, base
+
+
+def strict_json(text: str):
+    """JSON that refuses NaN / Infinity (invalid JSON that Python would otherwise accept)."""
+    def refuse(name):
+        raise AssertionError(f"non-finite number {name} in JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+@pytest.fixture(scope="module")
+def hostile_server(tmp_path_factory):
+    root = tmp_path_factory.mktemp("hostile-http")
+    path, ids = make_hostile_bundle(root / "bundle")
+    process, base = start_server(path, "--log-dir", str(root / "log"), "--header-timeout", "1",
+                                 "--body-timeout", "1")
+    try:
+        yield {"base": base, "ids": ids, "process": process, "bundle": path}
+    finally:
+        process.kill()
+        process.wait()
+
+
+def test_int64_ids_near_2_62_are_excluded_exactly(hostile_server):
+    import httpx
+
+    base, ids = hostile_server["base"], hostile_server["ids"]
+    state = [0.3, 0.2, -0.1, 0.5, 0.1, 0.9]
+    first = httpx.post(f"{base}/v1/recommend", json={"state": state, "m": 1}).json()["items"]
+    assert first[0] in set(ids.tolist()) and first[0] > BIG  # exact, not rounded to 2^62
+    # The greedy item is excluded exactly: before, the id went through float64 and the
+    # exclusion hit 2^62 (another item) instead.
+    again = httpx.post(f"{base}/v1/recommend",
+                       json={"state": state, "m": 1, "exclude": first}).json()["items"]
+    assert again != first and again[0] in set(ids.tolist())
+    # floats are not item ids (2^62 + 1 as a float is 2^62)
+    bad = httpx.post(f"{base}/v1/recommend", json={"state": state, "exclude": [float(BIG)]})
+    assert bad.status_code == 422 and "exclude" in bad.json()["detail"]
+    too_big = httpx.post(f"{base}/v1/recommend", content=json.dumps(
+        {"state": state, "exclude": [2**63]}), headers={"content-type": "application/json"})
+    assert too_big.status_code == 422
+    # the CLI parses ids as integers too
+    done = cli("recommend", hostile_server["bundle"], "--state", ",".join(map(str, state)),
+               "--m", "1", "--exclude", str(first[0]), "--json")
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["items"] == again
+
+
+def test_no_padding_id_and_no_non_finite_number_is_served(hostile_server):
+    import httpx
+
+    base, ids = hostile_server["base"], hostile_server["ids"]
+    catalog = set(ids.tolist())
+    client = httpx.Client(base_url=base, timeout=10.0)
+    nan_queries = [-0.5, 0.2, 0.1, 0.1, 0.1, 0.1]  # the actor gives NaN queries
+    nan_scores = [0.5, -0.2, 0.1, 0.1, 0.1, 0.1]  # the selection network gives NaN scores
+    for state in (nan_queries, nan_scores, [-0.5, -0.2, 0, 0, 0, 0]):
+        response = client.post("/v1/recommend", json={"state": state, "m": 2})
+        assert response.status_code == 200, response.text
+        out = strict_json(response.text)
+        assert len(out["items"]) == 2 and set(out["items"]) <= catalog
+        assert -1 not in out["candidates"] and set(out["candidates"]) <= catalog
+        assert out["slate_pscore"] == 1.0
+    # NaN queries retrieve nothing: the documented fill, the catalog's first items
+    out = client.post("/v1/recommend", json={"state": nan_queries, "m": 2,
+                                             "exclude": [int(ids[0])]}).json()
+    assert sorted(out["items"]) == [int(ids[1]), int(ids[2])]
+    out = strict_json(client.post("/v1/recommend", json={"state": nan_scores}).text)
+    assert out["scores"] == [None, None]
+    # not even m items left: 422, not a padded slate
+    response = client.post("/v1/recommend", json={"state": nan_scores, "m": 2,
+                                                  "exclude": ids[:199].tolist()})
+    assert response.status_code == 422 and "fewer than m=2" in response.json()["detail"]
+    response = client.post("/v1/recommend", json={"state": nan_scores, "m": 1,
+                                                  "exclude": ids[:199].tolist()})
+    assert response.status_code == 200 and response.json()["items"] == [int(ids[199])]
+
+
+def test_work_per_request_is_bounded(hostile_server):
+    import httpx
+
+    base, ids = hostile_server["base"], hostile_server["ids"]
+    client = httpx.Client(base_url=base, timeout=10.0)
+    states = random_states(1024, seed=3).tolist()
+    start = time.monotonic()
+    response = client.post("/v1/recommend", json={"states": states,
+                                                  "exclude": ids[:1000].tolist()})
+    assert response.status_code == 422 and "neighbours" in response.json()["detail"]
+    response = client.post("/v1/recommend", json={"state": states[0],
+                                                  "exclude": list(range(2000))})
+    assert response.status_code == 422 and "exclude" in response.json()["detail"]
+    assert time.monotonic() - start < 5.0
+    ok = client.post("/v1/recommend", json={"states": states[:16], "exclude": ids[:50].tolist()})
+    assert ok.status_code == 200
+
+
+def test_idle_and_slow_connections_are_dropped(hostile_server):
+    import socket
+
+    port = int(hostile_server["base"].rsplit(":", 1)[1])
+
+    def closed_within(sock: socket.socket, seconds: float) -> bytes:
+        sock.settimeout(seconds)
+        data = b""
+        try:
+            while chunk := sock.recv(4096):
+                data += chunk
+        except TimeoutError:
+            raise AssertionError("the server kept the connection open") from None
+        return data
+
+    start = time.monotonic()
+    with socket.create_connection(("127.0.0.1", port)) as idle:  # sends nothing
+        assert closed_within(idle, 5.0) == b""
+    with socket.create_connection(("127.0.0.1", port)) as slow:  # headers a byte at a time
+        for byte in b"POST /v1/recommend HTTP/1.1\r\nHost: x\r\n":
+            try:
+                slow.sendall(bytes([byte]))
+            except OSError:
+                break
+            time.sleep(0.1)
+        assert closed_within(slow, 5.0) == b""
+    with socket.create_connection(("127.0.0.1", port)) as trickle:  # body never completes
+        trickle.sendall(b"POST /v1/recommend HTTP/1.1\r\nHost: x\r\nContent-Type: "
+                        b"application/json\r\nContent-Length: 100\r\n\r\n{\"state\": [")
+        reply = closed_within(trickle, 5.0)
+        assert reply.startswith(b"HTTP/1.1 408"), reply
+    assert time.monotonic() - start < 12.0
+    import httpx
+
+    assert httpx.get(f"{hostile_server['base']}/healthz").status_code == 200
+
+
+def test_kill_9_loses_at_most_the_last_flush_interval(tmp_path):
+    import signal
+
+    import httpx
+
+    from flair_rec.logs import open_decisions
+
+    path, ids = make_hostile_bundle(tmp_path / "bundle")
+    log = tmp_path / "log"
+    process, base = start_server(path, "--log-dir", str(log))
+    try:
+        client = httpx.Client(base_url=base, timeout=10.0)
+        states = random_states(464, seed=4)
+        states[::7, 0] = -1.0  # some NaN queries: filled slates, logged without -1
+        states[::5, 1] = -1.0  # some NaN scores: logged as null
+        for state in states:
+            assert client.post("/v1/recommend", json={"state": state.tolist()}).status_code == 200
+        time.sleep(2.5)  # > the 1 s flush interval
+        health = client.get("/healthz").json()["decision_log"]
+        assert health["rows_logged"] == 464 and health["rows_dropped"] == 0
+    finally:
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+    table = open_decisions(log).to_table()
+    assert table.num_rows == 464
+    slates = np.concatenate(table.column("slate_ids").to_numpy(zero_copy_only=False))
+    candidates = np.concatenate(table.column("candidate_ids").to_numpy(zero_copy_only=False))
+    assert np.isin(slates, ids).all() and np.isin(candidates, ids).all()
+    scores = table.column("candidate_scores").combine_chunks().flatten()
+    values = scores.to_numpy(zero_copy_only=False)
+    assert scores.null_count > 0 and np.isfinite(values[~np.isnan(values)]).all()
+    import pyarrow.compute as pc
+
+    assert not pc.any(pc.is_nan(scores.drop_null())).as_py()
+    pscores = table.column("slate_pscore").to_numpy()
+    assert ((pscores > 0) & (pscores <= 1)).all()
+
+
+def test_full_log_disk_keeps_serving_and_counts_dropped_rows(tmp_path):
+    import httpx
+
+    if shutil.which("unshare") is None or subprocess.run(
+            ["unshare", "-Urm", "true"], capture_output=True).returncode != 0:
+        pytest.skip("user + mount namespaces are not available here")
+    path, _ = make_hostile_bundle(tmp_path / "bundle", state_dim=400)
+    log = tmp_path / "full"
+    log.mkdir()
+    prefix = ["unshare", "-Urm", "sh", "-c",
+              f"mount -t tmpfs -o size=64k tmpfs '{log}' && exec"]
+    process, base = start_server(path, "--log-dir", str(log / "log"), prefix=prefix)
+    try:
+        client = httpx.Client(base_url=base, timeout=10.0)
+        states = np.abs(random_states(20, seed=5)).repeat(67, axis=1)[:, :400]
+        served = 0
+        for _ in range(6):  # ~6 flush intervals of rows far larger than the disk
+            for _ in range(20):
+                response = client.post("/v1/recommend", json={"states": states.tolist()})
+                assert response.status_code == 200, response.text
+                served += len(states)
+            time.sleep(0.5)
+        time.sleep(1.5)
+        health = client.get("/healthz").json()
+        log_stats = health["decision_log"]
+        assert log_stats["rows_dropped"] > 0 and "ENOSPC" in (log_stats["last_error"] or "")
+        assert (log_stats["rows_logged"] + log_stats["rows_dropped"]
+                + log_stats["rows_pending"] == served)
+    finally:
+        process.kill()
+        stderr = process.communicate()[1]
+    assert "No space left on device" in stderr and "Traceback" not in stderr
