@@ -42,6 +42,8 @@ class _RecSimApi:
     """Reference-policy helpers shared by the single and the vector env."""
 
     model: RecSimModel
+    kwargs_config = RecSimConfig
+    """The dataclass whose fields are the further keyword arguments (``**kwargs``)."""
 
     @property
     def action_representations(self) -> np.ndarray:

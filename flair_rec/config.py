@@ -17,13 +17,25 @@ Layout of a preset / config file::
 
 ``--set steps=1000`` and ``--set run.steps=1000`` both set a run field;
 ``--set env.num_items=500`` and ``--set agent.k=3`` set the tables.
+
+Every key is checked in every layer: an unknown key (run field, AgentConfig
+field, or keyword argument of the env) or a value of the wrong type is a
+one-line ``ConfigError`` naming the key and the value and suggesting the nearest
+known key; then :func:`validate_config` checks the ranges (e.g. ``seed >= 0``,
+finite learning rates > 0, ``buffer_size >= agent.batch_size``).
+:func:`check_table` does the same for the tables of pipeline and experiment
+configs.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import importlib
 import importlib.resources
+import inspect
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -197,6 +209,46 @@ def _agent_fields(agent: str) -> dict[str, Any] | None:
     return out
 
 
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def unknown_key_error(where: str, key: str, value: Any, known: Iterable[str],
+                      what: str = "key") -> ConfigError:
+    """One line naming the key and its value, with the nearest known key (difflib)."""
+    known = sorted(known)
+    close = difflib.get_close_matches(key, known, n=1, cutoff=0.6)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    return ConfigError(f"{where} = {_show(value)}: unknown {what} {key!r}{hint} "
+                       f"(valid: {', '.join(known) or 'none'})")
+
+
+def check_table(where: str, table: Any, schema: dict[str, Any]) -> dict[str, Any]:
+    """Check a config table against ``schema`` (key -> type or tuple of types).
+
+    ConfigError naming ``where.key`` and the value for an unknown key (with the nearest
+    known one) or a value of another type; ints are accepted where floats are expected.
+    """
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where} = {_show(table)}: expected a table, got "
+                          f"{type(table).__name__}")
+    for key, value in table.items():
+        if key not in schema:
+            raise unknown_key_error(f"{where}.{key}", key, value, schema)
+        kinds = schema[key] if isinstance(schema[key], tuple) else (schema[key],)
+        if float in kinds:
+            kinds = (*kinds, int)
+        if isinstance(value, bool) and bool not in kinds or not isinstance(value, kinds):
+            names = " or ".join(k.__name__ for k in schema[key]) if isinstance(
+                schema[key], tuple) else schema[key].__name__
+            raise ConfigError(f"{where}.{key} = {_show(value)}: expected {names}, got "
+                              f"{type(value).__name__}")
+        if isinstance(value, float) and math.isnan(value):
+            raise ConfigError(f"{where}.{key} = nan: expected a number")
+    return table
+
+
 def _check_type(where: str, value: Any, expected: Any) -> Any:
     """Coerce int -> float; ConfigError when ``value`` does not fit ``expected``'s type."""
     if expected is None:
@@ -216,41 +268,88 @@ def _check_type(where: str, value: Any, expected: Any) -> Any:
     else:
         ok = True
     if not ok:
-        raise ConfigError(f"{where} = {value!r}: expected {type(expected).__name__}, "
+        raise ConfigError(f"{where} = {_show(value)}: expected {type(expected).__name__}, "
                           f"got {type(value).__name__}")
+    if isinstance(value, float) and math.isnan(value):
+        raise ConfigError(f"{where} = nan: expected a number")
     return value
 
 
+def env_fields(env_id: str) -> dict[str, Any] | None:
+    """Keyword arguments the env ``env_id`` takes, with their defaults (None: unknown).
+
+    From the signatures of its entry points (and, where they take ``**kwargs``, the
+    fields of their ``kwargs_config`` dataclass, e.g. RecSim's ``RecSimConfig``).
+    """
+    try:
+        import gymnasium as gym
+
+        import flair_rec.envs  # noqa: F401 - registers the ids
+
+        spec = gym.spec(env_id)
+    except Exception:  # noqa: BLE001 - an unregistered id is reported by the env itself
+        return None
+    out: dict[str, Any] = {}
+    for entry in (spec.entry_point, spec.vector_entry_point):
+        if entry is None:
+            continue
+        if isinstance(entry, str):
+            module, _, name = entry.partition(":")
+            try:
+                cls = getattr(importlib.import_module(module), name)
+            except (ImportError, AttributeError):
+                return None
+        else:
+            cls = entry
+        for param in inspect.signature(cls.__init__).parameters.values():
+            if param.kind is param.VAR_KEYWORD:
+                config_class = getattr(cls, "kwargs_config", None)
+                if config_class is None:
+                    return None  # takes anything
+                for f in dataclasses.fields(config_class):
+                    out.setdefault(f.name, None if f.default is dataclasses.MISSING
+                                   else f.default)
+            elif param.name not in ("self", "num_envs") and param.kind is not param.VAR_POSITIONAL:
+                out.setdefault(param.name,
+                               None if param.default is inspect.Parameter.empty else param.default)
+    for name in ("catalog", "render_mode"):  # set by flair-rec itself, not by the config
+        out.pop(name, None)
+    return out
+
+
 def _apply_layer(merged: dict[str, dict[str, Any]], layer: dict[str, Any], origin: str,
-                 agent_fields: dict[str, Any] | None) -> None:
+                 agent_fields: dict[str, Any] | None, strict: bool = False) -> None:
     for table, values in layer.items():
         if table not in ("run", "env", "agent"):
             raise ConfigError(f"{origin}: unknown table [{table}]; valid: [run], [env], [agent]")
         if not isinstance(values, dict):
             raise ConfigError(f"{origin}: {table!r} must be a table")
         for key, value in values.items():
-            _set_one(merged, table, key, value, origin, agent_fields)
+            _set_one(merged, table, key, value, origin, agent_fields, strict)
 
 
 def _set_one(merged: dict[str, dict[str, Any]], table: str, key: str, value: Any, origin: str,
-             agent_fields: dict[str, Any] | None) -> None:
+             agent_fields: dict[str, Any] | None, strict: bool = False) -> None:
     where = f"{origin}: {table}.{key}"
     if table == "run":
         if key in ("env_kwargs", "agent_config") or key not in RUN_FIELDS:
-            raise ConfigError(f"{where}: unknown key {key!r}; valid run keys: "
-                              f"{', '.join(RUN_FIELDS)}")
+            raise unknown_key_error(where, key, value, RUN_FIELDS, "run key")
         default = getattr(TrainConfig(), key)
         merged["run"][key] = _check_type(where, value, default)
     elif table == "agent":
         if agent_fields is not None:
             if key not in agent_fields:
-                raise ConfigError(f"{where}: unknown agent key {key!r}; valid: "
-                                  f"{', '.join(sorted(agent_fields))}")
+                raise unknown_key_error(where, key, value, agent_fields, "agent key")
             value = _check_type(where, value, agent_fields[key])
         merged["agent"][key] = value
-    else:  # env kwargs: type-checked against the preset's value where there is one
+    else:  # env kwargs: checked against the env's keyword arguments and the preset's values
+        known = env_fields(merged["run"].get("env_id", TrainConfig.env_id)) if strict else None
+        if known is not None and key not in known:
+            raise unknown_key_error(where, key, value, known, "env key")
         if key in merged["env"]:
             value = _check_type(where, value, merged["env"][key])
+        elif known is not None and known[key] is not None:
+            value = _check_type(where, value, known[key])
         merged["env"][key] = value
 
 
@@ -271,9 +370,9 @@ def resolve_config(env: str | None = None, *, agent: str | None = None,
             env = value
     merged: dict[str, dict[str, Any]] = {"run": {}, "env": {}, "agent": {}}
     agent_fields = _agent_fields(agent or "flair")
-    _apply_layer(merged, load_preset(env), f"preset {env}", agent_fields)
+    _apply_layer(merged, load_preset(env), f"preset {env}", agent_fields, strict=True)
     if file_layer:
-        _apply_layer(merged, file_layer, str(config_file), agent_fields)
+        _apply_layer(merged, file_layer, str(config_file), agent_fields, strict=True)
     for key, value in set_pairs:
         table, _, name = key.partition(".")
         if not name:
@@ -281,10 +380,10 @@ def resolve_config(env: str | None = None, *, agent: str | None = None,
         elif table not in ("run", "env", "agent"):
             raise ConfigError(f"--set {key}: unknown table {table!r}; valid: run, env, agent "
                               f"(or a bare run key: {', '.join(RUN_FIELDS)})")
-        _set_one(merged, table, name, value, "--set", agent_fields)
+        _set_one(merged, table, name, value, "--set", agent_fields, strict=True)
     for key, value in run_overrides.items():
         if value is not None:
-            _set_one(merged, "run", key, value, "option", agent_fields)
+            _set_one(merged, "run", key, value, "option", agent_fields, strict=True)
     merged["run"]["env"] = env
     if agent is not None:
         merged["run"]["agent"] = agent
@@ -322,3 +421,38 @@ def validate_config(config: TrainConfig) -> None:
             raise ConfigError(f"{name} = {getattr(config, name)}: must be >= 0")
     if config.catalog and not Path(config.catalog).is_file():
         raise ConfigError(f"catalog = {config.catalog!r}: file not found")
+    if not 0 <= config.seed <= MAX_SEED:
+        raise ConfigError(f"seed = {config.seed}: must be in 0..{MAX_SEED}")
+    _validate_agent(config)
+
+
+MAX_SEED = 2**32 - 1  # numpy's legacy seeding and gymnasium's take at most 32 bits here
+_POSITIVE_AGENT_FLOATS = ("lr", "actor_lr", "critic_lr", "init_std")
+_POSITIVE_AGENT_INTS = ("k", "batch_size", "encoder_dim", "tower_dim", "obs_embed_dim",
+                        "obs_hidden", "oracle_chunk", "anchor_neighbours", "anchor_rows")
+_UNIT_AGENT_FLOATS = ("gamma", "epsilon_start", "epsilon_end")
+
+
+def _validate_agent(config: TrainConfig) -> None:
+    """Ranges of the agent table (what a typo or a nan would otherwise turn into a generic
+    ValueError, or a run without updates)."""
+    agent = config.agent_config
+    for key, value in agent.items():
+        where = f"agent.{key} = {_show(value)}"
+        if isinstance(value, float) and not math.isfinite(value) and key != "grad_clip":
+            raise ConfigError(f"{where}: must be a finite number")
+        if key in _POSITIVE_AGENT_FLOATS and not value > 0:
+            raise ConfigError(f"{where}: must be > 0")
+        if key in _POSITIVE_AGENT_INTS and not value >= 1:
+            raise ConfigError(f"{where}: must be >= 1")
+        if key in _UNIT_AGENT_FLOATS and not 0.0 <= value <= 1.0:
+            raise ConfigError(f"{where}: must be in [0, 1]")
+        if key == "tau" and not 0.0 < value <= 1.0:
+            raise ConfigError(f"{where}: must be in (0, 1]")
+        if key.endswith("_hidden") and isinstance(value, list | tuple) and not all(
+                isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value):
+            raise ConfigError(f"{where}: must be a list of layer sizes >= 1")
+    batch_size = agent.get("batch_size", (_agent_fields(config.agent) or {}).get("batch_size"))
+    if isinstance(batch_size, int) and config.buffer_size < batch_size:
+        raise ConfigError(f"buffer_size = {config.buffer_size}: smaller than agent.batch_size = "
+                          f"{batch_size}, so no update could ever run")

@@ -34,7 +34,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from flair_rec.config import read_toml
+from flair_rec.config import (
+    AGENT_NAMES,
+    ENV_PRESETS,
+    check_table,
+    read_toml,
+    resolve_config,
+    unknown_key_error,
+)
 from flair_rec.errors import ConfigError, FlairError
 from flair_rec.pipelines.commands import CommandResult, run_flair_rec, set_args
 from flair_rec.utils import atomic_write_json
@@ -95,20 +102,91 @@ class RunOutcome:
     message: str = ""
 
 
+EXPERIMENT_KEYS = {"name": str, "envs": list, "agents": list, "steps": int, "seeds": int,
+                   "first_seed": int}
+ENV_TABLE_KEYS = {"steps": int, "catalog": str, "set": dict}
+AGENT_TABLE_KEYS = {"envs": list, "set": dict}
+
+
 def load_experiment_config(path: Path) -> dict[str, Any]:
-    """Read an experiment TOML; needs ``[experiment]``, refuses unknown sections by name."""
+    """Read an experiment TOML and check it (:func:`check_experiment_config`), including
+    every run's ``set`` overrides, resolved as ``flair-rec train`` would resolve them."""
     config = read_toml(path)
-    if "experiment" not in config:
-        raise ConfigError(f"{path}: missing [experiment] section")
-    unknown = sorted(set(config) - {"experiment", "set", "env", "agent"})
-    if unknown:
-        raise ConfigError(
-            f"{path}: unknown section(s) {', '.join(unknown)}; valid: experiment, set, env, agent"
-        )
-    for field_name in ("envs", "agents", "steps"):
-        if field_name not in config["experiment"]:
-            raise ConfigError(f"{path}: [experiment] needs '{field_name}'")
+    check_experiment_config(config, str(path))
+    for run in expand_grid(config):
+        try:
+            resolve_config(run.env, agent=run.agent, sets=set_args(dict(run.sets))[1::2],
+                           steps=run.steps, seed=run.seed)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: run {run.key}: {exc}") from None
     return config
+
+
+def check_experiment_config(config: dict[str, Any], where: str = "experiment config") -> None:
+    """Sections, keys and types of a grid; known, distinct env presets and agents.
+
+    One-line ConfigError naming the key and the value (with the nearest known key).
+    """
+    for section in config:
+        if section not in ("experiment", "set", "env", "agent"):
+            raise unknown_key_error(f"{where}: [{section}]", section, "...",
+                                    ("experiment", "set", "env", "agent"), "section")
+    if "experiment" not in config:
+        raise ConfigError(f"{where}: missing [experiment] section")
+    experiment = check_table(f"{where}: experiment", config["experiment"], EXPERIMENT_KEYS)
+    for field_name in ("envs", "agents", "steps"):
+        if field_name not in experiment:
+            raise ConfigError(f"{where}: [experiment] needs '{field_name}'")
+    for field_name, known in (("envs", ENV_PRESETS), ("agents", _agent_names())):
+        names = experiment[field_name]
+        if not names:
+            raise ConfigError(f"{where}: experiment.{field_name} = []: name at least one")
+        for name in names:
+            if name not in known:
+                raise unknown_key_error(f"{where}: experiment.{field_name}", str(name), names,
+                                        known, field_name[:-1])
+            if names.count(name) > 1:
+                raise ConfigError(f"{where}: experiment.{field_name} = {names!r}: {name!r} is "
+                                  f"listed twice (its runs would share one folder)")
+    for field_name, low in (("steps", 1), ("seeds", 1), ("first_seed", 0)):
+        if experiment.get(field_name, low) < low:
+            raise ConfigError(f"{where}: experiment.{field_name} = {experiment[field_name]}: "
+                              f"must be >= {low}")
+    _check_sets(f"{where}: set", config.get("set", {}))
+    for section, known, keys in (("env", ENV_PRESETS, ENV_TABLE_KEYS),
+                                 ("agent", _agent_names(), AGENT_TABLE_KEYS)):
+        tables = check_table(f"{where}: {section}", config.get(section, {}),
+                             dict.fromkeys(known, dict))
+        for name, table in tables.items():
+            check_table(f"{where}: {section}.{name}", table, keys)
+            _check_sets(f"{where}: {section}.{name}.set", table.get("set", {}))
+            for env in table.get("envs", []):
+                if env not in ENV_PRESETS:
+                    raise unknown_key_error(f"{where}: agent.{name}.envs", str(env),
+                                            table["envs"], ENV_PRESETS, "env")
+        if section == "env":
+            for name, table in tables.items():
+                if table.get("steps", 1) < 1:
+                    raise ConfigError(f"{where}: env.{name}.steps = {table['steps']}: must "
+                                      f"be >= 1")
+
+
+def _check_sets(where: str, sets: Any) -> None:
+    if not isinstance(sets, dict):
+        raise ConfigError(f"{where} = {sets!r}: expected a table of key = value overrides")
+    for key, value in sets.items():
+        if isinstance(value, dict):
+            raise ConfigError(f"{where}: {key} = {value!r}: expected a value, got a table "
+                              f"(write \"{key}.name\" = value)"[:300])
+
+
+def _agent_names() -> tuple[str, ...]:
+    try:
+        from flair_rec.agents import AGENTS
+
+        return tuple(AGENTS)
+    except ImportError:  # pragma: no cover - the registry is not importable
+        return AGENT_NAMES
 
 
 def expand_grid(
@@ -117,6 +195,7 @@ def expand_grid(
     """All runs of the grid, in a stable order (env, agent, seed)."""
     if budget <= 0:
         raise ConfigError(f"--budget {budget}: must be > 0")
+    check_experiment_config(config)
     experiment = config["experiment"]
     num_seeds = int(seeds if seeds is not None else experiment.get("seeds", 3))
     if num_seeds < 1:

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from flair_rec.config import read_toml
+from flair_rec.config import check_table, read_toml, unknown_key_error
 from flair_rec.errors import ConfigError, FlairError
 from flair_rec.pipelines.commands import run_flair_rec, set_args
 from flair_rec.utils import atomic_path, atomic_write_json, sha256_file
@@ -188,15 +188,57 @@ class PipelineResult:
         return next(o.status for o in self.outcomes if o.name == step)
 
 
+SCHEMA: dict[str, dict[str, Any]] = {
+    "pipeline": {"name": str, "threads": int},
+    "catalog": {"path": str, "items": int, "dim": int, "seed": int},
+    "validate": {},
+    "index": {"kind": str},
+    "train": {"agent": str, "steps": int, "seed": int, "set": dict},
+    "export": {},
+    "collect": {"episodes": int, "epsilon": float, "seed": int, "freeze_interests": bool},
+    "evaluate": {"estimators": list, "bootstrap": int},
+}
+"""Keys of each section of a pipeline config and their types."""
+_AT_LEAST = {("pipeline", "threads"): 1, ("catalog", "items"): 1, ("catalog", "dim"): 1,
+             ("catalog", "seed"): 0, ("train", "steps"): 1, ("train", "seed"): 0,
+             ("collect", "episodes"): 1, ("collect", "seed"): 0, ("evaluate", "bootstrap"): 0}
+
+
 def load_pipeline_config(path: Path) -> dict[str, Any]:
-    """Read a pipeline TOML; unknown sections are refused with their names."""
+    """Read a pipeline TOML and check it: unknown sections or keys (with the nearest known
+    one), values of the wrong type or range, and the train step's settings (as
+    ``flair-rec train`` would) are refused in one line naming the key and the value."""
     config = read_toml(path)
-    unknown = sorted(set(config) - set(STEPS) - {"pipeline"})
-    if unknown:
-        raise ConfigError(
-            f"{path}: unknown section(s) {', '.join(unknown)}; valid: pipeline, {', '.join(STEPS)}"
-        )
+    for section, table in config.items():
+        if section not in SCHEMA:
+            raise unknown_key_error(f"{path}: [{section}]", section, "...", SCHEMA, "section")
+        check_table(f"{path}: {section}", table, SCHEMA[section])
+    for (section, key), low in _AT_LEAST.items():
+        value = config.get(section, {}).get(key)
+        if value is not None and value < low:
+            raise ConfigError(f"{path}: {section}.{key} = {value}: must be >= {low}")
+    epsilon = config.get("collect", {}).get("epsilon")
+    if epsilon is not None and not 0.0 <= epsilon <= 1.0:
+        raise ConfigError(f"{path}: collect.epsilon = {epsilon}: must be in [0, 1]")
+    estimators = config.get("evaluate", {}).get("estimators", [])
+    if not all(isinstance(name, str) for name in estimators):
+        raise ConfigError(f"{path}: evaluate.estimators = {estimators!r}: expected a list of "
+                          "estimator names")
+    train = config.get("train", {})
+    _check_train_settings(path, train)
     return config
+
+
+def _check_train_settings(path: Path, train: dict[str, Any]) -> None:
+    """The train step's agent and ``[train.set]`` resolved as ``flair-rec train`` would."""
+    from flair_rec.config import resolve_config
+
+    sets = set_args(train.get("set", {}))[1::2]
+    try:
+        resolve_config("recsim", agent=train.get("agent", "flair"), sets=sets,
+                       steps=train.get("steps"), seed=train.get("seed"))
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: [train]: {exc}") from None
 
 
 def _digest(step: Step, settings: dict[str, Any], input_digests: list[str]) -> str:

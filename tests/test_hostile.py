@@ -23,7 +23,7 @@ torch = pytest.importorskip("torch")
 from test_serving import make_tiny_bundle, random_states  # noqa: E402
 
 from flair_rec.catalog import synthesize_catalog, write_table  # noqa: E402
-from flair_rec.errors import BundleError, CheckpointError  # noqa: E402
+from flair_rec.errors import BundleError, CheckpointError, ConfigError  # noqa: E402
 
 # A tiny RecSim run over a catalog file: a few seconds.
 TINY = [
@@ -653,3 +653,97 @@ def test_full_log_disk_keeps_serving_and_counts_dropped_rows(tmp_path):
         process.kill()
         stderr = process.communicate()[1]
     assert "No space left on device" in stderr and "Traceback" not in stderr
+
+
+# ----------------------------------------------------------------------------- 10. configs
+
+
+@pytest.mark.parametrize(("sets", "fragment"), [
+    (["agent.lrr=0.1"], "agent.lrr = 0.1: unknown agent key 'lrr'; did you mean 'lr'?"),
+    (["env.num_itmes=50"], "env.num_itmes = 50: unknown env key 'num_itmes'; did you mean "
+                           "'num_items'?"),
+    (["env.complexity=3"], "env.complexity = 3: expected str"),
+    (["seeed=1"], "unknown run key 'seeed'; did you mean 'seed'?"),
+    (["seed=-1"], "seed = -1: must be in 0.."),
+    (["agent.lr=nan"], "agent.lr = nan: expected a number"),
+    (["agent.lr=0"], "agent.lr = 0.0: must be > 0"),
+    (["agent.gamma=1.5"], "agent.gamma = 1.5: must be in [0, 1]"),
+    (["buffer_size=16", "agent.batch_size=32"], "buffer_size = 16: smaller than "
+                                                "agent.batch_size = 32"),
+    (["agent.actor_hidden=[64, 0]"], "agent.actor_hidden = [64, 0]: must be a list"),
+])
+def test_bad_train_settings_are_one_line_errors(sets, fragment):
+    from flair_rec.config import resolve_config
+
+    with pytest.raises(ConfigError) as info:
+        resolve_config("recsim", sets=sets)
+    assert fragment in str(info.value) and "\n" not in str(info.value)
+
+
+def test_mineworld_env_keys_are_checked_too():
+    from flair_rec.config import resolve_config
+
+    with pytest.raises(ConfigError, match="unknown env key 'num_tool'; did you mean 'num_tools'"):
+        resolve_config("mine-world-small", sets=["env.num_tool=5"])
+
+
+PIPELINE = """
+[pipeline]
+name = "bad"
+[catalog]
+items = 500
+[train]
+steps = 100
+"""
+
+
+@pytest.mark.parametrize(("text", "fragment"), [
+    (PIPELINE.replace("items = 500", "itmes = 500"),
+     "catalog.itmes = 500: unknown key 'itmes'; did you mean 'items'?"),
+    (PIPELINE.replace("items = 500", 'items = "500"'), "catalog.items = '500': expected int"),
+    (PIPELINE + "[evaluat]\n", "unknown section 'evaluat'; did you mean 'evaluate'?"),
+    (PIPELINE + "[train.set]\nbufer_size = 10\n",
+     "[train]: --set: run.bufer_size = 10: unknown run key 'bufer_size'; did you mean "
+     "'buffer_size'?"),
+    (PIPELINE + "[collect]\nepsilon = 2.0\n", "collect.epsilon = 2.0: must be in [0, 1]"),
+])
+def test_bad_pipeline_configs_are_one_line_errors(tmp_path, text, fragment):
+    path = tmp_path / "pipeline.toml"
+    path.write_text(text)
+    one_error_line(cli("pipeline", "run", path, "--out", tmp_path / "out"), str(path), fragment)
+    assert not (tmp_path / "out").exists()
+
+
+GRID = """
+[experiment]
+envs = ["recsim"]
+agents = ["flair", "ddpg-knn"]
+steps = 100
+seeds = 1
+"""
+
+
+@pytest.mark.parametrize(("text", "fragment"), [
+    (GRID.replace("seeds = 1", "sedes = 1"),
+     "experiment.sedes = 1: unknown key 'sedes'; did you mean 'seeds'?"),
+    (GRID.replace('envs = ["recsim"]', 'envs = "recsim"'),
+     "experiment.envs = 'recsim': expected list, got str"),
+    (GRID.replace('"ddpg-knn"]', '"ddpg-knn", "flair"]'), "'flair' is listed twice"),
+    (GRID.replace('"ddpg-knn"]', '"ddpg-kn"]'), "unknown agent 'ddpg-kn'; did you mean "
+                                                "'ddpg-knn'?"),
+    (GRID + "[set]\n\"agent.bach_size\" = 3\n", "did you mean 'batch_size'?"),
+    (GRID + "[env.recsm]\nsteps = 10\n", "unknown key 'recsm'; did you mean 'recsim'?"),
+])
+def test_bad_experiment_configs_are_one_line_errors(tmp_path, text, fragment):
+    path = tmp_path / "grid.toml"
+    path.write_text(text)
+    one_error_line(cli("experiment", "run", path, "--out", tmp_path / "out"), str(path),
+                   fragment)
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_seed_and_lr_are_checked_before_a_run_starts(tmp_path):
+    one_error_line(cli("train", "--seed", "-1", "--out", tmp_path / "r"), "seed = -1")
+    one_error_line(cli("train", "--set", "agent.lr=nan", "--out", tmp_path / "r"),
+                   "agent.lr = nan")
+    assert not (tmp_path / "r").exists()

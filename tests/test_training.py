@@ -75,8 +75,8 @@ def test_overrides_file_then_set_then_options(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("sets", "fragment"),
     [
-        (["agent.kk=3"], "unknown agent key 'kk'; valid:"),
-        (["stepz=3"], "unknown key 'stepz'; valid run keys:"),
+        (["agent.kk=3"], "agent.kk = 3: unknown agent key 'kk'; did you mean 'k'?"),
+        (["stepz=3"], "stepz = 3: unknown run key 'stepz'; did you mean 'steps'?"),
         (["foo.bar=1"], "unknown table 'foo'"),
         (["steps=abc"], "steps = 'abc': expected int"),
         (["agent.k=1.5"], "agent.k = 1.5: expected int"),
