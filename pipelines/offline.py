@@ -7,6 +7,11 @@ whose digest is unchanged and whose outputs are still there; a changed
 setting changes that step's digest, and therefore every later digest, so the
 pipeline re-runs from that step on. ``--from STEP`` forces a re-run from STEP.
 
+A step records its digest in ``started.json`` when it starts. A train step that
+was killed (``started.json`` with the same digest and a ``checkpoint.pt``, but no
+``step.json``) is resumed from its checkpoint (``flair-rec train ... --resume``)
+instead of being deleted and started again.
+
 A step runs the same ``flair-rec`` command a user would type (see
 ``flair_rec.pipelines.commands``); a failure stops the pipeline with a
 message that names the step and repeats the command's own one-line error.
@@ -30,6 +35,7 @@ from flair_rec.utils import atomic_path, atomic_write_json, sha256_file
 
 STEPS = ("catalog", "validate", "index", "train", "export", "collect", "evaluate")
 DIGEST_FILE = "step.json"
+STARTED_FILE = "started.json"
 CATALOG_FILE = "items.parquet"
 
 
@@ -251,10 +257,10 @@ def _digest(step: Step, settings: dict[str, Any], input_digests: list[str]) -> s
     return hashlib.sha256(payload.encode()).hexdigest()
 
 
-def _recorded_digest(step_dir: Path) -> str | None:
+def _recorded_digest(step_dir: Path, name: str = DIGEST_FILE) -> str | None:
     try:
-        return json.loads((step_dir / DIGEST_FILE).read_text())["digest"]
-    except (FileNotFoundError, KeyError, json.JSONDecodeError):
+        return json.loads((step_dir / name).read_text())["digest"]
+    except (FileNotFoundError, NotADirectoryError, KeyError, TypeError, json.JSONDecodeError):
         return None
 
 
@@ -285,10 +291,17 @@ def run_pipeline(
             echo(f"[{step.name}] unchanged, skipped")
             result.outcomes.append(StepOutcome(step.name, "skipped", 0.0, digest))
             continue
-        if step_dir.exists():
+        resume = (step.name == "train" and not forced
+                  and _recorded_digest(step_dir, STARTED_FILE) == digest
+                  and (step_dir / "checkpoint.pt").is_file())
+        if step_dir.exists() and not resume:
             _clear(step_dir)
         step_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(step_dir / STARTED_FILE, {"step": step.name, "digest": digest})
         args = step.build_args(settings, dirs)
+        if resume:
+            echo(f"[{step.name}] killed before it finished: resuming from its checkpoint")
+            args = [*args, "--resume"]
         started = time.perf_counter()
         if callable(args):
             echo(f"[{step.name}] in-process")
@@ -319,6 +332,7 @@ def run_pipeline(
                 "command": ["flair-rec", *args],
             },
         )
+        (step_dir / STARTED_FILE).unlink(missing_ok=True)
         # A step that ran invalidates everything after it, even if their
         # digests happen to match (their inputs were rewritten).
         forced = True

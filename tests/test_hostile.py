@@ -747,3 +747,71 @@ def test_cli_seed_and_lr_are_checked_before_a_run_starts(tmp_path):
     one_error_line(cli("train", "--set", "agent.lr=nan", "--out", tmp_path / "r"),
                    "agent.lr = nan")
     assert not (tmp_path / "r").exists()
+
+
+# ----------------------------------------------------------------------------- 12. pipelines
+
+
+def test_rerun_pipeline_resumes_a_killed_train_step(tmp_path):
+    import signal
+
+    import pyarrow.parquet as pq
+
+    from flair_rec.logs import open_decisions
+
+    sets = "\n".join(f"{key} = {value}" for key, value in (s.split("=", 1) for s in TINY)
+                     if not key.startswith("agent.") and key != "checkpoint_every")
+    config = tmp_path / "pipeline.toml"
+    config.write_text(f"""
+[pipeline]
+name = "killed"
+[catalog]
+items = 150
+dim = 6
+[index]
+kind = "flat"
+[train]
+steps = 1600
+[train.set]
+{sets}
+checkpoint_every = 400
+"agent.batch_size" = 32
+"agent.actor_hidden" = [32, 32]
+"agent.critic_hidden" = [32]
+"agent.encoder_dim" = 16
+[collect]
+episodes = 4
+[evaluate]
+estimators = ["ips"]
+bootstrap = 0
+""")
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "flair_rec.cli.main", "pipeline", "run", str(config), "--out",
+            str(out)]
+    process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               start_new_session=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.monotonic() + 120
+    checkpoint = out / "train" / "checkpoint.pt"
+    while time.monotonic() < deadline and not checkpoint.exists():
+        assert process.poll() is None, "the pipeline ended before its train step checkpointed"
+        time.sleep(0.05)
+    time.sleep(0.5)
+    os.killpg(process.pid, signal.SIGKILL)  # the pipeline and its train child
+    process.wait()
+    summary = json.loads((out / "train" / "summary.json").read_text())
+    assert not summary["finished"] and checkpoint.exists()
+    first_steps = summary["global_step"]
+
+    done = cli("pipeline", "run", config, "--out", out, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "[train] killed before it finished: resuming from its checkpoint" in done.stdout
+    summary = json.loads((out / "train" / "summary.json").read_text())
+    assert summary["finished"] and summary["global_step"] == 1600 >= first_steps
+    assert "--resume" in json.loads((out / "train" / "step.json").read_text())["command"]
+    episodes = pq.read_table(out / "train" / "episodes.parquet").to_pylist()
+    train_ids = [row["episode"] for row in episodes if not row["eval"]]
+    assert len(train_ids) == len(set(train_ids)) == 1600 // 20  # no episode lost or repeated
+    table = open_decisions(out / "train" / "slates").to_table(columns=["episode_id", "step"])
+    keys = list(zip(table["episode_id"].to_pylist(), table["step"].to_pylist(), strict=True))
+    assert len(keys) == len(set(keys))
+    assert (out / "evaluate" / "report.json").exists()
