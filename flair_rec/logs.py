@@ -390,7 +390,7 @@ class DecisionLogWriter:
         while True:
             temp = self.directory / _temp_name(self._next_index)
             try:
-                os.close(os.open(temp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+                os.close(os.open(temp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
             except FileExistsError:  # another writer's open part
                 self._next_index += 1
                 continue

@@ -69,8 +69,10 @@ def run_flair_rec(
         check=False,
     )
     if log_file is not None:
-        log_file.parent.mkdir(parents=True, exist_ok=True)
-        log_file.write_text(
+        from flair_rec.utils import atomic_write_text
+
+        atomic_write_text(
+            log_file,
             f"$ flair-rec {' '.join(map(str, args))}\n"
             f"--- stdout ---\n{completed.stdout}\n--- stderr ---\n{completed.stderr}\n"
             f"--- exit {completed.returncode} ---\n"

@@ -340,6 +340,15 @@ def test_out_naming_a_folder_names_the_folder(bundle, trained, tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp file left
 
 
+def test_json_files_are_always_valid_json(tmp_path):
+    from flair_rec.utils import atomic_write_json
+
+    atomic_write_json(tmp_path / "r.json", {"ips": float("inf"), "ess": np.float32("nan"),
+                                            "curve": np.array([1.0, np.nan])})
+    assert strict_json((tmp_path / "r.json").read_text()) == {
+        "ips": None, "ess": None, "curve": [1.0, None]}
+
+
 def _full_disk_command(mount: Path, size: str, args: list[str]) -> list[str]:
     """``flair-rec ARGS`` in a private mount namespace where ``mount`` is a tiny tmpfs."""
     if shutil.which("unshare") is None:
