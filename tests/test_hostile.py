@@ -244,7 +244,7 @@ def _modes(folder: Path) -> set[tuple[str, int]]:
     return {(p.name, p.stat().st_mode & 0o777) for p in [folder, *folder.iterdir()]}
 
 
-@pytest.mark.parametrize("umask", [0o022, 0o027])
+@pytest.mark.parametrize("umask", [0o022, 0o027], ids=["umask022", "umask027"])
 def test_atomic_writes_respect_the_umask(trained, tmp_path, umask):
     run = copy_run(trained, tmp_path / "run")
     file_mode, dir_mode = 0o666 & ~umask, 0o777 & ~umask
