@@ -7,6 +7,11 @@ whose digest is unchanged and whose outputs are still there; a changed
 setting changes that step's digest, and therefore every later digest, so the
 pipeline re-runs from that step on. ``--from STEP`` forces a re-run from STEP.
 
+A step records its digest in ``started.json`` when it starts. A train step that
+was killed (``started.json`` with the same digest and a ``checkpoint.pt``, but no
+``step.json``) is resumed from its checkpoint (``flair-rec train ... --resume``)
+instead of being deleted and started again.
+
 A step runs the same ``flair-rec`` command a user would type (see
 ``flair_rec.pipelines.commands``); a failure stops the pipeline with a
 message that names the step and repeats the command's own one-line error.
@@ -23,13 +28,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from flair_rec.config import read_toml
+from flair_rec.config import check_table, read_toml, unknown_key_error
 from flair_rec.errors import ConfigError, FlairError
 from flair_rec.pipelines.commands import run_flair_rec, set_args
 from flair_rec.utils import atomic_path, atomic_write_json, sha256_file
 
 STEPS = ("catalog", "validate", "index", "train", "export", "collect", "evaluate")
 DIGEST_FILE = "step.json"
+STARTED_FILE = "started.json"
 CATALOG_FILE = "items.parquet"
 
 
@@ -188,15 +194,57 @@ class PipelineResult:
         return next(o.status for o in self.outcomes if o.name == step)
 
 
+SCHEMA: dict[str, dict[str, Any]] = {
+    "pipeline": {"name": str, "threads": int},
+    "catalog": {"path": str, "items": int, "dim": int, "seed": int},
+    "validate": {},
+    "index": {"kind": str},
+    "train": {"agent": str, "steps": int, "seed": int, "set": dict},
+    "export": {},
+    "collect": {"episodes": int, "epsilon": float, "seed": int, "freeze_interests": bool},
+    "evaluate": {"estimators": list, "bootstrap": int},
+}
+"""Keys of each section of a pipeline config and their types."""
+_AT_LEAST = {("pipeline", "threads"): 1, ("catalog", "items"): 1, ("catalog", "dim"): 1,
+             ("catalog", "seed"): 0, ("train", "steps"): 1, ("train", "seed"): 0,
+             ("collect", "episodes"): 1, ("collect", "seed"): 0, ("evaluate", "bootstrap"): 0}
+
+
 def load_pipeline_config(path: Path) -> dict[str, Any]:
-    """Read a pipeline TOML; unknown sections are refused with their names."""
+    """Read a pipeline TOML and check it: unknown sections or keys (with the nearest known
+    one), values of the wrong type or range, and the train step's settings (as
+    ``flair-rec train`` would) are refused in one line naming the key and the value."""
     config = read_toml(path)
-    unknown = sorted(set(config) - set(STEPS) - {"pipeline"})
-    if unknown:
-        raise ConfigError(
-            f"{path}: unknown section(s) {', '.join(unknown)}; valid: pipeline, {', '.join(STEPS)}"
-        )
+    for section, table in config.items():
+        if section not in SCHEMA:
+            raise unknown_key_error(f"{path}: [{section}]", section, "...", SCHEMA, "section")
+        check_table(f"{path}: {section}", table, SCHEMA[section])
+    for (section, key), low in _AT_LEAST.items():
+        value = config.get(section, {}).get(key)
+        if value is not None and value < low:
+            raise ConfigError(f"{path}: {section}.{key} = {value}: must be >= {low}")
+    epsilon = config.get("collect", {}).get("epsilon")
+    if epsilon is not None and not 0.0 <= epsilon <= 1.0:
+        raise ConfigError(f"{path}: collect.epsilon = {epsilon}: must be in [0, 1]")
+    estimators = config.get("evaluate", {}).get("estimators", [])
+    if not all(isinstance(name, str) for name in estimators):
+        raise ConfigError(f"{path}: evaluate.estimators = {estimators!r}: expected a list of "
+                          "estimator names")
+    train = config.get("train", {})
+    _check_train_settings(path, train)
     return config
+
+
+def _check_train_settings(path: Path, train: dict[str, Any]) -> None:
+    """The train step's agent and ``[train.set]`` resolved as ``flair-rec train`` would."""
+    from flair_rec.config import resolve_config
+
+    sets = set_args(train.get("set", {}))[1::2]
+    try:
+        resolve_config("recsim", agent=train.get("agent", "flair"), sets=sets,
+                       steps=train.get("steps"), seed=train.get("seed"))
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: [train]: {exc}") from None
 
 
 def _digest(step: Step, settings: dict[str, Any], input_digests: list[str]) -> str:
@@ -209,10 +257,10 @@ def _digest(step: Step, settings: dict[str, Any], input_digests: list[str]) -> s
     return hashlib.sha256(payload.encode()).hexdigest()
 
 
-def _recorded_digest(step_dir: Path) -> str | None:
+def _recorded_digest(step_dir: Path, name: str = DIGEST_FILE) -> str | None:
     try:
-        return json.loads((step_dir / DIGEST_FILE).read_text())["digest"]
-    except (FileNotFoundError, KeyError, json.JSONDecodeError):
+        return json.loads((step_dir / name).read_text())["digest"]
+    except (FileNotFoundError, NotADirectoryError, KeyError, TypeError, json.JSONDecodeError):
         return None
 
 
@@ -243,10 +291,17 @@ def run_pipeline(
             echo(f"[{step.name}] unchanged, skipped")
             result.outcomes.append(StepOutcome(step.name, "skipped", 0.0, digest))
             continue
-        if step_dir.exists():
+        resume = (step.name == "train" and not forced
+                  and _recorded_digest(step_dir, STARTED_FILE) == digest
+                  and (step_dir / "checkpoint.pt").is_file())
+        if step_dir.exists() and not resume:
             _clear(step_dir)
         step_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(step_dir / STARTED_FILE, {"step": step.name, "digest": digest})
         args = step.build_args(settings, dirs)
+        if resume:
+            echo(f"[{step.name}] killed before it finished: resuming from its checkpoint")
+            args = [*args, "--resume"]
         started = time.perf_counter()
         if callable(args):
             echo(f"[{step.name}] in-process")
@@ -277,6 +332,7 @@ def run_pipeline(
                 "command": ["flair-rec", *args],
             },
         )
+        (step_dir / STARTED_FILE).unlink(missing_ok=True)
         # A step that ran invalidates everything after it, even if their
         # digests happen to match (their inputs were rewritten).
         forced = True
