@@ -289,6 +289,8 @@ class RetrievalCore:
     def next_state_target(self, rewards: torch.Tensor, terminated: torch.Tensor,
                           next_state: torch.Tensor, next_queries: torch.Tensor) -> torch.Tensor:
         """TD target ``(B,)`` over the candidates retrieved from ``next_queries (B, q, D)``."""
+        if self.config.gamma == 0.0:  # a bandit target: no next-state retrieval to pay for
+            return rewards.to(torch.float32)
         _, items = self.candidates(next_queries.numpy())
         items_t = torch.as_tensor(items, dtype=torch.float32)
         return self.selection.td_target(rewards, terminated, next_state, items_t)
