@@ -6,6 +6,7 @@ explicit options), call ``flair_rec.training``, print the learning summary.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -45,6 +46,20 @@ def format_summary(summary: dict[str, Any]) -> str:
         lines.append(f"  wall time {summary['wall_time_s']:.1f} s, "
                      f"{summary['steps_per_second']:.0f} env steps/s")
     return "\n".join(lines)
+
+
+FIRST_RUN_STEPS = 60_000
+"""``train --catalog`` without ``--steps``: a budget that shows learning within minutes (the
+RecSim preset's Table 1 budget, 640 000 steps, is ``--steps 640000``)."""
+TYPICAL_STEPS_PER_SECOND = 350
+"""FLAIR on the RecSim preset, one torch thread on this project's 2-core reference machine
+(benchmarks/RESULTS.md "Training throughput"): only for the time estimate printed at start."""
+
+
+def _steps_left_default(steps: int | None, config: Path | None, sets: list[str] | None) -> bool:
+    """True when no ``--steps``, ``--config`` or ``--set steps=`` chose the budget."""
+    chosen = any(item.split("=", 1)[0].strip() in ("steps", "run.steps") for item in sets or [])
+    return steps is None and config is None and not chosen
 
 
 def train_command(
@@ -95,6 +110,14 @@ def train_command(
                                   catalog=str(catalog) if catalog is not None else None)
     if out is None:
         out = Path("runs") / f"{resolved.env}-{resolved.agent}-seed{resolved.seed}"
+    if catalog is not None and not resume and _steps_left_default(steps, config, set_):
+        # a user's first run on their own catalog: minutes, not the Table 1 half hour
+        resolved = dataclasses.replace(resolved, steps=FIRST_RUN_STEPS)
+    if not resume:
+        minutes = resolved.steps / TYPICAL_STEPS_PER_SECOND / 60
+        typer.echo(f"training {resolved.agent} on {resolved.env} for {resolved.steps} env steps "
+                   f"(about {minutes:.0f} min at ~{TYPICAL_STEPS_PER_SECOND} env steps/s; "
+                   f"--steps to change)")
 
     from flair_rec.training import train
 

@@ -16,6 +16,7 @@ within the budget, 24k env steps with 2 updates per vector step of 16 envs.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -24,6 +25,7 @@ import torch
 
 import flair_rec.envs
 from flair_rec.agents import AgentConfig, EnvSpec, make_agent
+from flair_rec.diagnostics import RetrievalDiagnostics, item_value_function
 from flair_rec.replay import ReplayBuffer
 
 RECSIM = dict(num_items=500, dim=8, freeze_interests=False, complexity="nonlinear",
@@ -109,8 +111,8 @@ RECSIM_CONFIG = AgentConfig(
 )
 
 
-@pytest.mark.parametrize("agent_name", ["flair", "dqn-oracle"])
-def test_recsim_closes_half_the_gap(agent_name):
+def test_recsim_oracle_closes_half_the_gap():
+    agent_name = "dqn-oracle"
     start = time.perf_counter()
     random_return, best_return = recsim_references(RECSIM)
     agent = train(agent_name, "FlairRec/RecSim-v0", RECSIM, RECSIM_CONFIG, steps=24_000,
@@ -120,6 +122,44 @@ def test_recsim_closes_half_the_gap(agent_name):
     print(f"{agent_name}: random {random_return:.2f} best-item {best_return:.2f} "
           f"learned {learned:.2f} gap closed {gap:.0%} ({time.perf_counter() - start:.0f}s)")
     assert best_return > random_return + 5.0  # the task is not trivial
+    assert gap >= 0.5
+
+
+# FLAIR with the RecSim presets' retrieval settings (docs/architecture.md "RecSim-10k: what
+# made FLAIR learn"): two-tower selection Q and critics, critic i regressing the selection
+# Q's value of the list's first i+1 candidates, no selection anchor, gamma 0.
+FLAIR_RECSIM_CONFIG = dataclasses.replace(
+    RECSIM_CONFIG, gamma=0.0, selection_form="two-tower", critic_form="two-tower",
+    critic_target="selection", selection_anchor=0.0)
+
+
+def test_recsim_flair_retrieves_top_items_and_closes_half_the_gap():
+    """The retrieval itself is checked, not only the return: in at least half of the
+    evaluation decisions the k candidates hold one of the catalog's 10 best items for that
+    user (measured with the env's exact item values), and the queries depend on the state."""
+    start = time.perf_counter()
+    random_return, best_return = recsim_references(RECSIM)
+    agent = train("flair", "FlairRec/RecSim-v0", RECSIM, FLAIR_RECSIM_CONFIG, steps=24_000,
+                  updates_per_step=2)
+    learned, _ = evaluate(agent_policy(agent, agent.spec), "FlairRec/RecSim-v0", RECSIM)
+    env = flair_rec.envs.make_vector("FlairRec/RecSim-v0", 32, seed=123, **RECSIM)
+    low, high = agent.spec.query_bounds()
+    diagnostics = RetrievalDiagnostics(item_value_function(env), low, high)
+    obs, _ = env.reset(seed=123)
+    for _ in range(20):  # one episode per sub-env
+        decision = agent.act(obs, explore=False)
+        diagnostics.observe(obs, decision.candidate_ids, decision.candidate_scores,
+                            decision.queries)
+        obs, *_ = env.step(decision.actions[:, 0])
+    env.close()
+    figures = diagnostics.summary()
+    gap = (learned - random_return) / (best_return - random_return)
+    print(f"flair: random {random_return:.2f} best-item {best_return:.2f} learned "
+          f"{learned:.2f} gap closed {gap:.0%} top-10 share {figures['top10_share']:.0%} "
+          f"query spread {figures['query_spread']:.3f} ({time.perf_counter() - start:.0f}s)")
+    assert best_return > random_return + 5.0  # the task is not trivial
+    assert figures["top10_share"] >= 0.5
+    assert figures["query_spread"] > 0.1  # collapsed queries measured ~0.03
     assert gap >= 0.5
 
 

@@ -3,8 +3,10 @@
 An upper reference for retrieval agents in discrete envs: acting and the TD target
 ``y = r + gamma (1-d) max_{a in catalog} Q_targ(s', c_a)`` both score all N items (in
 chunks of ``oracle_chunk``, the first layer split so the catalog part is computed once
-per chunk). Exploration is ε-greedy over the catalog (ε-mixing with pool "catalog"), so
-every decision has exact propensities. The k best-scored items are reported as the
+per chunk; with ``selection_form = "two-tower"`` one matrix product of the state tower's
+outputs with the item tower's, the fast oracle of the RecSim presets). Exploration is
+ε-greedy over the catalog (ε-mixing with pool "catalog"), so every decision has exact
+propensities. The k best-scored items are reported as the
 decision's candidates.
 """
 
@@ -62,10 +64,12 @@ class DQNOracleAgent:
     def update(self, batch: Batch) -> dict[str, float]:
         state = flat_state(batch.obs, self.spec.state_dim)
         next_state = flat_state(batch.next_obs, self.spec.state_dim)
-        with torch.no_grad():
-            next_q = self.selection.q_target.score_catalog(
-                next_state, self.representations, self.config.oracle_chunk).max(dim=1).values
-            target = batch.rewards + self.config.gamma * (1.0 - batch.terminated) * next_q
+        target = batch.rewards
+        if self.config.gamma > 0:  # gamma 0 (a bandit target) needs no next-state scan
+            with torch.no_grad():
+                next_q = self.selection.q_target.score_catalog(
+                    next_state, self.representations, self.config.oracle_chunk).max(dim=1).values
+                target = batch.rewards + self.config.gamma * (1.0 - batch.terminated) * next_q
         items = self.representations[batch.actions.reshape(batch.actions.shape[0], -1)]
         self.updates += 1
         return self.selection.update(state, items, target)
