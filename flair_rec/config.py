@@ -47,7 +47,7 @@ except ImportError:  # pragma: no cover - Python 3.10
 
 from flair_rec.errors import ConfigError
 
-AGENT_NAMES = ("flair", "dqn-oracle", "ddpg-knn", "ddpg2-knn")
+AGENT_NAMES = ("flair", "dqn-oracle", "ddpg-knn", "ddpg2-knn", "savo")
 ENV_PRESETS = ("recsim", "recsim-5k", "mine-world", "mine-world-small", "reacher", "reacher-d5")
 
 
@@ -61,7 +61,8 @@ class TrainConfig:
     env_id: str = "FlairRec/RecSim-v0"
     """Registered gymnasium id passed to ``flair_rec.envs.make_vector``."""
     agent: str = "flair"
-    """Agent name in ``flair_rec.agents.AGENTS`` (flair, dqn-oracle, ddpg-knn, ddpg2-knn)."""
+    """Agent name in ``flair_rec.agents.AGENTS`` (flair, dqn-oracle, ddpg-knn, ddpg2-knn,
+    savo)."""
     steps: int = 640_000
     """Total environment steps (summed over the vector envs) to train for."""
     num_envs: int = 16
@@ -406,7 +407,7 @@ def validate_config(config: TrainConfig) -> None:
         from flair_rec.agents import AGENTS
 
         agents = tuple(AGENTS)
-    except ImportError:  # the registry is not importable (yet): the paper's four
+    except ImportError:  # the registry is not importable (yet): the known names
         agents = AGENT_NAMES
     if config.agent not in agents:
         raise ConfigError(f"unknown agent {config.agent!r}; valid: {', '.join(agents)}")
@@ -429,7 +430,8 @@ def validate_config(config: TrainConfig) -> None:
 MAX_SEED = 2**32 - 1  # numpy's legacy seeding and gymnasium's take at most 32 bits here
 _POSITIVE_AGENT_FLOATS = ("lr", "actor_lr", "critic_lr", "init_std")
 _POSITIVE_AGENT_INTS = ("k", "batch_size", "encoder_dim", "tower_dim", "obs_embed_dim",
-                        "obs_hidden", "oracle_chunk", "anchor_neighbours", "anchor_rows")
+                        "obs_hidden", "oracle_chunk", "anchor_neighbours", "anchor_rows",
+                        "policy_delay")
 _UNIT_AGENT_FLOATS = ("gamma", "epsilon_start", "epsilon_end")
 
 

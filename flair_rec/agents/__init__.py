@@ -1,4 +1,4 @@
-"""Agents: FLAIR and its baselines behind one interface (see ``base.py``).
+"""Agents: FLAIR, its baselines and its successor SAVO behind one interface (see ``base.py``).
 
 ``AGENTS`` maps a name to an agent class; ``make_agent(name, spec=..., config=..., seed=...)``
 builds one. A new agent is one new file plus one line in ``AGENTS``.
@@ -14,6 +14,7 @@ from flair_rec.agents.ddpg2_knn import DDPG2KnnAgent
 from flair_rec.agents.ddpg_knn import DDPGKnnAgent
 from flair_rec.agents.dqn_oracle import DQNOracleAgent
 from flair_rec.agents.flair import FlairAgent
+from flair_rec.agents.savo import SavoAgent
 from flair_rec.errors import ConfigError
 
 AGENTS: dict[str, type] = {
@@ -21,6 +22,7 @@ AGENTS: dict[str, type] = {
     "dqn-oracle": DQNOracleAgent,
     "ddpg-knn": DDPGKnnAgent,
     "ddpg2-knn": DDPG2KnnAgent,
+    "savo": SavoAgent,
 }
 
 

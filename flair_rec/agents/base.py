@@ -193,7 +193,8 @@ class AgentConfig:
     """Agent hyper-parameters; defaults are Table 1 of the paper for RecSim."""
 
     k: int = 4
-    """Candidate list length: number of retrieved candidates per decision."""
+    """Candidate list length: number of retrieved candidates per decision (FLAIR and SAVO:
+    also the number of cascaded / successive actors, one candidate each)."""
     gamma: float = 0.99
     """Discount factor of every TD target."""
     tau: float = 0.005
@@ -282,6 +283,17 @@ class AgentConfig:
     sample, so its first rows are one too); 0 = every row. 64 is the batch size it was
     validated at; at batch 256 the 16-neighbour search for every row would double the
     update's cost."""
+    policy_delay: int = 2
+    """SAVO (TD3): the actors and every target network are updated once per
+    ``policy_delay`` updates of the critics (TD3's delayed policy updates; 1 = every
+    update)."""
+    target_noise: float = 0.1
+    """SAVO (TD3 target smoothing): std of the Gaussian noise added to the target actors'
+    proposals at s' before their candidates are retrieved for the TD target, in units of
+    the query range (0.1 = TD3's 0.2 on a [-1, 1] action box; 0 = no smoothing)."""
+    target_noise_clip: float = 0.25
+    """SAVO: the target smoothing noise is clipped to +- this, in units of the query range
+    (0.25 = TD3's 0.5 on a [-1, 1] action box)."""
 
     def __post_init__(self) -> None:
         checks = [
@@ -308,6 +320,9 @@ class AgentConfig:
             ("tower_dim", self.tower_dim >= 1, self.tower_dim),
             ("critic_target", self.critic_target in ("td", "selection", "query"),
              self.critic_target),
+            ("policy_delay", self.policy_delay >= 1, self.policy_delay),
+            ("target_noise", self.target_noise >= 0.0, self.target_noise),
+            ("target_noise_clip", self.target_noise_clip >= 0.0, self.target_noise_clip),
         ]
         for name, ok, value in checks:
             if not ok:

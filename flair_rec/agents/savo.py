@@ -1,0 +1,279 @@
+"""SAVO: successive actors with pruned surrogate critics (Jain, Kosaka et al., "Mitigating
+Suboptimality of Deterministic Policy Gradients in Complex Q-functions", arXiv 2410.11833).
+
+K = ``agent.k`` successive actors, one candidate each. Actor i maps ``(s, E(a_<i))`` to a
+proposal ``a_i``: the state and the earlier actors' proposals, summarised by the list
+encoder ``E`` (FLAIR's cascade, ``CascadedActor``). In discrete envs each proposal maps to
+its nearest item (1-NN) and the selection critic picks the best of the K; in continuous
+envs (Reacher) the K proposals are the candidates. The selection critic is a TD3 twin
+``Q_1, Q_2`` that scores with ``Q = min(Q_1, Q_2)``.
+
+Surrogate i, ``Psi_i(s, E(a_<i), a)`` (a ``CascadedCritic`` member), approximates the
+Q-landscape pruned below what the earlier actors already found,
+``max(Q(s, a), max_{j<i} Q(s, a_j))``: flat wherever ``a`` is no better than the best of
+``a_<i``, so actor i, ascending it, is only pulled towards actions that beat the earlier
+proposals (``Psi_0``'s target is Q itself). The pruned function has no gradient in its flat
+part; the fitted surrogate has one, which is why it is learned, not computed.
+
+Update, top to bottom:
+
+1. TD target ``y = r + gamma (1-d) max_{a' in A'(s')} Q_targ(s', c_a')``, ``Q_targ`` the
+   twin-min target critic and ``A'(s')`` retrieved from the *target* actors' proposals at
+   ``s'`` plus clipped Gaussian noise (TD3 target smoothing; gamma 0: ``y = r``);
+2. both selection critics regress ``y`` on the executed item(s);
+3. surrogate i regresses, on the stored list ``a_1..a_K`` of the transition,
+   ``max(Q_targ(s, c_i), max_{j<i} Q_targ(s, c_j))``, the cumulative max along the list of
+   the target critic's values, ``c_j`` the candidate of ``a_j`` (``_surrogate_targets``);
+4. every ``policy_delay`` updates (TD3's delayed policy update): actor i ascends ``Psi_i``
+   at its own proposal, the prefix ``a_<i`` from the current actors without gradient, so
+   each loss reaches its own actor only; the K losses are summed into one step; then polyak
+   updates of the target actors and the target critics. The surrogates have no target
+   copies: their targets come from the target critic.
+
+Export and serving are FLAIR's: ``retrieval_module()`` is the whole cascade ``state (B, S)
+-> proposals (B, K, D)``, ``selection_module()`` the twin-min critic ``state, items -> (B,
+n)``. ``critic_target``, ``selection_anchor`` and ``selection_ascent`` are FLAIR's and not
+used here.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+from torch import nn
+
+from flair_rec.agents.base import AgentConfig, Decision, EnvSpec
+from flair_rec.agents.selection import (
+    RetrievalCore,
+    adam,
+    clip_and_step,
+    flat_state,
+    frozen,
+)
+from flair_rec.networks import (
+    CascadedActor,
+    CascadedCritic,
+    SelectionQNetwork,
+    initialize,
+    make_list_encoder,
+)
+from flair_rec.replay import Batch
+from flair_rec.utils import polyak_update
+
+
+def pruned_targets(values: torch.Tensor) -> torch.Tensor:
+    """Surrogate targets from the target critic's values ``(B, K)`` of a list's candidates:
+    column i is ``max(values[:, i], max_{j<i} values[:, j])``, the cumulative max -> ``(B, K)``."""
+    return torch.cummax(values, dim=1).values
+
+
+class TwinSelectionQ(nn.Module):
+    """TD3's clipped double Q as a selection critic: ``forward(state (B, S), items (B, n, D))
+    -> (B, n)`` is the minimum of its two members' scores (what acting, the TD target and
+    ``selection.onnx`` use)."""
+
+    def __init__(self, first: nn.Module, second: nn.Module) -> None:
+        super().__init__()
+        self.members = nn.ModuleList([first, second])
+
+    def both(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
+        """Each member's scores: ``(2, B, n)``."""
+        return torch.stack([member(state, items) for member in self.members])
+
+    def forward(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
+        first, second = self.members
+        return torch.minimum(first(state, items), second(state, items))
+
+    def score_catalog(self, state: torch.Tensor, representations: torch.Tensor) -> torch.Tensor:
+        """``(B, S)``, ``(N, D)`` -> ``(B, N)`` twin-min scores of a whole catalog."""
+        first, second = self.members
+        return torch.minimum(first.score_catalog(state, representations),
+                             second.score_catalog(state, representations))
+
+
+class TwinSelectionLearner:
+    """The twin selection critic, its target copy, its optimiser and its TD regression: the
+    ``SelectionLearner`` interface, except that the target's polyak step is the agent's
+    (``polyak``, on TD3's delayed schedule)."""
+
+    def __init__(self, spec: EnvSpec, config: AgentConfig) -> None:
+        self.config = config
+        self.q = TwinSelectionQ(SelectionQNetwork(spec, config), SelectionQNetwork(spec, config))
+        initialize(self.q, config.init, config.init_std)
+        self.q_target = copy.deepcopy(self.q).requires_grad_(False)
+        self.optimizer = adam(self.q.parameters(), lr=config.lr)
+
+    @torch.no_grad()
+    def td_target(self, rewards: torch.Tensor, terminated: torch.Tensor,
+                  next_state: torch.Tensor, next_items: torch.Tensor) -> torch.Tensor:
+        """``r + gamma (1 - d) max_n Q_targ(s', items)``, ``Q_targ`` twin-min; ``next_items
+        (B, n, D)`` -> ``(B,)``."""
+        next_q = self.q_target(next_state, next_items).max(dim=1).values  # (B,)
+        return rewards + self.config.gamma * (1.0 - terminated) * next_q
+
+    def update(self, state: torch.Tensor, action_items: torch.Tensor,
+               target: torch.Tensor) -> dict[str, float]:
+        """Both members regress ``target (B,)`` for every executed item ``action_items
+        (B, m, D)``; one step on the sum of their mean squared errors."""
+        q = self.q.both(state, action_items)  # (2, B, m)
+        losses = ((q - target[None, :, None]) ** 2).mean(dim=(1, 2))  # (2,)
+        clip_and_step(self.optimizer, losses.sum(), list(self.q.parameters()),
+                      self.config.grad_clip)
+        return {
+            "losses/selection": float(losses.detach().sum()),
+            "charts/q_mean": float(q.detach().min(dim=0).values.mean()),
+            "charts/target_mean": float(target.mean()),
+        }
+
+    def polyak(self) -> None:
+        polyak_update(self.q.parameters(), self.q_target.parameters(), self.config.tau)
+
+    def state_dict(self) -> dict:
+        return {"q": self.q.state_dict(), "q_target": self.q_target.state_dict(),
+                "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.q.load_state_dict(state["q"])
+        self.q_target.load_state_dict(state["q_target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+
+
+class SavoAgent:
+    """K successive actors ascending pruned surrogates of a twin selection critic."""
+
+    name = "savo"
+
+    def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
+        self.spec, self.config = spec, config
+        self.rng = np.random.default_rng(seed)
+        k = config.k  # K actors, one candidate each
+        self.query_shape: tuple[int, ...] | None = (k, spec.action_dim)
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            self.core = RetrievalCore(spec, config, rng=self.rng)
+            # the core's acting and TD target read `core.selection`: SAVO's is the twin
+            self.core.selection = TwinSelectionLearner(spec, config)
+            encoder = make_list_encoder(config.list_encoder, spec.action_dim, config.encoder_dim)
+            self.actor = CascadedActor(spec, config, k=k, encoder=encoder)
+            self.surrogate = CascadedCritic(spec, config, k=k, summary_dim=encoder.out_dim)
+            initialize(self.actor, config.init, config.init_std)
+            initialize(self.surrogate, config.init, config.init_std)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.actor_optimizer = adam(self.actor.actor_parameters(), lr=config.actor_lr)
+        # the list encoder is shared by actors and surrogates and trained by the surrogate loss
+        self.surrogate_params = list(self.surrogate.parameters()) + list(encoder.parameters())
+        self.surrogate_optimizer = adam(self.surrogate_params, lr=config.critic_lr)
+        low, high = spec.query_bounds()
+        self.query_low, self.query_high = torch.from_numpy(low), torch.from_numpy(high)  # (D,)
+        self.updates = 0
+
+    # ------------------------------------------------------------------ acting
+
+    def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
+        state = flat_state(obs, self.spec.state_dim)  # (B, S)
+        with torch.no_grad():
+            proposals = self.actor(state).numpy()  # (B, K, D)
+        return self.core.act_from_queries(state, proposals, explore=explore, step=step)
+
+    # ------------------------------------------------------------------ learning
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        assert batch.queries is not None, "SAVO needs the executed proposals in the replay buffer"
+        state = flat_state(batch.obs, self.spec.state_dim)
+        next_state = flat_state(batch.next_obs, self.spec.state_dim)
+        with torch.no_grad():
+            next_proposals = self._smoothed(self.actor_target(next_state))  # (B, K, D)
+        target = self.core.next_state_target(batch.rewards, batch.terminated, next_state,
+                                              next_proposals)  # (B,)
+        metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
+
+        proposals = batch.queries  # (B, K, D) the stored (explored) list
+        surrogate_targets = self._surrogate_targets(state, proposals)  # (B, K)
+        summaries = self.actor.encoder.encode_prefixes(proposals)  # (B, K, E)
+        predicted = self.surrogate(state, summaries, proposals)  # (B, K)
+        surrogate_losses = ((predicted - surrogate_targets) ** 2).mean(dim=0)  # (K,)
+        clip_and_step(self.surrogate_optimizer, surrogate_losses.sum(), self.surrogate_params,
+                      self.config.grad_clip)
+
+        if self.updates % self.config.policy_delay == 0:
+            actor_losses = self._actor_losses(state)  # (K,)
+            clip_and_step(self.actor_optimizer, actor_losses.sum(),
+                          self.actor.actor_parameters(), self.config.grad_clip)
+            polyak_update(self.actor.parameters(), self.actor_target.parameters(),
+                          self.config.tau)
+            self.core.selection.polyak()
+            for i, value in enumerate(actor_losses.detach().tolist()):
+                metrics[f"losses/actor_{i}"] = value
+        self.updates += 1
+
+        for i, value in enumerate(surrogate_losses.detach().tolist()):
+            metrics[f"losses/surrogate_{i}"] = value
+        metrics["charts/surrogate_mean"] = float(predicted.detach().mean())
+        return metrics
+
+    def _smoothed(self, proposals: torch.Tensor) -> torch.Tensor:
+        """TD3 target smoothing: ``proposals (B, K, D)`` plus Gaussian noise of std
+        ``target_noise``, clipped to +- ``target_noise_clip`` (both in units of the query
+        range), then clipped to the query box. Drawn from the agent's RNG (checkpointed)."""
+        if self.config.target_noise == 0.0 or self.config.gamma == 0.0:
+            return proposals  # gamma 0: the TD target does not look at s'
+        span = self.query_high - self.query_low  # (D,)
+        noise = torch.from_numpy(self.rng.standard_normal(proposals.shape, dtype=np.float32))
+        clip = self.config.target_noise_clip * span
+        noise = torch.clamp(noise * self.config.target_noise * span, -clip, clip)
+        return torch.clamp(proposals + noise, self.query_low, self.query_high)
+
+    @torch.no_grad()
+    def _surrogate_targets(self, state: torch.Tensor, proposals: torch.Tensor) -> torch.Tensor:
+        """What surrogate i regresses for the stored list ``proposals (B, K, D)`` -> ``(B, K)``:
+        ``max(Q_targ(s, c_i), max_{j<i} Q_targ(s, c_j))`` with ``Q_targ`` the twin-min target
+        critic and ``c_j`` the candidate of proposal j (its 1-NN item, distinct per row for
+        slates; continuous envs: the proposal itself)."""
+        _, items = self.core.candidates(proposals.numpy())  # (B, K, D)
+        values = self.core.selection.q_target(state, torch.as_tensor(items))  # (B, K)
+        return pruned_targets(values)
+
+    def _actor_losses(self, state: torch.Tensor) -> torch.Tensor:
+        """``-Psi_i(s, E(a_<i), a_i)``, batch mean, per actor -> ``(K,)``. The prefix ``a_<i``
+        comes from the current actors without gradient and the surrogates are frozen, so
+        loss i has gradients in actor i's own parameters only (and in the actors' shared
+        state encoder where there is one: MineWorld's cell embeddings)."""
+        with frozen(self.surrogate):
+            proposed, prefix = self.actor.cascade_detached_prefixes(state)  # (B,K,D), (B,K,E)
+            return -self.surrogate(state, prefix, proposed).mean(dim=0)
+
+    # ------------------------------------------------------------------ state
+
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "surrogate": self.surrogate.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "surrogate_optimizer": self.surrogate_optimizer.state_dict(),
+            "selection": self.core.selection.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.actor_target.load_state_dict(state["actor_target"])
+        self.surrogate.load_state_dict(state["surrogate"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.surrogate_optimizer.load_state_dict(state["surrogate_optimizer"])
+        self.core.selection.load_state_dict(state["selection"])
+        self.rng.bit_generator.state = state["rng"]
+        self.updates = int(state["updates"])
+
+    # ------------------------------------------------------------------ export
+
+    def retrieval_module(self) -> torch.nn.Module:
+        """state (B, S) -> proposals (B, K, D): the K successive actors with their encoder."""
+        return self.actor
+
+    def selection_module(self) -> torch.nn.Module:
+        """state (B, S), items (B, n, D) -> twin-min scores (B, n)."""
+        return self.core.selection.q
