@@ -29,7 +29,7 @@ TINY = [
     "agent.critic_hidden=[32]", "agent.encoder_dim=16", "agent.selection_hidden=[32]",
     "log_decisions=false",
 ]
-EXPORTABLE = ["flair", "ddpg-knn", "ddpg2-knn"]
+EXPORTABLE = ["flair", "ddpg-knn", "ddpg2-knn", "savo"]
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +57,7 @@ def test_export_parity_and_agreement(runs, agent, tmp_path):
     assert manifest.dim == 8 and manifest.state_dim == loaded.spec.state_dim
     assert manifest.opset >= 17 and manifest.catalog_sha256 == loaded.catalog_info["sha256"]
     assert (manifest.num_queries, manifest.neighbours_per_query) == (
-        (4, 1) if agent == "flair" else (1, 4))
+        (4, 1) if agent in ("flair", "savo") else (1, 4))
     assert manifest.policy_version and manifest.index_version and manifest.exported_at
     for name in ("actor.onnx", "selection.onnx"):
         onnx.checker.check_model(str(bundle / name), full_check=True)
