@@ -14,17 +14,12 @@ echo "== 3. index it with faiss"
 $FLAIR catalog index "$OUT/items.parquet" --out "$OUT/index" --kind auto
 echo "== 4. search it"
 $FLAIR catalog search "$OUT/index" --catalog "$OUT/items.parquet" --random-queries 3 --n 5
-echo "== 5. train FLAIR on RecSim over the catalog (short run: 48 000 env steps, ~1.5 min on 2 cores)"
-# Table 1 preset (16 envs, k = 4) with a demo schedule: batch 64, smaller actor/critic MLPs,
-# gamma 0.9 and faster exploration decays so a short run shows learning; the full Table 1
-# budget is 640 000 steps (benchmarks/RESULTS.md "Training").
+echo "== 5. train FLAIR on RecSim over the catalog (short run: 48 000 env steps, a few minutes on 2 cores)"
+# The RecSim preset (Table 1: 16 envs, k = 4, batch 256) with a demo schedule; the full
+# Table 1 budget is 640 000 steps (docs/results/recsim-10k.md).
 $FLAIR train --catalog "$OUT/items.parquet" --agent flair --steps 48000 --seed 0 --out "$OUT/run" \
   --set warmup_steps=2048 --set eval_every=12000 --set eval_episodes=32 \
-  --set reference_episodes=32 --set checkpoint_every=24000 --set buffer_size=100000 \
-  --set agent.actor_lr=0.001 --set agent.gamma=0.9 --set agent.batch_size=64 --set agent.tau=0.01 \
-  --set "agent.actor_hidden=[64, 64, 64]" --set "agent.critic_hidden=[64]" --set agent.encoder_dim=32 \
-  --set agent.query_noise_decay=30000 --set agent.epsilon_start=0.3 --set agent.epsilon_end=0.02 \
-  --set agent.epsilon_decay=30000
+  --set reference_episodes=32 --set checkpoint_every=24000 --set buffer_size=100000
 echo "== 6. the learning summary (random policy vs best-item reference vs FLAIR) and the run folder"
 .venv/bin/python - "$OUT/run" <<'PY'
 import json, sys
