@@ -43,18 +43,27 @@ EmbeddingCols = Annotated[
     str | None,
     typer.Option(
         "--embedding-cols",
-        help="Comma-separated numeric columns that form the embedding (instead of 'embedding').",
+        help="Numeric columns that form the embedding (instead of 'embedding'): "
+             "comma-separated names and globs, e.g. emb_0,emb_1 or 'emb_*' (file order).",
     ),
+]
+IdCol = Annotated[
+    str | None,
+    typer.Option("--id-col", help="The id column (int64 or string ids; default item_id)."),
 ]
 
 
-def _split_cols(value: str | None) -> list[str] | None:
+def split_cols(value: str | None) -> list[str] | None:
+    """``--embedding-cols`` as a list of names and globs (None when not given)."""
     if value is None:
         return None
     cols = [c.strip() for c in value.split(",") if c.strip()]
     if not cols:
         raise UsageError(f"--embedding-cols {value!r} names no columns")
     return cols
+
+
+_split_cols = split_cols
 
 
 def _parse_floats(option: str, value: str) -> np.ndarray:
@@ -107,6 +116,7 @@ def synth(
 def validate(
     path: Annotated[Path, typer.Argument(help="items.parquet to check.")],
     embedding_cols: EmbeddingCols = None,
+    id_col: IdCol = None,
     normalization: Annotated[
         Normalization, typer.Option("--normalization", help="Normaliser to fit.")
     ] = Normalization.minmax,
@@ -115,7 +125,7 @@ def validate(
     from flair_rec.catalog import ItemCatalog
 
     catalog = ItemCatalog.read(path, embedding_cols=_split_cols(embedding_cols),
-                               normalization=normalization.value)
+                               normalization=normalization.value, id_col=id_col)
     typer.echo(f"ok {path}: {catalog.summary()}")
 
 
@@ -130,6 +140,7 @@ def index(
         Normalization, typer.Option("--normalization", help="Normalisation of representations.")
     ] = Normalization.minmax,
     embedding_cols: EmbeddingCols = None,
+    id_col: IdCol = None,
     recall_queries: Annotated[
         int, typer.Option("--recall-queries", min=1, help="Sample size for the recall check.")
     ] = 1000,
@@ -138,7 +149,7 @@ def index(
     from flair_rec.catalog import ItemCatalog, recall_at, sample_queries
 
     catalog = ItemCatalog.read(path, embedding_cols=_split_cols(embedding_cols),
-                               normalization=normalization.value)
+                               normalization=normalization.value, id_col=id_col)
     built = catalog.build_index(kind.value, metric=metric.value)
     built.save(out)
     line = (f"indexed {catalog.num_items} items x {catalog.dim} dims: kind={built.kind} "
@@ -166,6 +177,7 @@ def search(
     n: Annotated[int, typer.Option("--n", min=1, help="Neighbours per query.")] = 5,
     seed: Annotated[int, typer.Option("--seed", help="Seed of --random-queries.")] = 0,
     embedding_cols: EmbeddingCols = None,
+    id_col: IdCol = None,
 ) -> None:
     """Print the nearest items (ids and distances) of queries."""
     from flair_rec.catalog import ItemCatalog, ItemIndex, sample_queries
@@ -176,7 +188,7 @@ def search(
         raise UsageError("give exactly one of --query or --random-queries")
     loaded = ItemIndex.load(index_dir)
     catalog = ItemCatalog.read(catalog_path, embedding_cols=_split_cols(embedding_cols),
-                               normalization=loaded.normalizer.kind)
+                               normalization=loaded.normalizer.kind, id_col=id_col)
     loaded.check_catalog(catalog, index_dir)
     if query is not None:
         raw = _parse_floats("--query", query)

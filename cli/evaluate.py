@@ -12,6 +12,7 @@ from typing import Annotated
 
 import typer
 
+from flair_rec.cli.catalog import EmbeddingCols, IdCol, split_cols
 from flair_rec.errors import UsageError
 
 
@@ -101,6 +102,8 @@ def collect(
     catalog: Annotated[Path | None, typer.Option(
         "--catalog", help="items.parquet of the simulator (the policy's catalog; a run "
         "folder's own by default).")] = None,
+    embedding_cols: EmbeddingCols = None,
+    id_col: IdCol = None,
     episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes to roll out.")
                         ] = 100,
     epsilon: Annotated[float, typer.Option(
@@ -128,14 +131,20 @@ def collect(
     if catalog is not None and not catalog.exists():
         raise UsageError(f"--catalog: {catalog} does not exist")
     target = load_target(policy)
+    # the catalog is read as the policy's was (recorded at training) unless told otherwise
+    options = dict(target.catalog_options)
+    if embedding_cols is not None:
+        options["embedding_cols"] = split_cols(embedding_cols)
+    if id_col is not None:
+        options["id_col"] = id_col
     if catalog is not None:
-        _check_catalog_matches(catalog, policy)
+        _check_catalog_matches(catalog, policy, options)
     # a run folder brings its own RecSim settings; a bundle's catalog comes with --catalog
     sim_catalog, env_kwargs = simulator_of_run(target, None if catalog is None else str(catalog))
     config = CollectConfig(env=env.value, catalog=sim_catalog, episodes=episodes,
                            epsilon=epsilon, pool=pool.value, m=m,
                            freeze_interests=freeze_interests, seed=seed, num_envs=num_envs,
-                           env_kwargs=env_kwargs)
+                           env_kwargs=env_kwargs, catalog_options=options)
     summary = run_collect(target, out, config)
     typer.echo(f"wrote {summary.decisions} decisions ({summary.episodes} episodes, "
                f"{len(summary.parts)} parts) to {out} in {summary.seconds:.1f}s; "
@@ -143,11 +152,9 @@ def collect(
                f"mean return {summary.mean_return:.3f}")
 
 
-def _check_catalog_matches(catalog: Path, policy: Path) -> None:
+def _check_catalog_matches(catalog: Path, policy: Path, options: dict) -> None:
     """Refuse a simulator catalog whose content hash is not the policy's catalog's
     (``manifest.json`` field ``catalog_sha256`` of a bundle, ``catalog.json`` of a run)."""
-    from flair_rec.catalog import ItemCatalog
-
     recorded, where = "", ""
     for name, field in (("manifest.json", "catalog_sha256"), ("catalog.json", "sha256")):
         if (policy / name).is_file():
@@ -159,7 +166,9 @@ def _check_catalog_matches(catalog: Path, policy: Path) -> None:
             break
     if not recorded:
         return
-    sha = ItemCatalog.read(catalog).sha256
+    from flair_rec.evaluation.collect import read_catalog
+
+    sha = read_catalog(catalog, options).sha256
     if sha != recorded:
         raise UsageError(f"--catalog {catalog}: content sha256 {sha[:12]} differs from the "
                          f"policy's catalog ({where}: {recorded[:12]}); collect needs the "

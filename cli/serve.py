@@ -14,6 +14,7 @@ from typing import Annotated
 
 import typer
 
+from flair_rec.cli.catalog import EmbeddingCols, IdCol, split_cols
 from flair_rec.errors import FlairError, UsageError
 
 SERVE_CONFIG_ENV = "FLAIR_REC_SERVE_CONFIG"
@@ -40,13 +41,19 @@ def export_command(
         "--index", help="faiss index of the bundle: auto | flat | hnsw.")] = "auto",
     overwrite: Annotated[bool, typer.Option(
         "--overwrite", help="Replace an existing bundle directory.")] = False,
+    catalog: Annotated[Path | None, typer.Option(
+        "--catalog", help="The run's training catalog, if it moved since training (checked "
+                          "against the run's content hash).")] = None,
+    embedding_cols: EmbeddingCols = None,
+    id_col: IdCol = None,
 ) -> None:
     """Export a trained run to a model bundle (actor.onnx, selection.onnx, index, manifest)."""
     from flair_rec.export import export_bundle
     from flair_rec.serving.bundle import read_manifest
 
     start = time.perf_counter()
-    bundle = export_bundle(run_dir, out, overwrite=overwrite, index_kind=index)
+    bundle = export_bundle(run_dir, out, overwrite=overwrite, index_kind=index, catalog=catalog,
+                           embedding_cols=split_cols(embedding_cols), id_col=id_col)
     manifest = read_manifest(bundle)
     typer.echo(f"bundle {bundle}: agent {manifest.agent}, {manifest.num_items} items "
                f"(D={manifest.dim}, {manifest.index.get('kind')} index), state_dim "
@@ -87,22 +94,31 @@ def recommend_command(
         where = "--state" if state is not None else f"{states}: column 'state'"
         raise UsageError(f"{where} has {array.shape[1]} values, the bundle expects state_dim="
                          f"{recommender.state_dim}")
-    excluded = _parse_ints(exclude, "--exclude") if exclude else None
+    excluded = None
+    if exclude and recommender.item_keys is not None:  # the catalog's ids are strings
+        excluded = [v.strip() for v in exclude.split(",") if v.strip()]
+    elif exclude:
+        excluded = _parse_ints(exclude, "--exclude")
     rec = recommender.recommend(array, recommender.manifest.m if m is None else m, excluded,
                                 epsilon=epsilon, rng=np.random.default_rng(seed))
     for b in range(len(rec)):
         valid = rec.candidate_ids[b] >= 0
-        row = {"row": b, "items": rec.item_ids[b].tolist(),
+        row = {"row": b, "items": recommender.public_ids(rec.item_ids[b]),
                "scores": [round(float(v), 6) if np.isfinite(v) else None
                           for v in rec.scores[b]],
-               "candidates": rec.candidate_ids[b][valid].tolist(),
+               "candidates": recommender.public_ids(rec.candidate_ids[b][valid]),
                "slate_pscore": float(rec.slate_pscore[b])}
         if as_json:
             typer.echo(json.dumps(row))
         else:
             scores = ", ".join("null" if v is None else f"{v:.4f}" for v in row["scores"])
-            typer.echo(f"row {b}: items {row['items']} scores [{scores}] candidates "
-                       f"{row['candidates']} pscore {row['slate_pscore']:.4g}")
+            typer.echo(f"row {b}: items {_ids(row['items'])} scores [{scores}] candidates "
+                       f"{_ids(row['candidates'])} pscore {row['slate_pscore']:.4g}")
+
+
+def _ids(ids: list) -> str:
+    """``[1, 2]`` / ``[sku-1, sku-2]``: the ids as a person reads them."""
+    return "[" + ", ".join(str(i) for i in ids) + "]"
 
 
 def _read_states(path: Path):
@@ -164,8 +180,12 @@ def serve_command(
     log_flush_seconds: Annotated[float, typer.Option(
         "--log-flush-seconds", help="The decision log closes a part this often (a crash "
                                     "loses at most this interval).")] = 1.0,
+    feedback_dir: Annotated[Path | None, typer.Option(
+        "--feedback-dir", help="Feedback log directory: every POST /v1/feedback event "
+                               "becomes a row (join it with flair-rec logs join).")] = None,
 ) -> None:
-    """Serve a bundle over HTTP: POST /v1/recommend, GET /healthz, GET /v1/metadata."""
+    """Serve a bundle over HTTP: POST /v1/recommend, POST /v1/feedback, GET /healthz,
+    GET /readyz, GET /metrics, GET /v1/metadata."""
     import math
 
     import uvicorn
@@ -184,7 +204,8 @@ def serve_command(
     settings = {"bundle_dir": str(bundle), "log_dir": None if log_dir is None else str(log_dir),
                 "epsilon": epsilon, "explore_pool": explore_pool, "seed": seed,
                 "faiss_threads": max(1, (os.cpu_count() or 1) // workers),
-                "body_timeout": body_timeout, "log_flush_seconds": log_flush_seconds}
+                "body_timeout": body_timeout, "log_flush_seconds": log_flush_seconds,
+                "feedback_dir": None if feedback_dir is None else str(feedback_dir)}
     app = create_app(**settings)  # validates the bundle (and log folder) before binding the port
     _check_bindable(host, port)
     typer.echo(f"serving {bundle} (model {app.state.recommender.manifest.policy_version}) on "

@@ -12,6 +12,7 @@ from typing import Annotated, Any
 
 import typer
 
+from flair_rec.cli.catalog import EmbeddingCols, IdCol, split_cols
 from flair_rec.config import AGENT_NAMES, ENV_PRESETS
 from flair_rec.errors import UsageError
 
@@ -54,6 +55,8 @@ def train_command(
         "--agent", help=f"Agent: {', '.join(AGENT_NAMES)} (default flair).")] = None,
     catalog: Annotated[Path | None, typer.Option(
         "--catalog", help="items.parquet: train on RecSim over this catalog.")] = None,
+    embedding_cols: EmbeddingCols = None,
+    id_col: IdCol = None,
     steps: Annotated[int | None, typer.Option("--steps", help="Total env steps.")] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Random seed.")] = None,
     out: Annotated[Path | None, typer.Option(
@@ -82,7 +85,10 @@ def train_command(
         raise UsageError(f"--env {env!r}: unknown; valid: {', '.join(ENV_PRESETS)}")
     if steps is not None and steps <= 0:
         raise UsageError(f"--steps {steps}: must be > 0")
-    shaping = (env, agent, catalog, steps, seed, config, set_ or None)
+    if catalog is None and (embedding_cols is not None or id_col is not None):
+        option = "--embedding-cols" if embedding_cols is not None else "--id-col"
+        raise UsageError(f"{option} describes the --catalog file; give --catalog too")
+    shaping = (env, agent, catalog, steps, seed, config, set_ or None, embedding_cols, id_col)
     if resume and out is not None and all(v is None for v in shaping) \
             and (out / "config.toml").is_file():
         # `train --out RUN --resume` alone: continue with the run's own config.toml
@@ -92,7 +98,8 @@ def train_command(
     else:
         resolved = resolve_config(env, agent=agent, config_file=config, sets=set_ or [],
                                   steps=steps, seed=seed,
-                                  catalog=str(catalog) if catalog is not None else None)
+                                  catalog=str(catalog) if catalog is not None else None,
+                                  embedding_cols=split_cols(embedding_cols), id_col=id_col)
     if out is None:
         out = Path("runs") / f"{resolved.env}-{resolved.agent}-seed{resolved.seed}"
 

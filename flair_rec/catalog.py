@@ -16,6 +16,7 @@ fewer than ``n`` items exist.
 from __future__ import annotations
 
 import contextlib
+import fnmatch
 import json
 import math
 import os
@@ -148,6 +149,7 @@ class ItemCatalog:
         string_ids: list[str] | None = None,
         metadata: pa.Table | None = None,
         source: Path | None = None,
+        read_options: dict[str, Any] | None = None,
     ) -> None:
         self.item_ids = np.ascontiguousarray(item_ids, dtype=np.int64)  # (N,)
         self.embeddings = np.ascontiguousarray(embeddings, dtype=np.float32)  # (N, D)
@@ -158,6 +160,10 @@ class ItemCatalog:
         self.string_ids = string_ids
         self.metadata = metadata
         self.source = None if source is None else Path(source)
+        # how the file was read (``id_col``, the resolved ``embedding_cols``): recorded by
+        # training so that export, collect and evaluation read the same catalog the same way
+        self.read_options: dict[str, Any] = dict(read_options or {"id_col": "item_id",
+                                                                  "embedding_cols": []})
         hashed = [self.item_ids, self.embeddings]
         if string_ids is not None:
             hashed.append(np.asarray(string_ids, dtype=np.str_))
@@ -168,6 +174,14 @@ class ItemCatalog:
     @property
     def num_items(self) -> int:
         return int(self.embeddings.shape[0])
+
+    @property
+    def item_keys(self) -> np.ndarray | None:
+        """``(N,)`` the original string ids of a string-id catalog (row ``p`` is item
+        ``item_ids[p]``), None for an integer-id catalog."""
+        if self.string_ids is None:
+            return None
+        return np.asarray(self.string_ids, dtype=object)
 
     @property
     def dim(self) -> int:
@@ -189,6 +203,19 @@ class ItemCatalog:
             f"metadata=[{meta}] normalization={self.normalizer.kind} sha256={self.sha256[:12]}"
         )
 
+    def record(self) -> dict[str, Any]:
+        """What a run's ``config.toml`` records of its catalog (``[catalog]`` table)."""
+        return {
+            "path": "" if self.source is None else str(self.source.resolve()),
+            "num_items": self.num_items,
+            "dim": self.dim,
+            "ids": "string" if self.string_ids is not None else "int64",
+            "id_col": str(self.read_options.get("id_col", "item_id")),
+            "embedding_cols": list(self.read_options.get("embedding_cols", [])),
+            "normalization": self.normalizer.kind,
+            "sha256": self.sha256,
+        }
+
     # -- construction -------------------------------------------------------------------------
 
     @classmethod
@@ -196,13 +223,16 @@ class ItemCatalog:
         cls,
         path: str | os.PathLike,
         *,
-        embedding_cols: list[str] | None = None,
+        embedding_cols: list[str] | str | None = None,
         normalization: str = "minmax",
         expected_dim: int | None = None,
+        id_col: str | None = None,
     ) -> ItemCatalog:
         """Read and validate ``items.parquet`` (docs/catalog.md); errors name file, column, row.
 
-        ``expected_dim`` (optional) rejects embeddings of another dimension.
+        ``embedding_cols``: numeric columns forming the embedding, each a name or a glob
+        (``emb_*``; see :func:`expand_embedding_cols`). ``id_col``: the id column (default
+        ``item_id``). ``expected_dim`` (optional) rejects embeddings of another dimension.
         """
         import pyarrow.parquet as pq
 
@@ -223,6 +253,7 @@ class ItemCatalog:
             normalization=normalization,
             expected_dim=expected_dim,
             source=path,
+            id_col=id_col,
         )
 
     @classmethod
@@ -230,20 +261,27 @@ class ItemCatalog:
         cls,
         table: pa.Table,
         *,
-        embedding_cols: list[str] | None = None,
+        embedding_cols: list[str] | str | None = None,
         normalization: str = "minmax",
         expected_dim: int | None = None,
         source: str | os.PathLike | None = None,
+        id_col: str | None = None,
     ) -> ItemCatalog:
         """Validate an in-memory table with the ``items.parquet`` schema (see ``read``)."""
         _check_choice("normalization", normalization, NORMALIZATIONS)
         name = str(source) if source is not None else "<table>"
+        id_col = id_col or "item_id"
         if table.num_rows == 0:
             raise CatalogError(f"{name}: table is empty (0 rows)")
         columns = table.column_names
-        if "item_id" not in columns:
-            raise CatalogError(f"{name}: missing column 'item_id' (columns: {', '.join(columns)})")
-        item_ids, string_ids = _read_ids(name, table.column("item_id"))
+        if id_col not in columns:
+            hint = "" if id_col != "item_id" else "; or name the id column with --id-col"
+            raise CatalogError(f"{name}: missing column {id_col!r} (columns: "
+                               f"{', '.join(columns)}{hint})")
+        item_ids, string_ids = _read_ids(name, table.column(id_col), id_col)
+        embedding_cols = expand_embedding_cols(name, columns, embedding_cols)
+        if id_col in embedding_cols:
+            raise CatalogError(f"{name}: embedding_cols name the id column {id_col!r}")
 
         if embedding_cols:
             for col in embedding_cols:
@@ -258,7 +296,7 @@ class ItemCatalog:
                     f"{name}: embedding_cols name {embeddings.shape[1]} columns, "
                     f"expected {expected_dim}"
                 )
-            used = {"item_id", *embedding_cols}
+            used = {id_col, *embedding_cols}
         else:
             if "embedding" not in columns:
                 raise CatalogError(
@@ -267,7 +305,7 @@ class ItemCatalog:
                 )
             embeddings = _read_list_column(name, "embedding", table.column("embedding"),
                                            expected_dim)
-            used = {"item_id", "embedding"}
+            used = {id_col, "embedding"}
 
         features = None
         if "features" in columns and "features" not in used:
@@ -283,6 +321,7 @@ class ItemCatalog:
             string_ids=string_ids,
             metadata=metadata,
             source=None if source is None else Path(source),
+            read_options={"id_col": id_col, "embedding_cols": list(embedding_cols)},
         )
 
     @classmethod
@@ -405,25 +444,62 @@ def _first(mask: np.ndarray) -> int:
     return int(np.flatnonzero(mask)[0])
 
 
-def _read_ids(name: str, column: pa.ChunkedArray) -> tuple[np.ndarray, list[str] | None]:
+def expand_embedding_cols(name: str, columns: list[str],
+                          spec: list[str] | str | None) -> list[str]:
+    """The embedding columns named by ``spec``: a list (or comma-separated string) of column
+    names and globs (``emb_*``, ``f[0-9]*``), each glob expanded to the matching columns in
+    the file's column order. CatalogError for a name or glob that matches no column."""
+    if spec is None:
+        return []
+    entries = parse_embedding_cols(spec)
+    out: list[str] = []
+    for entry in entries:
+        if any(ch in entry for ch in "*?["):
+            matched = [c for c in columns if fnmatch.fnmatchcase(c, entry)]
+            if not matched:
+                raise CatalogError(f"{name}: embedding_cols {entry!r} matches no column "
+                                   f"(columns: {', '.join(columns)})")
+        elif entry not in columns:
+            raise CatalogError(f"{name}: missing column {entry!r} (named by embedding_cols)")
+        else:
+            matched = [entry]
+        out.extend(c for c in matched if c not in out)
+    return out
+
+
+def parse_embedding_cols(spec: list[str] | tuple[str, ...] | str) -> list[str]:
+    """``"a,b"`` / ``"emb_*"`` / ``["a", "b"]`` -> the list of names and globs."""
+    if isinstance(spec, str):
+        entries = [part.strip() for part in spec.split(",")]
+    elif isinstance(spec, list | tuple) and all(isinstance(e, str) for e in spec):
+        entries = [str(e).strip() for e in spec]
+    else:
+        raise UsageError(f"embedding_cols {spec!r}: expected column names or globs")
+    entries = [e for e in entries if e]
+    if not entries and spec:
+        raise UsageError(f"embedding_cols {spec!r} names no columns")
+    return entries
+
+
+def _read_ids(name: str, column: pa.ChunkedArray,
+              id_col: str = "item_id") -> tuple[np.ndarray, list[str] | None]:
     array = column.combine_chunks()
     kind = array.type
+    label = f"{name}: column {id_col!r}"
     if array.null_count:
-        raise CatalogError(f"{name}: column 'item_id' row {_first(_nulls(array))} is null")
+        raise CatalogError(f"{label} row {_first(_nulls(array))} is null")
     if pa.types.is_string(kind) or pa.types.is_large_string(kind):
         strings = np.asarray(array.to_numpy(zero_copy_only=False), dtype=np.str_)
-        _check_duplicates(f"{name}: column 'item_id'", strings)
+        _check_duplicates(label, strings)
         return np.arange(len(strings), dtype=np.int64), strings.tolist()
     if not pa.types.is_integer(kind):
-        raise CatalogError(f"{name}: column 'item_id' has type {kind}, expected int64 or string")
+        raise CatalogError(f"{label} has type {kind}, expected int64 or string")
     ids = array.to_numpy(zero_copy_only=False)
     if pa.types.is_uint64(kind) and (ids > np.iinfo(np.int64).max).any():
         row = _first(ids > np.iinfo(np.int64).max)
-        raise CatalogError(
-            f"{name}: column 'item_id' row {row} has id {ids[row].item()} > int64 max"
-        )
+        raise CatalogError(f"{label} row {row} has id {ids[row].item()} > int64 max")
     ids = ids.astype(np.int64)
-    _check_ids(f"{name}: column 'item_id'", ids)
+    _check_ids(label, ids)
     return ids, None
 
 

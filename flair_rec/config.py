@@ -96,6 +96,11 @@ class TrainConfig:
     """torch intra-op threads (faiss always gets 1)."""
     catalog: str = ""
     """Path of an ``items.parquet`` catalog for RecSim ("" = generated items)."""
+    embedding_cols: list[str] = field(default_factory=list)
+    """Numeric columns of ``catalog`` that form the embedding, names or globs (``emb_*``);
+    empty: the ``embedding`` list column."""
+    id_col: str = "item_id"
+    """The id column of ``catalog`` (int64 or string ids)."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     """The ``[env]`` table: keyword arguments of the environment."""
     agent_config: dict[str, Any] = field(default_factory=dict)
@@ -320,6 +325,10 @@ def env_fields(env_id: str) -> dict[str, Any] | None:
 def _apply_layer(merged: dict[str, dict[str, Any]], layer: dict[str, Any], origin: str,
                  agent_fields: dict[str, Any] | None, strict: bool = False) -> None:
     for table, values in layer.items():
+        if table == "catalog":
+            # a run's config.toml records the catalog it trained on (path, num_items, dim,
+            # ...): a record, not a setting; the catalog is chosen by run.catalog
+            continue
         if table not in ("run", "env", "agent"):
             raise ConfigError(f"{origin}: unknown table [{table}]; valid: [run], [env], [agent]")
         if not isinstance(values, dict):
@@ -335,6 +344,8 @@ def _set_one(merged: dict[str, dict[str, Any]], table: str, key: str, value: Any
         if key in ("env_kwargs", "agent_config") or key not in RUN_FIELDS:
             raise unknown_key_error(where, key, value, RUN_FIELDS, "run key")
         default = getattr(TrainConfig(), key)
+        if key == "embedding_cols" and isinstance(value, str):  # "emb_*" or "a,b,c"
+            value = [part.strip() for part in value.split(",") if part.strip()]
         merged["run"][key] = _check_type(where, value, default)
     elif table == "agent":
         if agent_fields is not None:
@@ -421,6 +432,15 @@ def validate_config(config: TrainConfig) -> None:
             raise ConfigError(f"{name} = {getattr(config, name)}: must be >= 0")
     if config.catalog and not Path(config.catalog).is_file():
         raise ConfigError(f"catalog = {config.catalog!r}: file not found")
+    if not config.catalog and (config.embedding_cols or config.id_col != "item_id"):
+        what = "embedding_cols" if config.embedding_cols else "id_col"
+        raise ConfigError(f"{what} = {_show(getattr(config, what))}: only with a catalog "
+                          f"(--catalog items.parquet)")
+    if not all(isinstance(c, str) and c for c in config.embedding_cols):
+        raise ConfigError(f"embedding_cols = {_show(config.embedding_cols)}: expected column "
+                          f"names or globs")
+    if not config.id_col:
+        raise ConfigError("id_col = '': expected a column name")
     if not 0 <= config.seed <= MAX_SEED:
         raise ConfigError(f"seed = {config.seed}: must be in 0..{MAX_SEED}")
     _validate_agent(config)

@@ -41,6 +41,7 @@ import numpy as np
 
 from flair_rec import __version__
 from flair_rec.errors import BundleError, CheckpointError, FlairError
+from flair_rec.item_keys import ITEM_KEYS_FILE, write_item_keys
 from flair_rec.serving.bundle import (
     ACTOR_FILE,
     BUNDLE_FILES,
@@ -68,8 +69,13 @@ AUTO_FLAT_LIMIT = 100_000  # "auto" index: exact search up to this many items, H
 
 
 def export_bundle(run_dir: str | Path, out_dir: str | Path, *, overwrite: bool = False,
-                  index_kind: str = "auto", opset: int = DEFAULT_OPSET) -> Path:
+                  index_kind: str = "auto", opset: int = DEFAULT_OPSET,
+                  catalog: str | Path | None = None, embedding_cols: list[str] | None = None,
+                  id_col: str | None = None) -> Path:
     """Export the trained run in ``run_dir`` to a bundle directory ``out_dir``.
+
+    ``catalog`` (with ``embedding_cols`` / ``id_col``, default: how the run read it): the
+    training catalog at another path (moved since training); it must hash to the run's.
 
     Refuses (``CheckpointError``) a run without a checkpoint, and
     (``BundleError``) an agent without a retrieval actor (DQN oracle), a
@@ -101,7 +107,16 @@ def export_bundle(run_dir: str | Path, out_dir: str | Path, *, overwrite: bool =
         raise BundleError(f"{run_dir / 'representations.npy'}: does not match the "
                           f"representations the agent was trained on")
     catalog_info = dict(run.catalog_info or {})
-    _check_catalog(run_dir, catalog_info, item_ids, representations)
+    if embedding_cols is not None:
+        catalog_info["embedding_cols"] = list(embedding_cols)
+    if id_col is not None:
+        catalog_info["id_col"] = id_col
+    if catalog is not None:
+        if not Path(catalog).is_file():
+            raise BundleError(f"--catalog {catalog}: no such file")
+        catalog_info["source"] = str(Path(catalog).resolve())
+    _check_catalog(run_dir, catalog_info, item_ids, representations,
+                   required=catalog is not None)
     try:
         retrieval = agent.retrieval_module()
     except FlairError as exc:
@@ -121,6 +136,9 @@ def export_bundle(run_dir: str | Path, out_dir: str | Path, *, overwrite: bool =
         catalog_sha256=str(catalog_info.get("sha256", "")),
         run=str(run_dir.resolve()),
         run_id=str(run.run_id or run_dir.name),
+        item_keys=run.item_keys,
+        catalog_options={key: catalog_info[key] for key in ("id_col", "embedding_cols")
+                         if catalog_info.get(key)},
         index_kind=index_kind,
         opset=opset,
         overwrite=overwrite,
@@ -155,7 +173,7 @@ def check_bundle_target(out_dir: str | Path, *, overwrite: bool,
 
 
 def _check_catalog(run_dir: Path, info: dict[str, Any], item_ids: np.ndarray,
-                   representations: np.ndarray) -> None:
+                   representations: np.ndarray, *, required: bool = False) -> None:
     """Refuse representations that are not those of the run's catalog (``catalog.json``).
 
     Without a catalog file the run records ``sha256_arrays(item_ids, representations)``;
@@ -175,6 +193,9 @@ def _check_catalog(run_dir: Path, info: dict[str, Any], item_ids: np.ndarray,
     source = info.get("source")
     if not sha:
         raise BundleError(f"{where}: missing field 'sha256'; cannot check the representations")
+    if not source and required:
+        raise BundleError(f"{where}: the run was trained on generated items, not a catalog "
+                          f"file; export it without --catalog")
     if not source:
         if sha256_arrays(item_ids, representations) != sha:
             raise BundleError(f"{run_dir}: item_ids.npy/representations.npy do not match "
@@ -184,7 +205,9 @@ def _check_catalog(run_dir: Path, info: dict[str, Any], item_ids: np.ndarray,
         return  # the catalog moved; the checkpoint's own representations were checked above
     from flair_rec.catalog import ItemCatalog, Normalizer
 
-    catalog = ItemCatalog.read(source, normalization="none")
+    catalog = ItemCatalog.read(source, normalization="none",
+                               embedding_cols=info.get("embedding_cols") or None,
+                               id_col=info.get("id_col") or None)
     if catalog.sha256 != sha:
         raise BundleError(f"{source}: catalog changed since training (sha256 {catalog.sha256[:12]}"
                           f" != {where.name} {str(sha)[:12]}); export needs the trained catalog")
@@ -210,6 +233,8 @@ def write_bundle(
     catalog_sha256: str = "",
     run: str = "",
     run_id: str = "",
+    item_keys: np.ndarray | None = None,
+    catalog_options: dict[str, Any] | None = None,
     index: Any = None,
     index_kind: str = "auto",
     index_params: dict[str, Any] | None = None,
@@ -222,7 +247,8 @@ def write_bundle(
 
     ``retrieval``: ``state (B,S) -> queries (B,q,D)``; ``selection``:
     ``state (B,S), items (B,n,D) -> scores (B,n)``; ``item_ids`` ``(N,)`` int64;
-    ``representations`` ``(N, D)`` float32. ``index`` is an optional prebuilt faiss
+    ``representations`` ``(N, D)`` float32; ``item_keys`` ``(N,)`` the string ids of a
+    string-id catalog (``item_keys.parquet``). ``index`` is an optional prebuilt faiss
     index whose ids are the item ids (else one of ``index_kind`` is built). ``overwrite``
     replaces an existing bundle only (never a ``protected`` folder or one containing it).
     """
@@ -237,6 +263,8 @@ def write_bundle(
                           f" expected (N,) and (N, D)")
     if len(np.unique(item_ids)) != len(item_ids):
         raise BundleError("item_ids: not unique")
+    if item_keys is not None and len(item_keys) != len(item_ids):
+        raise BundleError(f"item_keys: {len(item_keys)} keys for {len(item_ids)} items")
     num_items, dim = representations.shape
     if opset < 17:
         raise BundleError(f"opset {opset}: bundles need opset >= 17")
@@ -275,6 +303,10 @@ def write_bundle(
         faiss.write_index(index, str(tmp / INDEX_FILE))
         np.save(tmp / ITEM_IDS_FILE, item_ids)
         np.save(tmp / REPRESENTATIONS_FILE, representations)
+        id_files = [tmp / INDEX_FILE, tmp / ITEM_IDS_FILE]
+        if item_keys is not None:
+            write_item_keys(tmp / ITEM_KEYS_FILE, [str(key) for key in item_keys])
+            id_files.append(tmp / ITEM_KEYS_FILE)
         manifest = BundleManifest(
             format_version=BUNDLE_FORMAT_VERSION,
             agent=agent,
@@ -291,14 +323,16 @@ def write_bundle(
             run=run,
             exported_at=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
             policy_version=_files_digest(tmp / ACTOR_FILE, tmp / SELECTION_FILE),
-            index_version=_files_digest(tmp / INDEX_FILE, tmp / ITEM_IDS_FILE),
+            index_version=_files_digest(*id_files),
             representations_sha256=sha256_arrays(item_ids, representations),
-            files={name: sha256_file(tmp / name) for name in BUNDLE_FILES
-                   if name != MANIFEST_FILE},
+            files={name: sha256_file(tmp / name) for name in (*BUNDLE_FILES, ITEM_KEYS_FILE)
+                   if name != MANIFEST_FILE and (tmp / name).is_file()},
             index=index_info,
             run_id=run_id,
             parity_max_abs_diff=parity,
             flair_rec_version=__version__,
+            id_type="int64" if item_keys is None else "string",
+            catalog_options=dict(catalog_options or {}),
         )
         atomic_write_json(tmp / MANIFEST_FILE, manifest.to_dict())
         _replace_dir(tmp, out_dir)

@@ -52,12 +52,31 @@ DECISION_SCHEMA = pa.schema(
         pa.field("truncated", pa.bool_()),
         pa.field("epsilon", pa.float32()),
         pa.field("query_noise", pa.float32()),
+        # string-id catalogs: the catalog's own ids of slate_ids / candidate_ids (null else)
+        pa.field("slate_keys", pa.list_(pa.string())),
+        pa.field("candidate_keys", pa.list_(pa.string())),
+        # served decisions: the response's request_id and the client's optional ids
+        pa.field("request_id", pa.string()),
+        pa.field("user_id", pa.string()),
+        pa.field("session_id", pa.string()),
     ]
 )
 
 # Columns added after the first logs were written: a part without one reads it as null
 # (e.g. ``pscore_cascade``, so an older log still evaluates with every estimator but RIPS).
-OPTIONAL_COLUMNS: frozenset[str] = frozenset({"pscore_cascade"})
+OPTIONAL_COLUMNS: frozenset[str] = frozenset({"pscore_cascade", "slate_keys", "candidate_keys",
+                                              "request_id", "user_id", "session_id"})
+
+# The feedback log (``flair-rec serve --feedback-dir``): one row per feedback event on a
+# served slate, joined to the decision log by request_id (``flair_rec.feedback``).
+FEEDBACK_SCHEMA = pa.schema(
+    [
+        pa.field("request_id", pa.string()),
+        pa.field("timestamp", pa.timestamp("us")),
+        pa.field("reward", pa.float64()),
+        pa.field("clicks", pa.list_(pa.int8())),
+    ]
+)
 
 EPISODE_SCHEMA = pa.schema(
     [
@@ -199,26 +218,33 @@ def _batch_rows(columns: Mapping[str, Any]) -> int:
     raise LogError("decision log batch has no per-row column (only scalars); cannot tell its size")
 
 
-def decision_batch(columns: Mapping[str, Any]) -> pa.RecordBatch:
-    """Convert a columnar batch (column -> array / list / scalar) to a DECISION_SCHEMA batch.
+def decision_batch(columns: Mapping[str, Any], schema: pa.Schema | None = None
+                   ) -> pa.RecordBatch:
+    """Convert a columnar batch (column -> array / list / scalar) to a DECISION_SCHEMA batch
+    (or one of ``schema``, e.g. :data:`FEEDBACK_SCHEMA`).
 
     2-D numpy arrays become list columns through one flat buffer; scalars are broadcast;
     columns not given are null; ``timestamp`` accepts datetimes or seconds since the epoch.
     """
-    unknown = [name for name in columns if DECISION_SCHEMA.get_field_index(name) < 0]
+    schema = DECISION_SCHEMA if schema is None else schema
+    unknown = [name for name in columns if schema.get_field_index(name) < 0]
     if unknown:
         raise LogError(
-            f"decision log has no column {unknown[0]!r} "
-            f"(columns: {', '.join(DECISION_SCHEMA.names)})"
+            f"{_log_kind(schema)} log has no column {unknown[0]!r} "
+            f"(columns: {', '.join(schema.names)})"
         )
     rows = _batch_rows(columns)
     arrays = []
-    for field in DECISION_SCHEMA:
+    for field in schema:
         if field.name in columns:
             arrays.append(_to_array(field.name, columns[field.name], field, rows))
         else:
             arrays.append(pa.nulls(rows, type=field.type))
-    return pa.RecordBatch.from_arrays(arrays, schema=DECISION_SCHEMA)
+    return pa.RecordBatch.from_arrays(arrays, schema=schema)
+
+
+def _log_kind(schema: pa.Schema) -> str:
+    return "feedback" if schema.equals(FEEDBACK_SCHEMA) else "decision"
 
 
 # ---------------------------------------------------------------------------- writer
@@ -247,7 +273,9 @@ class DecisionLogWriter:
         row_group_size: int = 10_000,
         start_part: int | None = None,
         shared: bool = False,
+        schema: pa.Schema | None = None,
     ) -> None:
+        self.schema = DECISION_SCHEMA if schema is None else schema
         if rows_per_part < 1 or row_group_size < 1:
             raise LogError(
                 f"rows_per_part and row_group_size must be >= 1, got {rows_per_part} and "
@@ -297,17 +325,18 @@ class DecisionLogWriter:
         if self._closed:
             raise LogError(f"{self.directory}: decision log writer is closed")
         if isinstance(columns, pa.Table | pa.RecordBatch):
-            unknown = [n for n in columns.schema.names if DECISION_SCHEMA.get_field_index(n) < 0]
+            unknown = [n for n in columns.schema.names if self.schema.get_field_index(n) < 0]
             if unknown:
-                raise LogError(f"decision log has no column {unknown[0]!r}")
+                raise LogError(f"{_log_kind(self.schema)} log has no column {unknown[0]!r}")
         if isinstance(columns, pa.Table):
-            batch = conform(columns).combine_chunks().to_batches()
+            batch = conform(columns, schema=self.schema).combine_chunks().to_batches()
             batch = batch[0] if batch else None
         elif isinstance(columns, pa.RecordBatch):
-            batch = conform(pa.Table.from_batches([columns])).combine_chunks().to_batches()
+            batch = conform(pa.Table.from_batches([columns]),
+                            schema=self.schema).combine_chunks().to_batches()
             batch = batch[0] if batch else None
         else:
-            batch = decision_batch(columns)
+            batch = decision_batch(columns, self.schema)
         if batch is None or batch.num_rows == 0:
             return
         offset = 0
@@ -372,7 +401,7 @@ class DecisionLogWriter:
 
     # -- internal ---------------------------------------------------------------------------
     def _flush(self, rows: int) -> None:
-        table = pa.Table.from_batches(self._buffer, schema=DECISION_SCHEMA)
+        table = pa.Table.from_batches(self._buffer, schema=self.schema)
         if self._writer is None:
             if self.shared:
                 self._claim_index()
@@ -380,10 +409,11 @@ class DecisionLogWriter:
                 final = self.directory / part_name(self._next_index)
                 if final.exists():
                     raise LogError(f"{final}: part already exists; refusing to overwrite it")
-            self._writer = pq.ParquetWriter(
-                self.directory / _temp_name(self._next_index), DECISION_SCHEMA
-            )
         try:
+            if self._writer is None:
+                self._writer = pq.ParquetWriter(
+                    self.directory / _temp_name(self._next_index), self.schema
+                )
             self._writer.write_table(table.slice(0, rows), row_group_size=rows)
         except OSError as exc:
             final = self.directory / part_name(self._next_index)
@@ -426,17 +456,19 @@ def prune_parts(directory: str | os.PathLike, keep: Iterable[str]) -> None:
 # ---------------------------------------------------------------------------- readers
 
 
-def conform(table: pa.Table, names: Sequence[str] | None = None) -> pa.Table:
+def conform(table: pa.Table, names: Sequence[str] | None = None,
+            schema: pa.Schema | None = None) -> pa.Table:
     """``table`` with the columns ``names`` (default: all of DECISION_SCHEMA) in schema order and
     types; an :data:`OPTIONAL_COLUMNS` column it lacks is added as nulls (older parts)."""
-    names = list(DECISION_SCHEMA.names if names is None else names)
+    schema = DECISION_SCHEMA if schema is None else schema
+    names = list(schema.names if names is None else names)
     arrays, fields = [], []
     for name in names:
-        field = DECISION_SCHEMA.field(name)
+        field = schema.field(name)
         if table.schema.get_field_index(name) >= 0:
             column = table.column(name)
             arrays.append(column if column.type == field.type else column.cast(field.type))
-        elif name in OPTIONAL_COLUMNS:
+        elif name in OPTIONAL_COLUMNS and schema is DECISION_SCHEMA:
             arrays.append(pa.nulls(table.num_rows, type=field.type))
         else:
             raise LogError(f"decision log column {name!r} is missing")
@@ -454,35 +486,40 @@ def read_row_groups(path: str | os.PathLike, row_groups: Sequence[int],
     return conform(table, columns)
 
 
-def open_decisions(directory: str | os.PathLike) -> ds.Dataset:
-    """A pyarrow dataset over the visible parts; LogError if missing, empty or mismatched."""
+def open_decisions(directory: str | os.PathLike, schema: pa.Schema | None = None
+                   ) -> ds.Dataset:
+    """A pyarrow dataset over the visible parts; LogError if missing, empty or mismatched.
+
+    ``schema``: :data:`FEEDBACK_SCHEMA` opens a feedback log the same way."""
+    schema = DECISION_SCHEMA if schema is None else schema
+    kind = _log_kind(schema)
     directory = Path(directory)
     if not directory.exists():
-        raise LogError(f"{directory}: decision log directory does not exist")
+        raise LogError(f"{directory}: {kind} log directory does not exist")
     if not directory.is_dir():
-        raise LogError(f"{directory}: decision log is not a directory")
+        raise LogError(f"{directory}: {kind} log is not a directory")
     parts = list_parts(directory)
     if not parts:
-        raise LogError(f"{directory}: decision log has no part files (part-*.parquet)")
+        raise LogError(f"{directory}: {kind} log has no part files (part-*.parquet)")
     for name in parts:
         path = directory / name
         try:
-            schema = pq.read_schema(path)
+            found = pq.read_schema(path)
         except (pa.ArrowInvalid, OSError) as exc:
             raise LogError(f"{path}: not a readable Parquet file: {exc}".splitlines()[0]) from None
-        for field in DECISION_SCHEMA:
-            index = schema.get_field_index(field.name)
-            if index < 0 and field.name in OPTIONAL_COLUMNS:
+        for field in schema:
+            index = found.get_field_index(field.name)
+            if index < 0 and field.name in OPTIONAL_COLUMNS and schema is DECISION_SCHEMA:
                 continue
             if index < 0:
-                raise LogError(f"{path}: decision log column {field.name!r} is missing")
-            if schema.field(index).type != field.type:
+                raise LogError(f"{path}: {kind} log column {field.name!r} is missing")
+            if found.field(index).type != field.type:
                 raise LogError(
-                    f"{path}: decision log column {field.name!r} has type "
-                    f"{schema.field(index).type}, expected {field.type}"
+                    f"{path}: {kind} log column {field.name!r} has type "
+                    f"{found.field(index).type}, expected {field.type}"
                 )
     return ds.dataset(
-        [str(directory / name) for name in parts], schema=DECISION_SCHEMA, format="parquet"
+        [str(directory / name) for name in parts], schema=schema, format="parquet"
     )
 
 

@@ -78,10 +78,12 @@ class LoadedRun:
     representations: np.ndarray | None
     """``(N, D)`` float32 representations the agent retrieved over (discrete envs)."""
     catalog_info: dict[str, Any]
-    """``catalog.json``: source, sha256, normalizer, num_items, dim."""
+    """``catalog.json``: source, sha256, normalizer, num_items, dim, id_col, embedding_cols."""
     global_step: int
     """Env steps the checkpoint was taken at."""
     run_id: str
+    item_keys: np.ndarray | None = None
+    """``(N,)`` the string ids of a string-id catalog (``item_keys.parquet``), else None."""
 
 
 def load_run(run_dir: str | Path) -> LoadedRun:
@@ -109,9 +111,18 @@ def load_run(run_dir: str | Path) -> LoadedRun:
         info = read_catalog_info(run_dir / "catalog.json")
         item_ids = _load_npy(run_dir / "item_ids.npy")
         representations = _load_npy(run_dir / "representations.npy")
+    item_keys = None
+    from flair_rec.item_keys import ITEM_KEYS_FILE, read_item_keys
+
+    if info.get("string_ids") and (run_dir / ITEM_KEYS_FILE).is_file():
+        # older runs of string-id catalogs have no keys file: their logs hold dense ids only
+        item_keys = read_item_keys(run_dir / ITEM_KEYS_FILE,
+                                   len(item_ids) if item_ids is not None else 0,
+                                   CheckpointError)
     return LoadedRun(agent=agent, config=config, spec=spec, item_ids=item_ids,
                      representations=representations, catalog_info=info,
-                     global_step=int(ckpt["global_step"]), run_id=str(ckpt["run_id"]))
+                     global_step=int(ckpt["global_step"]), run_id=str(ckpt["run_id"]),
+                     item_keys=item_keys)
 
 
 def _read_checkpoint(path: Path) -> dict[str, Any]:
@@ -268,11 +279,18 @@ class Trainer:
         from flair_rec.replay import ReplayBuffer
 
         if config.catalog:  # the run records (and resumes on) the catalog by absolute path
-            config = dataclasses.replace(config, catalog=str(Path(config.catalog).resolve()))
+            # RecSim ignores env.num_items / env.dim (the generated catalog's size) when it
+            # simulates a catalog file: dropped, so config.toml never states a wrong size;
+            # the file's real size and dim are recorded in its [catalog] table
+            env_kwargs = {key: value for key, value in config.env_kwargs.items()
+                          if key not in ("num_items", "dim")}
+            config = dataclasses.replace(config, catalog=str(Path(config.catalog).resolve()),
+                                         env_kwargs=env_kwargs)
         self.config = config
         self.run_dir = Path(run_dir)
         self.show_progress = progress
         self.ckpt_path = self.run_dir / "checkpoint.pt"
+        self.catalog = self._read_catalog()  # reads only: before the run folder is touched
         saved = self._prepare_run_dir(resume)
         self.resuming = saved is not None
 
@@ -282,7 +300,6 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
 
-        self.catalog = self._read_catalog()
         if self.resuming:
             self._check_resume_catalog()
         self.env = make_envs(config, config.num_envs, config.seed, self.catalog)
@@ -296,6 +313,11 @@ class Trainer:
                                    self.spec.action_shape, self.spec.action_dtype,
                                    query_shape=getattr(self.agent, "query_shape", None))
         self.item_ids, self.index_version = self._write_catalog_files()
+        self.key_map = None  # string-id catalogs: the keys logged next to the int64 ids
+        if self.catalog is not None and self.catalog.string_ids is not None:
+            from flair_rec.item_keys import KeyMap
+
+            self.key_map = KeyMap(self.catalog.item_keys)
 
         n = config.num_envs
         self.global_step = 0
@@ -337,7 +359,10 @@ class Trainer:
     def _prepare_run_dir(self, resume: bool) -> dict[str, Any] | None:
         """Create RUN_DIR / check it for resume; returns the checkpoint when resuming."""
         config_path = self.run_dir / "config.toml"
-        text = dumps_toml(self.config.to_dict())
+        tables = self.config.to_dict()
+        if self.catalog is not None:
+            tables["catalog"] = self.catalog.record()
+        text = dumps_toml(tables)
         if resume and config_path.is_file():
             saved_config = config_from_dict(read_toml(config_path), str(config_path))
             if saved_config.catalog:
@@ -373,7 +398,9 @@ class Trainer:
             return None
         from flair_rec.catalog import ItemCatalog
 
-        return ItemCatalog.read(self.config.catalog)
+        return ItemCatalog.read(self.config.catalog,
+                                embedding_cols=self.config.embedding_cols or None,
+                                id_col=self.config.id_col)
 
     def _recorded_catalog_source(self) -> str | None:
         path = self.run_dir / "catalog.json"
@@ -408,7 +435,13 @@ class Trainer:
             info = {"source": str(Path(self.config.catalog).resolve()),
                     "sha256": self.catalog.sha256,
                     "normalizer": self.catalog.normalizer.to_dict(),
-                    "string_ids": self.catalog.string_ids is not None}
+                    "string_ids": self.catalog.string_ids is not None,
+                    **self.catalog.read_options}
+            if self.catalog.string_ids is not None:
+                from flair_rec.item_keys import ITEM_KEYS_FILE, write_item_keys
+
+                write_item_keys(self.run_dir / ITEM_KEYS_FILE, self.catalog.string_ids)
+                info["item_keys_file"] = ITEM_KEYS_FILE
         else:
             item_ids = np.arange(reps.shape[0], dtype=np.int64)
             info = {"source": None, "sha256": sha256_arrays(item_ids, reps),
@@ -498,8 +531,14 @@ class Trainer:
         }
         if self.spec.discrete:
             columns["slate_ids"] = item(actions)
+            if self.key_map is not None:  # actions are catalog positions
+                columns["slate_keys"] = self.key_map.lists(
+                    np.asarray(actions).reshape(len(valid), -1)[rows])
             if decision is not None and decision.candidate_ids is not None:
                 columns["candidate_ids"] = item(decision.candidate_ids)
+                if self.key_map is not None:
+                    columns["candidate_keys"] = self.key_map.lists(
+                        np.asarray(decision.candidate_ids).reshape(len(valid), -1)[rows])
                 columns["candidate_scores"] = np.asarray(decision.candidate_scores,
                                                          dtype=np.float32)[rows]
             if slate_pscore is not None:

@@ -34,6 +34,8 @@ from flair_rec.pipelines.commands import run_flair_rec, set_args
 from flair_rec.utils import atomic_path, atomic_write_json, sha256_file
 
 STEPS = ("catalog", "validate", "index", "train", "export", "collect", "evaluate")
+CATALOG_OPTIONS = "catalog_options"  # [catalog] id_col / embedding_cols, given to its readers
+READS_CATALOG_FILE = ("validate", "index", "train")
 DIGEST_FILE = "step.json"
 STARTED_FILE = "started.json"
 CATALOG_FILE = "items.parquet"
@@ -85,8 +87,21 @@ def _copy_catalog(source: Path, out: Path) -> None:
         shutil.copyfile(source, tmp)
 
 
+def _catalog_options(settings: dict[str, Any]) -> list[str]:
+    """``--id-col`` / ``--embedding-cols`` of a user catalog ([catalog] id_col,
+    embedding_cols), passed to every step that reads the catalog file."""
+    options = settings.get(CATALOG_OPTIONS, {})
+    args = []
+    if "id_col" in options:
+        args += ["--id-col", str(options["id_col"])]
+    if "embedding_cols" in options:
+        cols = options["embedding_cols"]
+        args += ["--embedding-cols", cols if isinstance(cols, str) else ",".join(cols)]
+    return args
+
+
 def _validate_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
-    return ["catalog", "validate", str(_catalog_file(dirs))]
+    return ["catalog", "validate", str(_catalog_file(dirs)), *_catalog_options(settings)]
 
 
 def _index_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
@@ -98,6 +113,7 @@ def _index_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
         str(dirs["index"]),
         "--kind",
         str(settings.get("kind", "auto")),
+        *_catalog_options(settings),
     ]
 
 
@@ -115,6 +131,7 @@ def _train_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
         "--out",
         str(dirs["train"]),
         "--no-progress",
+        *_catalog_options(settings),
     ]
     return args + set_args(settings.get("set", {}))
 
@@ -196,7 +213,8 @@ class PipelineResult:
 
 SCHEMA: dict[str, dict[str, Any]] = {
     "pipeline": {"name": str, "threads": int},
-    "catalog": {"path": str, "items": int, "dim": int, "seed": int},
+    "catalog": {"path": str, "items": int, "dim": int, "seed": int, "id_col": str,
+                "embedding_cols": (list, str)},
     "validate": {},
     "index": {"kind": str},
     "train": {"agent": str, "steps": int, "seed": int, "set": dict},
@@ -223,6 +241,12 @@ def load_pipeline_config(path: Path) -> dict[str, Any]:
         value = config.get(section, {}).get(key)
         if value is not None and value < low:
             raise ConfigError(f"{path}: {section}.{key} = {value}: must be >= {low}")
+    catalog = config.get("catalog", {})
+    for key in ("id_col", "embedding_cols"):
+        if key in catalog and "path" not in catalog:
+            raise ConfigError(f"{path}: catalog.{key} = {catalog[key]!r}: describes a catalog "
+                              f"file; give catalog.path too (a synthesised catalog has "
+                              f"item_id and embedding)")
     epsilon = config.get("collect", {}).get("epsilon")
     if epsilon is not None and not 0.0 <= epsilon <= 1.0:
         raise ConfigError(f"{path}: collect.epsilon = {epsilon}: must be in [0, 1]")
@@ -280,8 +304,12 @@ def run_pipeline(
     digests: dict[str, str] = {}
     forced = False
     result = PipelineResult(out_dir)
+    catalog_options = {key: value for key, value in config.get("catalog", {}).items()
+                       if key in ("id_col", "embedding_cols")}
     for step in PIPELINE:
         settings = dict(config.get(step.name, {}))
+        if step.name in READS_CATALOG_FILE and catalog_options:
+            settings[CATALOG_OPTIONS] = catalog_options
         digest = _digest(step, settings, [digests[name] for name in step.inputs])
         digests[step.name] = digest
         step_dir = dirs[step.name]

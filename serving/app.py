@@ -28,8 +28,11 @@ response and in the log.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 import os
+import re
+import secrets
 import sys
 import threading
 import time
@@ -59,10 +62,18 @@ BODY_TIMEOUT_S = 10.0
 LOG_FLUSH_SECONDS = 1.0
 LOG_PART_ROWS = 10_000
 
+MAX_FEEDBACK = 1024
+"""Most feedback events in one ``POST /v1/feedback``."""
+MAX_ID_LENGTH = 256
+"""Longest ``user_id`` / ``session_id`` / ``request_id`` / string item id accepted."""
+
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-# exact int64 ids: strict (no floats, which hold ids exactly only up to 2^53)
+# exact int64 ids: strict (no floats, which hold ids exactly only up to 2^53); a string-id
+# catalog's ids are strings
 ItemId = Annotated[int, Field(strict=True, ge=-(2**63), le=2**63 - 1)]
-ExcludeList = Annotated[list[ItemId], Field(max_length=MAX_EXCLUDE)]
+ItemKey = Annotated[str, Field(min_length=1, max_length=MAX_ID_LENGTH)]
+ExcludeList = Annotated[list[ItemId | ItemKey], Field(max_length=MAX_EXCLUDE)]
+ClientId = Annotated[str, Field(min_length=1, max_length=MAX_ID_LENGTH)]
 
 
 class RecommendRequest(BaseModel):
@@ -78,23 +89,57 @@ class RecommendRequest(BaseModel):
     m: int | None = Field(default=None, ge=1, description="Slate size (1..k; default: the "
                                                          "bundle's m).")
     exclude: ExcludeList | list[ExcludeList] | None = Field(
-        default=None, description="Item ids (integers) not to recommend: one list for "
-                                  "`state`, or one list per row of `states` (or one list for "
-                                  f"every row); at most {MAX_EXCLUDE} per list.")
+        default=None, description="Item ids not to recommend (integers, or strings for a "
+                                  "catalog with string ids): one list for `state`, or one "
+                                  "list per row of `states` (or one list for every row); at "
+                                  f"most {MAX_EXCLUDE} per list.")
+    user_id: ClientId | None = Field(default=None, description="The client's user id; logged "
+                                                               "with the decision.")
+    session_id: ClientId | None = Field(default=None, description="The client's session id; "
+                                                                  "logged with the decision.")
 
 
 class RecommendResponse(BaseModel):
     """The slate(s); lists of lists when the request had ``states``."""
 
-    items: list[int] | list[list[int]]
+    request_id: str | list[str]
+    """The id of each slate, to send its feedback with (``POST /v1/feedback``)."""
+    items: list[int | str] | list[list[int | str]]
+    """The catalog's item ids (strings for a catalog with string ids)."""
     scores: list[float | None] | list[list[float | None]]
     """Selection Q of each slate item; null where the network gave no finite score."""
-    candidates: list[int] | list[list[int]]
+    candidates: list[int | str] | list[list[int | str]]
     candidate_scores: list[float | None] | list[list[float | None]]
     slate_pscore: float | list[float]
     pscore_item_position: list[float] | list[list[float]]
     model_version: str
     index_version: str
+
+
+class Feedback(BaseModel):
+    """The user's response to one served slate."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    request_id: ClientId = Field(description="The slate's `request_id` from /v1/recommend.")
+    clicks: list[Annotated[int, Field(strict=True, ge=0, le=1)]] | None = Field(
+        default=None, description="0/1 per slate position, in slate order.", max_length=1024)
+    reward: FiniteFloat | None = Field(default=None, description="The decision's reward "
+                                                                 "(default: the number of "
+                                                                 "clicks).")
+
+
+class FeedbackRequest(BaseModel):
+    """One feedback event (the fields of :class:`Feedback`) or a batch (``feedback``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    request_id: ClientId | None = None
+    clicks: list[Annotated[int, Field(strict=True, ge=0, le=1)]] | None = Field(
+        default=None, max_length=1024)
+    reward: FiniteFloat | None = None
+    feedback: list[Feedback] | None = Field(default=None, max_length=MAX_FEEDBACK,
+                                            description="A batch of feedback events.")
 
 
 class _DecisionLog:
@@ -104,15 +149,20 @@ class _DecisionLog:
     ``add`` never raises: rows that cannot be written are dropped and counted.
     """
 
-    def __init__(self, directory: Path, *, run_id: str, policy_version: str, index_version: str,
-                 epsilon: float, flush_seconds: float = LOG_FLUSH_SECONDS,
-                 part_rows: int = LOG_PART_ROWS) -> None:
-        from flair_rec.logs import DecisionLogWriter
+    kind = "decision"
+
+    def __init__(self, directory: Path, *, run_id: str = "", policy_version: str = "",
+                 index_version: str = "", epsilon: float = 0.0,
+                 flush_seconds: float = LOG_FLUSH_SECONDS, part_rows: int = LOG_PART_ROWS,
+                 key_lists: Any = None) -> None:
+        from flair_rec.logs import FEEDBACK_SCHEMA, DecisionLogWriter
 
         # shared: with --workers N every worker process appends parts to the same folder
         self.directory = directory
-        self.writer = DecisionLogWriter(directory, shared=True, rows_per_part=part_rows,
-                                        row_group_size=part_rows)
+        self.writer = DecisionLogWriter(
+            directory, shared=True, rows_per_part=part_rows, row_group_size=part_rows,
+            schema=FEEDBACK_SCHEMA if self.kind == "feedback" else None)
+        self.key_lists = key_lists  # ids -> list<string> of a string-id catalog (or None)
         # request ids unique across workers: process id x 2^32 + request number in the process
         self.request_base = os.getpid() << 32
         self.provenance = (run_id, policy_version, index_version)
@@ -132,20 +182,22 @@ class _DecisionLog:
         self._thread = threading.Thread(target=self._run, name="decision-log", daemon=True)
         self._thread.start()
 
-    def add(self, states: np.ndarray, rec: Recommendation) -> None:
+    def add(self, states: np.ndarray, rec: Recommendation, request_ids: list[str],
+            user_id: str | None = None, session_id: str | None = None) -> None:
         now = time.time()  # seconds since the epoch (the log converts to timestamp[us])
         try:
             with self.lock:
                 self.requests += 1
-                request_id = self.request_base + self.requests
+                request_number = self.request_base + self.requests
                 for b in range(len(rec)):
                     valid = rec.candidate_ids[b] >= 0
-                    self.rows.append((now, request_id, b, states[b],
+                    self.rows.append((now, request_number, b, states[b],
                                       rec.candidate_ids[b][valid],
                                       _nullable(rec.candidate_scores[b][valid]), rec.item_ids[b],
                                       float(rec.slate_pscore[b]), rec.pscore_item_position[b],
                                       None if rec.pscore_cascade is None
-                                      else rec.pscore_cascade[b]))
+                                      else rec.pscore_cascade[b],
+                                      request_ids[b], user_id, session_id))
                 if len(self.rows) >= self.part_rows:
                     self._wake.set()
         except Exception as exc:  # noqa: BLE001 - logging never fails a request
@@ -187,7 +239,7 @@ class _DecisionLog:
         now = time.monotonic()
         if now - self._last_report >= self.flush_seconds:  # once per interval
             self._last_report = now
-            print(f"flair-rec serve: decision log {self.directory}: {message}; dropped "
+            print(f"flair-rec serve: {self.kind} log {self.directory}: {message}; dropped "
                   f"{self.rows_dropped} rows so far (serving goes on)", file=sys.stderr,
                   flush=True)
 
@@ -195,7 +247,15 @@ class _DecisionLog:
         n = len(rows)
         run_id, policy_version, index_version = self.provenance
         columns = list(zip(*rows, strict=True))
+        keys = {}
+        if self.key_lists is not None:  # string-id catalog: its ids next to the int64 ones
+            keys = {"slate_keys": self.key_lists(columns[6]),
+                    "candidate_keys": self.key_lists(columns[4])}
         return {
+            **keys,
+            "request_id": list(columns[10]),
+            "user_id": list(columns[11]),
+            "session_id": list(columns[12]),
             "run_id": [run_id] * n,
             "policy_version": [policy_version] * n,
             "index_version": [index_version] * n,
@@ -224,6 +284,29 @@ class _DecisionLog:
                 self.writer.close()
             except Exception as exc:  # noqa: BLE001 - shutting down: report, do not raise
                 self._failed(exc, self.writer.abort_part())
+
+
+class _FeedbackLog(_DecisionLog):
+    """The feedback log (``--feedback-dir``): the same buffering, parts and counters."""
+
+    kind = "feedback"
+
+    def add_feedback(self, events: list[Feedback]) -> None:
+        now = time.time()
+        try:
+            with self.lock:
+                for event in events:
+                    self.rows.append((now, event.request_id, event.reward, event.clicks))
+                if len(self.rows) >= self.part_rows:
+                    self._wake.set()
+        except Exception as exc:  # noqa: BLE001 - logging never fails a request
+            self._failed(exc, len(events))
+
+    def _columns(self, rows: list[tuple]) -> dict[str, Any]:
+        columns = list(zip(*rows, strict=True))
+        return {"timestamp": np.asarray(columns[0], dtype=np.float64),
+                "request_id": list(columns[1]), "reward": list(columns[2]),
+                "clicks": list(columns[3])}
 
 
 def _nullable(scores: np.ndarray) -> list:
@@ -317,8 +400,10 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
                epsilon: float = 0.0, explore_pool: str = "catalog", seed: int | None = None,
                max_body_bytes: int = MAX_BODY_BYTES, faiss_threads: int | None = None,
                body_timeout: float = BODY_TIMEOUT_S,
-               log_flush_seconds: float = LOG_FLUSH_SECONDS) -> FastAPI:
-    """The FastAPI app serving ``bundle_dir``; decisions logged to ``log_dir`` if given.
+               log_flush_seconds: float = LOG_FLUSH_SECONDS,
+               feedback_dir: str | Path | None = None) -> FastAPI:
+    """The FastAPI app serving ``bundle_dir``; decisions logged to ``log_dir`` if given,
+    feedback (``POST /v1/feedback``) to ``feedback_dir`` if given.
 
     ``epsilon`` > 0 serves ε-mixing slates (pool ``explore_pool``) drawn from an
     RNG seeded by ``seed``; their exact propensities are returned and logged.
@@ -331,14 +416,23 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
             raise UsageError(f"{name} {value}: must be a positive number of seconds")
     recommender = Recommender(bundle_dir, explore_pool=explore_pool, faiss_threads=faiss_threads)
     manifest = recommender.manifest
-    if log_dir is not None:
-        # Fail here, before the server binds its port, not in the lifespan start-up (where
-        # uvicorn would print a traceback): opening a writer creates and checks the folder.
-        from flair_rec.logs import DecisionLogWriter
+    if log_dir is not None and feedback_dir is not None and (
+            Path(log_dir).resolve() == Path(feedback_dir).resolve()):
+        raise UsageError(f"--feedback-dir {feedback_dir}: must not be the --log-dir (a log "
+                         f"folder holds one log)")
+    from flair_rec.logs import FEEDBACK_SCHEMA, DecisionLogWriter
 
+    # Fail here, before the server binds its port, not in the lifespan start-up (where
+    # uvicorn would print a traceback): opening a writer creates and checks the folder.
+    if log_dir is not None:
         DecisionLogWriter(log_dir).close()
+    if feedback_dir is not None:
+        DecisionLogWriter(feedback_dir, schema=FEEDBACK_SCHEMA).close()
     rng = np.random.default_rng(seed)
-    state: dict[str, Any] = {"log": None}
+    state: dict[str, Any] = {"log": None, "feedback": None, "ready": False}
+    # request ids: a random token per worker process + the slate's number in the process
+    token = secrets.token_hex(8)
+    counter = itertools.count(1)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI):
@@ -346,13 +440,20 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
             state["log"] = _DecisionLog(Path(log_dir), run_id=manifest.run_id,
                                         policy_version=manifest.policy_version,
                                         index_version=manifest.index_version, epsilon=epsilon,
-                                        flush_seconds=log_flush_seconds)
+                                        flush_seconds=log_flush_seconds,
+                                        key_lists=recommender.key_lists
+                                        if recommender.item_keys is not None else None)
+        if feedback_dir is not None:
+            state["feedback"] = _FeedbackLog(Path(feedback_dir), flush_seconds=log_flush_seconds)
+        state["ready"] = True
         try:
             yield
         finally:
-            if state["log"] is not None:
-                state["log"].close()
-                state["log"] = None
+            state["ready"] = False
+            for name in ("log", "feedback"):
+                if state[name] is not None:
+                    state[name].close()
+                    state[name] = None
 
     app = FastAPI(title="flair-rec", version=__version__, lifespan=lifespan,
                   description="FLAIR slates from a model bundle (retrieval actor + ANN index + "
@@ -381,6 +482,8 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         body: dict[str, Any] = {"status": "ok", "model_version": manifest.policy_version}
         if state["log"] is not None:
             body["decision_log"] = state["log"].stats()
+        if state["feedback"] is not None:
+            body["feedback_log"] = state["feedback"].stats()
         return body
 
     @app.get("/v1/metadata")
@@ -407,6 +510,7 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         if m > recommender.k:
             raise UsageError(f"m={m} is larger than the bundle's k={recommender.k}")
         exclude = request.exclude
+        _check_id_kinds(exclude, string_ids=recommender.item_keys is not None)
         if exclude is not None and not batched and exclude and isinstance(exclude[0], list):
             if len(exclude) != 1:
                 raise UsageError("'exclude' for one 'state' must be one list of item ids")
@@ -425,26 +529,86 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
                              f"excluded)); the limit is {MAX_NEIGHBOURS}: send fewer states "
                              f"or exclusions per request")
         rec = recommender.recommend(states, m, exclude, epsilon=epsilon, rng=rng)
+        request_ids = [f"{token}-{next(counter)}" for _ in range(len(rec))]
         if state["log"] is not None:
-            state["log"].add(states, rec)
+            state["log"].add(states, rec, request_ids, request.user_id, request.session_id)
         # Serialised here (pydantic-core's JSON encoder): FastAPI would otherwise re-validate
         # the body against RecommendResponse, which documents it in the OpenAPI schema.
-        return Response(to_json(_response(rec, batched, manifest.policy_version,
-                                          manifest.index_version)),
+        return Response(to_json(_response(recommender, rec, batched, request_ids,
+                                          manifest.policy_version, manifest.index_version)),
                         media_type="application/json")
+
+    @app.post("/v1/feedback")
+    async def feedback(request: FeedbackRequest) -> dict[str, Any]:
+        """The user's response to served slates: ``{request_id, clicks | reward}``, or a batch
+        ``{"feedback": [...]}``; appended to the feedback log (``--feedback-dir``)."""
+        single = request.request_id is not None or request.clicks is not None or (
+            request.reward is not None)
+        if single == (request.feedback is not None):
+            raise UsageError("give either one event (request_id with clicks and/or reward) "
+                             "or 'feedback', a list of events")
+        if single:
+            if request.request_id is None:
+                raise UsageError("request_id: Field required")
+            events = [Feedback(request_id=request.request_id, clicks=request.clicks,
+                               reward=request.reward)]
+        else:
+            events = request.feedback
+            if not events:
+                raise UsageError("'feedback' is empty")
+        for i, event in enumerate(events):
+            where = "" if single else f"feedback.{i}."
+            if event.clicks is None and event.reward is None:
+                raise UsageError(f"{where}request_id {event.request_id!r}: give clicks or "
+                                 f"reward"[:300])
+            if event.clicks is not None and not 1 <= len(event.clicks) <= recommender.k:
+                raise UsageError(f"{where}clicks: {len(event.clicks)} values; a slate has "
+                                 f"1..{recommender.k} positions")
+            if not _REQUEST_ID.fullmatch(event.request_id):
+                raise UsageError(f"{where}request_id {event.request_id!r} is not a request id "
+                                 f"of this server (they look like "
+                                 f"'{token}-1')"[:300])
+        if state["feedback"] is None:
+            return JSONResponse(status_code=404, content={
+                "detail": "this server does not log feedback (start it with --feedback-dir "
+                          "DIR)"})
+        state["feedback"].add_feedback(events)
+        return {"accepted": len(events)}
 
     app.add_middleware(_BodyLimit, max_bytes=max_body_bytes, timeout=body_timeout)
     return app
 
 
-def _response(rec: Recommendation, batched: bool, model_version: str,
-              index_version: str) -> dict[str, Any]:
+_REQUEST_ID = re.compile(r"[0-9a-f]{16}-[1-9][0-9]{0,18}")
+
+
+def _check_id_kinds(exclude: Any, *, string_ids: bool) -> None:
+    """422 for ``exclude`` ids of the other kind than the catalog's (ints vs strings)."""
+    if not exclude:
+        return
+    nested = isinstance(exclude[0], list)
+    for i, row in enumerate(exclude if nested else [exclude]):
+        for item in row:
+            if isinstance(item, str) != string_ids:
+                where = f"exclude.{i}" if nested else "exclude"
+                kind = "strings" if string_ids else "integers"
+                raise UsageError(f"{where}: {item!r} is not an item id of this catalog (its "
+                                 f"ids are {kind})"[:300])
+
+
+def _response(recommender: Recommender, rec: Recommendation, batched: bool,
+              request_ids: list[str], model_version: str, index_version: str) -> dict[str, Any]:
     valid = rec.candidate_ids >= 0
-    candidates = [row[ok].tolist() for row, ok in zip(rec.candidate_ids, valid, strict=True)]
+    if recommender.item_keys is None:
+        candidates = [row[ok].tolist() for row, ok in zip(rec.candidate_ids, valid, strict=True)]
+    else:
+        candidates = [recommender.public_ids(row[ok])
+                      for row, ok in zip(rec.candidate_ids, valid, strict=True)]
     candidate_scores = [_nullable(row[ok].astype(np.float64))
                         for row, ok in zip(rec.candidate_scores, valid, strict=True)]
     out = {
-        "items": rec.item_ids.tolist(),
+        "request_id": request_ids,
+        "items": recommender.public_ids(rec.item_ids),
         "scores": [_nullable(row) for row in rec.scores.astype(np.float64)],
         "candidates": candidates,
         "candidate_scores": candidate_scores,
@@ -454,8 +618,8 @@ def _response(rec: Recommendation, batched: bool, model_version: str,
         "index_version": index_version,
     }
     if not batched:
-        for key in ("items", "scores", "candidates", "candidate_scores", "slate_pscore",
-                    "pscore_item_position"):
+        for key in ("request_id", "items", "scores", "candidates", "candidate_scores",
+                    "slate_pscore", "pscore_item_position"):
             out[key] = out[key][0]
     return out
 

@@ -6,6 +6,7 @@ A bundle holds everything a serving host needs, and nothing that needs torch::
     BUNDLE/selection.onnx       state (B,S), items (B,n,D) -> scores (B,n)
     BUNDLE/index.faiss          ANN index over the representations; faiss ids = item ids
     BUNDLE/item_ids.npy         (N,) int64, row p of representations.npy is item_ids[p]
+    BUNDLE/item_keys.parquet    string-id catalogs only: the string id of each item_ids[p]
     BUNDLE/representations.npy  (N, D) float32, what the selection network scores
     BUNDLE/manifest.json        :class:`BundleManifest`
 
@@ -24,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from flair_rec.errors import BundleError
+from flair_rec.item_keys import ITEM_KEYS_FILE, KeyMap, read_item_keys
 
 BUNDLE_FORMAT_VERSION = 1
 ACTOR_FILE = "actor.onnx"
@@ -92,6 +94,12 @@ class BundleManifest:
     """Largest |onnxruntime - torch| measured at export over random states."""
     flair_rec_version: str = ""
     """Version of flair-rec that wrote the bundle."""
+    catalog_options: dict[str, Any] = field(default_factory=dict)
+    """How the training catalog file is read: ``id_col`` and ``embedding_cols`` (what
+    ``flair-rec collect --catalog`` uses unless told otherwise)."""
+    id_type: str = "int64"
+    """The catalog's ids: ``int64`` (``item_ids.npy`` are the ids) or ``string`` (the ids
+    are the strings of ``item_keys.parquet``; ``item_ids.npy`` holds their dense ids)."""
 
     def to_dict(self) -> dict[str, Any]:
         """The manifest as written to ``manifest.json``."""
@@ -131,8 +139,12 @@ class BundleManifest:
                                   f"got {value!r}"[:300])
             if f.type == "float" and not math.isfinite(value):
                 raise BundleError(f"{source}: field '{f.name}' must be finite, got {value!r}")
+        if data.get("id_type", "int64") not in ("int64", "string"):
+            raise BundleError(f"{source}: field 'id_type' must be 'int64' or 'string', got "
+                              f"{data['id_type']!r}"[:300])
         for name, digest in data.get("files", {}).items():
-            if name not in BUNDLE_FILES or name == MANIFEST_FILE or not isinstance(digest, str):
+            if (name not in (*BUNDLE_FILES, ITEM_KEYS_FILE) or name == MANIFEST_FILE
+                    or not isinstance(digest, str)):
                 raise BundleError(f"{source}: field 'files' entry {name!r}: {digest!r} is not "
                                   f"the sha256 of a bundle file"[:300])
         return cls(**{name: value for name, value in data.items() if name in known})
@@ -163,6 +175,7 @@ class Bundle:
     item_ids: np.ndarray  # (N,) int64
     representations: np.ndarray  # (N, D) float32
     index: Any  # faiss.Index; search returns item ids
+    item_keys: KeyMap | None = None  # string-id catalogs: position <-> string id
 
     @property
     def actor_path(self) -> Path:
@@ -198,6 +211,12 @@ def load_bundle(bundle_dir: str | Path, *, verify_hash: bool = True) -> Bundle:
                           f"got {representations.shape} {representations.dtype}")
     if len(np.unique(item_ids)) != n:
         raise BundleError(f"{bundle_dir / ITEM_IDS_FILE}: item ids are not unique")
+    item_keys = None
+    if manifest.id_type == "string":
+        if not (bundle_dir / ITEM_KEYS_FILE).is_file():
+            raise BundleError(f"{bundle_dir}: missing {ITEM_KEYS_FILE} (manifest id_type is "
+                              f"'string'); re-export the bundle")
+        item_keys = KeyMap(read_item_keys(bundle_dir / ITEM_KEYS_FILE, n, BundleError))
     if verify_hash:
         _verify_files(bundle_dir, manifest)
     if verify_hash and manifest.representations_sha256:
@@ -215,7 +234,7 @@ def load_bundle(bundle_dir: str | Path, *, verify_hash: bool = True) -> Bundle:
         raise BundleError(f"{bundle_dir / INDEX_FILE}: holds {index.ntotal} vectors of dimension "
                           f"{index.d}, manifest says {n} of dimension {d}")
     return Bundle(directory=bundle_dir, manifest=manifest, item_ids=item_ids,
-                  representations=representations, index=index)
+                  representations=representations, index=index, item_keys=item_keys)
 
 
 def _verify_files(bundle_dir: Path, manifest: BundleManifest) -> None:
@@ -224,7 +243,8 @@ def _verify_files(bundle_dir: Path, manifest: BundleManifest) -> None:
 
     where = bundle_dir / MANIFEST_FILE
     if manifest.files:
-        for name in BUNDLE_FILES:
+        names = BUNDLE_FILES + ((ITEM_KEYS_FILE,) if manifest.id_type == "string" else ())
+        for name in names:
             if name == MANIFEST_FILE:
                 continue
             want = manifest.files.get(name)

@@ -38,7 +38,10 @@ keep it as ``-inf`` / NaN, and the HTTP app, the decision log and the CLI write 
 as null (JSON and Parquet never get a non-finite number).
 
 Item ids stay int64 end to end: ``exclude`` is parsed as integers (never through
-float64, which cannot tell ids apart above 2^53).
+float64, which cannot tell ids apart above 2^53). A bundle of a string-id catalog
+(``manifest.id_type == "string"``) works on its dense int64 ids internally;
+``exclude`` also takes its string ids, and :meth:`Recommender.public_ids` turns
+result ids back into the catalog's strings (what the HTTP app and the CLI show).
 
 Never imports torch (tested in a process where ``import torch`` fails).
 """
@@ -132,6 +135,7 @@ class Recommender:
         self.num_items = m.num_items
         self.neighbours_per_query = m.neighbours_per_query
         self.item_ids = self.bundle.item_ids  # (N,) int64
+        self.item_keys = self.bundle.item_keys  # KeyMap of a string-id catalog, else None
         self.representations = self.bundle.representations  # (N, D) float32
         self.index = self.bundle.index
         ef = ef_search if ef_search is not None else self.manifest.index.get("efSearch")
@@ -287,8 +291,26 @@ class Recommender:
             raise UsageError(f"states row {row} has NaN or infinite values")
         return np.ascontiguousarray(array)
 
-    @staticmethod
-    def _check_exclude(exclude, batch: int) -> list[np.ndarray] | None:
+    def public_ids(self, item_ids: np.ndarray) -> list:
+        """Item ids (any shape, ``-1`` = none) as the catalog's own ids, nested lists:
+        ints, or the strings of a string-id catalog; ``-1`` becomes None for strings."""
+        ids = np.asarray(item_ids, dtype=np.int64)
+        if self.item_keys is None:
+            return ids.tolist()
+        valid = ids >= 0
+        positions = np.where(valid, self.positions(np.where(valid, ids, self.item_ids[0])), -1)
+        keys = np.where(valid, self.item_keys.keys[np.maximum(positions, 0)], None)
+        return keys.tolist()
+
+    def key_lists(self, rows: list[np.ndarray]):
+        """Rows of item ids -> a pyarrow list<string> of their string ids (a decision log's
+        ``slate_keys`` / ``candidate_keys``); None for an int64-id catalog."""
+        if self.item_keys is None:
+            return None
+        return self.item_keys.ragged_lists([self.positions(np.asarray(row, dtype=np.int64))
+                                            for row in rows])
+
+    def _check_exclude(self, exclude, batch: int) -> list[np.ndarray] | None:
         if exclude is None:
             return None
         rows = list(exclude) if not isinstance(exclude, np.ndarray) else exclude
@@ -299,7 +321,20 @@ class Recommender:
             rows = [rows] * batch
         if len(rows) != batch:
             raise UsageError(f"exclude has {len(rows)} rows, states have {batch}")
-        return [np.unique(_int64_ids(row, i)) for i, row in enumerate(rows)]
+        return [np.unique(self._exclude_ids(row, i)) for i, row in enumerate(rows)]
+
+    def _exclude_ids(self, row, i: int) -> np.ndarray:
+        """One ``exclude`` row as int64 ids: integers, or a string-id catalog's strings."""
+        items = row.tolist() if isinstance(row, np.ndarray) else list(row)
+        strings = [item for item in items if isinstance(item, str)]
+        if not strings:
+            return _int64_ids(row, i)
+        if self.item_keys is None:
+            raise UsageError(f"exclude row {i}: {strings[0]!r} is not an item id (this "
+                             f"catalog's ids are integers)"[:300])
+        if len(strings) != len(items):
+            raise UsageError(f"exclude row {i} mixes string and integer item ids")
+        return self.item_ids[self.item_keys.positions(strings, what=f"exclude row {i}: item")]
 
     def _candidates(self, neighbour_ids: np.ndarray, excluded: list[np.ndarray] | None,
                     m: int) -> np.ndarray:

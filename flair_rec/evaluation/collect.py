@@ -51,6 +51,8 @@ class CollectConfig:
     """Decisions per Parquet part file."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     """Further RecSim keyword arguments (e.g. ``choice_model``)."""
+    catalog_options: dict[str, Any] = field(default_factory=dict)
+    """How ``catalog`` is read: ``id_col``, ``embedding_cols`` (``ItemCatalog.read``)."""
 
 
 @dataclass
@@ -80,8 +82,18 @@ def make_env(config: CollectConfig, num_envs: int):
     kwargs = dict(config.env_kwargs)
     kwargs.update(slate_size=config.m, freeze_interests=config.freeze_interests)
     if config.catalog is not None:
-        kwargs["catalog_path"] = str(config.catalog)
+        kwargs["catalog"] = read_catalog(config.catalog, config.catalog_options,
+                                         kwargs.pop("normalization", "minmax"))
     return RecSimVectorEnv(num_envs=num_envs, **kwargs)
+
+
+def read_catalog(path: str | Path, options: dict[str, Any], normalization: str = "minmax"):
+    """The simulator's ``ItemCatalog``, read as the policy's catalog was (``options``)."""
+    from flair_rec.catalog import ItemCatalog
+
+    return ItemCatalog.read(path, normalization=normalization,
+                            embedding_cols=options.get("embedding_cols") or None,
+                            id_col=options.get("id_col") or None)
 
 
 def simulator_of_run(policy: TargetPolicy, catalog: str | None) -> tuple[str | None, dict]:
@@ -138,6 +150,7 @@ def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig) ->
     _check(policy, env, config)
     rng = np.random.default_rng([config.seed, 1])
     item_ids = policy.item_ids
+    keys = policy.item_keys  # KeyMap of a string-id catalog: its ids logged next to ours
     manifest = getattr(policy, "manifest", {}) or {}
     provenance = {
         "run_id": str(manifest.get("run_id") or manifest.get("run") or policy.name),
@@ -167,7 +180,11 @@ def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig) ->
             rows = np.flatnonzero(logged)
             if rows.size:
                 cand = cands.candidate_pos[rows]
+                key_columns = {} if keys is None else {
+                    "slate_keys": keys.lists(sample.slate[rows]),
+                    "candidate_keys": keys.lists(cand)}
                 writer.write({
+                    **key_columns,
                     **provenance,
                     "episode_id": slot_episode[rows],
                     "step": slot_step[rows],

@@ -592,7 +592,8 @@ class EstimatePlan:
     cascade_model: CascadeRewardModel | None = None
 
     def columns(self) -> list[str]:
-        return ["state", "slate_ids", "reward", "clicks", *self.needs.propensity_columns()]
+        return ["state", "slate_ids", "slate_keys", "reward", "clicks",
+                *self.needs.propensity_columns()]
 
 
 def estimate_shard(stream: Stream, target: TargetPolicy, plan: EstimatePlan) -> EstimateState:
@@ -650,6 +651,8 @@ def _estimate_batch(state: EstimateState, first_row: int, batch: pa.RecordBatch,
                          f"{unknown.size} logged slate items are not in the policy's catalog "
                          f"(first: item id {int(unknown[0])} in column 'slate_ids' at row "
                          "{row})")
+    if target.item_keys is not None:
+        _check_keys(batch, rows, logged, target)
     if needs.clicks and clicks is None:
         slate_names = ", ".join(n for n in needs.names if n in SLATE_ESTIMATORS)
         raise RowProblem(row0, f"{slate_names} need the per-position 'clicks' column, which is "
@@ -701,6 +704,35 @@ def _estimate_batch(state: EstimateState, first_row: int, batch: pa.RecordBatch,
     end = time.perf_counter()
     timings["metrics"] += end - after_estimators
     return end
+
+
+def _check_keys(batch: pa.RecordBatch, rows: np.ndarray, logged: np.ndarray,
+                target: TargetPolicy) -> None:
+    """A string-id catalog's log: each ``slate_keys`` entry must be the policy's string id of
+    the logged ``slate_ids`` entry (else log and policy come from different catalogs)."""
+    if batch.schema.get_field_index("slate_keys") < 0:
+        return
+    column = batch.column("slate_keys")
+    if column.null_count == len(column):
+        return  # written without keys (an older log): the int64 ids are all there is
+    present = ~np.asarray(column.is_null().to_numpy(zero_copy_only=False), dtype=bool)
+    logged_keys = column.filter(pa.array(present))
+    lengths = pc.list_value_length(logged_keys).to_numpy(zero_copy_only=False)
+    width = logged.shape[1]
+    if (lengths != width).any():
+        row = int(rows[present][np.argmax(lengths != width)])
+        raise RowProblem(row, f"column 'slate_keys' row {{row}} does not have the slate's "
+                              f"{width} values")
+    got = np.asarray(pc.list_flatten(logged_keys).to_pylist(), dtype=object).reshape(-1, width)
+    want = target.item_keys.keys[logged[present]]  # (rows, m)
+    wrong = got != want
+    if wrong.any():
+        r, j = np.argwhere(wrong)[0]
+        raise RowProblem(int(rows[present][r]),
+                         f"column 'slate_keys' row {{row}} holds {got[r, j]!r} for item id "
+                         f"{int(target.item_ids[logged[present][r, j]])}, which is "
+                         f"{want[r, j]!r} in the "
+                         f"policy's catalog (log and policy come from different catalogs)")
 
 
 def _pscore_ok(batch: pa.RecordBatch, needs: Needs) -> np.ndarray:

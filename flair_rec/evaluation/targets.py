@@ -65,6 +65,8 @@ class TargetPolicy:
     state_dim: int
     epsilon: float = 0.0
     pool: str = "catalog"
+    item_keys = None  # flair_rec.item_keys.KeyMap of a string-id catalog, else None
+    catalog_options: dict = {}  # noqa: RUF012 - how the policy's catalog file is read (id_col, ...)
 
     @property
     def num_items(self) -> int:
@@ -193,6 +195,8 @@ class BundleTarget(TargetPolicy):
         self.k = int(self.recommender.k)
         self.epsilon, self.pool = float(epsilon), pool
         self.manifest = self.recommender.manifest.to_dict()
+        self.item_keys = self.recommender.item_keys
+        self.catalog_options = dict(self.recommender.manifest.catalog_options)
 
     def factory(self) -> Callable[[], TargetPolicy]:
         return self._rebuild
@@ -246,6 +250,13 @@ class RunTarget(TargetPolicy):
         self.manifest = {"run": str(run_dir), "run_id": run.run_id,
                          "policy_version": f"{run.run_id}@{run.global_step}",
                          "index_version": str(run.catalog_info.get("sha256", ""))}
+        if run.item_keys is not None:
+            from flair_rec.item_keys import KeyMap
+
+            self.item_keys = KeyMap(run.item_keys)
+        self.catalog_options = {key: run.catalog_info[key] for key in ("id_col",
+                                                                       "embedding_cols")
+                                if run.catalog_info.get(key)}
 
     def factory(self) -> Callable[[], TargetPolicy]:
         return self._rebuild
