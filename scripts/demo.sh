@@ -55,7 +55,23 @@ $FLAIR collect "$BUNDLE" --env recsim --catalog "$OUT/items.parquet" --episodes 
 $FLAIR collect "$BUNDLE" --env recsim --catalog "$OUT/items.parquet" --episodes 200 \
   --epsilon 0 --freeze-interests --seed 2 --out "$OUT/onpolicy-log"
 ON_POLICY=$(.venv/bin/python -c "import json,sys; print(json.load(open(sys.argv[1]))['mean_reward'])" \
-  "$OUT/onpolicy-log/collect.json")
+  "$OUT/onpolicy-log/_collect.json")
 $FLAIR evaluate --logs "$OUT/eval-log" --policy "$BUNDLE" --estimators ips,snips,dm,dr \
   --bootstrap 200 --on-policy "$ON_POLICY" --out "$OUT/eval-report.json"
+
+echo "== 10. the production loop: serve the bundle (epsilon 0.2) on 127.0.0.1, logging decisions and feedback"
+PORT=$(.venv/bin/python -c "import socket; s = socket.socket(); s.bind(('127.0.0.1', 0)); print(s.getsockname()[1])")
+$FLAIR serve "$BUNDLE" --port "$PORT" --epsilon 0.2 --seed 3 --log-dir "$OUT/served" \
+  --feedback-dir "$OUT/feedback" &
+SERVER=$!
+trap 'kill "$SERVER" 2>/dev/null || true' EXIT
+echo "== 11. simulated users: 2000 recommend requests, their clicks sent back as feedback"
+ON_POLICY=$(.venv/bin/python scripts/simulate_users.py --url "http://127.0.0.1:$PORT" \
+  --bundle "$BUNDLE" --catalog "$OUT/items.parquet" --users 2000 --seed 4)
+kill -TERM "$SERVER" && wait "$SERVER" || true
+trap - EXIT
+echo "== 12. join the served decisions with their feedback, and evaluate the greedy bundle on them"
+$FLAIR logs join --decisions "$OUT/served" --feedback "$OUT/feedback" --out "$OUT/joined"
+$FLAIR evaluate --logs "$OUT/joined" --policy "$BUNDLE" --estimators ips,snips \
+  --on-policy "$ON_POLICY" --out "$OUT/served-report.json"
 echo "== done: everything is in $OUT/"

@@ -486,6 +486,17 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
             body["feedback_log"] = state["feedback"].stats()
         return body
 
+    @app.get("/readyz")
+    async def readyz() -> Response:
+        """Readiness: 200 once this worker serves (bundle opened, its ONNX sessions and index
+        loaded, its logs open) and until it shuts down; 503 otherwise. Liveness is
+        ``/healthz``: a worker can be alive and not (or no longer) ready."""
+        logs_open = all(state[name] is not None for name, wanted in
+                        (("log", log_dir), ("feedback", feedback_dir)) if wanted is not None)
+        if state["ready"] and logs_open:
+            return JSONResponse({"status": "ready", "model_version": manifest.policy_version})
+        return JSONResponse(status_code=503, content={"status": "not ready"})
+
     @app.get("/v1/metadata")
     async def metadata() -> dict[str, Any]:
         """The bundle manifest and serving settings."""

@@ -23,6 +23,7 @@ from flair_rec.propensity import POOLS, sample_slates
 from flair_rec.utils import atomic_write_json
 
 ENVS = ("recsim",)
+SUMMARY_FILE = "_collect.json"
 
 
 @dataclass(frozen=True)
@@ -227,5 +228,6 @@ def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig) ->
         mean_return=float(np.mean(returns)) if returns else 0.0,
         parts=parts, seconds=seconds, config=asdict(config),
     )
-    atomic_write_json(out_dir / "collect.json", summary.to_dict())
+    # "_": pyarrow.dataset / pandas.read_parquet on the folder skip it (only parts are data)
+    atomic_write_json(out_dir / SUMMARY_FILE, summary.to_dict())
     return summary
