@@ -1,0 +1,118 @@
+"""``flair-rec logs export``: Open Bandit Pipeline's bandit_feedback (per position and slate)
+and the long table, checked against flair-rec's own IPS; log folders hold only parts."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pyarrow.dataset as ds
+import pytest
+
+pytest.importorskip("torch")
+
+from test_feedback import AffinitySelection, InterestActor  # noqa: E402
+
+from flair_rec.evaluation.collect import CollectConfig, collect  # noqa: E402
+from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log  # noqa: E402
+from flair_rec.evaluation.targets import BundleTarget  # noqa: E402
+from flair_rec.export import write_bundle  # noqa: E402
+from flair_rec.logs import open_decisions  # noqa: E402
+from flair_rec.serving import Recommender  # noqa: E402
+
+SIM = {"num_items": 150, "dim": 6, "complexity": "identity", "score_scale": 3.0,
+       "no_click_mass": 1.0}
+
+
+def cli(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "flair_rec.cli.main", *map(str, args)],
+                          capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module", params=[1, 3])
+def logged(request, tmp_path_factory):
+    from flair_rec.envs.recsim import RecSimVectorEnv
+
+    m = request.param
+    root = tmp_path_factory.mktemp(f"obp-m{m}")
+    env = RecSimVectorEnv(num_envs=1, **SIM)
+    bundle = write_bundle(root / "bundle", retrieval=InterestActor(SIM["dim"], 6),
+                          selection=AffinitySelection(), state_dim=SIM["dim"],
+                          item_ids=np.asarray(env.item_ids),
+                          representations=np.asarray(env.action_representations),
+                          agent="tiny", k=6, m=m, index_kind="flat", run_id="obp")
+    config = CollectConfig(episodes=40, epsilon=0.4, m=m, freeze_interests=True, seed=2,
+                           env_kwargs=SIM)
+    collect(BundleTarget(bundle), root / "log", config)
+    return {"root": root, "bundle": bundle, "m": m}
+
+
+def test_log_folder_is_a_plain_parquet_dataset(logged):
+    log = logged["root"] / "log"
+    assert (log / "_collect.json").is_file()
+    assert sorted(p.name for p in log.iterdir() if not p.name.startswith("_")) == [
+        p.name for p in sorted(log.glob("part-*.parquet"))]
+    rows = open_decisions(log).count_rows()
+    # what pandas.read_parquet(folder) does (pandas is not a dependency here)
+    assert ds.dataset(log, format="parquet").count_rows() == rows
+    import pyarrow.parquet as pq
+
+    assert pq.read_table(log).num_rows == rows
+
+
+def test_obp_bandit_feedback_matches_flair_rec_ips(logged):
+    root, bundle, m = logged["root"], logged["bundle"], logged["m"]
+    done = cli("logs", "export", "--logs", root / "log", "--format", "obp", "--policy", bundle,
+               "--out", root / "bf.npz")
+    assert done.returncode == 0, done.stderr
+    bf = {key: value.item() if value.ndim == 0 else value
+          for key, value in np.load(root / "bf.npz").items()}
+    table = open_decisions(root / "log").to_table()
+    n = table.num_rows
+    assert bf["n_rounds"] == n * m and bf["n_actions"] == 150
+    assert bf["context"].shape == (n * m, SIM["dim"]) and bf["action_context"].shape == (150, 6)
+    for key in ("action", "position", "reward", "pscore"):
+        assert bf[key].shape == (n * m,)
+    assert np.array_equal(bf["item_ids"][bf["action"]].reshape(n, m),
+                          np.asarray(table.column("slate_ids").to_pylist()))
+    assert (bf["pscore"] > 0).all() and (bf["pscore"] <= 1).all()
+
+    # an independent IPS over OBP's arrays equals flair-rec's
+    states = bf["context"].reshape(n, m, -1)[:, 0]
+    greedy = Recommender(bundle).recommend(states, m).item_ids  # ids == positions here
+    if m == 1:
+        ips = np.mean(bf["reward"] * (bf["action"] == greedy[:, 0]) / bf["pscore"])
+        name = "ips"
+    else:  # independent IPS: sum over positions of click * 1[a_j = greedy_j] / p_j
+        match = bf["action"].reshape(n, m) == greedy
+        ips = np.mean((bf["reward"].reshape(n, m) * match / bf["pscore"].reshape(n, m)
+                       ).sum(axis=1))
+        name = "iips"
+    ours = evaluate_log(root / "log", BundleTarget(bundle),
+                        EvaluationConfig(estimators=(name,))).estimates[name].value
+    assert ips == pytest.approx(ours, rel=1e-9)
+
+
+def test_obp_slate_and_long_formats(logged):
+    root, bundle, m = logged["root"], logged["bundle"], logged["m"]
+    done = cli("logs", "export", "--logs", root / "log", "--format", "obp-slate", "--policy",
+               bundle, "--out", root / "slate.npz")
+    assert done.returncode == 0, done.stderr
+    bf = dict(np.load(root / "slate.npz"))
+    n = int(bf["n_rounds"])
+    assert int(bf["len_list"]) == m and bf["context"].shape == (n, SIM["dim"])
+    for key in ("slate_id", "position", "action", "reward", "pscore", "pscore_item_position",
+                "pscore_cascade"):
+        assert bf[key].shape == (n * m,), key
+    cascade = bf["pscore_cascade"].reshape(n, m)
+    assert np.array_equal(cascade[:, -1], bf["pscore"].reshape(n, m)[:, 0])
+    done = cli("logs", "export", "--logs", root / "log", "--format", "long", "--out",
+               root / "long.parquet")
+    assert done.returncode == 0, done.stderr
+    import pyarrow.parquet as pq
+
+    assert pq.read_table(root / "long.parquet").num_rows == n * m
+    # without the catalog there is no action_context: one line
+    done = cli("logs", "export", "--logs", root / "log", "--out", root / "x.npz")
+    assert done.returncode == 2 and "needs the catalog's items" in done.stderr
