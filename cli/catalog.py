@@ -147,15 +147,20 @@ def index(
 ) -> None:
     """Build a faiss index over the catalog's normalised representations."""
     from flair_rec.catalog import ItemCatalog, recall_at, sample_queries
+    from flair_rec.progress import ProgressLines
 
+    progress = ProgressLines("catalog index")
     catalog = ItemCatalog.read(path, embedding_cols=_split_cols(embedding_cols),
                                normalization=normalization.value, id_col=id_col)
+    progress.stage(f"read {catalog.num_items} items; building the {kind.value} index")
     built = catalog.build_index(kind.value, metric=metric.value)
+    progress.stage(f"{built.kind} index built in {built.build_seconds:.1f} s")
     built.save(out)
     line = (f"indexed {catalog.num_items} items x {catalog.dim} dims: kind={built.kind} "
             f"metric={built.metric} params={json.dumps(built.params)} "
             f"build {built.build_seconds:.2f} s -> {out}")
     if built.kind != "flat":
+        progress.stage(f"measuring recall@1 on {recall_queries} queries against exact search")
         exact = catalog.build_index("flat", metric=metric.value)
         queries = sample_queries(catalog.representations, recall_queries, seed=1)
         line += f"; recall@1 {recall_at(built, exact, queries, 1):.4f} on {recall_queries} queries"

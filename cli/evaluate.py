@@ -83,9 +83,20 @@ def evaluate(
         estimators=tuple(parse_estimators(estimators)), bootstrap=bootstrap,
         skip_missing_pscore=skip_missing_pscore, batch_size=batch_size,
         reservoir_size=reservoir, seed=seed)
+    from flair_rec.progress import ProgressLines
+
     target = load_target(policy, epsilon=target_epsilon, pool=target_pool.value)
+    lines: dict[str, ProgressLines] = {}
+
+    def progress(name: str, done: int, total: int) -> None:
+        if name not in lines:
+            lines[name] = ProgressLines(f"evaluate ({name} pass)", total, "decisions")
+        lines[name].update(done)
+        if done >= total:
+            lines[name].finish()
+
     report = evaluate_log(logs, target, config, executor=executor.value,
-                          ray_address=ray_address, ray_tasks=ray_tasks)
+                          ray_address=ray_address, ray_tasks=ray_tasks, progress=progress)
     print_report(report, on_policy=on_policy)
     if out is not None:
         data = report.to_dict()
@@ -145,7 +156,10 @@ def collect(
                            epsilon=epsilon, pool=pool.value, m=m,
                            freeze_interests=freeze_interests, seed=seed, num_envs=num_envs,
                            env_kwargs=env_kwargs, catalog_options=options)
-    summary = run_collect(target, out, config)
+    from flair_rec.progress import ProgressLines
+
+    summary = run_collect(target, out, config,
+                          progress=ProgressLines("collect", episodes, "episodes"))
     typer.echo(f"wrote {summary.decisions} decisions ({summary.episodes} episodes, "
                f"{len(summary.parts)} parts) to {out} in {summary.seconds:.1f}s; "
                f"logging policy mean reward {summary.mean_reward:.4f}, "

@@ -49,11 +49,14 @@ def export_command(
 ) -> None:
     """Export a trained run to a model bundle (actor.onnx, selection.onnx, index, manifest)."""
     from flair_rec.export import export_bundle
+    from flair_rec.progress import ProgressLines
     from flair_rec.serving.bundle import read_manifest
 
     start = time.perf_counter()
+    progress = ProgressLines("export")
     bundle = export_bundle(run_dir, out, overwrite=overwrite, index_kind=index, catalog=catalog,
-                           embedding_cols=split_cols(embedding_cols), id_col=id_col)
+                           embedding_cols=split_cols(embedding_cols), id_col=id_col,
+                           progress=progress)
     manifest = read_manifest(bundle)
     typer.echo(f"bundle {bundle}: agent {manifest.agent}, {manifest.num_items} items "
                f"(D={manifest.dim}, {manifest.index.get('kind')} index), state_dim "

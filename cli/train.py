@@ -103,11 +103,70 @@ def train_command(
     if out is None:
         out = Path("runs") / f"{resolved.env}-{resolved.agent}-seed{resolved.seed}"
 
-    from flair_rec.training import train
+    import sys
 
-    summary = train(resolved, out, resume=resume, progress=not no_progress)
+    from flair_rec.training import Trainer
+
+    # a progress bar needs a terminal; elsewhere (CI logs, pipes) periodic lines on stderr
+    bar = not no_progress and sys.stdout.isatty()
+    trainer = Trainer(resolved, out, resume=resume, progress=bar)
+    try:
+        with _progress_lines(trainer, enabled=not no_progress and not bar):
+            summary = trainer.run()
+    finally:
+        trainer.close()
     typer.echo(format_summary(summary))
     typer.echo(f"run folder: {out}")
+
+
+class _progress_lines:
+    """While a run trains: a line on stderr every ``FLAIR_REC_PROGRESS_SECONDS`` (env steps,
+    recent return, last evaluation, steps/s, ETA), read from the trainer by a thread."""
+
+    def __init__(self, trainer: Any, *, enabled: bool) -> None:
+        import threading
+
+        self.trainer, self.enabled = trainer, enabled
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="train-progress", daemon=True)
+
+    def __enter__(self) -> _progress_lines:
+        if self.enabled:
+            from flair_rec.progress import ProgressLines
+
+            self.lines = ProgressLines(f"train {self.trainer.config.agent} on "
+                                       f"{self.trainer.config.env}", self.trainer.config.steps,
+                                       "env steps")
+            self.first_step = self.trainer.global_step
+            self.thread.start()
+        return self
+
+    def _extra(self) -> str:
+        t = self.trainer
+        try:
+            recent = list(t.recent_returns)
+            history = list(t.eval_history)
+        except RuntimeError:  # mutated while copied: next time
+            recent, history = [], []
+        elapsed = max(time.monotonic() - self.lines.start, 1e-9)
+        parts = [f"{(t.global_step - self.first_step) / elapsed:.0f} steps/s"]
+        if recent:
+            parts.append(f"return {sum(recent) / len(recent):.2f}")
+        if history:
+            parts.append(f"eval {history[-1]['return']:.2f}")
+        return ", ".join(parts)
+
+    def _run(self) -> None:
+        while not self.stop.wait(max(self.lines.interval, 0.2)):
+            self.lines.update(min(self.trainer.global_step, self.trainer.config.steps),
+                              self._extra())
+
+    def __exit__(self, *exc_info: object) -> None:
+        if self.enabled:
+            self.stop.set()
+            self.thread.join(timeout=5)
+            if exc_info[0] is None:
+                self.lines.finish(self._extra())
 
 
 def bench_train_command(

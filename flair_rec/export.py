@@ -71,7 +71,7 @@ AUTO_FLAT_LIMIT = 100_000  # "auto" index: exact search up to this many items, H
 def export_bundle(run_dir: str | Path, out_dir: str | Path, *, overwrite: bool = False,
                   index_kind: str = "auto", opset: int = DEFAULT_OPSET,
                   catalog: str | Path | None = None, embedding_cols: list[str] | None = None,
-                  id_col: str | None = None) -> Path:
+                  id_col: str | None = None, progress: Any = None) -> Path:
     """Export the trained run in ``run_dir`` to a bundle directory ``out_dir``.
 
     ``catalog`` (with ``embedding_cols`` / ``id_col``, default: how the run read it): the
@@ -137,6 +137,7 @@ def export_bundle(run_dir: str | Path, out_dir: str | Path, *, overwrite: bool =
         run=str(run_dir.resolve()),
         run_id=str(run.run_id or run_dir.name),
         item_keys=run.item_keys,
+        progress=progress,
         catalog_options={key: catalog_info[key] for key in ("id_col", "embedding_cols")
                          if catalog_info.get(key)},
         index_kind=index_kind,
@@ -242,6 +243,7 @@ def write_bundle(
     overwrite: bool = False,
     parity_seed: int = 0,
     protected: tuple[Path, ...] = (),
+    progress: Any = None,
 ) -> Path:
     """Write a bundle from torch modules and the item table (what ``export_bundle`` uses).
 
@@ -290,14 +292,25 @@ def write_bundle(
     try:
         os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes it 0700
         _export_onnx(retrieval, selection, tmp, state_dim=state_dim, k=k, dim=dim, opset=opset)
+        exported_at = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+        _add_metadata(tmp, {
+            "agent": agent, "run_id": run_id, "run": run, "exported_at": exported_at,
+            "state_dim": state_dim, "dim": dim, "k": k, "num_queries": num_queries,
+            "neighbours_per_query": neighbours_per_query, "m": m, "num_items": num_items,
+            "normalization": normalization or {}, "catalog_sha256": catalog_sha256,
+            "id_type": "int64" if item_keys is None else "string"})
+        stage = progress.stage if progress is not None else (lambda _message: None)
+        stage("ONNX graphs written and checked")
         parity = _check_parity(retrieval, selection, tmp, state_dim=state_dim, k=k,
                                representations=representations, seed=parity_seed)
+        stage(f"onnxruntime vs torch parity checked (max |diff| {parity:.2g})")
         if index is None:
             index, index_info = build_index(representations, item_ids, kind=index_kind,
                                             **(index_params or {}))
         else:
             index_info = describe_index(index)
         _check_index(index, item_ids, representations)
+        stage(f"{index_info.get('kind')} index over {num_items} items built")
         import faiss
 
         faiss.write_index(index, str(tmp / INDEX_FILE))
@@ -321,7 +334,7 @@ def write_bundle(
             opset=int(opset),
             catalog_sha256=catalog_sha256,
             run=run,
-            exported_at=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            exported_at=exported_at,
             policy_version=_files_digest(tmp / ACTOR_FILE, tmp / SELECTION_FILE),
             index_version=_files_digest(*id_files),
             representations_sha256=sha256_arrays(item_ids, representations),
@@ -377,6 +390,40 @@ def _export_onnx(retrieval, selection, directory: Path, *, state_dim: int, k: in
         except onnx.checker.ValidationError as exc:
             raise BundleError(f"{name}: onnx.checker rejects the graph: "
                               f"{str(exc).splitlines()[0]}") from exc
+
+
+ONNX_METADATA_PREFIX = "flair_rec."
+GRAPH_DOCS = {
+    ACTOR_FILE: "flair-rec retrieval actor: state (B, state_dim) float32 -> queries "
+                "(B, num_queries, dim) float32; each query's neighbours_per_query nearest "
+                "items (L2, in the normalised representation space) are the candidates.",
+    SELECTION_FILE: "flair-rec selection Q: state (B, state_dim), items (B, n, dim) float32 -> "
+                    "scores (B, n); the slate is the m best-scored candidates.",
+}
+
+
+def _add_metadata(directory: Path, fields: dict[str, Any]) -> None:
+    """Describe both graphs inside the ONNX files, for runtimes that never see the manifest:
+    ``producer_name`` / ``producer_version``, a ``doc_string`` and ``metadata_props``
+    ``flair_rec.<field>`` (JSON for objects, text otherwise; ``flair_rec.graph`` names the
+    graph). The manifest's ``policy_version`` is a hash of these files, so it cannot be in
+    them: ``flair_rec.run_id`` and ``flair_rec.exported_at`` identify the model."""
+    import json
+
+    import onnx
+
+    for name in (ACTOR_FILE, SELECTION_FILE):
+        model = onnx.load(str(directory / name))
+        model.producer_name, model.producer_version = "flair-rec", __version__
+        model.doc_string = GRAPH_DOCS[name]
+        values = {"graph": name.removesuffix(".onnx"), "flair_rec_version": __version__,
+                  **fields}
+        del model.metadata_props[:]
+        for key, value in values.items():
+            entry = model.metadata_props.add()
+            entry.key = ONNX_METADATA_PREFIX + key
+            entry.value = json.dumps(value) if isinstance(value, dict | list) else str(value)
+        onnx.save(model, str(directory / name))
 
 
 def _drop_empty_concat_operands(path: Path, feeds: dict[str, np.ndarray]) -> None:

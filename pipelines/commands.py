@@ -12,7 +12,8 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -56,18 +57,26 @@ def run_flair_rec(
     threads: int = 1,
     log_file: Path | None = None,
     cwd: Path | None = None,
+    stream: Callable[[str], None] | None = None,
 ) -> CommandResult:
-    """Run ``flair-rec ARGS`` to completion, capturing its output (kept in ``log_file``)."""
+    """Run ``flair-rec ARGS`` to completion, capturing its output (kept in ``log_file``).
+
+    ``stream``: called with each line the child prints (stdout or stderr) as it prints
+    it, so a pipeline or experiment shows its children's progress while they run.
+    """
     argv = flair_rec_command(args)
-    completed = subprocess.run(
-        argv,
-        capture_output=True,
-        text=True,
-        env=child_environment(threads),
-        cwd=cwd,
-        stdin=subprocess.DEVNULL,
-        check=False,
-    )
+    if stream is None:
+        completed = subprocess.run(
+            argv,
+            capture_output=True,
+            text=True,
+            env=child_environment(threads),
+            cwd=cwd,
+            stdin=subprocess.DEVNULL,
+            check=False,
+        )
+    else:
+        completed = _run_streaming(argv, threads=threads, cwd=cwd, stream=stream)
     if log_file is not None:
         from flair_rec.utils import atomic_write_text
 
@@ -78,6 +87,31 @@ def run_flair_rec(
             f"--- exit {completed.returncode} ---\n"
         )
     return CommandResult(tuple(argv), completed.returncode, completed.stdout, completed.stderr)
+
+
+def _run_streaming(argv: list[str], *, threads: int, cwd: Path | None,
+                   stream: Callable[[str], None]) -> subprocess.CompletedProcess:
+    """``subprocess.run`` with both pipes read line by line and forwarded to ``stream``."""
+    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env=child_environment(threads), cwd=cwd,
+                               stdin=subprocess.DEVNULL, bufsize=1)
+    captured: dict[str, list[str]] = {"stdout": [], "stderr": []}
+
+    def pump(name: str, pipe) -> None:
+        for line in pipe:
+            captured[name].append(line)
+            stream(line.rstrip("\n"))
+        pipe.close()
+
+    readers = [threading.Thread(target=pump, args=(name, getattr(process, name)), daemon=True)
+               for name in ("stdout", "stderr")]
+    for reader in readers:
+        reader.start()
+    returncode = process.wait()
+    for reader in readers:
+        reader.join()
+    return subprocess.CompletedProcess(argv, returncode, "".join(captured["stdout"]),
+                                       "".join(captured["stderr"]))
 
 
 def set_args(values: dict[str, Any]) -> list[str]:

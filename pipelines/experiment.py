@@ -242,8 +242,9 @@ def run_state(folder: Path) -> str:
     return "new"
 
 
-def _run_one(args: list[str], log_file: str) -> CommandResult:
-    return run_flair_rec(args, threads=1, log_file=Path(log_file))
+def _run_one(args: list[str], log_file: str,
+             stream: Callable[[str], None] | None = None) -> CommandResult:
+    return run_flair_rec(args, threads=1, log_file=Path(log_file), stream=stream)
 
 
 def run_experiment(
@@ -299,7 +300,8 @@ def _run_local(
     def work(job: tuple[RunSpec, list[str], str]) -> CommandResult:
         run, args, log_file = job
         echo(f"[{run.key}] started")
-        result = _run_one(args, log_file)
+        # the child's lines as they come (its progress lines included), prefixed by the run
+        result = _run_one(args, log_file, stream=lambda line: echo(f"  [{run.key}] {line}"))
         echo(f"[{run.key}] exit {result.returncode}")
         return result
 

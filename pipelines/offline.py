@@ -338,7 +338,9 @@ def run_pipeline(
         else:
             echo(f"[{step.name}] flair-rec {' '.join(args)}")
             threads = int(config.get("pipeline", {}).get("threads", 1))
-            outcome = run_flair_rec(args, threads=threads, log_file=step_dir / "command.log")
+            prefix = f"  [{step.name}] "
+            outcome = run_flair_rec(args, threads=threads, log_file=step_dir / "command.log",
+                                    stream=lambda line, prefix=prefix: echo(prefix + line))
             if outcome.returncode != 0:
                 raise PipelineError(
                     f"pipeline step '{step.name}' failed ({outcome.error_line}); "

@@ -1,4 +1,6 @@
-"""The HTTP app (FastAPI): ``POST /v1/recommend``, ``GET /healthz``, ``GET /v1/metadata``.
+"""The HTTP app (FastAPI): ``POST /v1/recommend``, ``POST /v1/feedback``, ``GET /healthz``,
+``GET /readyz``, ``GET /metrics`` (Prometheus text, ``flair_rec.serving.metrics``) and
+``GET /v1/metadata``.
 
 ``create_app(bundle_dir, log_dir=None)`` opens one :class:`Recommender` per
 process. Requests are validated before they reach it -- wrong state
@@ -317,6 +319,32 @@ def _nullable(scores: np.ndarray) -> list:
     return [v if math.isfinite(v) else None for v in values]
 
 
+class _RequestMetrics:
+    """ASGI middleware: count every answered request and time it, per route and status."""
+
+    def __init__(self, app: Any, metrics: Any) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+        status = {"code": 500}
+
+        async def counting_send(message) -> None:
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, counting_send)
+        finally:
+            self.metrics.observe_request(scope.get("path", ""), status["code"],
+                                         time.perf_counter() - start)
+
+
 class _BodyLimit:
     """ASGI middleware: 413 for bodies over ``max_bytes`` (by header, or while streaming),
     408 for a body not received within ``timeout`` seconds (slow trickle)."""
@@ -459,6 +487,11 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
                   description="FLAIR slates from a model bundle (retrieval actor + ANN index + "
                               "selection Q).")
     app.state.recommender = recommender
+    from flair_rec.serving.metrics import CONTENT_TYPE, ServerMetrics
+
+    metrics = ServerMetrics(model_version=manifest.policy_version,
+                            index_version=manifest.index_version, agent=manifest.agent)
+    app.state.metrics = metrics
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -496,6 +529,13 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         if state["ready"] and logs_open:
             return JSONResponse({"status": "ready", "model_version": manifest.policy_version})
         return JSONResponse(status_code=503, content={"status": "not ready"})
+
+    @app.get("/metrics")
+    async def prometheus() -> Response:
+        """This worker's counters in the Prometheus text format (docs/bundle.md)."""
+        logs = {"decision": None if state["log"] is None else state["log"].stats(),
+                "feedback": None if state["feedback"] is None else state["feedback"].stats()}
+        return Response(metrics.render(logs), media_type=CONTENT_TYPE)
 
     @app.get("/v1/metadata")
     async def metadata() -> dict[str, Any]:
@@ -540,6 +580,7 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
                              f"excluded)); the limit is {MAX_NEIGHBOURS}: send fewer states "
                              f"or exclusions per request")
         rec = recommender.recommend(states, m, exclude, epsilon=epsilon, rng=rng)
+        metrics.observe_recommend(len(rec), recommender.last_timings)
         request_ids = [f"{token}-{next(counter)}" for _ in range(len(rec))]
         if state["log"] is not None:
             state["log"].add(states, rec, request_ids, request.user_id, request.session_id)
@@ -587,6 +628,7 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         return {"accepted": len(events)}
 
     app.add_middleware(_BodyLimit, max_bytes=max_body_bytes, timeout=body_timeout)
+    app.add_middleware(_RequestMetrics, metrics=metrics)  # outermost: counts 413 / 408 too
     return app
 
 

@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import functools
 import os
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -145,6 +146,7 @@ class Recommender:
         self._identity_ids = bool(np.array_equal(self.item_ids, np.arange(self.num_items)))
         self._id_order = np.argsort(self.item_ids, kind="stable")
         self._sorted_ids = self.item_ids[self._id_order]
+        self.last_timings: dict[str, float] = {}  # seconds per stage of the last recommend
 
     # ------------------------------------------------------------------ checks
     def _check_graphs(self) -> None:
@@ -203,7 +205,10 @@ class Recommender:
         max_excluded = max((len(row) for row in excluded), default=0) if excluded else 0
         self._check_enough_items(excluded, m)
 
+        clock = time.perf_counter
+        t0 = clock()
         queries = self._actor.run([self._actor_output], {self._actor_input: states})[0]
+        t1 = clock()
         # queries: (B, q, D) float32
         q = self.num_queries
         fetch = self.fetch_size(m, max_excluded)
@@ -212,6 +217,7 @@ class Recommender:
         if not finite.all():
             flat = np.where(finite[:, None], flat, np.float32(0.0))
         _, neighbour_ids = self.index.search(flat, fetch)  # (B*q, fetch) item ids, -1 = none
+        t2 = clock()
         if not finite.all():
             neighbour_ids[~finite] = -1  # a non-finite query retrieves nothing
         neighbour_ids = neighbour_ids.reshape(batch, q, fetch)
@@ -221,17 +227,24 @@ class Recommender:
         candidate_pos = self.positions(np.where(valid, candidate_ids, self.item_ids[0])
                                        if padded else candidate_ids)
         items = self.representations[candidate_pos]  # (B, K, D)
+        t3 = clock()
         candidate_scores = np.asarray(self._selection.run(
             [self._sel_output], {self._sel_state: states, self._sel_items: items})[0],
             dtype=np.float32)
+        t4 = clock()
+        # stage timings of this call (GET /metrics); the slate stage is set on return
+        self.last_timings = {"actor": t1 - t0, "search": t2 - t1, "candidates": t3 - t2,
+                             "selection": t4 - t3}
         if padded:
             candidate_scores = np.where(valid, candidate_scores, np.float32(-np.inf))
         finite_scores = bool(np.isfinite(candidate_scores[valid]).all()) if padded else bool(
             np.isfinite(candidate_scores).all())
 
         if epsilon > 0:
-            return self._explore(states, candidate_ids, candidate_scores, m, float(epsilon),
-                                 rng, excluded)
+            explored = self._explore(states, candidate_ids, candidate_scores, m,
+                                     float(epsilon), rng, excluded)
+            self.last_timings["slate"] = clock() - t4
+            return explored
         # Greedy: top-m by score; ties go to the earlier candidate.
         if not finite_scores:  # non-finite scores rank last, padding after them
             key = np.where(np.isfinite(candidate_scores), -candidate_scores.astype(np.float64),
@@ -248,6 +261,7 @@ class Recommender:
             order = np.argsort(-candidate_scores, axis=1, kind="stable")[:, :m]  # (B, m)
             slate_ids = np.take_along_axis(candidate_ids, order, axis=1)
             slate_scores = np.take_along_axis(candidate_scores, order, axis=1)
+        self.last_timings["slate"] = clock() - t4
         return Recommendation(
             item_ids=slate_ids,
             scores=slate_scores,

@@ -139,8 +139,12 @@ def _check(policy: TargetPolicy, env, config: CollectConfig) -> None:
                          "catalog (pass the policy's catalog with --catalog)")
 
 
-def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig) -> CollectSummary:
-    """Roll ``policy`` out with epsilon-mixing and log every decision to ``out_dir``."""
+def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig, *,
+            progress: Any = None) -> CollectSummary:
+    """Roll ``policy`` out with epsilon-mixing and log every decision to ``out_dir``.
+
+    ``progress``: an optional :class:`flair_rec.progress.ProgressLines` (finished episodes).
+    """
     from flair_rec.logs import DecisionLogWriter, list_parts
 
     out_dir = Path(out_dir)
@@ -220,7 +224,11 @@ def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig) ->
                     active[slot] = False
             resetting = done & logged
             obs = next_obs
+            if progress is not None:
+                progress.update(len(returns), f"{decisions} decisions")
     parts = writer.parts  # after close: the last part is visible too
+    if progress is not None:
+        progress.finish(f"{decisions} decisions")
     seconds = time.perf_counter() - start
     summary = CollectSummary(
         out=str(out_dir), decisions=decisions, episodes=len(returns),

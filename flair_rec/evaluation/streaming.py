@@ -937,14 +937,32 @@ def log_slices(log_dir: str | Path, batch_size: int) -> tuple[list[LogSlice], Ca
     return slices, locate
 
 
+def _with_progress(stream: Stream, total: int, progress: Callable[[str, int, int], None]
+                   ) -> Stream:
+    """``stream`` that reports ``progress(pass, rows done, total)`` as batches go by (the
+    scan pass first, then the estimation pass)."""
+    passes = iter(("scan", "estimate"))
+
+    def reporting(columns: Sequence[str]) -> Iterator[tuple[int, pa.RecordBatch]]:
+        name, done = next(passes, "estimate"), 0
+        for first_row, batch in stream(columns):
+            yield first_row, batch
+            done += batch.num_rows
+            progress(name, done, total)
+
+    return reporting
+
+
 def evaluate_log(log_dir: str | Path, target: TargetPolicy,
                  config: EvaluationConfig | None = None, *, executor: str = "local",
-                 ray_address: str | None = None, ray_tasks: int = 0) -> EvaluationReport:
+                 ray_address: str | None = None, ray_tasks: int = 0,
+                 progress: Callable[[str, int, int], None] | None = None) -> EvaluationReport:
     """Evaluate ``target`` on the decision log directory ``log_dir`` (streamed).
 
     ``executor="ray"`` splits the log's slices over Ray tasks (``ray_tasks``, default: one
     per CPU of the cluster), on the cluster at ``ray_address`` or a local one
     (:mod:`flair_rec.evaluation.distributed`); the numbers are those of the local run.
+    ``progress(pass, rows, total)`` (local executor) is called as the passes read the log.
     """
     config = config or EvaluationConfig()
     if executor not in EXECUTORS:
@@ -958,7 +976,10 @@ def evaluate_log(log_dir: str | Path, target: TargetPolicy,
         runner = RayExecutor(slices, config.batch_size, target, address=ray_address,
                              tasks=ray_tasks)
     else:
-        runner = LocalExecutor(slice_stream(slices, config.batch_size))
+        stream = slice_stream(slices, config.batch_size)
+        if progress is not None:
+            stream = _with_progress(stream, sum(part.num_rows for part in slices), progress)
+        runner = LocalExecutor(stream)
     try:
         return run_evaluation(runner, target, config, where=str(log_dir), locate=locate)
     finally:
