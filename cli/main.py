@@ -34,7 +34,16 @@ app = typer.Typer(
 )
 bench_app = typer.Typer(help="Performance benchmarks (results go to benchmarks/RESULTS.md).",
                         no_args_is_help=True)
-app.add_typer(bench_app, name="bench")
+def _benchmarks_here() -> bool:
+    """``flair-rec bench`` runs the harness scripts of a source checkout (benchmarks/); an
+    installed wheel has none, so it does not offer the command."""
+    from flair_rec.utils import BENCHMARKS_DIR
+
+    return BENCHMARKS_DIR.is_dir()
+
+
+if _benchmarks_here():
+    app.add_typer(bench_app, name="bench")
 
 # Modules under flair_rec.cli that add commands; each defines register(app, bench_app).
 COMMAND_MODULES = [

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import shutil
 from pathlib import Path
 from typing import Annotated
 
@@ -10,6 +12,7 @@ import typer
 from flair_rec.errors import UsageError
 from flair_rec.pipelines.experiment import (
     EXECUTORS,
+    estimate_cost,
     expand_grid,
     load_experiment_config,
     run_experiment,
@@ -51,6 +54,48 @@ def pipeline_run(
         typer.echo(f"offline evaluation report: {report}")
 
 
+def shipped_configs() -> dict[str, Path]:
+    """The configs installed with the package (``flair_rec/pipelines/configs/*.toml``)."""
+    import importlib.resources
+
+    folder = Path(str(importlib.resources.files("flair_rec.pipelines") / "configs"))
+    return {path.stem: path for path in sorted(folder.glob("*.toml"))}
+
+
+@pipeline_app.command("configs")
+def pipeline_configs(
+    copy: Annotated[str | None, typer.Option(
+        "--copy", help="Copy this shipped config (a name from the list) ...")] = None,
+    to: Annotated[Path | None, typer.Option(
+        "--to", help="... to this file or folder (default: ./<name>.toml).")] = None,
+) -> None:
+    """List the pipeline and experiment configs shipped with flair-rec, or copy one to edit."""
+    configs = shipped_configs()
+    if copy is None:
+        if to is not None:
+            raise UsageError("--to needs --copy NAME")
+        for name, path in configs.items():
+            text = path.read_text(encoding="utf-8")
+            kind = "pipeline" if "[pipeline]" in text else "experiment"
+            first = next((line.lstrip("# ").strip() for line in text.splitlines()
+                          if line.startswith("#")), "")
+            typer.echo(f"{name:<10} {kind:<10} {first}")
+        typer.echo(f"(installed in {next(iter(configs.values())).parent}; copy one with "
+                   f"flair-rec pipeline configs --copy NAME)")
+        return
+    if copy not in configs:
+        raise UsageError(f"--copy {copy!r}: no such shipped config; valid: "
+                         f"{', '.join(configs)}")
+    target = to or Path(f"{copy}.toml")
+    if target.is_dir():
+        target = target / f"{copy}.toml"
+    if target.exists():
+        raise UsageError(f"--to {target}: already exists; choose another path")
+    shutil.copyfile(configs[copy], target)
+    kind = "pipeline run" if "[pipeline]" in configs[copy].read_text() else "experiment run"
+    typer.echo(f"wrote {target}; run it with flair-rec {kind} {target}")
+
+
 @experiment_app.command("run")
 def experiment_run(
     config: ConfigPath,
@@ -72,9 +117,14 @@ def experiment_run(
     settings = load_experiment_config(config)
     name = settings["experiment"].get("name", config.stem)
     out = out or Path("runs") / name
+    runs = expand_grid(settings, seeds=seeds, budget=budget)
     if dry_run:
-        for run in expand_grid(settings, seeds=seeds, budget=budget):
+        for run in runs:
             typer.echo(f"{run.key}: {run.steps} steps")
+    parallel = 1 if executor == "ray" else (workers or max(1, os.cpu_count() or 1))
+    for line in estimate_cost(runs, out, workers=parallel).lines():
+        typer.echo(line)
+    if dry_run:
         return
     outcomes = run_experiment(
         settings,

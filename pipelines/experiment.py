@@ -334,3 +334,95 @@ def _run_ray(
     finally:
         if started_here:
             ray.shutdown()
+
+
+# Env steps/s of a whole `flair-rec train` run (evaluations and checkpoints included), one
+# torch thread on the 2-core reference machine: benchmarks/RESULTS.md, "The full Table 1
+# budget, run" (flair: 357) and the `flair-rec bench train` table beside it (ddpg-knn,
+# dqn-oracle). Rough: other envs, presets and machines differ; the estimate prefers the
+# speeds of runs already finished in the experiment folder.
+REFERENCE_STEPS_PER_SECOND: dict[tuple[str, str], float] = {
+    ("recsim", "flair"): 357.0, ("recsim", "ddpg-knn"): 1732.0,
+    ("recsim", "dqn-oracle"): 49.0,
+}
+
+
+@dataclass
+class CostEstimate:
+    """What a grid costs: runs, env steps, and a rough time from measured speeds."""
+
+    runs: int
+    to_run: int
+    steps_to_run: int
+    run_seconds: float | None
+    """Summed run time of the runs to do (None: no speed known for some of them)."""
+    wall_seconds: float | None
+    """``run_seconds`` spread over the parallel workers."""
+    unknown: list[str]
+    """``env/agent`` pairs without a measured speed."""
+    sources: list[str]
+
+    def lines(self) -> list[str]:
+        out = [f"grid: {self.runs} runs, {self.to_run} to run ({self.runs - self.to_run} "
+               f"finished before), {self.steps_to_run:,} env steps to run"]
+        if self.run_seconds is not None:
+            out.append(f"estimated time: {_duration(self.run_seconds)} of training, about "
+                       f"{_duration(self.wall_seconds or 0.0)} wall time on the parallel "
+                       f"workers (speeds: {'; '.join(self.sources) or 'none needed'})")
+        else:
+            out.append(f"estimated time: unknown (no measured speed for "
+                       f"{', '.join(sorted(self.unknown))}; speeds known: "
+                       f"{'; '.join(self.sources) or 'none'})")
+        return out
+
+
+def estimate_cost(runs: list[RunSpec], exp_dir: Path, *, workers: int) -> CostEstimate:
+    """The cost of the unfinished ``runs``: speeds of finished runs of the same env and agent
+    in ``exp_dir`` (their ``summary.json``) first, else :data:`REFERENCE_STEPS_PER_SECOND`."""
+    measured: dict[tuple[str, str], list[float]] = {}
+    todo = []
+    for run in runs:
+        folder = run.folder(exp_dir)
+        if run_state(folder) == "finished":
+            try:
+                speed = json.loads((folder / "summary.json").read_text()).get(
+                    "steps_per_second")
+            except (OSError, ValueError):
+                speed = None
+            if isinstance(speed, int | float) and speed > 0:
+                measured.setdefault((run.env, run.agent), []).append(float(speed))
+        else:
+            todo.append(run)
+    speeds, sources, unknown = {}, [], set()
+    for pair in sorted({(run.env, run.agent) for run in todo}):
+        if pair in measured:
+            speeds[pair] = sum(measured[pair]) / len(measured[pair])
+            sources.append(f"{pair[0]}/{pair[1]} {speeds[pair]:.0f} steps/s from "
+                           f"{len(measured[pair])} finished run(s)")
+        elif pair in REFERENCE_STEPS_PER_SECOND:
+            speeds[pair] = REFERENCE_STEPS_PER_SECOND[pair]
+            sources.append(f"{pair[0]}/{pair[1]} {speeds[pair]:.0f} steps/s measured on 2 cores "
+                           f"(benchmarks/RESULTS.md)")
+        else:
+            unknown.add(f"{pair[0]}/{pair[1]}")
+    seconds = None
+    wall = None
+    if not unknown:
+        per_run = [run.steps / speeds[(run.env, run.agent)] for run in todo]
+        seconds = float(sum(per_run))
+        # runs share the cores: each of `workers` parallel runs gets one; greedy longest first
+        lanes = [0.0] * max(1, min(workers, len(per_run) or 1))
+        for duration in sorted(per_run, reverse=True):
+            lanes[lanes.index(min(lanes))] += duration
+        wall = max(lanes) if per_run else 0.0
+    return CostEstimate(runs=len(runs), to_run=len(todo),
+                        steps_to_run=sum(run.steps for run in todo), run_seconds=seconds,
+                        wall_seconds=wall, unknown=sorted(unknown), sources=sources)
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
