@@ -370,7 +370,11 @@ class Trainer:
                 # given; catalog.json records where that resolved to)
                 recorded = self._recorded_catalog_source() or str(
                     Path(saved_config.catalog).resolve())
-                saved_config = dataclasses.replace(saved_config, catalog=recorded)
+                # runs written before env.num_items / env.dim were dropped for catalog files
+                env_kwargs = {key: value for key, value in saved_config.env_kwargs.items()
+                              if key not in ("num_items", "dim")}
+                saved_config = dataclasses.replace(saved_config, catalog=recorded,
+                                                   env_kwargs=env_kwargs)
             if saved_config != self.config:
                 diff = _config_diff(saved_config, self.config)
                 raise CheckpointError(f"{self.run_dir}: --resume needs the run's own config; "

@@ -244,3 +244,37 @@ def test_pipeline_config_passes_catalog_options(tmp_path):
     config.write_text('[catalog]\nitems = 100\nid_col = "sku"\n')
     with pytest.raises(ConfigError, match="catalog.id_col = 'sku'.*give catalog.path"):
         load_pipeline_config(config)
+
+
+def test_resume_of_a_run_recorded_with_the_generated_catalog_size(tmp_path, capsys):
+    """Runs written before config.toml dropped env.num_items / env.dim for catalog files
+    (they stated the generated catalog's 10 000 items) still resume."""
+    catalog = tmp_path / "items.parquet"
+    user_catalog(catalog, "int64")
+    run = tmp_path / "run"
+    args = ["train", "--catalog", catalog, "--embedding-cols", "emb_*", "--id-col", "sku",
+            "--steps", "96", "--out", run, "--no-progress",
+            *[a for s in TINY for a in ("--set", s)], "--set", "checkpoint_every=32"]
+    from flair_rec.training import Trainer, config_from_dict, read_toml
+
+    config = config_from_dict(read_toml_of(run_cli, capsys, args, run), "config.toml")
+    trainer = Trainer(config, run)  # a run killed after its first checkpoint
+    trainer.run(stop_after_vector_steps=10)
+    trainer.close()
+    text = (run / "config.toml").read_text().replace("[env]\n", "[env]\nnum_items = 10000\n")
+    (run / "config.toml").write_text(text)
+    assert read_toml(run / "config.toml")["env"]["num_items"] == 10000
+    out = run_cli(capsys, "train", "--out", run, "--resume", "--no-progress")
+    assert "run folder" in out
+
+
+def read_toml_of(run, capsys, args, folder) -> dict:
+    """Train once to get the resolved config, then remove the run (keep its config)."""
+    import shutil
+
+    from flair_rec.config import read_toml
+
+    run(capsys, *args)
+    config = read_toml(folder / "config.toml")
+    shutil.rmtree(folder)
+    return config
