@@ -41,6 +41,7 @@ import numpy as np
 
 from flair_rec import __version__
 from flair_rec.errors import BundleError, CheckpointError, FlairError
+from flair_rec.item_keys import ITEM_KEYS_FILE, write_item_keys
 from flair_rec.serving.bundle import (
     ACTOR_FILE,
     BUNDLE_FILES,
@@ -68,8 +69,13 @@ AUTO_FLAT_LIMIT = 100_000  # "auto" index: exact search up to this many items, H
 
 
 def export_bundle(run_dir: str | Path, out_dir: str | Path, *, overwrite: bool = False,
-                  index_kind: str = "auto", opset: int = DEFAULT_OPSET) -> Path:
+                  index_kind: str = "auto", opset: int = DEFAULT_OPSET,
+                  catalog: str | Path | None = None, embedding_cols: list[str] | None = None,
+                  id_col: str | None = None, progress: Any = None) -> Path:
     """Export the trained run in ``run_dir`` to a bundle directory ``out_dir``.
+
+    ``catalog`` (with ``embedding_cols`` / ``id_col``, default: how the run read it): the
+    training catalog at another path (moved since training); it must hash to the run's.
 
     Refuses (``CheckpointError``) a run without a checkpoint, and
     (``BundleError``) an agent without a retrieval actor (DQN oracle), a
@@ -101,7 +107,16 @@ def export_bundle(run_dir: str | Path, out_dir: str | Path, *, overwrite: bool =
         raise BundleError(f"{run_dir / 'representations.npy'}: does not match the "
                           f"representations the agent was trained on")
     catalog_info = dict(run.catalog_info or {})
-    _check_catalog(run_dir, catalog_info, item_ids, representations)
+    if embedding_cols is not None:
+        catalog_info["embedding_cols"] = list(embedding_cols)
+    if id_col is not None:
+        catalog_info["id_col"] = id_col
+    if catalog is not None:
+        if not Path(catalog).is_file():
+            raise BundleError(f"--catalog {catalog}: no such file")
+        catalog_info["source"] = str(Path(catalog).resolve())
+    _check_catalog(run_dir, catalog_info, item_ids, representations,
+                   required=catalog is not None)
     try:
         retrieval = agent.retrieval_module()
     except FlairError as exc:
@@ -121,6 +136,10 @@ def export_bundle(run_dir: str | Path, out_dir: str | Path, *, overwrite: bool =
         catalog_sha256=str(catalog_info.get("sha256", "")),
         run=str(run_dir.resolve()),
         run_id=str(run.run_id or run_dir.name),
+        item_keys=run.item_keys,
+        progress=progress,
+        catalog_options={key: catalog_info[key] for key in ("id_col", "embedding_cols")
+                         if catalog_info.get(key)},
         index_kind=index_kind,
         opset=opset,
         overwrite=overwrite,
@@ -155,7 +174,7 @@ def check_bundle_target(out_dir: str | Path, *, overwrite: bool,
 
 
 def _check_catalog(run_dir: Path, info: dict[str, Any], item_ids: np.ndarray,
-                   representations: np.ndarray) -> None:
+                   representations: np.ndarray, *, required: bool = False) -> None:
     """Refuse representations that are not those of the run's catalog (``catalog.json``).
 
     Without a catalog file the run records ``sha256_arrays(item_ids, representations)``;
@@ -175,6 +194,9 @@ def _check_catalog(run_dir: Path, info: dict[str, Any], item_ids: np.ndarray,
     source = info.get("source")
     if not sha:
         raise BundleError(f"{where}: missing field 'sha256'; cannot check the representations")
+    if not source and required:
+        raise BundleError(f"{where}: the run was trained on generated items, not a catalog "
+                          f"file; export it without --catalog")
     if not source:
         if sha256_arrays(item_ids, representations) != sha:
             raise BundleError(f"{run_dir}: item_ids.npy/representations.npy do not match "
@@ -184,7 +206,9 @@ def _check_catalog(run_dir: Path, info: dict[str, Any], item_ids: np.ndarray,
         return  # the catalog moved; the checkpoint's own representations were checked above
     from flair_rec.catalog import ItemCatalog, Normalizer
 
-    catalog = ItemCatalog.read(source, normalization="none")
+    catalog = ItemCatalog.read(source, normalization="none",
+                               embedding_cols=info.get("embedding_cols") or None,
+                               id_col=info.get("id_col") or None)
     if catalog.sha256 != sha:
         raise BundleError(f"{source}: catalog changed since training (sha256 {catalog.sha256[:12]}"
                           f" != {where.name} {str(sha)[:12]}); export needs the trained catalog")
@@ -210,6 +234,8 @@ def write_bundle(
     catalog_sha256: str = "",
     run: str = "",
     run_id: str = "",
+    item_keys: np.ndarray | None = None,
+    catalog_options: dict[str, Any] | None = None,
     index: Any = None,
     index_kind: str = "auto",
     index_params: dict[str, Any] | None = None,
@@ -217,12 +243,14 @@ def write_bundle(
     overwrite: bool = False,
     parity_seed: int = 0,
     protected: tuple[Path, ...] = (),
+    progress: Any = None,
 ) -> Path:
     """Write a bundle from torch modules and the item table (what ``export_bundle`` uses).
 
     ``retrieval``: ``state (B,S) -> queries (B,q,D)``; ``selection``:
     ``state (B,S), items (B,n,D) -> scores (B,n)``; ``item_ids`` ``(N,)`` int64;
-    ``representations`` ``(N, D)`` float32. ``index`` is an optional prebuilt faiss
+    ``representations`` ``(N, D)`` float32; ``item_keys`` ``(N,)`` the string ids of a
+    string-id catalog (``item_keys.parquet``). ``index`` is an optional prebuilt faiss
     index whose ids are the item ids (else one of ``index_kind`` is built). ``overwrite``
     replaces an existing bundle only (never a ``protected`` folder or one containing it).
     """
@@ -237,6 +265,8 @@ def write_bundle(
                           f" expected (N,) and (N, D)")
     if len(np.unique(item_ids)) != len(item_ids):
         raise BundleError("item_ids: not unique")
+    if item_keys is not None and len(item_keys) != len(item_ids):
+        raise BundleError(f"item_keys: {len(item_keys)} keys for {len(item_ids)} items")
     num_items, dim = representations.shape
     if opset < 17:
         raise BundleError(f"opset {opset}: bundles need opset >= 17")
@@ -262,19 +292,34 @@ def write_bundle(
     try:
         os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes it 0700
         _export_onnx(retrieval, selection, tmp, state_dim=state_dim, k=k, dim=dim, opset=opset)
+        exported_at = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+        _add_metadata(tmp, {
+            "agent": agent, "run_id": run_id, "run": run, "exported_at": exported_at,
+            "state_dim": state_dim, "dim": dim, "k": k, "num_queries": num_queries,
+            "neighbours_per_query": neighbours_per_query, "m": m, "num_items": num_items,
+            "normalization": normalization or {}, "catalog_sha256": catalog_sha256,
+            "id_type": "int64" if item_keys is None else "string"})
+        stage = progress.stage if progress is not None else (lambda _message: None)
+        stage("ONNX graphs written and checked")
         parity = _check_parity(retrieval, selection, tmp, state_dim=state_dim, k=k,
                                representations=representations, seed=parity_seed)
+        stage(f"onnxruntime vs torch parity checked (max |diff| {parity:.2g})")
         if index is None:
             index, index_info = build_index(representations, item_ids, kind=index_kind,
                                             **(index_params or {}))
         else:
             index_info = describe_index(index)
         _check_index(index, item_ids, representations)
+        stage(f"{index_info.get('kind')} index over {num_items} items built")
         import faiss
 
         faiss.write_index(index, str(tmp / INDEX_FILE))
         np.save(tmp / ITEM_IDS_FILE, item_ids)
         np.save(tmp / REPRESENTATIONS_FILE, representations)
+        id_files = [tmp / INDEX_FILE, tmp / ITEM_IDS_FILE]
+        if item_keys is not None:
+            write_item_keys(tmp / ITEM_KEYS_FILE, [str(key) for key in item_keys])
+            id_files.append(tmp / ITEM_KEYS_FILE)
         manifest = BundleManifest(
             format_version=BUNDLE_FORMAT_VERSION,
             agent=agent,
@@ -289,16 +334,18 @@ def write_bundle(
             opset=int(opset),
             catalog_sha256=catalog_sha256,
             run=run,
-            exported_at=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            exported_at=exported_at,
             policy_version=_files_digest(tmp / ACTOR_FILE, tmp / SELECTION_FILE),
-            index_version=_files_digest(tmp / INDEX_FILE, tmp / ITEM_IDS_FILE),
+            index_version=_files_digest(*id_files),
             representations_sha256=sha256_arrays(item_ids, representations),
-            files={name: sha256_file(tmp / name) for name in BUNDLE_FILES
-                   if name != MANIFEST_FILE},
+            files={name: sha256_file(tmp / name) for name in (*BUNDLE_FILES, ITEM_KEYS_FILE)
+                   if name != MANIFEST_FILE and (tmp / name).is_file()},
             index=index_info,
             run_id=run_id,
             parity_max_abs_diff=parity,
             flair_rec_version=__version__,
+            id_type="int64" if item_keys is None else "string",
+            catalog_options=dict(catalog_options or {}),
         )
         atomic_write_json(tmp / MANIFEST_FILE, manifest.to_dict())
         _replace_dir(tmp, out_dir)
@@ -343,6 +390,40 @@ def _export_onnx(retrieval, selection, directory: Path, *, state_dim: int, k: in
         except onnx.checker.ValidationError as exc:
             raise BundleError(f"{name}: onnx.checker rejects the graph: "
                               f"{str(exc).splitlines()[0]}") from exc
+
+
+ONNX_METADATA_PREFIX = "flair_rec."
+GRAPH_DOCS = {
+    ACTOR_FILE: "flair-rec retrieval actor: state (B, state_dim) float32 -> queries "
+                "(B, num_queries, dim) float32; each query's neighbours_per_query nearest "
+                "items (L2, in the normalised representation space) are the candidates.",
+    SELECTION_FILE: "flair-rec selection Q: state (B, state_dim), items (B, n, dim) float32 -> "
+                    "scores (B, n); the slate is the m best-scored candidates.",
+}
+
+
+def _add_metadata(directory: Path, fields: dict[str, Any]) -> None:
+    """Describe both graphs inside the ONNX files, for runtimes that never see the manifest:
+    ``producer_name`` / ``producer_version``, a ``doc_string`` and ``metadata_props``
+    ``flair_rec.<field>`` (JSON for objects, text otherwise; ``flair_rec.graph`` names the
+    graph). The manifest's ``policy_version`` is a hash of these files, so it cannot be in
+    them: ``flair_rec.run_id`` and ``flair_rec.exported_at`` identify the model."""
+    import json
+
+    import onnx
+
+    for name in (ACTOR_FILE, SELECTION_FILE):
+        model = onnx.load(str(directory / name))
+        model.producer_name, model.producer_version = "flair-rec", __version__
+        model.doc_string = GRAPH_DOCS[name]
+        values = {"graph": name.removesuffix(".onnx"), "flair_rec_version": __version__,
+                  **fields}
+        del model.metadata_props[:]
+        for key, value in values.items():
+            entry = model.metadata_props.add()
+            entry.key = ONNX_METADATA_PREFIX + key
+            entry.value = json.dumps(value) if isinstance(value, dict | list) else str(value)
+        onnx.save(model, str(directory / name))
 
 
 def _drop_empty_concat_operands(path: Path, feeds: dict[str, np.ndarray]) -> None:

@@ -38,7 +38,10 @@ keep it as ``-inf`` / NaN, and the HTTP app, the decision log and the CLI write 
 as null (JSON and Parquet never get a non-finite number).
 
 Item ids stay int64 end to end: ``exclude`` is parsed as integers (never through
-float64, which cannot tell ids apart above 2^53).
+float64, which cannot tell ids apart above 2^53). A bundle of a string-id catalog
+(``manifest.id_type == "string"``) works on its dense int64 ids internally;
+``exclude`` also takes its string ids, and :meth:`Recommender.public_ids` turns
+result ids back into the catalog's strings (what the HTTP app and the CLI show).
 
 Never imports torch (tested in a process where ``import torch`` fails).
 """
@@ -47,6 +50,7 @@ from __future__ import annotations
 
 import functools
 import os
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -132,6 +136,7 @@ class Recommender:
         self.num_items = m.num_items
         self.neighbours_per_query = m.neighbours_per_query
         self.item_ids = self.bundle.item_ids  # (N,) int64
+        self.item_keys = self.bundle.item_keys  # KeyMap of a string-id catalog, else None
         self.representations = self.bundle.representations  # (N, D) float32
         self.index = self.bundle.index
         ef = ef_search if ef_search is not None else self.manifest.index.get("efSearch")
@@ -141,6 +146,7 @@ class Recommender:
         self._identity_ids = bool(np.array_equal(self.item_ids, np.arange(self.num_items)))
         self._id_order = np.argsort(self.item_ids, kind="stable")
         self._sorted_ids = self.item_ids[self._id_order]
+        self.last_timings: dict[str, float] = {}  # seconds per stage of the last recommend
 
     # ------------------------------------------------------------------ checks
     def _check_graphs(self) -> None:
@@ -199,7 +205,10 @@ class Recommender:
         max_excluded = max((len(row) for row in excluded), default=0) if excluded else 0
         self._check_enough_items(excluded, m)
 
+        clock = time.perf_counter
+        t0 = clock()
         queries = self._actor.run([self._actor_output], {self._actor_input: states})[0]
+        t1 = clock()
         # queries: (B, q, D) float32
         q = self.num_queries
         fetch = self.fetch_size(m, max_excluded)
@@ -208,6 +217,7 @@ class Recommender:
         if not finite.all():
             flat = np.where(finite[:, None], flat, np.float32(0.0))
         _, neighbour_ids = self.index.search(flat, fetch)  # (B*q, fetch) item ids, -1 = none
+        t2 = clock()
         if not finite.all():
             neighbour_ids[~finite] = -1  # a non-finite query retrieves nothing
         neighbour_ids = neighbour_ids.reshape(batch, q, fetch)
@@ -217,17 +227,24 @@ class Recommender:
         candidate_pos = self.positions(np.where(valid, candidate_ids, self.item_ids[0])
                                        if padded else candidate_ids)
         items = self.representations[candidate_pos]  # (B, K, D)
+        t3 = clock()
         candidate_scores = np.asarray(self._selection.run(
             [self._sel_output], {self._sel_state: states, self._sel_items: items})[0],
             dtype=np.float32)
+        t4 = clock()
+        # stage timings of this call (GET /metrics); the slate stage is set on return
+        self.last_timings = {"actor": t1 - t0, "search": t2 - t1, "candidates": t3 - t2,
+                             "selection": t4 - t3}
         if padded:
             candidate_scores = np.where(valid, candidate_scores, np.float32(-np.inf))
         finite_scores = bool(np.isfinite(candidate_scores[valid]).all()) if padded else bool(
             np.isfinite(candidate_scores).all())
 
         if epsilon > 0:
-            return self._explore(states, candidate_ids, candidate_scores, m, float(epsilon),
-                                 rng, excluded)
+            explored = self._explore(states, candidate_ids, candidate_scores, m,
+                                     float(epsilon), rng, excluded)
+            self.last_timings["slate"] = clock() - t4
+            return explored
         # Greedy: top-m by score; ties go to the earlier candidate.
         if not finite_scores:  # non-finite scores rank last, padding after them
             key = np.where(np.isfinite(candidate_scores), -candidate_scores.astype(np.float64),
@@ -244,6 +261,7 @@ class Recommender:
             order = np.argsort(-candidate_scores, axis=1, kind="stable")[:, :m]  # (B, m)
             slate_ids = np.take_along_axis(candidate_ids, order, axis=1)
             slate_scores = np.take_along_axis(candidate_scores, order, axis=1)
+        self.last_timings["slate"] = clock() - t4
         return Recommendation(
             item_ids=slate_ids,
             scores=slate_scores,
@@ -287,8 +305,26 @@ class Recommender:
             raise UsageError(f"states row {row} has NaN or infinite values")
         return np.ascontiguousarray(array)
 
-    @staticmethod
-    def _check_exclude(exclude, batch: int) -> list[np.ndarray] | None:
+    def public_ids(self, item_ids: np.ndarray) -> list:
+        """Item ids (any shape, ``-1`` = none) as the catalog's own ids, nested lists:
+        ints, or the strings of a string-id catalog; ``-1`` becomes None for strings."""
+        ids = np.asarray(item_ids, dtype=np.int64)
+        if self.item_keys is None:
+            return ids.tolist()
+        valid = ids >= 0
+        positions = np.where(valid, self.positions(np.where(valid, ids, self.item_ids[0])), -1)
+        keys = np.where(valid, self.item_keys.keys[np.maximum(positions, 0)], None)
+        return keys.tolist()
+
+    def key_lists(self, rows: list[np.ndarray]):
+        """Rows of item ids -> a pyarrow list<string> of their string ids (a decision log's
+        ``slate_keys`` / ``candidate_keys``); None for an int64-id catalog."""
+        if self.item_keys is None:
+            return None
+        return self.item_keys.ragged_lists([self.positions(np.asarray(row, dtype=np.int64))
+                                            for row in rows])
+
+    def _check_exclude(self, exclude, batch: int) -> list[np.ndarray] | None:
         if exclude is None:
             return None
         rows = list(exclude) if not isinstance(exclude, np.ndarray) else exclude
@@ -299,7 +335,20 @@ class Recommender:
             rows = [rows] * batch
         if len(rows) != batch:
             raise UsageError(f"exclude has {len(rows)} rows, states have {batch}")
-        return [np.unique(_int64_ids(row, i)) for i, row in enumerate(rows)]
+        return [np.unique(self._exclude_ids(row, i)) for i, row in enumerate(rows)]
+
+    def _exclude_ids(self, row, i: int) -> np.ndarray:
+        """One ``exclude`` row as int64 ids: integers, or a string-id catalog's strings."""
+        items = row.tolist() if isinstance(row, np.ndarray) else list(row)
+        strings = [item for item in items if isinstance(item, str)]
+        if not strings:
+            return _int64_ids(row, i)
+        if self.item_keys is None:
+            raise UsageError(f"exclude row {i}: {strings[0]!r} is not an item id (this "
+                             f"catalog's ids are integers)"[:300])
+        if len(strings) != len(items):
+            raise UsageError(f"exclude row {i} mixes string and integer item ids")
+        return self.item_ids[self.item_keys.positions(strings, what=f"exclude row {i}: item")]
 
     def _candidates(self, neighbour_ids: np.ndarray, excluded: list[np.ndarray] | None,
                     m: int) -> np.ndarray:

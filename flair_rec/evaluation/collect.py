@@ -23,6 +23,7 @@ from flair_rec.propensity import POOLS, sample_slates
 from flair_rec.utils import atomic_write_json
 
 ENVS = ("recsim",)
+SUMMARY_FILE = "_collect.json"
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,8 @@ class CollectConfig:
     """Decisions per Parquet part file."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     """Further RecSim keyword arguments (e.g. ``choice_model``)."""
+    catalog_options: dict[str, Any] = field(default_factory=dict)
+    """How ``catalog`` is read: ``id_col``, ``embedding_cols`` (``ItemCatalog.read``)."""
 
 
 @dataclass
@@ -80,8 +83,18 @@ def make_env(config: CollectConfig, num_envs: int):
     kwargs = dict(config.env_kwargs)
     kwargs.update(slate_size=config.m, freeze_interests=config.freeze_interests)
     if config.catalog is not None:
-        kwargs["catalog_path"] = str(config.catalog)
+        kwargs["catalog"] = read_catalog(config.catalog, config.catalog_options,
+                                         kwargs.pop("normalization", "minmax"))
     return RecSimVectorEnv(num_envs=num_envs, **kwargs)
+
+
+def read_catalog(path: str | Path, options: dict[str, Any], normalization: str = "minmax"):
+    """The simulator's ``ItemCatalog``, read as the policy's catalog was (``options``)."""
+    from flair_rec.catalog import ItemCatalog
+
+    return ItemCatalog.read(path, normalization=normalization,
+                            embedding_cols=options.get("embedding_cols") or None,
+                            id_col=options.get("id_col") or None)
 
 
 def simulator_of_run(policy: TargetPolicy, catalog: str | None) -> tuple[str | None, dict]:
@@ -126,8 +139,12 @@ def _check(policy: TargetPolicy, env, config: CollectConfig) -> None:
                          "catalog (pass the policy's catalog with --catalog)")
 
 
-def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig) -> CollectSummary:
-    """Roll ``policy`` out with epsilon-mixing and log every decision to ``out_dir``."""
+def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig, *,
+            progress: Any = None) -> CollectSummary:
+    """Roll ``policy`` out with epsilon-mixing and log every decision to ``out_dir``.
+
+    ``progress``: an optional :class:`flair_rec.progress.ProgressLines` (finished episodes).
+    """
     from flair_rec.logs import DecisionLogWriter, list_parts
 
     out_dir = Path(out_dir)
@@ -138,6 +155,7 @@ def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig) ->
     _check(policy, env, config)
     rng = np.random.default_rng([config.seed, 1])
     item_ids = policy.item_ids
+    keys = policy.item_keys  # KeyMap of a string-id catalog: its ids logged next to ours
     manifest = getattr(policy, "manifest", {}) or {}
     provenance = {
         "run_id": str(manifest.get("run_id") or manifest.get("run") or policy.name),
@@ -167,7 +185,11 @@ def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig) ->
             rows = np.flatnonzero(logged)
             if rows.size:
                 cand = cands.candidate_pos[rows]
+                key_columns = {} if keys is None else {
+                    "slate_keys": keys.lists(sample.slate[rows]),
+                    "candidate_keys": keys.lists(cand)}
                 writer.write({
+                    **key_columns,
                     **provenance,
                     "episode_id": slot_episode[rows],
                     "step": slot_step[rows],
@@ -202,7 +224,11 @@ def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig) ->
                     active[slot] = False
             resetting = done & logged
             obs = next_obs
+            if progress is not None:
+                progress.update(len(returns), f"{decisions} decisions")
     parts = writer.parts  # after close: the last part is visible too
+    if progress is not None:
+        progress.finish(f"{decisions} decisions")
     seconds = time.perf_counter() - start
     summary = CollectSummary(
         out=str(out_dir), decisions=decisions, episodes=len(returns),
@@ -210,5 +236,6 @@ def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig) ->
         mean_return=float(np.mean(returns)) if returns else 0.0,
         parts=parts, seconds=seconds, config=asdict(config),
     )
-    atomic_write_json(out_dir / "collect.json", summary.to_dict())
+    # "_": pyarrow.dataset / pandas.read_parquet on the folder skip it (only parts are data)
+    atomic_write_json(out_dir / SUMMARY_FILE, summary.to_dict())
     return summary
