@@ -51,6 +51,8 @@ from flair_rec.agents.selection import (
     clip_and_step,
     flat_state,
     frozen,
+    load_parts,
+    save_parts,
 )
 from flair_rec.networks import (
     CascadedActor,
@@ -246,24 +248,15 @@ class SavoAgent:
 
     # ------------------------------------------------------------------ state
 
+    PARTS = ('actor', 'actor_target', 'surrogate', 'actor_optimizer', 'surrogate_optimizer')
+    """What ``state_dict`` saves besides the selection learner, the RNG and the counter."""
+
     def state_dict(self) -> dict:
-        return {
-            "actor": self.actor.state_dict(),
-            "actor_target": self.actor_target.state_dict(),
-            "surrogate": self.surrogate.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "surrogate_optimizer": self.surrogate_optimizer.state_dict(),
-            "selection": self.core.selection.state_dict(),
-            "rng": self.rng.bit_generator.state,
-            "updates": self.updates,
-        }
+        return {**save_parts(self, self.PARTS), "selection": self.core.selection.state_dict(),
+                "rng": self.rng.bit_generator.state, "updates": self.updates}
 
     def load_state_dict(self, state: dict) -> None:
-        self.actor.load_state_dict(state["actor"])
-        self.actor_target.load_state_dict(state["actor_target"])
-        self.surrogate.load_state_dict(state["surrogate"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.surrogate_optimizer.load_state_dict(state["surrogate_optimizer"])
+        load_parts(self, self.PARTS, state)
         self.core.selection.load_state_dict(state["selection"])
         self.rng.bit_generator.state = state["rng"]
         self.updates = int(state["updates"])

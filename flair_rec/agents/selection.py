@@ -66,6 +66,17 @@ def adam(params, lr: float) -> torch.optim.Optimizer:  # noqa: ANN001 - paramete
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
+def save_parts(owner: object, names: tuple[str, ...]) -> dict:
+    """``{name: owner.<name>.state_dict()}`` for the modules / optimisers an agent declares."""
+    return {name: getattr(owner, name).state_dict() for name in names}
+
+
+def load_parts(owner: object, names: tuple[str, ...], state: dict) -> None:
+    """Restore what ``save_parts`` returned."""
+    for name in names:
+        getattr(owner, name).load_state_dict(state[name])
+
+
 def flat_state(obs: np.ndarray | torch.Tensor, state_dim: int) -> torch.Tensor:
     """Observations ``(B, *obs_shape)`` -> float32 ``(B, S)`` tensor."""
     tensor = torch.as_tensor(np.asarray(obs) if not torch.is_tensor(obs) else obs)
