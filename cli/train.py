@@ -14,8 +14,9 @@ from typing import Annotated, Any
 import typer
 
 from flair_rec.cli.catalog import EmbeddingCols, IdCol, split_cols
-from flair_rec.config import AGENT_NAMES, ENV_PRESETS
+from flair_rec.config import ENV_PRESETS
 from flair_rec.errors import UsageError
+from flair_rec.registry import AGENT_NAMES
 
 
 def format_summary(summary: dict[str, Any]) -> str:

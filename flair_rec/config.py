@@ -46,8 +46,9 @@ except ImportError:  # pragma: no cover - Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
 from flair_rec.errors import ConfigError
+from flair_rec.registry import check_agent_name
+from flair_rec.spec import AgentConfig
 
-AGENT_NAMES = ("flair", "dqn-oracle", "ddpg-knn", "ddpg2-knn", "savo")
 ENV_PRESETS = ("recsim", "recsim-5k", "mine-world", "mine-world-small", "reacher", "reacher-d5")
 
 
@@ -198,12 +199,8 @@ def parse_set(item: str) -> tuple[str, Any]:
     return key, value
 
 
-def _agent_fields(agent: str) -> dict[str, Any] | None:
-    """AgentConfig field defaults (name -> default), or None if agents are not importable."""
-    try:
-        from flair_rec.agents.base import AgentConfig  # no torch
-    except ImportError:  # pragma: no cover - agents not installed
-        return None
+def _agent_fields(agent: str) -> dict[str, Any]:
+    """AgentConfig field defaults (name -> default)."""
     out = {}
     for f in dataclasses.fields(AgentConfig):
         if f.default is not dataclasses.MISSING:
@@ -414,14 +411,7 @@ def config_from_dict(data: dict[str, Any], origin: str) -> TrainConfig:
 
 def validate_config(config: TrainConfig) -> None:
     """Range checks on run fields; ConfigError names the field and value."""
-    try:
-        from flair_rec.agents import AGENTS
-
-        agents = tuple(AGENTS)
-    except ImportError:  # the registry is not importable (yet): the known names
-        agents = AGENT_NAMES
-    if config.agent not in agents:
-        raise ConfigError(f"unknown agent {config.agent!r}; valid: {', '.join(agents)}")
+    check_agent_name(config.agent)
     positive = ("steps", "num_envs", "buffer_size", "eval_episodes", "eval_envs", "threads",
                 "rows_per_part")
     for name in positive:
@@ -474,7 +464,7 @@ def _validate_agent(config: TrainConfig) -> None:
         if key.endswith("_hidden") and isinstance(value, list | tuple) and not all(
                 isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value):
             raise ConfigError(f"{where}: must be a list of layer sizes >= 1")
-    batch_size = agent.get("batch_size", (_agent_fields(config.agent) or {}).get("batch_size"))
+    batch_size = agent.get("batch_size", _agent_fields(config.agent).get("batch_size"))
     if isinstance(batch_size, int) and config.buffer_size < batch_size:
         raise ConfigError(f"buffer_size = {config.buffer_size}: smaller than agent.batch_size = "
                           f"{batch_size}, so no update could ever run")

@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from flair_rec.agents.base import AgentConfig, EnvSpec
 from flair_rec.errors import ConfigError
+from flair_rec.spec import AgentConfig, EnvSpec
 
 # --------------------------------------------------------------------------- MLPs
 

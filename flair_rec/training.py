@@ -25,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import random
 import shutil
 import time
 import uuid
@@ -50,7 +49,13 @@ from flair_rec.config import TrainConfig, config_from_dict, dumps_toml, read_tom
 from flair_rec.diagnostics import RetrievalDiagnostics, item_value_function
 from flair_rec.errors import CheckpointError, ConfigError
 from flair_rec.threads import configure_threads
-from flair_rec.utils import atomic_path, atomic_write_json, atomic_write_text, sha256_arrays
+from flair_rec.utils import (
+    atomic_path,
+    atomic_write_json,
+    atomic_write_text,
+    seed_everything,
+    sha256_arrays,
+)
 
 CHECKPOINT_FORMAT = 2  # 2: plain data only (weights_only); 1 pickled the env
 CHECKPOINT_KEYS = ("format", "config", "run_id", "spec", "global_step", "vector_step", "agent",
@@ -69,10 +74,10 @@ class LoadedRun:
     """A trained run, as export and rollouts need it."""
 
     agent: Any
-    """The agent with the checkpoint's weights (``flair_rec.agents.base.Agent``)."""
+    """The agent with the checkpoint's weights (``flair_rec.spec.Agent``)."""
     config: TrainConfig
     spec: Any
-    """``flair_rec.agents.base.EnvSpec`` the agent was built for."""
+    """``flair_rec.spec.EnvSpec`` the agent was built for."""
     item_ids: np.ndarray | None
     """``(N,)`` int64 user-facing item ids of the catalog positions (discrete envs)."""
     representations: np.ndarray | None
@@ -89,7 +94,7 @@ class LoadedRun:
 def load_run(run_dir: str | Path) -> LoadedRun:
     """Load ``RUN_DIR`` (config.toml + checkpoint.pt + catalog files); CheckpointError if bad."""
     from flair_rec.agents import make_agent
-    from flair_rec.agents.base import AgentConfig, EnvSpec
+    from flair_rec.spec import AgentConfig, EnvSpec
 
     run_dir = Path(run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
@@ -274,9 +279,9 @@ class Trainer:
     def __init__(self, config: TrainConfig, run_dir: str | Path, *, resume: bool = False,
                  progress: bool = False) -> None:
         from flair_rec.agents import make_agent
-        from flair_rec.agents.base import AgentConfig, EnvSpec
         from flair_rec.logs import DecisionLogWriter, EpisodeLog, prune_parts
         from flair_rec.replay import ReplayBuffer
+        from flair_rec.spec import AgentConfig, EnvSpec
 
         if config.catalog:  # the run records (and resumes on) the catalog by absolute path
             # RecSim ignores env.num_items / env.dim (the generated catalog's size) when it
@@ -295,9 +300,7 @@ class Trainer:
         self.resuming = saved is not None
 
         configure_threads(torch_threads=config.threads, faiss_threads=1)
-        random.seed(config.seed)
-        np.random.seed(config.seed % 2**32)
-        torch.manual_seed(config.seed)
+        seed_everything(config.seed)
         self.rng = np.random.default_rng(config.seed)
 
         if self.resuming:

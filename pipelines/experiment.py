@@ -35,7 +35,6 @@ from pathlib import Path
 from typing import Any
 
 from flair_rec.config import (
-    AGENT_NAMES,
     ENV_PRESETS,
     check_table,
     read_toml,
@@ -44,6 +43,7 @@ from flair_rec.config import (
 )
 from flair_rec.errors import ConfigError, FlairError
 from flair_rec.pipelines.commands import CommandResult, run_flair_rec, set_args
+from flair_rec.registry import AGENT_NAMES
 from flair_rec.utils import atomic_write_json
 
 EXECUTORS = ("local", "ray")
@@ -137,7 +137,7 @@ def check_experiment_config(config: dict[str, Any], where: str = "experiment con
     for field_name in ("envs", "agents", "steps"):
         if field_name not in experiment:
             raise ConfigError(f"{where}: [experiment] needs '{field_name}'")
-    for field_name, known in (("envs", ENV_PRESETS), ("agents", _agent_names())):
+    for field_name, known in (("envs", ENV_PRESETS), ("agents", AGENT_NAMES)):
         names = experiment[field_name]
         if not names:
             raise ConfigError(f"{where}: experiment.{field_name} = []: name at least one")
@@ -154,7 +154,7 @@ def check_experiment_config(config: dict[str, Any], where: str = "experiment con
                               f"must be >= {low}")
     _check_sets(f"{where}: set", config.get("set", {}))
     for section, known, keys in (("env", ENV_PRESETS, ENV_TABLE_KEYS),
-                                 ("agent", _agent_names(), AGENT_TABLE_KEYS)):
+                                 ("agent", AGENT_NAMES, AGENT_TABLE_KEYS)):
         tables = check_table(f"{where}: {section}", config.get(section, {}),
                              dict.fromkeys(known, dict))
         for name, table in tables.items():
@@ -178,15 +178,6 @@ def _check_sets(where: str, sets: Any) -> None:
         if isinstance(value, dict):
             raise ConfigError(f"{where}: {key} = {value!r}: expected a value, got a table "
                               f"(write \"{key}.name\" = value)"[:300])
-
-
-def _agent_names() -> tuple[str, ...]:
-    try:
-        from flair_rec.agents import AGENTS
-
-        return tuple(AGENTS)
-    except ImportError:  # pragma: no cover - the registry is not importable
-        return AGENT_NAMES
 
 
 def expand_grid(

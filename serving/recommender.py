@@ -11,16 +11,16 @@ One call of :meth:`Recommender.recommend` on a batch of states runs
 4. the top ``m`` candidates by score form the slate (optionally ε-mixed,
    with exact propensities from :mod:`flair_rec.propensity`).
 
-Candidates. Item ids in ``exclude`` (e.g. items the user has already seen)
-never appear among the candidates or in the slate: the index is asked for
-``max(neighbours_per_query, m) + len(exclude)`` neighbours per query, so a
-query whose nearest item is excluded contributes its nearest *non-excluded*
-item instead -- the same item a catalog without the excluded items would give.
-Candidates retrieved by several queries are kept once (first query wins), so a
-row has at most ``K`` candidates and the arrays are
-padded with id ``-1`` / score ``-inf``. If de-duplication leaves fewer than
-``m`` candidates, further neighbours are added in order of (rank, query) until
-the slate can be filled.
+Candidates. The package's one candidate rule (``flair_rec.candidates``, the same call
+training makes, so a state gets the same candidates from the run folder and from its
+bundle): query j fills columns ``j * neighbours_per_query ...`` with its nearest usable
+items, ``K = q * neighbours_per_query`` columns per row. Item ids in ``exclude`` (e.g.
+items the user has already seen) are never usable: the index is asked for enough
+neighbours (``flair_rec.candidates.fetch_size``) that a query whose nearest item is
+excluded contributes its nearest *non-excluded* item instead -- the same item a catalog
+without the excluded items would give. For slates (``m > 1``) an item an earlier query
+took is not usable either, so the row's candidates are distinct; for ``m = 1`` two queries
+may list the same item (the slate is its one best-scored item either way).
 
 Fill rule. A query with a non-finite value (NaN / inf from the actor) retrieves
 nothing. If a row still has fewer than ``m`` candidates (the index ran out of
@@ -48,7 +48,6 @@ Never imports torch (tested in a process where ``import torch`` fails).
 
 from __future__ import annotations
 
-import functools
 import os
 import time
 from collections.abc import Sequence
@@ -57,6 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flair_rec import candidates as candidate_rule
 from flair_rec.errors import BundleError, UsageError
 from flair_rec.serving.bundle import Bundle, BundleManifest, load_bundle
 
@@ -276,7 +276,9 @@ class Recommender:
     def fetch_size(self, m: int, max_excluded: int = 0) -> int:
         """Neighbours asked from the index per query for slate size ``m`` when a row
         excludes ``max_excluded`` ids: the work of a request is ``B * q * fetch_size``."""
-        return min(max(self.neighbours_per_query, m) + max_excluded, self.num_items)
+        return candidate_rule.fetch_size(self.neighbours_per_query, self.num_queries,
+                                         distinct=self._distinct(m), num_excluded=max_excluded,
+                                         num_items=self.num_items)
 
     def _check_enough_items(self, excluded: list[np.ndarray] | None, m: int) -> None:
         """UsageError when the catalog less a row's exclusions has fewer than ``m`` items."""
@@ -352,44 +354,25 @@ class Recommender:
 
     def _candidates(self, neighbour_ids: np.ndarray, excluded: list[np.ndarray] | None,
                     m: int) -> np.ndarray:
-        """``(B, q, fetch)`` neighbour ids -> ``(B, K)`` unique candidate ids, ``-1`` padded."""
-        batch, q, fetch = neighbour_ids.shape
-        npq = self.neighbours_per_query
-        if excluded is None and fetch == npq and q * npq >= m:
-            # Hot path (no exclusions): every neighbour is a candidate; -1 only past the catalog.
-            candidates = neighbour_ids.reshape(batch, q * npq)
-            if q > 1:  # one query's neighbours are distinct ids, any -1 padding at the end
-                candidates = _dedupe_rows(candidates)
-            if (candidates[:, m - 1] >= 0).all():
-                return candidates
-        usable = neighbour_ids >= 0  # (B, k, fetch)
-        if excluded is not None:
-            for b, row in enumerate(excluded):
-                if len(row):
-                    usable[b] &= ~np.isin(neighbour_ids[b], row)
-        rank = np.cumsum(usable, axis=2) - 1  # rank among usable neighbours of the query
-        primary = usable & (rank < npq)
-        # Query j's r-th usable neighbour goes to slot j * npq + r.
-        slot = np.arange(q)[None, :, None] * npq + rank
-        candidates = np.full((batch, q * npq), -1, dtype=np.int64)
-        b_idx, _, _ = np.nonzero(primary)
-        candidates[b_idx, slot[primary]] = neighbour_ids[primary]
-        candidates = _dedupe_rows(candidates)
-        short = np.nonzero((candidates >= 0).sum(axis=1) < m)[0]
-        for b in short:  # rare: fill from deeper neighbours in (rank, query) order
-            have = [c for c in candidates[b] if c >= 0]
-            extra = neighbour_ids[b].T[(usable[b] & ~primary[b]).T]
-            for item in extra:
-                if len(have) >= m:
-                    break
-                if item not in have:
-                    have.append(int(item))
-            if len(have) < m:  # rarer: the index ran out; the catalog's first free items
-                have += self._catalog_fill(have, None if excluded is None else excluded[b],
-                                           m - len(have))
-            candidates[b] = -1
-            candidates[b, : len(have)] = have
+        """``(B, q, fetch)`` neighbour ids -> ``(B, K)`` candidate ids by the package's one
+        candidate rule (``flair_rec.candidates``, as in training); a row left with fewer
+        than ``m`` (a non-finite query retrieved nothing) gets the catalog's first free items
+        in its empty columns."""
+        candidates = candidate_rule.candidates(
+            neighbour_ids, per_query=self.neighbours_per_query,
+            distinct=self._distinct(m), exclude=excluded)
+        short = np.flatnonzero((candidates >= 0).sum(axis=1) < m)
+        for b in short:  # rare
+            have = [int(c) for c in candidates[b] if c >= 0]
+            empty = np.flatnonzero(candidates[b] < 0)
+            fill = self._catalog_fill(have, None if excluded is None else excluded[b],
+                                      m - len(have))
+            candidates[b, empty[: len(fill)]] = fill
         return candidates
+
+    def _distinct(self, m: int) -> bool:
+        """Whether a request of slate size ``m`` takes distinct candidates (the rule's flag)."""
+        return m > 1 and self.num_queries > 1
 
     def _catalog_fill(self, have: list[int], excluded: np.ndarray | None,
                       count: int) -> list[int]:
@@ -491,27 +474,3 @@ def _check_shape(path: Path, name: str, shape: list, expected: list) -> None:
         if want is not None and isinstance(got, int) and got != want:
             raise BundleError(f"{path}: '{name}' has shape {shape}, expected {expected} "
                               f"(None = any)")
-
-
-@functools.lru_cache(maxsize=8)
-def _earlier_mask(width: int) -> np.ndarray:
-    return np.tri(width, width, -1, dtype=bool)
-
-
-def _dedupe_rows(candidates: np.ndarray) -> np.ndarray:
-    """Drop repeated ids in each row (first occurrence kept); compact valid ids to the left.
-
-    ``K`` is small (the candidate list length), so an all-pairs comparison is cheaper
-    than sorting; rows without repeats (the common case) are returned as they are.
-    """
-    if candidates.shape[0] == 1:  # one user per request: a set is cheaper than any array op
-        row = candidates[0].tolist()
-        if min(row) >= 0 and len(set(row)) == len(row):
-            return candidates
-    earlier = _earlier_mask(candidates.shape[1])  # [j, i]: i < j
-    duplicate = ((candidates[:, :, None] == candidates[:, None, :]) & earlier).any(axis=2)
-    if not duplicate.any() and (candidates >= 0).all():
-        return candidates
-    candidates = np.where(duplicate, -1, candidates)
-    keep_order = np.argsort(candidates < 0, axis=1, kind="stable")
-    return np.take_along_axis(candidates, keep_order, axis=1)

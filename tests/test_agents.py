@@ -313,9 +313,9 @@ def test_exact_torch_search_matches_faiss(m):
     retriever = CandidateRetriever(spec, AgentConfig(), chunk=64)
     assert retriever.exact
     queries = rng.random((100, 4, 6), dtype=np.float32)
-    exact_nearest, exact_knn = retriever.nearest(queries), retriever.neighbours(queries, 5)
+    exact_nearest, exact_knn = retriever.retrieve(queries), retriever.neighbours(queries, 5)
     retriever.exact = False  # through faiss IndexFlatL2
-    np.testing.assert_array_equal(exact_nearest, retriever.nearest(queries))
+    np.testing.assert_array_equal(exact_nearest, retriever.retrieve(queries))
     np.testing.assert_array_equal(exact_knn, retriever.neighbours(queries, 5))
     if m > 1:  # slates get distinct candidates per row
         assert all(len(set(row)) == 4 for row in exact_nearest.tolist())
@@ -334,7 +334,7 @@ def test_flair_selection_critic_targets_ignore_explored_actions(kind):
     state = torch.as_tensor(batch.obs).reshape(len(batch.obs), -1)
     queries = batch.queries
     targets = agent._critic_targets(state, queries, batch.rewards)
-    positions = agent.core.retriever.nearest(queries.numpy())  # (B, k) the list's items
+    positions = agent.core.retriever.retrieve(queries.numpy())  # (B, k) the list's items
     items = torch.as_tensor(spec.representations[positions])
     with torch.no_grad():
         values = agent.core.selection.q_target(state, items).numpy()  # (B, k)

@@ -110,10 +110,9 @@ def test_export_parity_and_agreement(runs, agent, tmp_path):
     out = recommender.recommend(obs, m=1)
     item_ids = loaded.item_ids[decision.actions[:, 0]]
     assert (out.item_ids[:, 0] == item_ids).mean() >= 0.99  # float ties aside
+    # One candidate rule: the run and its bundle list the same candidates, column by column.
     agent_candidates = loaded.item_ids[decision.candidate_ids]
-    same = [set(agent_candidates[b]) == set(out.candidate_ids[b][out.candidate_ids[b] >= 0])
-            for b in range(300)]
-    assert np.mean(same) >= 0.99
+    assert (agent_candidates == out.candidate_ids).all(axis=1).mean() >= 0.99
 
 
 def test_export_cli_and_errors(runs, tmp_path):

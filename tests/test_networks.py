@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from flair_rec.agents.base import AgentConfig, EnvSpec
 from flair_rec.errors import ConfigError
 from flair_rec.networks import (
     BatchedMLP,
@@ -20,6 +19,7 @@ from flair_rec.networks import (
     make_list_encoder,
     mlp,
 )
+from flair_rec.spec import AgentConfig, EnvSpec
 from flair_rec.utils import polyak_update
 
 ENCODERS = ["deepset", "bilstm", "transformer", "identity"]

@@ -71,7 +71,8 @@ def make_tiny_bundle(out: Path, *, num_items: int = 200, k: int = 4, num_queries
 
 
 def reference(actor, selection, ids, reps, states, *, npq: int, m: int, exclude=None):
-    """Torch + brute-force numpy: the documented candidate and slate rule, row by row."""
+    """Torch + brute-force numpy: the documented candidate rule (flair_rec.candidates) and
+    slate rule, row by row."""
     with torch.no_grad():
         queries = actor(torch.from_numpy(states)).numpy()  # (B, q, D)
     slates, candidate_sets = [], []
@@ -83,16 +84,10 @@ def reference(actor, selection, ids, reps, states, *, npq: int, m: int, exclude=
         for query in queries[b]:
             dist = ((reps - query) ** 2).sum(axis=1)
             ranked.append([int(ids[p]) for p in np.argsort(dist, kind="stable") if allowed[p]])
-        for near in ranked:
-            for item in near[:npq]:
-                if item not in candidates:
-                    candidates.append(item)
-        rank = npq  # too few unique candidates for m: deeper neighbours, (rank, query) order
-        while len(candidates) < m:
-            for near in ranked:
-                if len(candidates) < m and near[rank] not in candidates:
-                    candidates.append(near[rank])
-            rank += 1
+        distinct = m > 1 and len(ranked) > 1  # slates: no item taken twice
+        for near in ranked:  # query by query, its npq nearest usable items
+            usable = [item for item in near if not (distinct and item in candidates)]
+            candidates += usable[:npq]
         order_ids = np.argsort(ids)
         pos = order_ids[np.searchsorted(ids[order_ids], candidates)]
         with torch.no_grad():
@@ -341,16 +336,3 @@ def test_cli_serve_start_up_errors_are_one_line(tiny, tmp_path):
             assert done.returncode == 1, done.stderr
             assert done.stderr.startswith("error: ") and message in done.stderr, done.stderr
             assert len(done.stderr.strip().splitlines()) == 1, done.stderr
-
-
-@pytest.mark.parametrize("rows", [
-    [[3, 3, 1, -1]], [[1, 2, 3, 4]], [[5, -1, 5, 2]], [[-1, 4, -1, 3]], [[7, 7, 7, 7]],
-    [[3, 3, 1, -1], [1, 2, 3, 4], [5, -1, 5, 2], [-1, -1, -1, -1], [-1, 4, -1, 3]],
-])
-def test_dedupe_rows_keeps_first_occurrences_in_order(rows):
-    from flair_rec.serving.recommender import _dedupe_rows
-
-    got = _dedupe_rows(np.asarray(rows, dtype=np.int64))
-    for row, out in zip(rows, got.tolist(), strict=True):
-        kept = list(dict.fromkeys(c for c in row if c >= 0))  # first occurrences, in order
-        assert out == kept + [-1] * (len(row) - len(kept))

@@ -44,7 +44,7 @@ def test_exact_search_reuses_its_buffer_across_batch_sizes(items):
     for batch in (3, 50, 1, 17):  # smaller and larger than the chunk
         queries = rng.random((batch, 2, 7), dtype=np.float32)
         distances = ((queries[:, :, None, :] - reps[None, None]) ** 2).sum(-1)  # (B, 2, N)
-        np.testing.assert_array_equal(retriever.nearest(queries), distances.argmin(-1))
+        np.testing.assert_array_equal(retriever.retrieve(queries), distances.argmin(-1))
         knn = retriever.neighbours(queries, 3).reshape(batch, 2, -1)
         np.testing.assert_array_equal(np.sort(knn, -1),
                                       np.sort(np.argsort(distances, -1)[..., :3], -1))

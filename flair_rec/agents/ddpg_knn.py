@@ -18,7 +18,6 @@ import copy
 import numpy as np
 import torch
 
-from flair_rec.agents.base import AgentConfig, Decision, EnvSpec
 from flair_rec.agents.selection import (
     RetrievalCore,
     adam,
@@ -28,6 +27,7 @@ from flair_rec.agents.selection import (
 )
 from flair_rec.networks import CascadedActor, IdentityListEncoder, initialize
 from flair_rec.replay import Batch
+from flair_rec.spec import AgentConfig, Decision, EnvSpec
 from flair_rec.utils import polyak_update
 
 

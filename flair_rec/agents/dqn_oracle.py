@@ -15,11 +15,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from flair_rec.agents.base import AgentConfig, Decision, EnvSpec
 from flair_rec.agents.selection import SelectionLearner, flat_state
 from flair_rec.errors import ConfigError, UsageError
 from flair_rec.propensity import sample_slates
 from flair_rec.replay import Batch
+from flair_rec.spec import AgentConfig, Decision, EnvSpec
 from flair_rec.utils import linear_schedule
 
 

@@ -32,7 +32,6 @@ import copy
 import numpy as np
 import torch
 
-from flair_rec.agents.base import AgentConfig, Decision, EnvSpec
 from flair_rec.agents.selection import (
     RetrievalCore,
     adam,
@@ -44,6 +43,7 @@ from flair_rec.agents.selection import (
 )
 from flair_rec.networks import CascadedActor, CascadedCritic, initialize, make_list_encoder
 from flair_rec.replay import Batch
+from flair_rec.spec import AgentConfig, Decision, EnvSpec
 from flair_rec.utils import polyak_update
 
 

@@ -44,7 +44,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from flair_rec.agents.base import AgentConfig, Decision, EnvSpec
 from flair_rec.agents.selection import (
     RetrievalCore,
     adam,
@@ -62,6 +61,7 @@ from flair_rec.networks import (
     make_list_encoder,
 )
 from flair_rec.replay import Batch
+from flair_rec.spec import AgentConfig, Decision, EnvSpec
 from flair_rec.utils import polyak_update
 
 

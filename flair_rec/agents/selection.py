@@ -30,10 +30,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from flair_rec.agents.base import AgentConfig, Decision, EnvSpec
+from flair_rec import candidates as candidate_rule
 from flair_rec.errors import ConfigError
 from flair_rec.networks import SelectionQNetwork, initialize
 from flair_rec.propensity import sample_slates
+from flair_rec.spec import AgentConfig, Decision, EnvSpec
 from flair_rec.utils import linear_schedule, polyak_update
 
 
@@ -211,23 +212,16 @@ class CandidateRetriever:
                     out[start : start + rows.shape[0]] = _smallest(scores, n)
         return out.numpy().reshape(*queries.shape[:-1], n)
 
-    def nearest(self, queries: np.ndarray) -> np.ndarray:
-        """1-NN of every query: ``(B, q, D)`` -> ``(B, q)`` positions, one search call.
-
-        For slates (m > 1) each query takes its nearest item *not already taken by an
-        earlier query of the row*, so a row always has ``q`` distinct candidates (m <= q)."""
-        batch, count, _ = queries.shape
-        if self.slate_size == 1 or count == 1:
-            return self._search(queries, 1)[..., 0]
-        n = min(count, self.num_items)
-        neighbours = self._search(queries, n)  # (B, q, n)
-        chosen = np.full((batch, count), -1, dtype=np.int64)
-        rows = np.arange(batch)
-        for i in range(count):  # k is small; vectorised over the batch
-            taken = (neighbours[:, i, :, None] == chosen[:, None, :i]).any(-1)  # (B, n)
-            first_free = np.argmax(~taken, axis=1)  # n >= q guarantees a free one
-            chosen[:, i] = neighbours[rows, i, first_free]
-        return chosen
+    def retrieve(self, queries: np.ndarray, per_query: int = 1) -> np.ndarray:
+        """Candidates of the queries ``(B, q, D)`` -> ``(B, q * per_query)`` positions by the
+        package's one candidate rule (``flair_rec.candidates``): query j's ``per_query``
+        nearest items, distinct across queries for slates (m > 1), one search call."""
+        per_query = min(per_query, self.num_items)
+        distinct = self.slate_size > 1 and queries.shape[1] > 1
+        fetch = candidate_rule.fetch_size(per_query, queries.shape[1], distinct=distinct,
+                                          num_items=self.num_items)
+        return candidate_rule.candidates(self._search(queries, fetch), per_query=per_query,
+                                         distinct=distinct)
 
     def neighbours(self, queries: np.ndarray, n: int) -> np.ndarray:
         """The n nearest items of each query: ``(B, q, D)`` -> ``(B, q * n)`` positions."""
@@ -280,10 +274,7 @@ class RetrievalCore:
         representations ``(B, k, D)`` as numpy)."""
         n = self.neighbours_per_query
         if self.retriever is not None:
-            if n == 1:
-                positions = self.retriever.nearest(queries)
-            else:
-                positions = self.retriever.neighbours(queries, n)
+            positions = self.retriever.retrieve(queries, n)
             return positions, self.spec.representations[positions]
         if n == 1:
             return None, queries

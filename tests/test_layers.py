@@ -1,0 +1,74 @@
+"""The import graph points one way: no module imports from a higher layer
+(docs/architecture.md "Layers"), at the top of a file or inside a function."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# where each package of the distribution lives in the source tree
+PACKAGES = {"flair_rec": ROOT / "flair_rec", "flair_rec.cli": ROOT / "cli",
+            "flair_rec.envs": ROOT / "envs", "flair_rec.pipelines": ROOT / "pipelines",
+            "flair_rec.serving": ROOT / "serving"}
+LAYERS = {
+    0: ["errors", "utils", "threads", "progress"],
+    1: ["spec", "registry", "config", "candidates", "propensity", "catalog", "logs",
+        "item_keys", "envs", "diagnostics"],
+    2: ["agents", "networks", "replay", "checkpoints"],
+    3: ["training", "export", "evaluation", "serving", "feedback", "obp_export"],
+    4: ["cli", "pipelines"],
+}
+LAYER_OF = {name: layer for layer, names in LAYERS.items() for name in names}
+
+
+def _modules():
+    for package, folder in PACKAGES.items():
+        for path in sorted(folder.rglob("*.py")):
+            parts = path.relative_to(folder).with_suffix("").parts
+            name = ".".join([package, *parts]).removesuffix(".__init__")
+            yield name, path
+
+
+def _part(module: str) -> str | None:
+    """``flair_rec.agents.flair`` -> ``agents``; None outside the package or at its root."""
+    parts = module.split(".")
+    return parts[1] if parts[0] == "flair_rec" and len(parts) > 1 else None
+
+
+def _imports(path: Path, module: str):
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    tree = ast.parse(path.read_text())
+    typing_only = {id(inner) for node in ast.walk(tree) if isinstance(node, ast.If)
+                   and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING"
+                   for inner in ast.walk(node)}  # annotations only: not an import at run time
+    for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
+        if isinstance(node, ast.Import):
+            yield from (alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*anchor, base]) if base else ".".join(anchor)
+            yield base
+            yield from (f"{base}.{alias.name}" for alias in node.names)
+
+
+def test_every_part_of_the_package_has_a_layer():
+    parts = {_part(name) for name, _ in _modules()} - {None}
+    assert parts - set(LAYER_OF) == set()
+
+
+def test_no_import_points_up():
+    upward = []
+    for module, path in _modules():
+        here = _part(module)
+        if here is None:
+            continue
+        for target in _imports(path, module):
+            there = _part(target)
+            if there in LAYER_OF and LAYER_OF[there] > LAYER_OF[here]:
+                upward.append(f"{module} -> {target}")
+    assert upward == []
