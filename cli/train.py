@@ -86,10 +86,18 @@ def train_command(
                     "reuse its config.toml).")] = False,
     no_progress: Annotated[bool, typer.Option(
         "--no-progress", help="No progress bar (for logs and CI).")] = False,
+    logs: Annotated[Path | None, typer.Option(
+        "--logs", help="Decision log folder: train from its logged decisions, no simulator "
+                       "(needs --catalog; --steps counts gradient updates).")] = None,
 ) -> None:
     """Train an agent: replay, warm-up, evaluation, checkpoints, Parquet logs."""
     from flair_rec.config import resolve_config
 
+    if logs is not None:
+        return _train_from_logs(logs, env=env, agent=agent, catalog=catalog,
+                                embedding_cols=embedding_cols, id_col=id_col, steps=steps,
+                                seed=seed, out=out, config=config, sets=set_ or [],
+                                resume=resume)
     if catalog is not None:
         if env is not None and env not in ("recsim", "recsim-5k"):
             raise UsageError(f"--catalog is a RecSim catalog; it cannot be used with --env {env}")
@@ -139,6 +147,59 @@ def train_command(
     finally:
         trainer.close()
     typer.echo(format_summary(summary))
+    typer.echo(f"run folder: {out}")
+
+
+OFFLINE_UPDATES = 5_000
+"""``train --logs`` without ``--steps``: gradient updates on the logged transitions."""
+
+
+def _train_from_logs(logs: Path, *, env: str | None, agent: str | None, catalog: Path | None,
+                     embedding_cols: str | None, id_col: str | None, steps: int | None,
+                     seed: int | None, out: Path | None, config: Path | None, sets: list[str],
+                     resume: bool) -> None:
+    """``train --logs DIR --catalog items.parquet``: ``flair_rec.offline``."""
+    from flair_rec.config import resolve_config
+
+    if catalog is None:
+        raise UsageError("--logs needs --catalog items.parquet: the catalog the logged item "
+                         "ids come from")
+    if not catalog.is_file():
+        raise UsageError(f"--catalog {catalog}: file not found")
+    if resume:
+        raise UsageError("--resume is not offered with --logs: an offline run is short; "
+                         "start it again with another --out")
+    if env is not None and env not in ("recsim", "recsim-5k"):
+        raise UsageError(f"--logs trains over a catalog; --env {env} is not a catalog preset "
+                         "(recsim, recsim-5k give the agent settings)")
+    if steps is not None and steps <= 0:
+        raise UsageError(f"--steps {steps}: must be > 0")
+    resolved = resolve_config(env or "recsim", agent=agent, config_file=config, sets=sets,
+                              steps=steps, seed=seed, catalog=str(catalog),
+                              embedding_cols=split_cols(embedding_cols), id_col=id_col)
+    if _steps_left_default(steps, config, sets):
+        resolved = dataclasses.replace(resolved, steps=OFFLINE_UPDATES)
+    if out is None:
+        out = Path("runs") / f"offline-{resolved.agent}-seed{resolved.seed}"
+    from flair_rec.offline import OfflineTrainer
+
+    trainer = OfflineTrainer(resolved, out, logs)
+    stats = trainer.transitions.stats
+    typer.echo(f"training {resolved.agent} from {logs}: {stats['decisions']} decisions -> "
+               f"{stats['transitions']} transitions ({stats['sequential']} with a next state, "
+               f"{stats['terminal']} terminal, {stats['bandit']} single-decision), "
+               f"{stats['dropped']} without a logged next state dropped; "
+               f"{resolved.steps} updates, safeguard "
+               f"{trainer.agent_config.offline_safeguard}")
+    summary = trainer.run()
+    losses = summary.get("losses") or {}
+    shown = ", ".join(f"{key.split('/')[-1]} {value:.4f}" for key, value in losses.items()
+                      if key.startswith("losses/") and not key[-1].isdigit())
+    typer.echo(f"run {summary['run_id']}: {summary['updates']} updates in "
+               f"{summary['wall_time_s']:.1f} s ({summary['steps_per_second']:.0f} updates/s); "
+               f"final {shown}")
+    typer.echo("measure it with flair-rec evaluate --logs HELD_OUT --policy RUN (off-policy) "
+               "or flair-rec collect RUN --epsilon 0 (in the simulator)")
     typer.echo(f"run folder: {out}")
 
 

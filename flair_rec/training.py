@@ -266,6 +266,20 @@ def _clicks(info: dict, batch: int, slate_size: int) -> np.ndarray | None:
     return np.asarray(clicks, dtype=np.int8).reshape(batch, slate_size)
 
 
+def recorded_catalog_config(config: TrainConfig) -> TrainConfig:
+    """``config`` as a run records it: the catalog by absolute path (it resumes on it).
+
+    RecSim ignores env.num_items / env.dim (the generated catalog's size) when it simulates
+    a catalog file: dropped, so config.toml never states a wrong size; the file's real size
+    and dim are recorded in its [catalog] table."""
+    if not config.catalog:
+        return config
+    env_kwargs = {key: value for key, value in config.env_kwargs.items()
+                  if key not in ("num_items", "dim")}
+    return dataclasses.replace(config, catalog=str(Path(config.catalog).resolve()),
+                               env_kwargs=env_kwargs)
+
+
 # ----------------------------------------------------------------------------- the trainer
 
 class Trainer:
@@ -278,14 +292,7 @@ class Trainer:
         from flair_rec.logs import DecisionLogWriter, EpisodeLog, prune_parts
         from flair_rec.replay import ReplayBuffer
 
-        if config.catalog:  # the run records (and resumes on) the catalog by absolute path
-            # RecSim ignores env.num_items / env.dim (the generated catalog's size) when it
-            # simulates a catalog file: dropped, so config.toml never states a wrong size;
-            # the file's real size and dim are recorded in its [catalog] table
-            env_kwargs = {key: value for key, value in config.env_kwargs.items()
-                          if key not in ("num_items", "dim")}
-            config = dataclasses.replace(config, catalog=str(Path(config.catalog).resolve()),
-                                         env_kwargs=env_kwargs)
+        config = recorded_catalog_config(config)
         self.config = config
         self.run_dir = Path(run_dir)
         self.show_progress = progress

@@ -285,6 +285,21 @@ class AgentConfig:
     sample, so its first rows are one too); 0 = every row. 64 is the batch size it was
     validated at; at batch 256 the 16-neighbour search for every row would double the
     update's cost."""
+    offline_safeguard: str = "cql"
+    """Training from a decision log (``flair-rec train --logs``; ignored online): what keeps
+    the policy on items the log supports. cql (conservative selection Q, Kumar et al. 2020:
+    ``cql_alpha * (logsumexp_c Q(s, c) - Q(s, logged item))`` added to its TD loss, c over
+    the actors' candidates, ``cql_samples`` uniform catalog items and the logged item) |
+    bc (behaviour-regularised actors, TD3+BC, Fujimoto & Gu 2021: actor loss
+    ``-lambda Q + |q_i - logged item|^2``, ``lambda = bc_alpha / mean|Q|``) | cql+bc | none."""
+    cql_alpha: float = 1.0
+    """Offline ``cql``: weight of the conservative penalty in the selection Q's loss."""
+    cql_samples: int = 16
+    """Offline ``cql``: uniform catalog items per state in the penalty's logsumexp, next to
+    the actors' k candidates and the logged item (items the actors do not propose yet)."""
+    bc_alpha: float = 2.5
+    """Offline ``bc``: TD3+BC's alpha; larger trusts the critics more, smaller stays nearer
+    the logged items (2.5: the paper's value)."""
     policy_delay: int = 2
     """SAVO (TD3): the actors and every target network are updated once per
     ``policy_delay`` updates of the critics (TD3's delayed policy updates; 1 = every
@@ -322,6 +337,11 @@ class AgentConfig:
             ("tower_dim", self.tower_dim >= 1, self.tower_dim),
             ("critic_target", self.critic_target in ("td", "selection", "query"),
              self.critic_target),
+            ("offline_safeguard", self.offline_safeguard in OFFLINE_SAFEGUARDS,
+             self.offline_safeguard),
+            ("cql_alpha", self.cql_alpha >= 0.0, self.cql_alpha),
+            ("cql_samples", self.cql_samples >= 0, self.cql_samples),
+            ("bc_alpha", self.bc_alpha > 0.0, self.bc_alpha),
             ("policy_delay", self.policy_delay >= 1, self.policy_delay),
             ("target_noise", self.target_noise >= 0.0, self.target_noise),
             ("target_noise_clip", self.target_noise_clip >= 0.0, self.target_noise_clip),
@@ -344,6 +364,7 @@ class AgentConfig:
 LIST_ENCODERS = ("deepset", "bilstm", "transformer", "identity")
 INITS = ("xavier", "gaussian", "xavier+gaussian")
 FORMS = ("mlp", "two-tower")
+OFFLINE_SAFEGUARDS = ("cql", "bc", "cql+bc", "none")
 
 
 @runtime_checkable

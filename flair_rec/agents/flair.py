@@ -82,15 +82,24 @@ class FlairAgent:
 
     # ------------------------------------------------------------------ learning
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def update(self, batch: Batch, *, offline: bool = False) -> dict[str, float]:
+        """One update of every network. ``offline`` (a batch of logged decisions, ``flair-rec
+        train --logs``): with the ``config.offline_safeguard`` terms (``flair_rec.offline``)."""
         assert batch.queries is not None, "FLAIR needs the executed queries in the replay buffer"
+        safeguard = self.config.offline_safeguard if offline else "none"
         state = flat_state(batch.obs, self.spec.state_dim)
         next_state = flat_state(batch.next_obs, self.spec.state_dim)
         with torch.no_grad():
             next_queries = self.actor_target(next_state)  # (B, k, D)
         target = self.core.next_state_target(batch.rewards, batch.terminated, next_state,
                                               next_queries)  # (B,)
-        metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
+        logged_items = self.core.action_items(batch.actions)  # (B, m, D)
+        conservative = None
+        if "cql" in safeguard and self.spec.discrete:
+            conservative = self._conservative_items(state)
+        metrics = self.core.selection.update(state, logged_items, target,
+                                             conservative_items=conservative,
+                                             conservative_weight=self.config.cql_alpha)
 
         queries = batch.queries  # (B, k, D)
         critic_targets = self._critic_targets(state, queries, target)  # (B, k)
@@ -110,6 +119,14 @@ class FlairAgent:
                 with frozen(self.core.selection.q):
                     teacher = self.core.selection.q(state, proposed)  # (B, k)
                 actor_losses = actor_losses - self.config.selection_ascent * teacher.mean(dim=0)
+            if "bc" in safeguard:
+                # TD3+BC: -lambda Q + |q_i - logged|^2 (mean over dims), lambda = alpha/mean|Q|;
+                # query i is pulled to slate item i mod m
+                lam = self.config.bc_alpha / actor_values.detach().abs().mean().clamp_min(1e-6)
+                slots = torch.arange(proposed.shape[1]) % logged_items.shape[1]
+                behaviour = ((proposed - logged_items[:, slots]) ** 2).mean(dim=-1).mean(dim=0)
+                actor_losses = lam * actor_losses + behaviour  # (k,)
+                metrics["losses/bc"] = float(behaviour.detach().mean())
             if self.config.selection_anchor > 0 and self.spec.discrete:
                 rows = self.config.anchor_rows or state.shape[0]
                 anchor = self._anchor_distances(state[:rows], proposed[:rows])  # (k,)
@@ -145,6 +162,15 @@ class FlairAgent:
         _, items = self.core.candidates(queries.numpy())  # (B, k, D)
         values = self.core.selection.q_target(state, torch.as_tensor(items))  # (B, k)
         return torch.cummax(values, dim=1).values
+
+    @torch.no_grad()
+    def _conservative_items(self, state: torch.Tensor) -> torch.Tensor:
+        """The items the CQL penalty pushes down at ``state (B, S)``: the candidates the
+        current actors retrieve there and ``cql_samples`` uniform catalog items. (B, k+n, D)"""
+        _, candidates = self.core.candidates(self.actor(state).numpy())  # (B, k, D)
+        draws = self.rng.integers(0, self.spec.num_items, (state.shape[0], self.config.cql_samples))
+        return torch.cat([torch.as_tensor(candidates, dtype=torch.float32),
+                          self.core.retriever.items(draws)], dim=1)
 
     def _anchor_distances(self, state: torch.Tensor, proposed: torch.Tensor) -> torch.Tensor:
         """Mean squared distance ``(k,)`` from each query ``proposed (B, k, D)`` to its

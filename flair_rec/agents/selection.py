@@ -83,6 +83,19 @@ def flat_state(obs: np.ndarray | torch.Tensor, state_dim: int) -> torch.Tensor:
     return tensor.reshape(-1, state_dim).to(torch.float32)
 
 
+def conservative_penalty(logged_q: torch.Tensor, other_q: torch.Tensor) -> torch.Tensor:
+    """CQL's regulariser (Kumar et al. 2020, CQL(H) for discrete actions), over a sampled set
+    of items instead of the whole catalog: the mean over the batch of
+    ``logsumexp_{c in logged + others} Q(s, c) - mean_logged Q(s, a)``.
+
+    ``logged_q (B, m)``: Q of the logged item(s); ``other_q (B, n)``: Q of the other items
+    (the policy's candidates, uniform catalog draws). Minimising it pushes Q down where the
+    policy would look and up on what was logged, so items the log never supports cannot
+    out-score the logged ones by extrapolation alone."""
+    every = torch.cat([logged_q, other_q], dim=1)  # (B, m + n)
+    return (torch.logsumexp(every, dim=1) - logged_q.mean(dim=1)).mean()
+
+
 class SelectionLearner:
     """The selection Q-network, its target copy, its optimiser and its TD update."""
 
@@ -101,17 +114,27 @@ class SelectionLearner:
         return rewards + self.config.gamma * (1.0 - terminated) * next_q
 
     def update(self, state: torch.Tensor, action_items: torch.Tensor,
-               target: torch.Tensor) -> dict[str, float]:
+               target: torch.Tensor, *, conservative_items: torch.Tensor | None = None,
+               conservative_weight: float = 0.0) -> dict[str, float]:
         """Regress ``Q(s, c_a)`` for every executed item ``action_items (B, m, D)`` on ``target
-        (B,)``; then polyak-update the target network."""
+        (B,)``; then polyak-update the target network.
+
+        ``conservative_items (B, n, D)`` with ``conservative_weight`` > 0 (training from logs):
+        the loss also holds the CQL penalty (:func:`conservative_penalty`)."""
         q = self.q(state, action_items)  # (B, m)
         loss = nn.functional.mse_loss(q, target[:, None].expand_as(q))
+        metrics = {}
+        if conservative_items is not None and conservative_weight > 0:
+            penalty = conservative_penalty(q, self.q(state, conservative_items))
+            loss = loss + conservative_weight * penalty
+            metrics["losses/cql_penalty"] = float(penalty.detach())
         clip_and_step(self.optimizer, loss, list(self.q.parameters()), self.config.grad_clip)
         polyak_update(self.q.parameters(), self.q_target.parameters(), self.config.tau)
         return {
             "losses/selection": float(loss.detach()),
             "charts/q_mean": float(q.detach().mean()),
             "charts/target_mean": float(target.mean()),
+            **metrics,
         }
 
     def state_dict(self) -> dict:

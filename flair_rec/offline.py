@@ -1,0 +1,319 @@
+"""Training from logged decisions: ``flair-rec train --logs DIR --catalog items.parquet``.
+
+No simulator: the decision log (docs/logs.md) becomes the replay buffer and the agent
+learns from it alone (docs/training.md "Training from logs").
+
+1. :func:`read_transitions`: every logged decision -> one transition ``(s, a, r, s', d)``.
+   Decisions are grouped into episodes (``session_id`` where the log has one, else
+   ``(run_id, episode_id)``) and ordered by ``step`` (then ``timestamp``); the next state
+   of a decision is the state of the next decision of its episode. An episode of one
+   decision is a bandit transition (``d = 1``). The last decision of a longer episode is
+   terminal when the log says ``terminated`` (or says nothing, as a served session that
+   ended); when it was truncated (a time limit) or cut (a log that stops mid-episode) its
+   next state was never logged, and it is dropped (as D4RL's ``qlearning_dataset`` drops
+   time-outs). A gap in ``step`` ends a transition chain the same way.
+2. :class:`OfflineTrainer`: the replay buffer holds exactly those transitions (the query
+   of a logged item is its representation, as for warm-up decisions online), and
+   ``steps`` gradient updates of the agent sample it, each with the offline safeguard of
+   ``agent.offline_safeguard`` (``FlairAgent.update(batch, offline=True)``). The run
+   folder is a normal one (``config.toml``, ``checkpoint.pt``, the catalog files,
+   ``summary.json``) plus ``offline.json``, the log it learnt from.
+
+Bad input (a log missing a column, an empty log, item ids not in the catalog, states of
+different lengths) is a one-line :class:`LogError` naming the log, the column and the row,
+raised before the run folder is touched.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from flair_rec.config import TrainConfig
+from flair_rec.errors import ConfigError, LogError
+from flair_rec.training import Trainer
+from flair_rec.utils import atomic_write_json
+
+OFFLINE_AGENTS = ("flair",)
+OFFLINE_FILE = "offline.json"
+COLUMNS = ("run_id", "episode_id", "step", "timestamp", "state", "slate_ids", "slate_keys",
+           "reward", "terminated", "truncated", "session_id")
+
+
+@dataclass
+class LoggedTransitions:
+    """The transitions of a decision log, in log order of their decisions."""
+
+    obs: np.ndarray
+    """``(n, S)`` float32 logged states."""
+    actions: np.ndarray
+    """``(n, m)`` int64 catalog positions of the logged slates."""
+    rewards: np.ndarray
+    """``(n,)`` float32."""
+    next_obs: np.ndarray
+    """``(n, S)`` float32: the next decision's state (the own state where ``terminated``)."""
+    terminated: np.ndarray
+    """``(n,)`` float32, 1.0 where no value follows (episode end, bandit decision)."""
+    stats: dict[str, int]
+    """decisions, episodes, transitions, sequential, terminal, bandit, dropped."""
+
+
+def read_transitions(log_dir: str | Path, catalog: Any) -> LoggedTransitions:
+    """The decision log in ``log_dir`` as transitions over ``catalog`` (an ``ItemCatalog``)."""
+    from flair_rec.evaluation.streaming import RowProblem, _list_matrix
+    from flair_rec.logs import open_decisions
+
+    log_dir = Path(log_dir)
+    dataset = open_decisions(log_dir)  # refuses a missing folder, no parts, missing columns
+    table = dataset.to_table(columns=list(COLUMNS)).combine_chunks()
+    n = table.num_rows
+    if n == 0:
+        raise LogError(f"{log_dir}: decision log has no decisions")
+    batch = table.to_batches()[0]
+    rows = np.arange(n)
+    try:
+        states = _list_matrix(batch, "state", np.float32, rows)
+        slate_ids = _list_matrix(batch, "slate_ids", np.int64, rows)
+    except RowProblem as exc:
+        raise LogError(f"{log_dir}: {exc.template.format(row=exc.row)}") from None
+    bad = ~np.isfinite(states).all(axis=1)
+    if bad.any():
+        raise LogError(f"{log_dir}: column 'state' row {int(np.argmax(bad))} has NaN or "
+                       f"infinite values")
+    reward = pc.fill_null(batch.column("reward"), np.nan).to_numpy(zero_copy_only=False)
+    bad = ~np.isfinite(reward)
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise LogError(f"{log_dir}: column 'reward' row {row} is "
+                       f"{'null' if batch.column('reward')[row].as_py() is None else reward[row]}"
+                       f"; training needs the reward of every decision (join served logs with "
+                       f"their feedback first: flair-rec logs join)")
+    actions = _catalog_positions(log_dir, catalog, slate_ids, batch)
+    order, next_row, done, stats = _episodes(log_dir, batch)
+    keep = done | (next_row >= 0)
+    index = order[keep]  # sorted rows that are transitions, back to log order below
+    successor = next_row[keep]
+    terminal = done[keep]
+    back = np.argsort(index, kind="stable")
+    index, successor, terminal = index[back], successor[back], terminal[back]
+    next_obs = np.where(terminal[:, None], states[index], states[np.maximum(successor, 0)])
+    stats.update(decisions=n, transitions=int(len(index)))
+    return LoggedTransitions(obs=states[index], actions=actions[index],
+                             rewards=reward[index].astype(np.float32), next_obs=next_obs,
+                             terminated=terminal.astype(np.float32), stats=stats)
+
+
+def _catalog_positions(log_dir: Path, catalog: Any, slate_ids: np.ndarray,
+                       batch: pa.RecordBatch) -> np.ndarray:
+    """Logged item ids ``(n, m)`` -> catalog positions; LogError naming the first stranger."""
+    known = np.isin(slate_ids, np.asarray(catalog.item_ids, dtype=np.int64))
+    source = catalog.source
+    if not known.all():
+        row, col = np.argwhere(~known)[0]
+        raise LogError(f"{log_dir}: column 'slate_ids' row {int(row)} holds item id "
+                       f"{int(slate_ids[row, col])}, which is not in the catalog {source} "
+                       f"({int((~known).sum())} logged items are not)")
+    positions = catalog.positions(slate_ids)
+    keys = catalog.item_keys
+    column = batch.column("slate_keys")
+    if keys is not None and column.null_count < len(column):
+        logged = column.to_pylist()
+        for row, values in enumerate(logged):
+            if values is None:
+                continue
+            want = [str(k) for k in keys[positions[row]]]
+            if list(values) != want:
+                raise LogError(f"{log_dir}: column 'slate_keys' row {row} holds {values!r} for "
+                               f"item ids {slate_ids[row].tolist()}, which are {want!r} in the "
+                               f"catalog (log and catalog come from different catalogs)")
+    return positions
+
+
+def _codes(column: pa.Array) -> np.ndarray:
+    """A string column -> int codes, -1 for null."""
+    encoded = pc.dictionary_encode(column)
+    return pc.fill_null(encoded.indices, -1).to_numpy(zero_copy_only=False).astype(np.int64)
+
+
+def _flag(column: pa.Array) -> np.ndarray:
+    """A nullable bool column -> int8: 1 true, 0 false, -1 null."""
+    values = pc.fill_null(column.cast(pa.int8()), -1)
+    return values.to_numpy(zero_copy_only=False).astype(np.int8)
+
+
+def _episodes(log_dir: Path, batch: pa.RecordBatch
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
+    """Decision order by episode and step, each sorted row's successor row (-1: none) and
+    whether it is terminal; rows neither are dropped."""
+    n = batch.num_rows
+    session = _codes(batch.column("session_id"))
+    run = _codes(batch.column("run_id"))
+    episode = pc.fill_null(batch.column("episode_id"), -1).to_numpy(zero_copy_only=False)
+    step = pc.fill_null(batch.column("step"), 0).to_numpy(zero_copy_only=False).astype(np.int64)
+    stamp = pc.fill_null(batch.column("timestamp").cast(pa.int64()), 0).to_numpy(
+        zero_copy_only=False)
+    in_session = session >= 0
+    group_a = np.where(in_session, session, run)  # a session, or the run of an episode
+    group_b = np.where(in_session, -1, episode)
+    order = np.lexsort((np.arange(n), stamp, step, group_b, group_a, in_session))
+    a, b, s = group_a[order], group_b[order], step[order]
+    sessions = in_session[order]
+    same = np.zeros(n, dtype=bool)  # sorted row i and i+1 are in one episode
+    same[:-1] = (a[1:] == a[:-1]) & (b[1:] == b[:-1]) & (sessions[1:] == sessions[:-1])
+    repeated = same[:-1] & ~sessions[:-1] & (s[1:] == s[:-1])
+    if repeated.any():
+        i = int(np.argmax(repeated))
+        first, second = sorted((int(order[i]), int(order[i + 1])))
+        raise LogError(f"{log_dir}: rows {first} and {second} are both step {int(s[i])} of "
+                       f"episode {int(b[i])} of run {batch.column('run_id')[order[i]].as_py()!r}"
+                       f"; one log folder must not hold the same episode twice (collect "
+                       f"into separate folders, or give the episodes distinct ids)")
+    consecutive = np.zeros(n, dtype=bool)
+    consecutive[:-1] = same[:-1] & (sessions[:-1] | (s[1:] == s[:-1] + 1))
+    starts = np.concatenate([[True], ~same[:-1]])
+    episode_of = np.cumsum(starts) - 1  # (n,) episode number of each sorted row
+    sizes = np.bincount(episode_of)
+    single = sizes[episode_of] == 1
+    terminated = _flag(batch.column("terminated"))[order]
+    said_end = terminated == 1
+    unknown_end = (terminated == -1) & ~same  # nothing follows and the log does not say
+    next_row = np.where(consecutive & ~said_end, np.roll(order, -1), -1)
+    done = said_end | single | (unknown_end & (next_row < 0))
+    sequential = int((next_row >= 0).sum())
+    bandit = int(single.sum())
+    terminal = int((done & ~single).sum())
+    dropped = n - sequential - int(done.sum())
+    stats = {"episodes": int(len(sizes)), "sequential": sequential, "terminal": terminal,
+             "bandit": bandit, "dropped": dropped}
+    return order, next_row, done, stats
+
+
+# ----------------------------------------------------------------------------- the trainer
+
+class OfflineTrainer(Trainer):
+    """``steps`` updates of the agent on the transitions of a decision log, in ``run_dir``.
+
+    Reuses the online trainer's run-folder writing (``config.toml``, the catalog files,
+    ``checkpoint.pt``, ``summary.json``); there is no env, so no evaluation episodes and
+    no reference returns (``flair-rec evaluate`` and ``collect`` measure the result)."""
+
+    def __init__(self, config: TrainConfig, run_dir: str | Path, logs: str | Path) -> None:
+        import random
+        import uuid
+        from collections import deque
+
+        import torch
+
+        from flair_rec.agents import make_agent
+        from flair_rec.agents.base import AgentConfig, EnvSpec
+        from flair_rec.logs import EpisodeLog
+        from flair_rec.replay import ReplayBuffer
+        from flair_rec.threads import configure_threads
+        from flair_rec.training import _agent_config, recorded_catalog_config
+
+        if config.agent not in OFFLINE_AGENTS:
+            raise ConfigError(f"agent {config.agent!r}: training from logs supports "
+                              f"{', '.join(OFFLINE_AGENTS)}")
+        if not config.catalog:
+            raise ConfigError("training from logs needs the catalog the logged item ids "
+                              "come from (--catalog items.parquet)")
+        self.config = config = recorded_catalog_config(config)
+        self.run_dir = Path(run_dir)
+        self.logs = Path(logs)
+        self.show_progress = False
+        self.ckpt_path = self.run_dir / "checkpoint.pt"
+        self.agent_config = _agent_config(AgentConfig, config)
+        self.catalog = self._read_catalog()
+        self.transitions = read_transitions(self.logs, self.catalog)  # before any file is written
+        obs, actions = self.transitions.obs, self.transitions.actions
+        self.spec = EnvSpec(obs_shape=(obs.shape[1],), discrete=True,
+                            representations=self.catalog.representations,
+                            action_dim=int(self.catalog.dim), slate_size=int(actions.shape[1]))
+        self._prepare_run_dir(resume=False)
+        self.resuming = False
+
+        configure_threads(torch_threads=config.threads, faiss_threads=1)
+        random.seed(config.seed)
+        np.random.seed(config.seed % 2**32)
+        torch.manual_seed(config.seed)
+        self.rng = np.random.default_rng(config.seed)
+        self.agent = make_agent(config.agent, spec=self.spec, config=self.agent_config,
+                                seed=config.seed)
+        count = len(obs)
+        self.buffer = ReplayBuffer(count, self.spec.obs_shape, self.spec.action_shape,
+                                   self.spec.action_dtype, query_shape=self.agent.query_shape)
+        self.buffer.add(obs, actions, self.transitions.rewards, self.transitions.next_obs,
+                        self.transitions.terminated, queries=self._logged_queries(actions))
+        self.item_ids, self.index_version = self._write_catalog_files()
+        atomic_write_json(self.run_dir / OFFLINE_FILE, {
+            "logs": str(self.logs.resolve()), **self.transitions.stats,
+            "safeguard": self.agent_config.offline_safeguard,
+            "cql_alpha": self.agent_config.cql_alpha, "bc_alpha": self.agent_config.bc_alpha})
+
+        self.env = self.eval_env = None
+        self.writer = None
+        self.global_step = self.vector_step = self.updates = 0
+        self.next_episode = self.episodes_done = self.eval_count = 0
+        self.episode_ids = np.zeros(0, dtype=np.int64)
+        self.episode_returns = np.zeros(0)
+        self.episode_lengths = np.zeros(0, dtype=np.int64)
+        self.obs = np.zeros((0, *self.spec.obs_shape), dtype=np.float32)
+        self.eval_history: list[dict[str, Any]] = []
+        self.recent_returns: deque[float] = deque(maxlen=50)
+        self.last_metrics: dict[str, float] = {}
+        self.log_parts: list[str] = []
+        self.episode_log = EpisodeLog(self.run_dir / "episodes.parquet")
+        self.run_id = f"{self.run_dir.name}-{uuid.uuid4().hex[:8]}"
+        self.references = {"random_return": None, "reference_return": None, "reference": None}
+        self._write_summary(final=False)
+
+    def _logged_queries(self, actions: np.ndarray) -> np.ndarray:
+        """The query that "retrieved" a logged slate: each slot holds slate item ``i mod m``'s
+        representation (for m = 1 the warm-up convention of online training). (n, k, D)"""
+        k = self.buffer.query_shape[0]
+        slots = np.arange(k) % actions.shape[1]
+        return self.spec.representations[actions[:, slots]]
+
+    def run(self) -> dict[str, Any]:
+        """``steps`` updates (checkpoints every ``checkpoint_every``); returns the summary."""
+        import time
+
+        config = self.config
+        batch_size = self.agent_config.batch_size
+        start = time.perf_counter()
+        for update in range(1, config.steps + 1):
+            batch = self.buffer.sample(batch_size, self.rng)
+            self.last_metrics = self.agent.update(batch, offline=True)
+            self.updates = self.global_step = update
+            if config.checkpoint_every and update % config.checkpoint_every == 0:
+                self.checkpoint()
+        if not config.checkpoint_every or config.steps % config.checkpoint_every:
+            self.checkpoint()
+        self.wall_time = time.perf_counter() - start
+        self.steps_per_second = config.steps / max(self.wall_time, 1e-9)
+        return self._write_summary(final=True)
+
+    def _write_summary(self, *, final: bool) -> dict[str, Any]:
+        summary = super()._write_summary(final=final)
+        summary.update(episodes=self.transitions.stats["episodes"],
+                       offline={"logs": str(self.logs), **self.transitions.stats,
+                                "safeguard": self.agent_config.offline_safeguard},
+                       losses=dict(self.last_metrics))
+        atomic_write_json(self.run_dir / "summary.json", summary)
+        return summary
+
+    def close(self) -> None:
+        """Nothing to close: no envs, no decision log."""
+
+
+def train_offline(config: TrainConfig, run_dir: str | Path, logs: str | Path) -> dict[str, Any]:
+    """Train ``config``'s agent from the decision log ``logs``; returns the summary."""
+    return OfflineTrainer(config, run_dir, logs).run()
+
+
+__all__ = ["LoggedTransitions", "OfflineTrainer", "read_transitions", "train_offline"]
