@@ -290,4 +290,4 @@ def test_offline_policy_beats_random_in_the_simulator(tmp_path):
     random_return = _rollout_returns(env, lambda o: rng.integers(0, 200, (len(o), 1)), 64,
                                      seed=7)
     print(f"offline FLAIR {learnt:.2f}, random {random_return:.2f}, training {seconds:.1f} s")
-    assert learnt > 1.4 * random_return
+    assert learnt > 2.0 * random_return

@@ -285,13 +285,14 @@ class AgentConfig:
     sample, so its first rows are one too); 0 = every row. 64 is the batch size it was
     validated at; at batch 256 the 16-neighbour search for every row would double the
     update's cost."""
-    offline_safeguard: str = "cql"
+    offline_safeguard: str = "bc"
     """Training from a decision log (``flair-rec train --logs``; ignored online): what keeps
-    the policy on items the log supports. cql (conservative selection Q, Kumar et al. 2020:
+    the policy on items the log supports. bc (behaviour-regularised actors, TD3+BC, Fujimoto
+    & Gu 2021: actor loss ``-lambda Q + |q_i - logged item|^2``, ``lambda = bc_alpha /
+    mean|Q|``) | cql (conservative selection Q, Kumar et al. 2020:
     ``cql_alpha * (logsumexp_c Q(s, c) - Q(s, logged item))`` added to its TD loss, c over
     the actors' candidates, ``cql_samples`` uniform catalog items and the logged item) |
-    bc (behaviour-regularised actors, TD3+BC, Fujimoto & Gu 2021: actor loss
-    ``-lambda Q + |q_i - logged item|^2``, ``lambda = bc_alpha / mean|Q|``) | cql+bc | none."""
+    cql+bc | none (docs/training.md "Training from logs", docs/results/offline.md)."""
     cql_alpha: float = 1.0
     """Offline ``cql``: weight of the conservative penalty in the selection Q's loss."""
     cql_samples: int = 16
