@@ -271,6 +271,20 @@ def _clicks(info: dict, batch: int, slate_size: int) -> np.ndarray | None:
     return np.asarray(clicks, dtype=np.int8).reshape(batch, slate_size)
 
 
+def recorded_catalog_config(config: TrainConfig) -> TrainConfig:
+    """``config`` as a run records it: the catalog by absolute path (it resumes on it).
+
+    RecSim ignores env.num_items / env.dim (the generated catalog's size) when it simulates
+    a catalog file: dropped, so config.toml never states a wrong size; the file's real size
+    and dim are recorded in its [catalog] table."""
+    if not config.catalog:
+        return config
+    env_kwargs = {key: value for key, value in config.env_kwargs.items()
+                  if key not in ("num_items", "dim")}
+    return dataclasses.replace(config, catalog=str(Path(config.catalog).resolve()),
+                               env_kwargs=env_kwargs)
+
+
 # ----------------------------------------------------------------------------- the trainer
 
 class Trainer:
@@ -283,14 +297,7 @@ class Trainer:
         from flair_rec.replay import ReplayBuffer
         from flair_rec.spec import AgentConfig, EnvSpec
 
-        if config.catalog:  # the run records (and resumes on) the catalog by absolute path
-            # RecSim ignores env.num_items / env.dim (the generated catalog's size) when it
-            # simulates a catalog file: dropped, so config.toml never states a wrong size;
-            # the file's real size and dim are recorded in its [catalog] table
-            env_kwargs = {key: value for key, value in config.env_kwargs.items()
-                          if key not in ("num_items", "dim")}
-            config = dataclasses.replace(config, catalog=str(Path(config.catalog).resolve()),
-                                         env_kwargs=env_kwargs)
+        config = recorded_catalog_config(config)
         self.config = config
         self.run_dir = Path(run_dir)
         self.show_progress = progress
