@@ -26,6 +26,10 @@ raised before the run folder is touched.
 
 from __future__ import annotations
 
+import random
+import time
+import uuid
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,10 +37,17 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import torch
 
+from flair_rec.agents import make_agent
 from flair_rec.config import TrainConfig
 from flair_rec.errors import ConfigError, LogError
-from flair_rec.training import Trainer
+from flair_rec.evaluation.streaming import RowProblem, _list_matrix
+from flair_rec.logs import EpisodeLog, open_decisions
+from flair_rec.replay import ReplayBuffer
+from flair_rec.spec import AgentConfig, EnvSpec
+from flair_rec.threads import configure_threads
+from flair_rec.training import Trainer, _agent_config, recorded_catalog_config
 from flair_rec.utils import atomic_write_json
 
 OFFLINE_AGENTS = ("flair",)
@@ -65,8 +76,6 @@ class LoggedTransitions:
 
 def read_transitions(log_dir: str | Path, catalog: Any) -> LoggedTransitions:
     """The decision log in ``log_dir`` as transitions over ``catalog`` (an ``ItemCatalog``)."""
-    from flair_rec.evaluation.streaming import RowProblem, _list_matrix
-    from flair_rec.logs import open_decisions
 
     log_dir = Path(log_dir)
     dataset = open_decisions(log_dir)  # refuses a missing folder, no parts, missing columns
@@ -203,19 +212,6 @@ class OfflineTrainer(Trainer):
     no reference returns (``flair-rec evaluate`` and ``collect`` measure the result)."""
 
     def __init__(self, config: TrainConfig, run_dir: str | Path, logs: str | Path) -> None:
-        import random
-        import uuid
-        from collections import deque
-
-        import torch
-
-        from flair_rec.agents import make_agent
-        from flair_rec.agents.base import AgentConfig, EnvSpec
-        from flair_rec.logs import EpisodeLog
-        from flair_rec.replay import ReplayBuffer
-        from flair_rec.threads import configure_threads
-        from flair_rec.training import _agent_config, recorded_catalog_config
-
         if config.agent not in OFFLINE_AGENTS:
             raise ConfigError(f"agent {config.agent!r}: training from logs supports "
                               f"{', '.join(OFFLINE_AGENTS)}")
@@ -281,7 +277,6 @@ class OfflineTrainer(Trainer):
 
     def run(self) -> dict[str, Any]:
         """``steps`` updates (checkpoints every ``checkpoint_every``); returns the summary."""
-        import time
 
         config = self.config
         batch_size = self.agent_config.batch_size
