@@ -48,6 +48,7 @@ if _benchmarks_here():
 # Modules under flair_rec.cli that add commands; each defines register(app, bench_app).
 COMMAND_MODULES = [
     "catalog",
+    "bundle",
     "pipeline",
     "serve",
     "train",

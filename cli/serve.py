@@ -38,7 +38,7 @@ def export_command(
     run_dir: Annotated[Path, typer.Argument(help="Trained run folder (has checkpoint.pt).")],
     out: Annotated[Path, typer.Option("--out", help="Bundle directory to write.")],
     index: Annotated[str, typer.Option(
-        "--index", help="faiss index of the bundle: auto | flat | hnsw.")] = "auto",
+        "--index", help="faiss index of the bundle: auto | flat | hnsw | ivf.")] = "auto",
     overwrite: Annotated[bool, typer.Option(
         "--overwrite", help="Replace an existing bundle directory.")] = False,
     catalog: Annotated[Path | None, typer.Option(

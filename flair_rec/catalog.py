@@ -740,6 +740,24 @@ def default_ivf_nprobe(nlist: int) -> int:
     return int(min(nlist, max(8, math.ceil(nlist / 64))))
 
 
+def trained_ivf_flat(x: np.ndarray, nlist: int, *, metric: str = "l2", seed: int = 0) -> Any:
+    """An empty ``IndexIVFFlat`` with ``nlist`` lists, its coarse quantizer trained on ``x``
+    (N, D) float32 (k-means on a sample of ~64 points per list: plenty, and fast at 1M)."""
+    import faiss
+
+    count, dim = x.shape
+    faiss_metric = faiss.METRIC_L2 if metric == "l2" else faiss.METRIC_INNER_PRODUCT
+    quantizer = faiss.IndexFlatL2(dim) if metric == "l2" else faiss.IndexFlatIP(dim)
+    index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss_metric)
+    index.own_fields = True
+    quantizer.this.disown()  # the IVF index owns (and frees) its quantizer
+    train_size = min(count, IVF_TRAIN_POINTS_PER_LIST * nlist)
+    rows = np.random.default_rng(seed).choice(count, train_size, replace=False)
+    index.cp.seed = seed
+    index.train(x[np.sort(rows)])
+    return index
+
+
 class ItemIndex:
     """A faiss index over catalog representations; faiss ids are the catalog's item ids."""
 
@@ -834,15 +852,7 @@ class ItemIndex:
                     raise UsageError(f"ivf nlist={nlist} must be in 1..{count} (the item count)")
                 resolved = {"nlist": nlist, "nprobe": int(params.get("nprobe",
                                                                      default_ivf_nprobe(nlist)))}
-                quantizer = faiss.IndexFlatL2(dim) if metric == "l2" else faiss.IndexFlatIP(dim)
-                index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss_metric)
-                index.own_fields = True
-                quantizer.this.disown()  # the IVF index owns (and frees) its quantizer
-                # k-means on a sample: ~64 points per list is plenty and keeps 1M builds fast.
-                train_size = min(count, IVF_TRAIN_POINTS_PER_LIST * nlist)
-                rows = np.random.default_rng(seed).choice(count, train_size, replace=False)
-                index.cp.seed = seed
-                index.train(x[np.sort(rows)])
+                index = trained_ivf_flat(x, nlist, metric=metric, seed=seed)
             identity = item_ids is None or np.array_equal(item_ids, np.arange(count))
             if identity:
                 index.add(x)

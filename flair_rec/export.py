@@ -285,12 +285,8 @@ def write_bundle(
     if not 1 <= m <= k:
         raise BundleError(f"m={m}: slate size must be in 1..k={k}")
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_temporaries(out_dir)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.pid{os.getpid()}-", suffix=".tmp",
-                                dir=out_dir.parent))
+    tmp = bundle_temp_dir(out_dir)
     try:
-        os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes it 0700
         _export_onnx(retrieval, selection, tmp, state_dim=state_dim, k=k, dim=dim, opset=opset)
         exported_at = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
         _add_metadata(tmp, {
@@ -311,15 +307,7 @@ def write_bundle(
             index_info = describe_index(index)
         _check_index(index, item_ids, representations)
         stage(f"{index_info.get('kind')} index over {num_items} items built")
-        import faiss
-
-        faiss.write_index(index, str(tmp / INDEX_FILE))
-        np.save(tmp / ITEM_IDS_FILE, item_ids)
-        np.save(tmp / REPRESENTATIONS_FILE, representations)
-        id_files = [tmp / INDEX_FILE, tmp / ITEM_IDS_FILE]
-        if item_keys is not None:
-            write_item_keys(tmp / ITEM_KEYS_FILE, [str(key) for key in item_keys])
-            id_files.append(tmp / ITEM_KEYS_FILE)
+        index_version = write_item_parts(tmp, index, item_ids, representations, item_keys)
         manifest = BundleManifest(
             format_version=BUNDLE_FORMAT_VERSION,
             agent=agent,
@@ -336,10 +324,9 @@ def write_bundle(
             run=run,
             exported_at=exported_at,
             policy_version=_files_digest(tmp / ACTOR_FILE, tmp / SELECTION_FILE),
-            index_version=_files_digest(*id_files),
+            index_version=index_version,
             representations_sha256=sha256_arrays(item_ids, representations),
-            files={name: sha256_file(tmp / name) for name in (*BUNDLE_FILES, ITEM_KEYS_FILE)
-                   if name != MANIFEST_FILE and (tmp / name).is_file()},
+            files=part_hashes(tmp),
             index=index_info,
             run_id=run_id,
             parity_max_abs_diff=parity,
@@ -353,6 +340,40 @@ def write_bundle(
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return out_dir
+
+
+def bundle_temp_dir(out_dir: Path) -> Path:
+    """A new ``.<BUNDLE>.pid<PID>-*.tmp`` folder beside ``out_dir`` (with the mode the umask
+    gives) to write a bundle into before it is renamed; stale ones of killed writers go."""
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temporaries(out_dir)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.pid{os.getpid()}-", suffix=".tmp",
+                                dir=out_dir.parent))
+    os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes it 0700
+    return tmp
+
+
+def write_item_parts(directory: Path, index: Any, item_ids: np.ndarray,
+                     representations: np.ndarray, item_keys: np.ndarray | None) -> str:
+    """Write the item side of a bundle (``index.faiss``, ``item_ids.npy``,
+    ``representations.npy``, ``item_keys.parquet`` of a string-id catalog) into
+    ``directory``; returns its ``index_version``."""
+    import faiss
+
+    faiss.write_index(index, str(directory / INDEX_FILE))
+    np.save(directory / ITEM_IDS_FILE, item_ids)
+    np.save(directory / REPRESENTATIONS_FILE, representations)
+    id_files = [directory / INDEX_FILE, directory / ITEM_IDS_FILE]
+    if item_keys is not None:
+        write_item_keys(directory / ITEM_KEYS_FILE, [str(key) for key in item_keys])
+        id_files.append(directory / ITEM_KEYS_FILE)
+    return _files_digest(*id_files)
+
+
+def part_hashes(directory: Path) -> dict[str, str]:
+    """The manifest's ``files``: sha256 of every bundle file in ``directory`` but the manifest."""
+    return {name: sha256_file(directory / name) for name in (*BUNDLE_FILES, ITEM_KEYS_FILE)
+            if name != MANIFEST_FILE and (directory / name).is_file()}
 
 
 def _export_onnx(retrieval, selection, directory: Path, *, state_dim: int, k: int, dim: int,
@@ -497,36 +518,51 @@ def _check_parity(retrieval, selection, directory: Path, *, state_dim: int, k: i
 
 
 def build_index(representations: np.ndarray, item_ids: np.ndarray, *, kind: str = "auto",
-                hnsw_m: int = 32, ef_construction: int = 80,
-                ef_search: int = 64) -> tuple[Any, dict[str, Any]]:
+                hnsw_m: int = 32, ef_construction: int = 80, ef_search: int = 64,
+                nlist: int | None = None, nprobe: int | None = None,
+                seed: int = 0) -> tuple[Any, dict[str, Any]]:
     """A faiss L2 index over ``representations`` whose ids are ``item_ids``.
 
-    ``kind``: ``flat`` (exact), ``hnsw`` or ``auto`` (flat up to 100 000 items).
+    ``kind``: ``flat`` (exact), ``hnsw``, ``ivf`` or ``auto`` (flat up to 100 000 items,
+    HNSW above). Flat and HNSW are wrapped in ``IndexIDMap2``; IVF keeps the item ids in
+    its inverted lists itself (an id map over IVF cannot remove items: IVF does not
+    renumber the rows an id map relies on). ``nlist`` / ``nprobe`` default to
+    :func:`flair_rec.catalog.default_ivf_nlist` / ``default_ivf_nprobe``.
     Returns the index and its description for the manifest.
     """
     import faiss
+
+    from flair_rec.catalog import default_ivf_nlist, default_ivf_nprobe, trained_ivf_flat
 
     num_items, dim = representations.shape
     if kind == "auto":
         kind = "flat" if num_items <= AUTO_FLAT_LIMIT else "hnsw"
     if kind == "flat":
-        inner = faiss.IndexFlatL2(dim)
+        index = faiss.IndexIDMap2(faiss.IndexFlatL2(dim))
         info: dict[str, Any] = {"kind": "flat", "metric": "l2"}
     elif kind == "hnsw":
         inner = faiss.IndexHNSWFlat(dim, hnsw_m)
         inner.hnsw.efConstruction = ef_construction
         inner.hnsw.efSearch = ef_search
+        index = faiss.IndexIDMap2(inner)
         info = {"kind": "hnsw", "metric": "l2", "M": hnsw_m, "efConstruction": ef_construction,
                 "efSearch": ef_search}
+    elif kind == "ivf":
+        nlist = int(nlist or default_ivf_nlist(num_items))
+        if not 1 <= nlist <= num_items:
+            raise BundleError(f"ivf nlist={nlist} must be in 1..{num_items} (the item count)")
+        index = trained_ivf_flat(np.ascontiguousarray(representations, dtype=np.float32),
+                                 nlist, seed=seed)
+        index.nprobe = int(nprobe or default_ivf_nprobe(nlist))
+        info = {"kind": "ivf", "metric": "l2", "nlist": nlist, "nprobe": int(index.nprobe)}
     else:
-        raise BundleError(f"index kind {kind!r}: expected auto, flat or hnsw")
-    index = faiss.IndexIDMap2(inner)
+        raise BundleError(f"index kind {kind!r}: expected auto, flat, hnsw or ivf")
     index.add_with_ids(representations, item_ids)
     return index, info
 
 
 def describe_index(index: Any) -> dict[str, Any]:
-    """Manifest description of a prebuilt faiss index (kind, metric, efSearch)."""
+    """Manifest description of a prebuilt faiss index (kind, metric, efSearch / nprobe)."""
     import faiss
 
     inner = faiss.downcast_index(index.index) if hasattr(index, "id_map") else index
@@ -538,6 +574,8 @@ def describe_index(index: Any) -> dict[str, Any]:
                     efSearch=int(inner.hnsw.efSearch))
     elif isinstance(inner, faiss.IndexFlat):
         info["kind"] = "flat"
+    elif isinstance(inner, faiss.IndexIVF):
+        info.update(kind="ivf", nlist=int(inner.nlist), nprobe=int(inner.nprobe))
     return info
 
 

@@ -39,9 +39,10 @@ BUNDLE_FILES = (ACTOR_FILE, SELECTION_FILE, INDEX_FILE, ITEM_IDS_FILE, REPRESENT
 MAX_MANIFEST_INT = 2**40  # sizes beyond this are not a real bundle
 # manifest field annotation -> the JSON type it must have (ints are checked separately)
 _FIELD_TYPES: dict[str, type | tuple[type, ...]] = {
-    "str": str, "float": (int, float), "dict[str, Any]": dict, "dict[str, str]": dict}
+    "str": str, "float": (int, float), "dict[str, Any]": dict, "dict[str, str]": dict,
+    "list[dict[str, Any]]": list}
 _TYPE_WORDS = {"str": "a string", "float": "a number", "dict[str, Any]": "a JSON object",
-               "dict[str, str]": "a JSON object"}
+               "dict[str, str]": "a JSON object", "list[dict[str, Any]]": "a JSON list"}
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,13 @@ class BundleManifest:
     id_type: str = "int64"
     """The catalog's ids: ``int64`` (``item_ids.npy`` are the ids) or ``string`` (the ids
     are the strings of ``item_keys.parquet``; ``item_ids.npy`` holds their dense ids)."""
+    training_catalog_sha256: str = ""
+    """After ``flair-rec bundle update``: the ``catalog_sha256`` of the catalog the run was
+    trained on (``catalog_sha256`` then names the served, updated catalog); empty before."""
+    updates: list[dict[str, Any]] = field(default_factory=list)
+    """One record per ``flair-rec bundle update``, oldest first: ``at``,
+    ``previous_index_version``, ``index_version``, ``added``, ``retired``, ``add_file``,
+    ``added_sha256``, ``retire_file``, ``retired_sha256``, ``index_method``."""
 
     def to_dict(self) -> dict[str, Any]:
         """The manifest as written to ``manifest.json``."""

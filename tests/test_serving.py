@@ -57,7 +57,8 @@ class TinySelection(nn.Module):
 
 
 def make_tiny_bundle(out: Path, *, num_items: int = 200, k: int = 4, num_queries: int = 4,
-                     item_ids: np.ndarray | None = None, seed: int = 0, m: int = 1):
+                     item_ids: np.ndarray | None = None, seed: int = 0, m: int = 1,
+                     index_kind: str = "flat", **bundle_options):
     """A real bundle from tiny modules; returns (path, actor, selection, ids, reps)."""
     torch.manual_seed(seed)
     actor = TinyActor(STATE_DIM, num_queries, DIM).eval()
@@ -66,7 +67,7 @@ def make_tiny_bundle(out: Path, *, num_items: int = 200, k: int = 4, num_queries
     ids = np.arange(num_items, dtype=np.int64) if item_ids is None else item_ids
     path = write_bundle(out, retrieval=actor, selection=selection, state_dim=STATE_DIM,
                         item_ids=ids, representations=reps, agent="tiny", k=k, m=m,
-                        index_kind="flat", run_id="test-run")
+                        index_kind=index_kind, run_id="test-run", **bundle_options)
     return path, actor, selection, ids, reps
 
 

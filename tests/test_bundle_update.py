@@ -1,0 +1,223 @@
+"""``flair-rec bundle update``: add / retire round trips on real flat, HNSW and IVF bundles."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import faiss
+import numpy as np
+import pyarrow as pa
+import pytest
+
+pytest.importorskip("torch")
+
+from test_serving import DIM, STATE_DIM, make_tiny_bundle, random_states  # noqa: E402
+
+from flair_rec.bundle_update import update_bundle  # noqa: E402
+from flair_rec.catalog import Normalizer, write_table  # noqa: E402
+from flair_rec.errors import BundleError, CatalogError  # noqa: E402
+from flair_rec.export import build_index, write_bundle  # noqa: E402
+from flair_rec.serving import Recommender, load_bundle  # noqa: E402
+
+faiss.omp_set_num_threads(1)
+NUM_ITEMS = 300
+
+
+def write_items(path: Path, ids, embeddings) -> Path:
+    embeddings = np.asarray(embeddings, dtype=np.float32)
+    values = pa.array(embeddings.reshape(-1))
+    write_table(pa.table({"item_id": pa.array(ids),
+                          "embedding": pa.FixedSizeListArray.from_arrays(values,
+                                                                         embeddings.shape[1])}),
+                path)
+    return path
+
+
+def write_ids(path: Path, ids) -> Path:
+    path.write_text("# retired today\n" + "".join(f"{i}\n" for i in ids) + "\n")
+    return path
+
+
+def served_ids(bundle: Path, states: np.ndarray, *, epsilon: float = 0.0) -> set[int]:
+    """Every item id the bundle puts among the candidates or in a slate for ``states``."""
+    rec = Recommender(bundle)
+    out = rec.recommend(states, m=2, epsilon=epsilon, rng=np.random.default_rng(0))
+    return set(out.candidate_ids[out.candidate_ids >= 0].tolist()) | set(
+        out.item_ids.reshape(-1).tolist())
+
+
+@pytest.mark.parametrize("kind", ["flat", "hnsw", "ivf"])
+def test_add_and_retire_round_trip(tmp_path, kind):
+    bundle, actor, selection, ids, reps = make_tiny_bundle(tmp_path / "v1", num_items=NUM_ITEMS,
+                                                           index_kind=kind)
+    before = load_bundle(bundle).manifest
+    rng = np.random.default_rng(5)
+    new_ids = np.arange(1000, 1030, dtype=np.int64)
+    new_reps = rng.random((30, DIM), dtype=np.float32)
+    retired = ids[::10]  # 30 items
+    summary = update_bundle(bundle, add=write_items(tmp_path / "new.parquet", new_ids, new_reps),
+                            retire=write_ids(tmp_path / "retire.txt", retired),
+                            out=tmp_path / "v2")
+    assert (summary.added, summary.retired, summary.num_items) == (30, 30, NUM_ITEMS)
+    assert summary.index_method == ("rebuilt" if kind == "hnsw" else "incremental")
+    updated = load_bundle(tmp_path / "v2")  # verifies every file's sha256
+    after = updated.manifest
+    assert after.index["kind"] == kind and after.num_items == NUM_ITEMS
+    assert after.policy_version == before.policy_version
+    assert after.index_version == summary.index_version != before.index_version
+    assert after.training_catalog_sha256 == before.catalog_sha256
+    assert after.catalog_sha256 != before.catalog_sha256
+    assert [u["added"] for u in after.updates] == [30] and after.updates[0][
+        "previous_index_version"] == before.index_version
+    keep = ~np.isin(ids, retired)
+    np.testing.assert_array_equal(updated.item_ids, np.concatenate([ids[keep], new_ids]))
+    np.testing.assert_array_equal(updated.representations, np.concatenate([reps[keep], new_reps]))
+    assert updated.index.ntotal == NUM_ITEMS
+    # every served item finds itself; retired ones are gone from the index
+    _, found = updated.index.search(new_reps, 1)
+    np.testing.assert_array_equal(found[:, 0], new_ids)
+    _, found = updated.index.search(reps[~keep], 5)
+    assert not np.isin(found, retired).any()
+    # retired items are never served, greedy or exploring over the whole catalog
+    states = random_states(400, seed=3)
+    for epsilon in (0.0, 0.5):
+        shown = served_ids(tmp_path / "v2", states, epsilon=epsilon)
+        assert not shown & set(retired.tolist())
+        assert shown <= set(updated.item_ids.tolist())
+    assert shown & set(new_ids.tolist())  # the added items are served
+    # the old bundle is untouched
+    assert load_bundle(bundle).manifest.index_version == before.index_version
+
+    # the index answers like one built from scratch on the final items (flat: exactly)
+    exact = faiss.IndexFlatL2(DIM)
+    exact.add(updated.representations)
+    queries = np.random.default_rng(9).random((200, DIM), dtype=np.float32)
+    _, truth = exact.search(queries, 1)
+    _, got = updated.index.search(queries, 1)
+    recall = float((got[:, 0] == updated.item_ids[truth[:, 0]]).mean())
+    assert recall >= (1.0 if kind == "flat" else 0.9), recall
+    fresh = write_bundle(tmp_path / "fresh", retrieval=actor, selection=selection,
+                         state_dim=STATE_DIM, item_ids=updated.item_ids,
+                         representations=updated.representations, agent="tiny", k=4,
+                         index_kind=kind, run_id="test-run")
+    if kind == "flat":
+        np.testing.assert_array_equal(Recommender(tmp_path / "v2").recommend(states, m=2).item_ids,
+                                      Recommender(fresh).recommend(states, m=2).item_ids)
+
+    # retiring the added items again in place gives back the original catalog
+    update_bundle(tmp_path / "v2", retire=write_ids(tmp_path / "back.txt", new_ids),
+                  add=write_items(tmp_path / "old.parquet", retired, reps[~keep]))
+    back = load_bundle(tmp_path / "v2")
+    order = np.argsort(back.item_ids)
+    np.testing.assert_array_equal(back.item_ids[order], ids)
+    np.testing.assert_array_equal(back.representations[order], reps)
+    assert len(back.manifest.updates) == 2
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == ["fresh", "v1", "v2"]
+    if kind == "flat":  # exact index: the round trip serves exactly what the original did
+        original = Recommender(bundle).recommend(states, m=2)
+        again = Recommender(tmp_path / "v2").recommend(states, m=2)
+        np.testing.assert_array_equal(again.item_ids, original.item_ids)
+
+
+def test_hnsw_additions_are_incremental(tmp_path):
+    bundle, *_ = make_tiny_bundle(tmp_path / "b", num_items=NUM_ITEMS, index_kind="hnsw")
+    new_reps = np.random.default_rng(1).random((20, DIM), dtype=np.float32)
+    summary = update_bundle(bundle, add=write_items(tmp_path / "n.parquet",
+                                                    np.arange(500, 520), new_reps))
+    assert summary.index_method == "incremental"
+    manifest = load_bundle(bundle).manifest
+    assert manifest.index["efSearch"] == 64 and manifest.num_items == NUM_ITEMS + 20
+    # --rebuild rebuilds any kind (IVF: retrains its centroids)
+    ivf, *_ = make_tiny_bundle(tmp_path / "ivf", num_items=NUM_ITEMS, index_kind="ivf")
+    summary = update_bundle(ivf, add=tmp_path / "n.parquet", rebuild=True)
+    assert summary.index_method == "rebuilt" and load_bundle(ivf).manifest.index["kind"] == "ivf"
+
+
+def test_new_items_use_the_training_normaliser(tmp_path):
+    raw = np.random.default_rng(0).normal(5.0, 2.0, (NUM_ITEMS, DIM)).astype(np.float32)
+    normalizer = Normalizer.fit(raw, "minmax")
+    bundle, *_ = make_tiny_bundle(tmp_path / "b", num_items=NUM_ITEMS,
+                                  normalization=normalizer.to_dict())
+    new_raw = np.random.default_rng(1).normal(5.0, 4.0, (10, DIM)).astype(np.float32)
+    update_bundle(bundle, add=write_items(tmp_path / "n.parquet", np.arange(900, 910), new_raw))
+    updated = load_bundle(bundle)
+    np.testing.assert_allclose(updated.representations[-10:], normalizer.transform(new_raw))
+    assert updated.manifest.normalization == normalizer.to_dict()
+
+
+def test_string_id_bundle(tmp_path):
+    keys = np.asarray([f"sku-{i}" for i in range(NUM_ITEMS)], dtype=object)
+    bundle, *_ = make_tiny_bundle(tmp_path / "b", num_items=NUM_ITEMS, item_keys=keys)
+    new_reps = np.random.default_rng(1).random((3, DIM), dtype=np.float32)
+    update_bundle(bundle, add=write_items(tmp_path / "n.parquet", ["new-a", "new-b", "sku-7"],
+                                          new_reps),
+                  retire=write_ids(tmp_path / "r.txt", ["sku-7", "sku-8"]))
+    updated = load_bundle(bundle)
+    assert updated.item_keys.keys[-3:].tolist() == ["new-a", "new-b", "sku-7"]
+    assert "sku-8" not in updated.item_keys.keys.tolist()
+    assert updated.item_ids[-3:].tolist() == [NUM_ITEMS, NUM_ITEMS + 1, NUM_ITEMS + 2]
+    rec = Recommender(bundle)
+    shown = set(sum(rec.public_ids(rec.recommend(random_states(400), m=2).item_ids), []))
+    assert "sku-8" not in shown and shown <= set(updated.item_keys.keys.tolist())
+
+
+def _cli(*argv: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", "from flair_rec.cli.main import main; main()",
+                           *argv], capture_output=True, text=True)
+
+
+def test_refusals_are_one_line_and_leave_the_bundle(tmp_path):
+    bundle, _, _, ids, _ = make_tiny_bundle(tmp_path / "b", num_items=NUM_ITEMS)
+    files = {p.name: p.read_bytes() for p in bundle.iterdir()}
+    write_ids(tmp_path / "ok.txt", [1, 2])
+    rng = np.random.default_rng(0)
+    cases = {
+        "wrong dimension": (["--add", str(write_items(tmp_path / "d.parquet", [900],
+                                                      rng.random((1, DIM + 1))))],
+                            f"expected {DIM}"),
+        "already served": (["--add", str(write_items(tmp_path / "dup.parquet", [900, 5],
+                                                     rng.random((2, DIM))))],
+                           "row 1: item id 5 is already in bundle"),
+        "repeated in file": (["--add", str(write_items(tmp_path / "rep.parquet", [900, 900],
+                                                       rng.random((2, DIM))))],
+                             "row 1 duplicates id 900"),
+        "unknown retire": (["--retire", str(write_ids(tmp_path / "u.txt", [3, 77777]))],
+                           "line 3: item id 77777 is not in the bundle"),
+        "not an id": (["--retire", str(write_ids(tmp_path / "x.txt", ["abc"]))],
+                      "line 2: 'abc' is not an integer item id"),
+        "too few left": (["--retire", str(write_ids(tmp_path / "all.txt", ids[:-2]))],
+                         "fewer than the bundle's k=4"),
+        "nothing": ([], "nothing to do"),
+    }
+    for name, (options, message) in cases.items():
+        done = _cli("bundle", "update", str(bundle), *options)
+        assert done.returncode == 1, (name, done.stderr)
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], (
+            name, done.stderr)
+    assert {p.name: p.read_bytes() for p in bundle.iterdir()} == files
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == ["b"]
+    (tmp_path / "exists").mkdir()
+    with pytest.raises(BundleError, match="already exists"):
+        update_bundle(bundle, retire=tmp_path / "ok.txt", out=tmp_path / "exists")
+    (tmp_path / "exists").rmdir()
+    with pytest.raises(CatalogError, match="no such file"):
+        update_bundle(bundle, add=tmp_path / "missing.parquet")
+    # the CLI prints what it did
+    done = _cli("bundle", "update", str(bundle), "--retire", str(tmp_path / "ok.txt"),
+                "--out", str(tmp_path / "b2"))
+    assert done.returncode == 0, done.stderr
+    assert "+0 / -2 items -> 298; flat index incremental" in done.stdout
+    assert json.loads((tmp_path / "b2" / "manifest.json").read_text())["num_items"] == 298
+
+
+def test_build_index_ivf_keeps_item_ids():
+    reps = np.random.default_rng(0).random((500, DIM), dtype=np.float32)
+    ids = np.arange(500, dtype=np.int64) * 7 + 3
+    index, info = build_index(reps, ids, kind="ivf")
+    assert info == {"kind": "ivf", "metric": "l2", "nlist": 62, "nprobe": 8}
+    _, found = index.search(reps, 1)
+    np.testing.assert_array_equal(found[:, 0], ids)
