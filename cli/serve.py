@@ -186,9 +186,17 @@ def serve_command(
     feedback_dir: Annotated[Path | None, typer.Option(
         "--feedback-dir", help="Feedback log directory: every POST /v1/feedback event "
                                "becomes a row (join it with flair-rec logs join).")] = None,
+    admin_token: Annotated[str | None, typer.Option(
+        "--admin-token", envvar="FLAIR_REC_ADMIN_TOKEN",
+        help="Bearer token of POST /v1/admin/reload (without one, only loopback clients may "
+             "call it). Prefer the environment variable FLAIR_REC_ADMIN_TOKEN.")] = None,
+    reload_watch: Annotated[float | None, typer.Option(
+        "--reload-watch", help="Every this many seconds, reload the bundle if its "
+                               "manifest.json changed (every worker does; for --workers N).")
+    ] = None,
 ) -> None:
     """Serve a bundle over HTTP: POST /v1/recommend, POST /v1/feedback, GET /healthz,
-    GET /readyz, GET /metrics, GET /v1/metadata."""
+    GET /readyz, GET /metrics, GET /v1/metadata, POST /v1/admin/reload."""
     import math
 
     import uvicorn
@@ -208,7 +216,8 @@ def serve_command(
                 "epsilon": epsilon, "explore_pool": explore_pool, "seed": seed,
                 "faiss_threads": max(1, (os.cpu_count() or 1) // workers),
                 "body_timeout": body_timeout, "log_flush_seconds": log_flush_seconds,
-                "feedback_dir": None if feedback_dir is None else str(feedback_dir)}
+                "feedback_dir": None if feedback_dir is None else str(feedback_dir),
+                "admin_token": admin_token, "reload_watch_seconds": reload_watch}
     app = create_app(**settings)  # validates the bundle (and log folder) before binding the port
     _check_bindable(host, port)
     typer.echo(f"serving {bundle} (model {app.state.recommender.manifest.policy_version}) on "

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import json
 import math
 import os
 import re
@@ -153,10 +154,9 @@ class _DecisionLog:
 
     kind = "decision"
 
-    def __init__(self, directory: Path, *, run_id: str = "", policy_version: str = "",
-                 index_version: str = "", epsilon: float = 0.0,
-                 flush_seconds: float = LOG_FLUSH_SECONDS, part_rows: int = LOG_PART_ROWS,
-                 key_lists: Any = None) -> None:
+    def __init__(self, directory: Path, *, epsilon: float = 0.0,
+                 flush_seconds: float = LOG_FLUSH_SECONDS,
+                 part_rows: int = LOG_PART_ROWS) -> None:
         from flair_rec.logs import FEEDBACK_SCHEMA, DecisionLogWriter
 
         # shared: with --workers N every worker process appends parts to the same folder
@@ -164,10 +164,8 @@ class _DecisionLog:
         self.writer = DecisionLogWriter(
             directory, shared=True, rows_per_part=part_rows, row_group_size=part_rows,
             schema=FEEDBACK_SCHEMA if self.kind == "feedback" else None)
-        self.key_lists = key_lists  # ids -> list<string> of a string-id catalog (or None)
         # request ids unique across workers: process id x 2^32 + request number in the process
         self.request_base = os.getpid() << 32
-        self.provenance = (run_id, policy_version, index_version)
         self.epsilon = epsilon
         self.flush_seconds = float(flush_seconds)
         self.part_rows = int(part_rows)
@@ -185,7 +183,10 @@ class _DecisionLog:
         self._thread.start()
 
     def add(self, states: np.ndarray, rec: Recommendation, request_ids: list[str],
-            user_id: str | None = None, session_id: str | None = None) -> None:
+            user_id: str | None = None, session_id: str | None = None, *,
+            served: _Served) -> None:
+        """Buffer the rows of one answered request; ``served`` is the bundle version that
+        answered it (its run id, policy and index versions go into every row)."""
         now = time.time()  # seconds since the epoch (the log converts to timestamp[us])
         try:
             with self.lock:
@@ -199,7 +200,7 @@ class _DecisionLog:
                                       float(rec.slate_pscore[b]), rec.pscore_item_position[b],
                                       None if rec.pscore_cascade is None
                                       else rec.pscore_cascade[b],
-                                      request_ids[b], user_id, session_id))
+                                      request_ids[b], user_id, session_id, served))
                 if len(self.rows) >= self.part_rows:
                     self._wake.set()
         except Exception as exc:  # noqa: BLE001 - logging never fails a request
@@ -247,20 +248,20 @@ class _DecisionLog:
 
     def _columns(self, rows: list[tuple]) -> dict[str, Any]:
         n = len(rows)
-        run_id, policy_version, index_version = self.provenance
         columns = list(zip(*rows, strict=True))
+        versions = columns[13]  # the _Served of each row: a reload changes it mid-part
         keys = {}
-        if self.key_lists is not None:  # string-id catalog: its ids next to the int64 ones
-            keys = {"slate_keys": self.key_lists(columns[6]),
-                    "candidate_keys": self.key_lists(columns[4])}
+        if versions[0].recommender.item_keys is not None:  # string ids next to the int64 ones
+            keys = {"slate_keys": _key_lists(versions, columns[6]),
+                    "candidate_keys": _key_lists(versions, columns[4])}
         return {
             **keys,
             "request_id": list(columns[10]),
             "user_id": list(columns[11]),
             "session_id": list(columns[12]),
-            "run_id": [run_id] * n,
-            "policy_version": [policy_version] * n,
-            "index_version": [index_version] * n,
+            "run_id": [v.manifest.run_id for v in versions],
+            "policy_version": [v.manifest.policy_version for v in versions],
+            "index_version": [v.manifest.index_version for v in versions],
             "timestamp": np.asarray(columns[0], dtype=np.float64),
             "episode_id": np.asarray(columns[1], dtype=np.int64),  # request id
             "step": np.zeros(n, dtype=np.int32),
@@ -309,6 +310,34 @@ class _FeedbackLog(_DecisionLog):
         return {"timestamp": np.asarray(columns[0], dtype=np.float64),
                 "request_id": list(columns[1]), "reward": list(columns[2]),
                 "clicks": list(columns[3])}
+
+
+class _Served:
+    """One loaded bundle version: what a request is answered from, start to end.
+
+    Immutable once built; a reload builds a new one (the bundle fully opened and checked)
+    and swaps the app's reference in one assignment, so a request that picked the old one
+    finishes on it and is logged with its versions.
+    """
+
+    __slots__ = ("manifest", "recommender")
+
+    def __init__(self, recommender: Recommender) -> None:
+        self.recommender = recommender
+        self.manifest = recommender.manifest
+
+
+def _key_lists(versions: tuple[_Served, ...], rows: tuple) -> Any:
+    """The ``slate_keys`` / ``candidate_keys`` column of rows that may come from several
+    bundle versions (each row's ids map to keys through its own version's key table)."""
+    import pyarrow as pa
+
+    parts, start = [], 0
+    for end in range(1, len(versions) + 1):
+        if end == len(versions) or versions[end] is not versions[start]:
+            parts.append(versions[start].recommender.key_lists(list(rows[start:end])))
+            start = end
+    return parts[0] if len(parts) == 1 else pa.concat_arrays(parts)
 
 
 def _nullable(scores: np.ndarray) -> list:
@@ -429,12 +458,17 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
                max_body_bytes: int = MAX_BODY_BYTES, faiss_threads: int | None = None,
                body_timeout: float = BODY_TIMEOUT_S,
                log_flush_seconds: float = LOG_FLUSH_SECONDS,
-               feedback_dir: str | Path | None = None) -> FastAPI:
+               feedback_dir: str | Path | None = None, admin_token: str | None = None,
+               reload_watch_seconds: float | None = None) -> FastAPI:
     """The FastAPI app serving ``bundle_dir``; decisions logged to ``log_dir`` if given,
     feedback (``POST /v1/feedback``) to ``feedback_dir`` if given.
 
     ``epsilon`` > 0 serves ε-mixing slates (pool ``explore_pool``) drawn from an
     RNG seeded by ``seed``; their exact propensities are returned and logged.
+
+    A new version of the bundle is picked up by ``POST /v1/admin/reload`` (allowed from
+    loopback clients only, or with ``Authorization: Bearer <admin_token>`` when a token is
+    set) or, with ``reload_watch_seconds``, when ``bundle_dir/manifest.json`` changes.
     """
     if not 0.0 <= epsilon <= 1.0:
         raise UsageError(f"--epsilon must be in [0, 1], got {epsilon}")
@@ -442,8 +476,18 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
                         ("--log-flush-seconds", log_flush_seconds)):
         if not (math.isfinite(value) and value > 0):
             raise UsageError(f"{name} {value}: must be a positive number of seconds")
-    recommender = Recommender(bundle_dir, explore_pool=explore_pool, faiss_threads=faiss_threads)
-    manifest = recommender.manifest
+    for name, value in (("--reload-watch", reload_watch_seconds),):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise UsageError(f"{name} {value}: must be a positive number of seconds")
+    if admin_token is not None and len(admin_token) < 16:
+        raise UsageError("--admin-token: use at least 16 characters")
+
+    def open_bundle(path: str | Path) -> _Served:
+        return _Served(Recommender(path, explore_pool=explore_pool,
+                                   faiss_threads=faiss_threads))
+
+    first = open_bundle(bundle_dir)
+    recommender, manifest = first.recommender, first.manifest  # start-up checks only
     if log_dir is not None and feedback_dir is not None and (
             Path(log_dir).resolve() == Path(feedback_dir).resolve()):
         raise UsageError(f"--feedback-dir {feedback_dir}: must not be the --log-dir (a log "
@@ -465,19 +509,20 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
     @asynccontextmanager
     async def lifespan(_: FastAPI):
         if log_dir is not None:
-            state["log"] = _DecisionLog(Path(log_dir), run_id=manifest.run_id,
-                                        policy_version=manifest.policy_version,
-                                        index_version=manifest.index_version, epsilon=epsilon,
-                                        flush_seconds=log_flush_seconds,
-                                        key_lists=recommender.key_lists
-                                        if recommender.item_keys is not None else None)
+            state["log"] = _DecisionLog(Path(log_dir), epsilon=epsilon,
+                                        flush_seconds=log_flush_seconds)
         if feedback_dir is not None:
             state["feedback"] = _FeedbackLog(Path(feedback_dir), flush_seconds=log_flush_seconds)
         state["ready"] = True
+        watcher = None
+        if reload_watch_seconds is not None:
+            watcher = asyncio.create_task(_watch_bundle(reload_watch_seconds))
         try:
             yield
         finally:
             state["ready"] = False
+            if watcher is not None:
+                watcher.cancel()
             for name in ("log", "feedback"):
                 if state[name] is not None:
                     state[name].close()
@@ -486,12 +531,61 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
     app = FastAPI(title="flair-rec", version=__version__, lifespan=lifespan,
                   description="FLAIR slates from a model bundle (retrieval actor + ANN index + "
                               "selection Q).")
+    # The version requests are answered from: one reference, replaced by reload().
+    app.state.served = first
     app.state.recommender = recommender
     from flair_rec.serving.metrics import CONTENT_TYPE, ServerMetrics
 
     metrics = ServerMetrics(model_version=manifest.policy_version,
                             index_version=manifest.index_version, agent=manifest.agent)
     app.state.metrics = metrics
+    reload_lock = asyncio.Lock()
+    watched = {"bundle": Path(bundle_dir), "stamp": _manifest_stamp(Path(bundle_dir))}
+
+    async def reload(path: Path) -> dict[str, Any]:
+        """Open ``path`` fully off the event loop (requests go on meanwhile on the old
+        version), then swap it in; FlairError if it cannot be served (old one stays)."""
+        async with reload_lock:
+            old = app.state.served
+            start = time.perf_counter()
+            stamp = _manifest_stamp(path)
+            try:
+                new = await asyncio.to_thread(open_bundle, path)
+                _check_compatible(old.manifest, new.manifest, path)
+            except FlairError:
+                metrics.observe_reload(ok=False)
+                raise
+            app.state.served = new  # the swap: one reference assignment
+            app.state.recommender = new.recommender
+            watched.update(bundle=path, stamp=stamp)
+            metrics.set_model(model_version=new.manifest.policy_version,
+                              index_version=new.manifest.index_version,
+                              agent=new.manifest.agent)
+            metrics.observe_reload(ok=True)
+            return {"status": "reloaded", "bundle": str(path),
+                    "model_version": new.manifest.policy_version,
+                    "index_version": new.manifest.index_version,
+                    "num_items": new.manifest.num_items,
+                    "previous_model_version": old.manifest.policy_version,
+                    "previous_index_version": old.manifest.index_version,
+                    "seconds": round(time.perf_counter() - start, 3)}
+
+    async def _watch_bundle(period: float) -> None:
+        """Reload when the watched bundle's manifest.json changes (a `bundle update` in
+        place renames a new folder over it). A bundle that fails to open is reported once
+        per change and the old version goes on serving."""
+        while True:
+            await asyncio.sleep(period)
+            stamp = _manifest_stamp(watched["bundle"])
+            if stamp is None or stamp == watched["stamp"]:
+                continue
+            try:
+                await reload(watched["bundle"])
+            except FlairError as exc:
+                watched["stamp"] = stamp
+                print(f"flair-rec serve: reload of {watched['bundle']} failed, still serving "
+                      f"index {app.state.served.manifest.index_version}: {exc}",
+                      file=sys.stderr, flush=True)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -512,7 +606,9 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
     async def healthz() -> dict[str, Any]:
         """Liveness: the bundle is loaded; with a decision log, this worker's log counters
         (rows logged, rows dropped because they could not be written, last error)."""
-        body: dict[str, Any] = {"status": "ok", "model_version": manifest.policy_version}
+        served = app.state.served
+        body: dict[str, Any] = {"status": "ok", "model_version": served.manifest.policy_version,
+                                "index_version": served.manifest.index_version}
         if state["log"] is not None:
             body["decision_log"] = state["log"].stats()
         if state["feedback"] is not None:
@@ -527,7 +623,8 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         logs_open = all(state[name] is not None for name, wanted in
                         (("log", log_dir), ("feedback", feedback_dir)) if wanted is not None)
         if state["ready"] and logs_open:
-            return JSONResponse({"status": "ready", "model_version": manifest.policy_version})
+            return JSONResponse({"status": "ready",
+                                 "model_version": app.state.served.manifest.policy_version})
         return JSONResponse(status_code=503, content={"status": "not ready"})
 
     @app.get("/metrics")
@@ -540,13 +637,15 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
     @app.get("/v1/metadata")
     async def metadata() -> dict[str, Any]:
         """The bundle manifest and serving settings."""
-        info = recommender.metadata()
+        info = app.state.served.recommender.metadata()
         info.update(epsilon=epsilon, logging=log_dir is not None)
         return info
 
     @app.post("/v1/recommend", response_model=RecommendResponse)
     async def recommend(request: RecommendRequest) -> Response:
         """Slate(s) for one state or a batch of states."""
+        served = app.state.served  # this request is answered and logged from this version
+        recommender, manifest = served.recommender, served.manifest
         if (request.state is None) == (request.states is None):
             raise UsageError("give exactly one of 'state' or 'states'")
         batched = request.states is not None
@@ -583,7 +682,8 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         metrics.observe_recommend(len(rec), recommender.last_timings)
         request_ids = [f"{token}-{next(counter)}" for _ in range(len(rec))]
         if state["log"] is not None:
-            state["log"].add(states, rec, request_ids, request.user_id, request.session_id)
+            state["log"].add(states, rec, request_ids, request.user_id, request.session_id,
+                             served=served)
         # Serialised here (pydantic-core's JSON encoder): FastAPI would otherwise re-validate
         # the body against RecommendResponse, which documents it in the OpenAPI schema.
         return Response(to_json(_response(recommender, rec, batched, request_ids,
@@ -613,9 +713,10 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
             if event.clicks is None and event.reward is None:
                 raise UsageError(f"{where}request_id {event.request_id!r}: give clicks or "
                                  f"reward"[:300])
-            if event.clicks is not None and not 1 <= len(event.clicks) <= recommender.k:
+            k = app.state.served.manifest.k
+            if event.clicks is not None and not 1 <= len(event.clicks) <= k:
                 raise UsageError(f"{where}clicks: {len(event.clicks)} values; a slate has "
-                                 f"1..{recommender.k} positions")
+                                 f"1..{k} positions")
             if not _REQUEST_ID.fullmatch(event.request_id):
                 raise UsageError(f"{where}request_id {event.request_id!r} is not a request id "
                                  f"of this server (they look like "
@@ -627,12 +728,76 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         state["feedback"].add_feedback(events)
         return {"accepted": len(events)}
 
+    @app.post("/v1/admin/reload")
+    async def admin_reload(http: Request) -> JSONResponse:
+        """Load the bundle again (after ``flair-rec bundle update``), or the bundle at
+        ``{"bundle": PATH}``, and serve it from the next request on; requests in flight
+        finish on the version they started with. Loopback clients only, or with the
+        server's ``--admin-token``."""
+        denied = _admin_denied(http, admin_token)
+        if denied is not None:
+            return denied
+        body = await http.body()
+        path = watched["bundle"]
+        if body.strip():
+            try:
+                data = json.loads(body)
+            except ValueError:
+                raise UsageError("body: expected JSON, e.g. {\"bundle\": \"/path/to/bundle\"}"
+                                 ) from None
+            if not isinstance(data, dict) or set(data) - {"bundle"} or not isinstance(
+                    data.get("bundle", ""), str):
+                raise UsageError("body: the only field is 'bundle', a path (string)")
+            path = Path(data.get("bundle") or path)
+        try:
+            return JSONResponse(await reload(path))
+        except FlairError as exc:
+            return JSONResponse(status_code=409, content={
+                "detail": f"reload failed, still serving index "
+                          f"{app.state.served.manifest.index_version}: {exc}"[:1000]})
+
     app.add_middleware(_BodyLimit, max_bytes=max_body_bytes, timeout=body_timeout)
     app.add_middleware(_RequestMetrics, metrics=metrics)  # outermost: counts 413 / 408 too
     return app
 
 
 _REQUEST_ID = re.compile(r"[0-9a-f]{16}-[1-9][0-9]{0,18}")
+_LOOPBACK = ("127.0.0.1", "::1", "localhost")
+
+
+def _admin_denied(request: Request, token: str | None) -> JSONResponse | None:
+    """None when the admin request may go on: with a token, the right bearer token;
+    without one, a loopback client. Otherwise the 401 / 403 answer."""
+    if token is not None:
+        given = request.headers.get("authorization", "")
+        if secrets.compare_digest(given.encode(), f"Bearer {token}".encode()):
+            return None
+        return JSONResponse(status_code=401, content={
+            "detail": "admin endpoints need 'Authorization: Bearer <--admin-token>'"})
+    host = request.client.host if request.client is not None else ""
+    if host in _LOOPBACK:
+        return None
+    return JSONResponse(status_code=403, content={
+        "detail": "admin endpoints answer loopback clients only (start the server with "
+                  "--admin-token to allow others)"})
+
+
+def _manifest_stamp(bundle_dir: Path) -> tuple[int, int, int] | None:
+    """What changes when a bundle is replaced: its manifest's inode, size and mtime."""
+    try:
+        info = (bundle_dir / "manifest.json").stat()
+    except OSError:
+        return None
+    return (info.st_ino, info.st_size, info.st_mtime_ns)
+
+
+def _check_compatible(old: Any, new: Any, path: Path) -> None:
+    """Clients keep sending what the old version took: the same state size and id kind."""
+    for name in ("state_dim", "id_type"):
+        if getattr(old, name) != getattr(new, name):
+            raise FlairError(f"{path}: manifest {name} is {getattr(new, name)!r}, the served "
+                             f"bundle's is {getattr(old, name)!r}; restart the server to "
+                             f"serve it")
 
 
 def _check_id_kinds(exclude: Any, *, string_ids: bool) -> None:

@@ -14,7 +14,9 @@ worker process (with ``--workers N`` each process answers with its own numbers, 
 * ``flair_rec_log_rows_total{log, outcome}`` counter of decision / feedback log rows
   (``logged``: in a visible part; ``dropped``: could not be written) and
   ``flair_rec_log_rows_pending{log}`` gauge;
-* ``flair_rec_model_info{model_version, index_version, agent}`` gauge, always 1.
+* ``flair_rec_model_info{model_version, index_version, agent}`` gauge, always 1: the
+  version served now (after a reload, only the new one);
+* ``flair_rec_bundle_reloads_total{outcome}`` counter of reloads (``ok``, ``failed``).
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ LATENCY_BUCKETS = (0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0
                    2.5, 5.0, 10.0)
 STAGE_BUCKETS = (0.00005, 0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05,
                  0.1, 0.25, 1.0)
-ROUTES = ("/v1/recommend", "/v1/feedback", "/healthz", "/readyz", "/metrics", "/v1/metadata")
+ROUTES = ("/v1/recommend", "/v1/feedback", "/healthz", "/readyz", "/metrics", "/v1/metadata",
+          "/v1/admin/reload")
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 
 
@@ -72,6 +75,16 @@ class ServerMetrics:
         self.latency: dict[str, Histogram] = {}
         self.stages: dict[str, Histogram] = {}
         self.slates = 0
+        self.reloads = {"ok": 0, "failed": 0}
+
+    def set_model(self, *, model_version: str, index_version: str, agent: str) -> None:
+        """The bundle version served from now on (after a reload)."""
+        self.info = {"model_version": model_version, "index_version": index_version,
+                     "agent": agent}
+
+    def observe_reload(self, *, ok: bool) -> None:
+        with self.lock:
+            self.reloads["ok" if ok else "failed"] += 1
 
     def route(self, path: str) -> str:
         """A known route or ``other`` (unknown paths must not grow the label set)."""
@@ -94,6 +107,10 @@ class ServerMetrics:
         lines = ["# HELP flair_rec_model_info The bundle this worker serves.",
                  "# TYPE flair_rec_model_info gauge",
                  f"flair_rec_model_info{{{_labels(self.info)}}} 1",
+                 "# HELP flair_rec_bundle_reloads_total Bundle reloads, by outcome.",
+                 "# TYPE flair_rec_bundle_reloads_total counter",
+                 *(f'flair_rec_bundle_reloads_total{{outcome="{outcome}"}} {count}'
+                   for outcome, count in self.reloads.items()),
                  "# HELP flair_rec_http_requests_total HTTP requests answered, by route and "
                  "status.", "# TYPE flair_rec_http_requests_total counter"]
         with self.lock:

@@ -1,0 +1,162 @@
+"""Serving a live catalog: a bundle updated and reloaded under load, on 127.0.0.1.
+
+A real ``flair-rec serve`` process answers a stream of requests from several client
+threads while the bundle is updated in place (``bundle update``) and reloaded
+(``POST /v1/admin/reload``). No request may fail, every answer must be exactly what its
+stated ``index_version`` serves (never a mix of two versions), retired items are never
+served once the new version answers, and the decision log carries the version of each row.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from test_bundle_update import write_ids, write_items  # noqa: E402
+from test_http import free_port, wait_healthy  # noqa: E402
+from test_serving import make_tiny_bundle, random_states  # noqa: E402
+
+from flair_rec.bundle_update import update_bundle  # noqa: E402
+from flair_rec.logs import open_decisions  # noqa: E402
+from flair_rec.serving import Recommender, create_app, read_manifest  # noqa: E402
+
+
+def test_reload_under_load(tmp_path):
+    bundle, _, _, ids, _ = make_tiny_bundle(tmp_path / "bundle", num_items=300, m=2)
+    shutil.copytree(bundle, tmp_path / "v1")  # the old version, to check answers against
+    v1 = read_manifest(bundle).index_version
+    retired = ids[:60]
+    new_ids = np.arange(5000, 5060)
+    # new items right where the actor looks (copies of served items, slightly moved)
+    new_reps = Recommender(bundle).representations[60:120] + np.float32(1e-3)
+    port, log_dir = free_port(), tmp_path / "log"
+    process = subprocess.Popen(
+        [sys.executable, "-c", "from flair_rec.cli.main import main; main()", "serve",
+         str(bundle), "--port", str(port), "--log-dir", str(log_dir),
+         "--log-flush-seconds", "0.2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True)
+    base = f"http://127.0.0.1:{port}"
+    answers: list[tuple[float, list[float], dict]] = []  # (sent at, state, body)
+    failures: list[str] = []
+    stop = threading.Event()
+
+    def load(seed: int) -> None:
+        states = random_states(200, seed=seed)
+        with httpx.Client(base_url=base, timeout=30.0) as client:
+            i = 0
+            while not stop.is_set():
+                state = states[i % len(states)].tolist()
+                sent = time.monotonic()
+                try:
+                    response = client.post("/v1/recommend", json={"state": state})
+                except httpx.HTTPError as exc:
+                    failures.append(repr(exc))
+                    continue
+                if response.status_code != 200:
+                    failures.append(f"{response.status_code} {response.text}")
+                else:
+                    answers.append((sent, state, response.json()))
+                i += 1
+
+    try:
+        wait_healthy(base, process)
+        threads = [threading.Thread(target=load, args=(seed,)) for seed in range(4)]
+        for thread in threads:
+            thread.start()
+        time.sleep(1.0)
+        update_bundle(bundle, add=write_items(tmp_path / "new.parquet", new_ids, new_reps),
+                      retire=write_ids(tmp_path / "retire.txt", retired))
+        v2 = read_manifest(bundle).index_version
+        assert v2 != v1
+        time.sleep(0.5)  # still v1: the server has not been told
+        reply = httpx.post(f"{base}/v1/admin/reload", timeout=60.0)
+        reloaded_at = time.monotonic()
+        assert reply.status_code == 200, reply.text
+        assert reply.json()["index_version"] == v2
+        assert reply.json()["previous_index_version"] == v1
+        time.sleep(1.5)
+        # a bundle that cannot be served is refused; the current version goes on
+        broken = tmp_path / "broken"
+        shutil.copytree(bundle, broken)
+        (broken / "item_ids.npy").write_bytes(b"garbage")
+        refused = httpx.post(f"{base}/v1/admin/reload", json={"bundle": str(broken)},
+                             timeout=60.0)
+        assert refused.status_code == 409 and "still serving index " + v2 in refused.text
+        time.sleep(0.5)
+        stop.set()
+        for thread in threads:
+            thread.join()
+        metrics = httpx.get(f"{base}/metrics").text
+        assert f'index_version="{v2}"' in metrics and f'index_version="{v1}"' not in metrics
+        assert 'flair_rec_bundle_reloads_total{outcome="ok"} 1' in metrics
+        assert 'flair_rec_bundle_reloads_total{outcome="failed"} 1' in metrics
+        assert httpx.get(f"{base}/healthz").json()["index_version"] == v2
+    finally:
+        stop.set()
+        process.terminate()
+        process.wait(timeout=30)
+
+    assert not failures, failures[:3]
+    assert len(answers) >= 50
+    versions = {body["index_version"] for _, _, body in answers}
+    assert versions == {v1, v2}
+    # every answer is exactly what its version serves: never half of each
+    recommenders = {v1: Recommender(tmp_path / "v1"), v2: Recommender(bundle)}
+    for version, rec in recommenders.items():
+        rows = [(state, body) for _, state, body in answers if body["index_version"] == version]
+        want = rec.recommend(np.asarray([s for s, _ in rows], dtype=np.float32), m=2)
+        np.testing.assert_array_equal(np.asarray([b["items"] for _, b in rows]), want.item_ids)
+        shown = {i for _, b in rows for i in b["items"] + b["candidates"]}
+        assert shown <= set(rec.item_ids.tolist())
+        if version == v2:
+            assert not shown & set(retired.tolist())
+            assert shown & set(new_ids.tolist())  # the added items are recommended
+    # requests sent after the reload answered are all on the new version
+    assert all(body["index_version"] == v2 for sent, _, body in answers if sent > reloaded_at)
+    # the decision log: one row per answer, each with the version that answered it
+    table = open_decisions(log_dir).to_table(columns=["request_id", "index_version"])
+    logged = dict(zip(table.column("request_id").to_pylist(),
+                      table.column("index_version").to_pylist(), strict=True))
+    assert len(logged) == len(answers)
+    assert all(logged[body["request_id"]] == body["index_version"] for _, _, body in answers)
+
+
+def test_admin_reload_needs_loopback_or_token_and_watch_reloads(tmp_path):
+    from fastapi.testclient import TestClient
+
+    bundle, _, _, ids, _ = make_tiny_bundle(tmp_path / "bundle", num_items=100)
+    # TestClient's client address is "testclient": not loopback
+    with TestClient(create_app(bundle)) as client:
+        denied = client.post("/v1/admin/reload")
+        assert denied.status_code == 403 and "loopback" in denied.json()["detail"]
+    token = "s3cret-token-of-sixteen"
+    with TestClient(create_app(bundle, admin_token=token)) as client:
+        assert client.post("/v1/admin/reload").status_code == 401
+        wrong = client.post("/v1/admin/reload", headers={"Authorization": "Bearer nope"})
+        assert wrong.status_code == 401
+        ok = client.post("/v1/admin/reload", headers={"Authorization": f"Bearer {token}"})
+        assert ok.status_code == 200 and ok.json()["num_items"] == 100
+        bad = client.post("/v1/admin/reload", headers={"Authorization": f"Bearer {token}"},
+                          json={"bundle": 3})
+        assert bad.status_code == 422
+    # --reload-watch: a bundle updated in place is picked up without being told
+    with TestClient(create_app(bundle, reload_watch_seconds=0.1)) as client:
+        before = client.get("/healthz").json()["index_version"]
+        update_bundle(bundle, retire=write_ids(tmp_path / "r.txt", ids[:10]))
+        after = read_manifest(bundle).index_version
+        deadline = time.monotonic() + 20
+        while client.get("/healthz").json()["index_version"] != after:
+            assert time.monotonic() < deadline, "the watcher did not reload"
+            time.sleep(0.1)
+        assert before != after
+        assert client.get("/v1/metadata").json()["num_items"] == 90
+
