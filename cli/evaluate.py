@@ -182,11 +182,38 @@ def _check_catalog_matches(catalog: Path, policy: Path, options: dict) -> None:
         return
     from flair_rec.evaluation.collect import read_catalog
 
-    sha = read_catalog(catalog, options).sha256
+    simulated = read_catalog(catalog, options)
+    if (policy / "manifest.json").is_file() and _updated_bundle_matches(policy, simulated,
+                                                                        catalog):
+        return
+    sha = simulated.sha256
     if sha != recorded:
         raise UsageError(f"--catalog {catalog}: content sha256 {sha[:12]} differs from the "
                          f"policy's catalog ({where}: {recorded[:12]}); collect needs the "
                          f"catalog the policy was trained on")
+
+
+def _updated_bundle_matches(policy: Path, simulated, catalog: Path) -> bool:
+    """A bundle changed by ``flair-rec bundle update`` serves a catalog no file hashes to:
+    the simulator's catalog matches it when its ids are the bundle's and its embeddings,
+    under the bundle's (training) normaliser, are the bundle's representations. False for
+    a bundle never updated; UsageError when an updated bundle does not match."""
+    import numpy as np
+
+    from flair_rec.catalog import Normalizer
+    from flair_rec.serving.bundle import load_bundle
+
+    bundle = load_bundle(policy, verify_hash=False)
+    if not bundle.manifest.updates:
+        return False
+    normalizer = Normalizer.from_dict(bundle.manifest.normalization or {"kind": "none"})
+    if (np.array_equal(simulated.item_ids, bundle.item_ids) and np.allclose(
+            normalizer.transform(simulated.embeddings), bundle.representations, atol=1e-6)):
+        return True
+    raise UsageError(f"--catalog {catalog}: its items (ids, or embeddings under the bundle's "
+                     f"normaliser) are not those bundle {policy} serves after its "
+                     f"{len(bundle.manifest.updates)} update(s); collect needs the served "
+                     f"catalog")
 
 
 def bench_evaluate(

@@ -221,3 +221,20 @@ def test_build_index_ivf_keeps_item_ids():
     assert info == {"kind": "ivf", "metric": "l2", "nlist": 62, "nprobe": 8}
     _, found = index.search(reps, 1)
     np.testing.assert_array_equal(found[:, 0], ids)
+
+
+def test_collect_accepts_the_served_catalog_of_an_updated_bundle(tmp_path):
+    from flair_rec.cli.evaluate import _check_catalog_matches
+    from flair_rec.errors import UsageError
+
+    bundle, _, _, ids, reps = make_tiny_bundle(tmp_path / "b", num_items=NUM_ITEMS)
+    new_reps = np.random.default_rng(2).random((5, DIM), dtype=np.float32)
+    update_bundle(bundle, add=write_items(tmp_path / "n.parquet", np.arange(700, 705), new_reps),
+                  retire=write_ids(tmp_path / "r.txt", ids[:3]))
+    served = write_items(tmp_path / "served.parquet",
+                         np.concatenate([ids[3:], np.arange(700, 705)]),
+                         np.concatenate([reps[3:], new_reps]))
+    _check_catalog_matches(served, bundle, {})  # the ids and representations it serves
+    stale = write_items(tmp_path / "old.parquet", ids, reps)
+    with pytest.raises(UsageError, match="not those bundle .* serves after its 1 update"):
+        _check_catalog_matches(stale, bundle, {})
