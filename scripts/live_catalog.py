@@ -116,10 +116,10 @@ def plot(results: dict, path: Path) -> None:
     for j, (name, label) in enumerate(names):
         x = np.arange(len(seeds)) + (j - 1) * width
         left.bar(x, [results[s][name]["mean_return"] for s in seeds], width,
-                 yerr=[results[s][name]["return_sem"] for s in seeds], label=label)
+                 yerr=[results[s][name]["return_sem"] for s in seeds], label=label, color=f"C{j}")
         if name != "before":
             right.bar(x, [100 * results[s][name]["added_share"] for s in seeds], width,
-                      label=label)
+                      label=label, color=f"C{j}")
     for axis, title in ((left, "greedy return per episode"),
                         (right, "recommendations of the 200 added items (%)")):
         axis.set_xticks(np.arange(len(seeds)), [f"seed {s}" for s in seeds])
