@@ -33,6 +33,10 @@ class Executor(StrEnum):
 def evaluate(
     logs: Annotated[Path, typer.Option("--logs", help="Decision log directory (part-*.parquet).")],
     policy: Annotated[Path, typer.Option("--policy", help="Model bundle or training run folder.")],
+    policy_versions: Annotated[list[Path] | None, typer.Option(
+        "--policy-versions", help="Other catalog versions of the --policy bundle (flair-rec "
+        "bundle update): each decision is evaluated against the version whose index_version "
+        "it was logged with. Repeatable.")] = None,
     estimators: Annotated[str, typer.Option(
         "--estimators", help="Comma-separated: ips, snips, dm, dr, iips, rips, cascade-dr "
         "(sips = ips, cdr = cascade-dr).")
@@ -85,7 +89,8 @@ def evaluate(
         reservoir_size=reservoir, seed=seed)
     from flair_rec.progress import ProgressLines
 
-    target = load_target(policy, epsilon=target_epsilon, pool=target_pool.value)
+    target = load_target(policy, epsilon=target_epsilon, pool=target_pool.value,
+                         versions=policy_versions)
     lines: dict[str, ProgressLines] = {}
 
     def progress(name: str, done: int, total: int) -> None:

@@ -238,3 +238,55 @@ def test_collect_accepts_the_served_catalog_of_an_updated_bundle(tmp_path):
     stale = write_items(tmp_path / "old.parquet", ids, reps)
     with pytest.raises(UsageError, match="not those bundle .* serves after its 1 update"):
         _check_catalog_matches(stale, bundle, {})
+
+
+def test_ope_evaluates_each_decision_against_its_index_version(tmp_path):
+    """A log spanning an update: IPS with each row's own catalog version equals the hand
+    computation; the new version alone cannot even score the old rows (retired items)."""
+    import pyarrow.compute as pc
+
+    from flair_rec.errors import FlairError
+    from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log
+    from flair_rec.evaluation.targets import load_target
+    from flair_rec.logs import DecisionLogWriter, open_decisions
+
+    v1, _, _, ids, reps = make_tiny_bundle(tmp_path / "v1", num_items=NUM_ITEMS)
+    update_bundle(v1, add=write_items(tmp_path / "n.parquet", np.arange(900, 940),
+                                      reps[40:80] + np.float32(1e-3)),
+                  retire=write_ids(tmp_path / "r.txt", ids[:40]), out=tmp_path / "v2")
+    rng = np.random.default_rng(0)
+    expected = []
+    with DecisionLogWriter(tmp_path / "log") as writer:
+        for step, bundle in enumerate((v1, tmp_path / "v2")):
+            rec = Recommender(bundle)
+            states = random_states(300, seed=10 + step)
+            logged = rec.recommend(states, m=1, epsilon=0.5, rng=rng)  # the logging policy
+            greedy = rec.recommend(states, m=1)  # the target: this version, greedy
+            reward = (logged.item_ids[:, 0] % 3 == 0).astype(np.float64)
+            writer.write({"state": states, "slate_ids": logged.item_ids,
+                          "candidate_ids": logged.candidate_ids,
+                          "slate_pscore": logged.slate_pscore,
+                          "pscore_item_position": logged.pscore_item_position,
+                          "pscore_cascade": logged.pscore_cascade, "reward": reward,
+                          "index_version": [rec.manifest.index_version] * len(states),
+                          "policy_version": [rec.manifest.policy_version] * len(states)})
+            match = logged.item_ids[:, 0] == greedy.item_ids[:, 0]
+            expected.append(reward * match / logged.slate_pscore)
+    target = load_target(tmp_path / "v2", versions=[v1])
+    report = evaluate_log(tmp_path / "log", target, EvaluationConfig(estimators=("ips",)))
+    assert report.num_decisions == 600
+    np.testing.assert_allclose(report.estimates["ips"].value, np.concatenate(expected).mean(),
+                               rtol=1e-9)
+    with pytest.raises(FlairError, match="not in the policy's catalog"):
+        evaluate_log(tmp_path / "log", load_target(tmp_path / "v2"),
+                     EvaluationConfig(estimators=("ips",)))
+    # a row whose version is not among the bundles given is refused, naming the version
+    table = open_decisions(tmp_path / "log").to_table()
+    old_rows = table.filter(pc.field("index_version") == load_bundle(v1).manifest.index_version)
+    shown = np.asarray([row[0] for row in old_rows.column("slate_ids").to_pylist()])
+    with DecisionLogWriter(tmp_path / "old-log") as writer:
+        writer.write(old_rows.filter(pa.array(~np.isin(shown, ids[:40]))))
+    with pytest.raises(FlairError, match="is none of the given bundles"):
+        evaluate_log(tmp_path / "old-log",
+                     load_target(tmp_path / "v2", versions=[tmp_path / "v2"]),
+                     EvaluationConfig(estimators=("ips",)))

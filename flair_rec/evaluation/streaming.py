@@ -592,7 +592,7 @@ class EstimatePlan:
     cascade_model: CascadeRewardModel | None = None
 
     def columns(self) -> list[str]:
-        return ["state", "slate_ids", "slate_keys", "reward", "clicks",
+        return ["state", "slate_ids", "slate_keys", "reward", "clicks", "index_version",
                 *self.needs.propensity_columns()]
 
 
@@ -660,7 +660,8 @@ def _estimate_batch(state: EstimateState, first_row: int, batch: pa.RecordBatch,
     now = time.perf_counter()
     timings["read"] += now - start
 
-    cands = target.candidates(states, m)
+    # each decision against the catalog version it was served with (VersionedBundleTarget)
+    cands = target.candidates_for_log(states, m, batch)
     after_inference = time.perf_counter()
     timings["inference"] += after_inference - now
     probabilities = target.probabilities(cands, logged, positions=needs.marginals)

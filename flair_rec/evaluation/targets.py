@@ -21,6 +21,7 @@ import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -74,6 +75,11 @@ class TargetPolicy:
 
     def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
         raise NotImplementedError
+
+    def candidates_for_log(self, states: np.ndarray, m: int, batch: Any) -> TargetCandidates:
+        """:meth:`candidates` for the logged decisions of ``batch`` (a decision log record
+        batch, one row per state); a target of one catalog version needs only the states."""
+        return self.candidates(states, m)
 
     # ------------------------------------------------------------ id mapping
     def _prepare_ids(self) -> None:
@@ -315,10 +321,111 @@ class ScoringTarget(TargetPolicy):
         return TargetCandidates(cand_pos, cand_scores, cand_pos[:, :m].copy())
 
 
-def load_target(policy: str | Path, *, epsilon: float = 0.0, pool: str = "catalog"
-                ) -> TargetPolicy:
-    """A bundle directory (has ``manifest.json``) or a run directory (has ``checkpoint.pt``)."""
+class VersionedBundleTarget(TargetPolicy):
+    """One policy at several catalog versions: bundles of the same ``policy_version`` (its
+    ONNX graphs) that ``flair-rec bundle update`` gave different indexes.
+
+    Each logged decision is evaluated against the version it was served with, matched by
+    the log's ``index_version``: the candidates come from that version's index, so a target
+    never "recommends" an item that did not exist when the decision was made, nor one that
+    had been retired. The catalog (positions, representations) is the union of the
+    versions' items; an item in several versions must have one representation in all.
+    Deterministic targets (``epsilon`` 0) and the ``candidates`` pool only: an
+    epsilon-mixing draw over "the catalog" would need each version's own catalog size.
+    """
+
+    def __init__(self, bundle_dirs: list[str | Path], *, epsilon: float = 0.0,
+                 pool: str = "catalog"):
+        _check_target_settings(epsilon, pool)
+        if epsilon > 0 and pool == "catalog":
+            raise UsageError("--policy-versions: an epsilon-mixing target needs "
+                             "--target-pool candidates (each version has its own catalog)")
+        self.versions = [BundleTarget(path, epsilon=epsilon, pool=pool) for path in bundle_dirs]
+        first = self.versions[0]
+        by_version: dict[str, BundleTarget] = {}
+        for target in self.versions:
+            for name in ("policy_version", "state_dim", "id_type"):
+                if target.manifest[name] != first.manifest[name]:
+                    raise UsageError(f"--policy-versions: {target.name} has {name} "
+                                     f"{target.manifest[name]!r}, {first.name} has "
+                                     f"{first.manifest[name]!r}; they must be one policy")
+            by_version[target.manifest["index_version"]] = target
+        self.by_version = by_version
+        ids = np.concatenate([t.item_ids for t in self.versions])
+        reps = np.concatenate([t.representations for t in self.versions])
+        self.item_ids, first_row = np.unique(ids, return_index=True)
+        self.representations = reps[first_row]
+        self._prepare_ids()
+        for target in self.versions:  # one representation per item id
+            positions, _ = self.positions(target.item_ids)
+            changed = ~np.all(self.representations[positions] == target.representations, axis=1)
+            if changed.any():
+                raise UsageError(f"--policy-versions: item {int(target.item_ids[changed][0])} "
+                                 f"has another representation in {target.name}; evaluate the "
+                                 f"versions separately")
+        self.item_keys = first.item_keys if len(self.versions) == 1 else None
+        if first.item_keys is not None and len(self.versions) > 1:
+            raise UsageError("--policy-versions: string-id bundles are evaluated one version "
+                             "at a time")
+        self.state_dim, self.k = first.state_dim, first.k
+        self.epsilon, self.pool = float(epsilon), pool
+        self.name = "bundles:" + ",".join(t.name.removeprefix("bundle:") for t in self.versions)
+        self.manifest = {**first.manifest, "index_version": ",".join(by_version)}
+        self.catalog_options = first.catalog_options
+        self._rebuild = functools.partial(VersionedBundleTarget,
+                                          [str(t.name.removeprefix("bundle:"))
+                                           for t in self.versions],
+                                          epsilon=float(epsilon), pool=pool)
+
+    def factory(self) -> Callable[[], TargetPolicy]:
+        return self._rebuild
+
+    def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
+        raise UsageError("a target of several catalog versions needs each decision's "
+                         "index_version (evaluate a decision log)")
+
+    def candidates_for_log(self, states: np.ndarray, m: int, batch: Any) -> TargetCandidates:
+        if batch.schema.get_field_index("index_version") < 0:
+            raise UsageError("the decision log has no index_version column")
+        versions = np.asarray(["" if v is None else v for v in
+                               batch.column("index_version").to_pylist()], dtype=object)
+        parts = []
+        for version in dict.fromkeys(versions.tolist()):
+            target = self.by_version.get(version)
+            if target is None:
+                raise UsageError(f"column 'index_version': {version!r} is none of the given "
+                                 f"bundles' ({', '.join(self.by_version)}); pass the bundle "
+                                 f"it was served with in --policy-versions"[:400])
+            rows = np.flatnonzero(versions == version)
+            own = target.candidates(states[rows], m)  # positions in that version's catalog
+            parts.append((rows, self._union(target, own)))
+        width = max(c.candidate_pos.shape[1] for _, c in parts)
+        out = TargetCandidates(np.full((len(states), width), -1, dtype=np.int64),
+                               np.full((len(states), width), -np.inf),
+                               np.zeros((len(states), m), dtype=np.int64))
+        for rows, cands in parts:
+            k = cands.candidate_pos.shape[1]
+            out.candidate_pos[rows, :k] = cands.candidate_pos
+            out.candidate_scores[rows, :k] = cands.candidate_scores
+            out.greedy[rows] = cands.greedy
+        return out
+
+    def _union(self, target: BundleTarget, cands: TargetCandidates) -> TargetCandidates:
+        """A version's candidates (its positions) in positions of the union catalog."""
+        valid = cands.candidate_pos >= 0
+        ids = target.item_ids[np.where(valid, cands.candidate_pos, 0)]
+        union, _ = self.positions(ids)
+        greedy, _ = self.positions(target.item_ids[cands.greedy])
+        return TargetCandidates(np.where(valid, union, -1), cands.candidate_scores, greedy)
+
+
+def load_target(policy: str | Path, *, epsilon: float = 0.0, pool: str = "catalog",
+                versions: list[str | Path] | None = None) -> TargetPolicy:
+    """A bundle directory (has ``manifest.json``) or a run directory (has ``checkpoint.pt``);
+    with ``versions`` (other catalog versions of the bundle) a :class:`VersionedBundleTarget`."""
     path = Path(policy)
+    if versions:
+        return VersionedBundleTarget([path, *versions], epsilon=epsilon, pool=pool)
     if (path / "manifest.json").exists() and (path / "actor.onnx").exists():
         return BundleTarget(path, epsilon=epsilon, pool=pool)
     if (path / "checkpoint.pt").exists():
