@@ -33,6 +33,10 @@ class Executor(StrEnum):
 def evaluate(
     logs: Annotated[Path, typer.Option("--logs", help="Decision log directory (part-*.parquet).")],
     policy: Annotated[Path, typer.Option("--policy", help="Model bundle or training run folder.")],
+    policy_versions: Annotated[list[Path] | None, typer.Option(
+        "--policy-versions", help="Other catalog versions of the --policy bundle (flair-rec "
+        "bundle update): each decision is evaluated against the version whose index_version "
+        "it was logged with. Repeatable.")] = None,
     estimators: Annotated[str, typer.Option(
         "--estimators", help="Comma-separated: ips, snips, dm, dr, iips, rips, cascade-dr "
         "(sips = ips, cdr = cascade-dr).")
@@ -85,7 +89,8 @@ def evaluate(
         reservoir_size=reservoir, seed=seed)
     from flair_rec.progress import ProgressLines
 
-    target = load_target(policy, epsilon=target_epsilon, pool=target_pool.value)
+    target = load_target(policy, epsilon=target_epsilon, pool=target_pool.value,
+                         versions=policy_versions)
     lines: dict[str, ProgressLines] = {}
 
     def progress(name: str, done: int, total: int) -> None:
@@ -182,11 +187,38 @@ def _check_catalog_matches(catalog: Path, policy: Path, options: dict) -> None:
         return
     from flair_rec.evaluation.collect import read_catalog
 
-    sha = read_catalog(catalog, options).sha256
+    simulated = read_catalog(catalog, options)
+    if (policy / "manifest.json").is_file() and _updated_bundle_matches(policy, simulated,
+                                                                        catalog):
+        return
+    sha = simulated.sha256
     if sha != recorded:
         raise UsageError(f"--catalog {catalog}: content sha256 {sha[:12]} differs from the "
                          f"policy's catalog ({where}: {recorded[:12]}); collect needs the "
                          f"catalog the policy was trained on")
+
+
+def _updated_bundle_matches(policy: Path, simulated, catalog: Path) -> bool:
+    """A bundle changed by ``flair-rec bundle update`` serves a catalog no file hashes to:
+    the simulator's catalog matches it when its ids are the bundle's and its embeddings,
+    under the bundle's (training) normaliser, are the bundle's representations. False for
+    a bundle never updated; UsageError when an updated bundle does not match."""
+    import numpy as np
+
+    from flair_rec.catalog import Normalizer
+    from flair_rec.serving.bundle import load_bundle
+
+    bundle = load_bundle(policy, verify_hash=False)
+    if not bundle.manifest.updates:
+        return False
+    normalizer = Normalizer.from_dict(bundle.manifest.normalization or {"kind": "none"})
+    if (np.array_equal(simulated.item_ids, bundle.item_ids) and np.allclose(
+            normalizer.transform(simulated.embeddings), bundle.representations, atol=1e-6)):
+        return True
+    raise UsageError(f"--catalog {catalog}: its items (ids, or embeddings under the bundle's "
+                     f"normaliser) are not those bundle {policy} serves after its "
+                     f"{len(bundle.manifest.updates)} update(s); collect needs the served "
+                     f"catalog")
 
 
 def bench_evaluate(
