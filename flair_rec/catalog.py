@@ -36,7 +36,8 @@ NORMALIZATIONS = ("minmax", "zscore", "l2", "none")
 INDEX_KINDS = ("auto", "flat", "hnsw", "ivf")
 METRICS = ("l2", "ip")
 
-# `auto` uses exact search below this many items, HNSW at and above it.
+# `auto` uses exact search below this many items, HNSW at and above it (the one rule, for
+# `flair-rec catalog index`, the agents' retrieval and exported bundles).
 AUTO_FLAT_MAX_ITEMS = 50_000
 # Defaults tuned (tests/test_catalog.py, benchmarks/bench_retrieval.py) so that recall@1 >= 0.95
 # on clustered catalogs with perturbed-item queries.
@@ -758,6 +759,14 @@ def trained_ivf_flat(x: np.ndarray, nlist: int, *, metric: str = "l2", seed: int
     return index
 
 
+def resolve_index_kind(kind: str, num_items: int) -> str:
+    """``auto`` -> ``flat`` below ``AUTO_FLAT_MAX_ITEMS`` items, else ``hnsw``; other kinds
+    as they are."""
+    if kind == "auto":
+        return "flat" if num_items < AUTO_FLAT_MAX_ITEMS else "hnsw"
+    return kind
+
+
 class ItemIndex:
     """A faiss index over catalog representations; faiss ids are the catalog's item ids."""
 
@@ -814,11 +823,17 @@ class ItemIndex:
         normalization: dict | None = None,
         num_threads: int | None = None,
         seed: int = 0,
+        id_map: bool = False,
         **params: Any,
     ) -> ItemIndex:
         """Build over ``representations`` (N, D); builds use all cores unless ``num_threads``.
 
         ``params``: ``M``, ``efConstruction``, ``efSearch`` (hnsw); ``nlist``, ``nprobe`` (ivf).
+        Ids: without ``item_ids`` (or with ``0..N-1``) faiss ids are row positions; other ids
+        go into an ``IndexIDMap2``. ``id_map=True`` is what a model bundle needs (faiss ids
+        = item ids, removable by id): flat and hnsw always in the id map, IVF with the ids
+        in its own inverted lists (an id map over IVF could not remove items: IVF does not
+        renumber the rows an id map relies on); ``search_positions`` is then not offered.
         """
         import faiss
 
@@ -826,8 +841,7 @@ class ItemIndex:
         _check_choice("metric", metric, METRICS)
         x = np.ascontiguousarray(representations, dtype=np.float32)  # (N, D)
         count, dim = x.shape
-        if kind == "auto":
-            kind = "flat" if count < AUTO_FLAT_MAX_ITEMS else "hnsw"
+        kind = resolve_index_kind(kind, count)
         allowed = {"flat": set(), "hnsw": {"M", "efConstruction", "efSearch"},
                    "ivf": {"nlist", "nprobe"}}[kind]
         unknown = set(params) - allowed
@@ -854,11 +868,15 @@ class ItemIndex:
                                                                      default_ivf_nprobe(nlist)))}
                 index = trained_ivf_flat(x, nlist, metric=metric, seed=seed)
             identity = item_ids is None or np.array_equal(item_ids, np.arange(count))
-            if identity:
+            ids = np.arange(count, dtype=np.int64) if item_ids is None else np.ascontiguousarray(
+                item_ids, dtype=np.int64)
+            if id_map and kind == "ivf":
+                index.add_with_ids(x, ids)  # IVF keeps the ids in its inverted lists
+            elif identity and not id_map:
                 index.add(x)
             else:
                 index = faiss.IndexIDMap2(index)
-                index.add_with_ids(x, np.ascontiguousarray(item_ids, dtype=np.int64))
+                index.add_with_ids(x, ids)
         seconds = time.perf_counter() - start
         return cls(
             index,

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from flair_rec import __version__
-from flair_rec.errors import BundleError, CheckpointError, FlairError
+from flair_rec.errors import BundleError, CheckpointError, FlairError, UsageError
 from flair_rec.item_keys import ITEM_KEYS_FILE, write_item_keys
 from flair_rec.serving.bundle import (
     ACTOR_FILE,
@@ -65,7 +65,6 @@ from flair_rec.utils import (
 DEFAULT_OPSET = 17
 PARITY_TOLERANCE = 1e-5
 PARITY_STATES = 256
-AUTO_FLAT_LIMIT = 100_000  # "auto" index: exact search up to this many items, HNSW above
 
 
 def export_bundle(run_dir: str | Path, out_dir: str | Path, *, overwrite: bool = False,
@@ -518,47 +517,31 @@ def _check_parity(retrieval, selection, directory: Path, *, state_dim: int, k: i
 
 
 def build_index(representations: np.ndarray, item_ids: np.ndarray, *, kind: str = "auto",
-                hnsw_m: int = 32, ef_construction: int = 80, ef_search: int = 64,
-                nlist: int | None = None, nprobe: int | None = None,
-                seed: int = 0) -> tuple[Any, dict[str, Any]]:
-    """A faiss L2 index over ``representations`` whose ids are ``item_ids``.
+                hnsw_m: int | None = None, ef_construction: int | None = None,
+                ef_search: int | None = None, nlist: int | None = None,
+                nprobe: int | None = None, seed: int = 0) -> tuple[Any, dict[str, Any]]:
+    """A bundle's faiss L2 index over ``representations`` whose ids are ``item_ids``.
 
-    ``kind``: ``flat`` (exact), ``hnsw``, ``ivf`` or ``auto`` (flat up to 100 000 items,
-    HNSW above). Flat and HNSW are wrapped in ``IndexIDMap2``; IVF keeps the item ids in
-    its inverted lists itself (an id map over IVF cannot remove items: IVF does not
-    renumber the rows an id map relies on). ``nlist`` / ``nprobe`` default to
-    :func:`flair_rec.catalog.default_ivf_nlist` / ``default_ivf_nprobe``.
+    Built by :meth:`flair_rec.catalog.ItemIndex.build` (the package's one index builder and
+    its one ``auto`` rule) with ``id_map=True``, so faiss returns item ids and
+    ``flair-rec bundle update`` can remove items by id. Unset parameters take the
+    catalog's defaults (``HNSW_DEFAULTS``, ``default_ivf_nlist`` / ``default_ivf_nprobe``).
     Returns the index and its description for the manifest.
     """
-    import faiss
+    from flair_rec.catalog import ItemIndex, resolve_index_kind
 
-    from flair_rec.catalog import default_ivf_nlist, default_ivf_nprobe, trained_ivf_flat
-
-    num_items, dim = representations.shape
-    if kind == "auto":
-        kind = "flat" if num_items <= AUTO_FLAT_LIMIT else "hnsw"
-    if kind == "flat":
-        index = faiss.IndexIDMap2(faiss.IndexFlatL2(dim))
-        info: dict[str, Any] = {"kind": "flat", "metric": "l2"}
-    elif kind == "hnsw":
-        inner = faiss.IndexHNSWFlat(dim, hnsw_m)
-        inner.hnsw.efConstruction = ef_construction
-        inner.hnsw.efSearch = ef_search
-        index = faiss.IndexIDMap2(inner)
-        info = {"kind": "hnsw", "metric": "l2", "M": hnsw_m, "efConstruction": ef_construction,
-                "efSearch": ef_search}
-    elif kind == "ivf":
-        nlist = int(nlist or default_ivf_nlist(num_items))
-        if not 1 <= nlist <= num_items:
-            raise BundleError(f"ivf nlist={nlist} must be in 1..{num_items} (the item count)")
-        index = trained_ivf_flat(np.ascontiguousarray(representations, dtype=np.float32),
-                                 nlist, seed=seed)
-        index.nprobe = int(nprobe or default_ivf_nprobe(nlist))
-        info = {"kind": "ivf", "metric": "l2", "nlist": nlist, "nprobe": int(index.nprobe)}
-    else:
+    kind = resolve_index_kind(kind, len(representations))
+    given = {"hnsw": {"M": hnsw_m, "efConstruction": ef_construction, "efSearch": ef_search},
+             "ivf": {"nlist": nlist, "nprobe": nprobe}}.get(kind, {})
+    if kind not in ("flat", "hnsw", "ivf"):
         raise BundleError(f"index kind {kind!r}: expected auto, flat, hnsw or ivf")
-    index.add_with_ids(representations, item_ids)
-    return index, info
+    try:
+        built = ItemIndex.build(representations, item_ids=item_ids, kind=kind, seed=seed,
+                                id_map=True,
+                                **{name: v for name, v in given.items() if v is not None})
+    except UsageError as exc:
+        raise BundleError(str(exc)) from None
+    return built.index, {"kind": built.kind, "metric": built.metric, **built.params}
 
 
 def describe_index(index: Any) -> dict[str, Any]:

@@ -16,7 +16,8 @@ LAYERS = {
     1: ["spec", "registry", "config", "candidates", "propensity", "catalog", "logs",
         "item_keys", "envs", "diagnostics"],
     2: ["agents", "networks", "replay", "checkpoints"],
-    3: ["training", "offline", "export", "bundle_update", "evaluation", "serving", "feedback", "obp_export"],
+    3: ["training", "offline", "export", "bundle_update", "evaluation", "serving", "feedback",
+        "obp_export"],
     4: ["cli", "pipelines"],
 }
 LAYER_OF = {name: layer for layer, names in LAYERS.items() for name in names}
