@@ -47,7 +47,7 @@ from flair_rec.logs import EpisodeLog, open_decisions
 from flair_rec.replay import ReplayBuffer
 from flair_rec.spec import AgentConfig, EnvSpec
 from flair_rec.threads import configure_threads
-from flair_rec.training import Trainer, _agent_config, recorded_catalog_config
+from flair_rec.training import Trainer, build_agent_config, recorded_catalog_config
 from flair_rec.utils import atomic_write_json
 
 OFFLINE_AGENTS = ("flair",)
@@ -223,7 +223,7 @@ class OfflineTrainer(Trainer):
         self.logs = Path(logs)
         self.show_progress = False
         self.ckpt_path = self.run_dir / "checkpoint.pt"
-        self.agent_config = _agent_config(AgentConfig, config)
+        self.agent_config = build_agent_config(AgentConfig, config)
         self.catalog = self._read_catalog()
         self.transitions = read_transitions(self.logs, self.catalog)  # before any file is written
         obs, actions = self.transitions.obs, self.transitions.actions

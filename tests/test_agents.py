@@ -182,7 +182,7 @@ def test_propensities_none_with_query_noise_exact_without(name, kind):
     noisy, spec = _agent(name, kind, query_noise_start=0.3, epsilon_start=0.3)
     d = noisy.act(obs, explore=True, step=0)
     if name == "dqn-oracle":  # no queries, never noise: always exact
-        assert d.slate_pscore is not None
+        assert ((d.slate_pscore > 0) & (d.slate_pscore <= 1)).all()
     else:
         assert d.query_noise == pytest.approx(0.3)
         assert d.slate_pscore is None and d.pscore_item_position is None
@@ -215,7 +215,7 @@ def test_query_noise_and_epsilon_decay_linearly():
     assert d.query_noise == pytest.approx(0.2) and d.epsilon == pytest.approx(0.4)
     d = agent.act(obs, explore=True, step=10_000)
     assert d.query_noise == 0.0 and d.epsilon == pytest.approx(0.1)
-    assert d.slate_pscore is not None  # noise decayed to 0: exact again
+    assert ((d.slate_pscore > 0) & (d.slate_pscore <= 1)).all()  # noise decayed: exact again
 
 
 @pytest.mark.parametrize("name,kind", [c for c in CASES if c[1] in ("m1", "continuous")])

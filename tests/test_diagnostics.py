@@ -53,7 +53,7 @@ def test_item_value_function_finds_recsim_values() -> None:
 
     env = flair_rec.envs.make_vector("FlairRec/RecSim-v0", 2, seed=0, num_items=50, dim=4)
     values = item_value_function(env)
-    assert values is not None
+    assert callable(values)
     obs, _ = env.reset(seed=0)
     table = values(obs)
     assert table.shape == (2, 50)

@@ -96,7 +96,7 @@ def test_vector_env_state_continues_identically_without_pickle(env_id, tmp_path)
     for _ in range(5):
         env.step(env.action_space.sample())
     state = env_state(env)
-    assert state is not None
+    assert isinstance(state, dict) and state
     save_checkpoint(tmp_path / "env.pt", {"env": state})
     torch.load(tmp_path / "env.pt", weights_only=True)  # plain data only
     clone = make_vector(env_id, 2, seed=99, **kwargs)  # another seed: all state comes from the file

@@ -330,7 +330,7 @@ def test_recsim_slate_estimators(tmp_path, choice_model):
     for estimator in ("ips", "snips", "dr"):
         est = report.estimates[estimator]
         assert abs(est.value - truth) < 3 * est.stderr, (estimator, est, truth)
-    assert report.metrics["hit_rate"] is not None
+    assert 0.0 <= report.metrics["hit_rate"] <= 1.0
 
 
 # ---------------------------------------------------------------------------------- CLI

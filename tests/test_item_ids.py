@@ -180,7 +180,7 @@ def test_collect_and_evaluate_keep_ids(bundle, capsys):
                   "--estimators", "ips,snips", "--out", root / "report.json")
     assert "wrote" in out
     report = json.loads((root / "report.json").read_text())
-    assert report["estimates"]["ips"]["value"] is not None
+    assert 0.0 <= report["estimates"]["ips"]["value"] < float("inf")  # clicks: >= 0
     if bundle["kind"] == "string":
         # a log whose keys disagree with the policy's catalog is refused, naming the row
         keys = table.column("slate_keys").to_pylist()
@@ -255,7 +255,8 @@ def test_resume_of_a_run_recorded_with_the_generated_catalog_size(tmp_path, caps
     args = ["train", "--catalog", catalog, "--embedding-cols", "emb_*", "--id-col", "sku",
             "--steps", "96", "--out", run, "--no-progress",
             *[a for s in TINY for a in ("--set", s)], "--set", "checkpoint_every=32"]
-    from flair_rec.training import Trainer, config_from_dict, read_toml
+    from flair_rec.config import config_from_dict, read_toml
+    from flair_rec.training import Trainer
 
     config = config_from_dict(read_toml_of(run_cli, capsys, args, run), "config.toml")
     trainer = Trainer(config, run)  # a run killed after its first checkpoint

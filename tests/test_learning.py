@@ -27,6 +27,7 @@ import flair_rec.envs
 from flair_rec.agents import AgentConfig, EnvSpec, make_agent
 from flair_rec.diagnostics import RetrievalDiagnostics, item_value_function
 from flair_rec.replay import ReplayBuffer
+from flair_rec.training import RolloutStep, rollout
 
 RECSIM = dict(num_items=500, dim=8, freeze_interests=False, complexity="nonlinear",
               score_scale=2.0)
@@ -71,33 +72,31 @@ def train(agent_name: str, env_id: str, env_kwargs: dict, config: AgentConfig, *
 
 def evaluate(policy, env_id: str, env_kwargs: dict, *, episodes: int = 32, seed: int = 123
              ) -> tuple[float, np.ndarray]:
-    """Mean undiscounted return of ``policy(env, obs) -> env actions`` over one episode per
-    sub-env; also, per episode, whether it *terminated* (MineWorld: reached the goal)."""
+    """Mean undiscounted return of ``policy(env, obs) -> (B, m) actions`` over one episode
+    per sub-env (the package's ``rollout``); also, per episode, whether it *terminated*
+    (MineWorld: reached the goal)."""
     env = flair_rec.envs.make_vector(env_id, episodes, seed=seed, **env_kwargs)
-    obs, _ = env.reset(seed=seed)
-    returns = np.zeros(episodes)
     ended = np.zeros(episodes, dtype=bool)
-    running = np.ones(episodes, dtype=bool)
-    while running.any():
-        obs, rewards, terminated, truncated, _ = env.step(policy(env, obs))
-        returns += np.where(running, rewards, 0.0)
-        ended |= running & terminated
-        running &= ~(terminated | truncated)
+
+    def on_step(step: RolloutStep) -> None:
+        ended[step.active & step.terminated] = True
+
+    returns = rollout(env, lambda obs: policy(env, obs), episodes, seed=seed, on_step=on_step)
     env.close()
-    return float(returns.mean()), ended
+    return float(np.mean(returns)), ended
 
 
 def agent_policy(agent, spec: EnvSpec):
-    return lambda env, obs: _to_env_actions(spec, agent.act(obs, explore=False).actions)
+    return lambda env, obs: agent.act(obs, explore=False).actions
 
 
 def recsim_references(env_kwargs: dict) -> tuple[float, float]:
     rng = np.random.default_rng(7)
     n = env_kwargs["num_items"]
-    random_return, _ = evaluate(lambda env, obs: rng.integers(0, n, size=len(obs)),
+    random_return, _ = evaluate(lambda env, obs: rng.integers(0, n, size=(len(obs), 1)),
                                 "FlairRec/RecSim-v0", env_kwargs)
     best_return, _ = evaluate(
-        lambda env, obs: env.to_actions(env.best_item_reference(obs)), "FlairRec/RecSim-v0",
+        lambda env, obs: env.best_item_reference(obs), "FlairRec/RecSim-v0",
         env_kwargs)
     return random_return, best_return
 
@@ -141,17 +140,18 @@ def test_recsim_flair_retrieves_top_items_and_closes_half_the_gap():
     random_return, best_return = recsim_references(RECSIM)
     agent = train("flair", "FlairRec/RecSim-v0", RECSIM, FLAIR_RECSIM_CONFIG, steps=24_000,
                   updates_per_step=2)
-    learned, _ = evaluate(agent_policy(agent, agent.spec), "FlairRec/RecSim-v0", RECSIM)
-    env = flair_rec.envs.make_vector("FlairRec/RecSim-v0", 32, seed=123, **RECSIM)
+    env = flair_rec.envs.make_vector("FlairRec/RecSim-v0", 1, seed=123, **RECSIM)
     low, high = agent.spec.query_bounds()
-    diagnostics = RetrievalDiagnostics(item_value_function(env), low, high)
-    obs, _ = env.reset(seed=123)
-    for _ in range(20):  # one episode per sub-env
+    diagnostics = RetrievalDiagnostics(item_value_function(env), low, high)  # the catalog's
+    env.close()
+
+    def observed_policy(env, obs):  # greedy, with the retrieval diagnostics of every decision
         decision = agent.act(obs, explore=False)
         diagnostics.observe(obs, decision.candidate_ids, decision.candidate_scores,
                             decision.queries)
-        obs, *_ = env.step(decision.actions[:, 0])
-    env.close()
+        return decision.actions
+
+    learned, _ = evaluate(observed_policy, "FlairRec/RecSim-v0", RECSIM)
     figures = diagnostics.summary()
     gap = (learned - random_return) / (best_return - random_return)
     print(f"flair: random {random_return:.2f} best-item {best_return:.2f} learned "
@@ -187,7 +187,7 @@ def mineworld_references(env_kwargs: dict) -> tuple[float, float, float]:
     from flair_rec.envs.mineworld_planner import optimal_return
 
     rng = np.random.default_rng(7)
-    random_return, random_goal = evaluate(lambda env, obs: rng.integers(0, 14, size=len(obs)),
+    random_return, random_goal = evaluate(lambda env, obs: rng.integers(0, 14, size=(len(obs), 1)),
                                           "FlairRec/MineWorld-small-v0", env_kwargs)
     env = flair_rec.envs.make_vector("FlairRec/MineWorld-small-v0", 32, seed=123, **env_kwargs)
     optimal = float(np.mean([optimal_return(e.unwrapped) for e in env.envs]))

@@ -3,13 +3,9 @@
 from __future__ import annotations
 
 import pickle
-import warnings
 
-import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.envs.registration import EnvSpec
-from gymnasium.utils.env_checker import check_env
 
 from flair_rec.envs.mineworld import (
     BREAK,
@@ -377,21 +373,7 @@ def test_tiny_step_limit_redraws_until_solvable() -> None:
         assert len(plan(env)) <= 3
 
 
-# ------------------------------------------------------------- gym contract
-@pytest.mark.parametrize("kwargs", [{}, {"num_tools": 10, "representation_dim": 30}])
-def test_check_env_without_warnings(kwargs: dict) -> None:
-    spec = EnvSpec(
-        id="MineWorldTest-v0",
-        entry_point="flair_rec.envs.mineworld:MineWorldEnv",
-        kwargs=kwargs,
-        max_episode_steps=100,
-    )
-    env = gym.make(spec)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        check_env(env.unwrapped)
-
-
+# ---------------------------------------- gym contract (check_env: tests/test_envs.py)
 def test_pickle_continues_identically() -> None:
     env = MineWorldEnv()
     env.reset(seed=2)

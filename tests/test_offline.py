@@ -257,7 +257,7 @@ def test_offline_policy_beats_random_in_the_simulator(tmp_path):
     from flair_rec.config import resolve_config
     from flair_rec.envs import make_vector
     from flair_rec.offline import OfflineTrainer
-    from flair_rec.training import _rollout_returns, _Stepper
+    from flair_rec.training import Stepper, rollout_returns
 
     torch.set_num_threads(1)
     path = tmp_path / "items.parquet"
@@ -266,7 +266,7 @@ def test_offline_policy_beats_random_in_the_simulator(tmp_path):
     env = make_vector("FlairRec/RecSim-v0", 16, seed=0, catalog=items, score_scale=2.0)
     rng = np.random.default_rng(0)
     obs, _ = env.reset(seed=0)
-    stepper = _Stepper(env)  # resets finished users at once (no auto-reset step)
+    stepper = Stepper(env)  # resets finished users at once (no auto-reset step)
     with DecisionLogWriter(tmp_path / "log") as writer:
         for vector_step in range(20 * 20):  # 20 rounds of 16 users x 20 steps
             actions = rng.integers(0, 200, 16)
@@ -285,9 +285,9 @@ def test_offline_policy_beats_random_in_the_simulator(tmp_path):
     trainer = OfflineTrainer(config, tmp_path / "run", tmp_path / "log")
     trainer.run()
     seconds = __import__("time").perf_counter() - started
-    learnt = _rollout_returns(env, lambda o: trainer.agent.act(o, explore=False).actions,
+    learnt = rollout_returns(env, lambda o: trainer.agent.act(o, explore=False).actions,
                               64, seed=7)
-    random_return = _rollout_returns(env, lambda o: rng.integers(0, 200, (len(o), 1)), 64,
+    random_return = rollout_returns(env, lambda o: rng.integers(0, 200, (len(o), 1)), 64,
                                      seed=7)
     print(f"offline FLAIR {learnt:.2f}, random {random_return:.2f}, training {seconds:.1f} s")
     assert learnt > 2.0 * random_return

@@ -3,13 +3,9 @@
 from __future__ import annotations
 
 import pickle
-import warnings
 
-import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.envs.registration import EnvSpec
-from gymnasium.utils.env_checker import check_env
 
 from flair_rec.envs.reacher import ComplexReacherEnv
 from flair_rec.errors import ConfigError
@@ -129,16 +125,3 @@ def test_bad_arguments(kwargs: dict) -> None:
         ComplexReacherEnv(**kwargs)
 
 
-@pytest.mark.parametrize("action_dim", [50, 5])
-def test_check_env_without_warnings(action_dim: int) -> None:
-    spec = EnvSpec(
-        id="ComplexReacherTest-v0",
-        entry_point="flair_rec.envs.reacher:ComplexReacherEnv",
-        kwargs={"action_dim": action_dim},
-        max_episode_steps=250,
-    )
-    env = gym.make(spec)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        check_env(env.unwrapped)
-    env.close()

@@ -133,7 +133,7 @@ def test_tiny_run_writes_the_run_folder(tmp_path: Path) -> None:
         assert (run / name).is_file(), name
     assert config_from_dict(read_toml(run / "config.toml"), "config.toml") == config
     saved = json.loads((run / "summary.json").read_text())
-    assert saved["random_return"] is not None and saved["reference_return"] is not None
+    assert isinstance(saved["random_return"], float) and saved["random_return"] >= 0
     assert saved["reference"] == "best-item"
     assert saved["reference_return"] > saved["random_return"]
 

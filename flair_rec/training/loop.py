@@ -23,14 +23,12 @@ evaluations and checkpoints. A refused resume changes no file of the run.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import shutil
 import time
 import uuid
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -40,15 +38,35 @@ import torch
 from flair_rec.checkpoints import (
     env_state,
     global_rng_states,
-    load_env_state,
-    read_checkpoint,
     save_checkpoint,
-    set_global_rng_states,
 )
 from flair_rec.config import TrainConfig, config_from_dict, dumps_toml, read_toml
 from flair_rec.diagnostics import RetrievalDiagnostics, item_value_function
-from flair_rec.errors import CheckpointError, ConfigError
+from flair_rec.errors import CheckpointError
 from flair_rec.threads import configure_threads
+from flair_rec.training.rollout import (
+    RolloutStep,
+    Stepper,
+    make_envs,
+    planner_return,
+    reference_policy,
+    rollout,
+    rollout_returns,
+    step_clicks,
+)
+from flair_rec.training.run_folder import (
+    CHECKPOINT_FORMAT,
+    BitGeneratorState,
+    EnvState,
+    GlobalRngs,
+    build_agent_config,
+    config_diff,
+    load_into,
+    load_npy,
+    read_catalog_info,
+    read_run_checkpoint,
+    recorded_catalog_config,
+)
 from flair_rec.utils import (
     atomic_path,
     atomic_write_json,
@@ -57,235 +75,9 @@ from flair_rec.utils import (
     sha256_arrays,
 )
 
-CHECKPOINT_FORMAT = 2  # 2: plain data only (weights_only); 1 pickled the env
-CHECKPOINT_KEYS = ("format", "config", "run_id", "spec", "global_step", "vector_step", "agent",
-                   "replay", "rng", "global_rngs", "env_state", "obs", "episode_ids",
-                   "episode_returns", "episode_lengths", "next_episode", "episodes_done",
-                   "eval_count", "eval_history", "recent_returns", "updates", "log_parts",
-                   "references")
 EVAL_SEED_OFFSET = 1_000_003
 REFERENCE_SEED_OFFSET = 2_000_003
 
-
-# ----------------------------------------------------------------------------- run folder API
-
-@dataclass
-class LoadedRun:
-    """A trained run, as export and rollouts need it."""
-
-    agent: Any
-    """The agent with the checkpoint's weights (``flair_rec.spec.Agent``)."""
-    config: TrainConfig
-    spec: Any
-    """``flair_rec.spec.EnvSpec`` the agent was built for."""
-    item_ids: np.ndarray | None
-    """``(N,)`` int64 user-facing item ids of the catalog positions (discrete envs)."""
-    representations: np.ndarray | None
-    """``(N, D)`` float32 representations the agent retrieved over (discrete envs)."""
-    catalog_info: dict[str, Any]
-    """``catalog.json``: source, sha256, normalizer, num_items, dim, id_col, embedding_cols."""
-    global_step: int
-    """Env steps the checkpoint was taken at."""
-    run_id: str
-    item_keys: np.ndarray | None = None
-    """``(N,)`` the string ids of a string-id catalog (``item_keys.parquet``), else None."""
-
-
-def load_run(run_dir: str | Path) -> LoadedRun:
-    """Load ``RUN_DIR`` (config.toml + checkpoint.pt + catalog files); CheckpointError if bad."""
-    from flair_rec.agents import make_agent
-    from flair_rec.spec import AgentConfig, EnvSpec
-
-    run_dir = Path(run_dir)
-    ckpt_path = run_dir / "checkpoint.pt"
-    if not (run_dir / "config.toml").is_file() or not ckpt_path.is_file():
-        raise CheckpointError(f"{run_dir}: not a run folder (needs config.toml and checkpoint.pt)")
-    config = config_from_dict(read_toml(run_dir / "config.toml"), str(run_dir / "config.toml"))
-    ckpt = _read_checkpoint(ckpt_path)
-    try:
-        spec = EnvSpec(**ckpt["spec"])
-    except TypeError as exc:
-        raise CheckpointError(f"{ckpt_path}: entry 'spec' does not describe an env ({exc})"
-                              ) from None
-    agent = make_agent(config.agent, spec=spec, config=_agent_config(AgentConfig, config),
-                       seed=config.seed)
-    _load_into(ckpt_path, "agent", agent, ckpt["agent"])
-    info: dict[str, Any] = {}
-    item_ids = representations = None
-    if (run_dir / "catalog.json").is_file():
-        info = read_catalog_info(run_dir / "catalog.json")
-        item_ids = _load_npy(run_dir / "item_ids.npy")
-        representations = _load_npy(run_dir / "representations.npy")
-    item_keys = None
-    from flair_rec.item_keys import ITEM_KEYS_FILE, read_item_keys
-
-    if info.get("string_ids") and (run_dir / ITEM_KEYS_FILE).is_file():
-        # older runs of string-id catalogs have no keys file: their logs hold dense ids only
-        item_keys = read_item_keys(run_dir / ITEM_KEYS_FILE,
-                                   len(item_ids) if item_ids is not None else 0,
-                                   CheckpointError)
-    return LoadedRun(agent=agent, config=config, spec=spec, item_ids=item_ids,
-                     representations=representations, catalog_info=info,
-                     global_step=int(ckpt["global_step"]), run_id=str(ckpt["run_id"]),
-                     item_keys=item_keys)
-
-
-def _read_checkpoint(path: Path) -> dict[str, Any]:
-    """The checkpoint as plain data (``weights_only=True``: never unpickles an object)."""
-    return read_checkpoint(path, required=CHECKPOINT_KEYS, format_version=CHECKPOINT_FORMAT)
-
-
-def _load_into(path: Path, entry: str, target: Any, state: Any) -> None:
-    """``target.load_state_dict(state)``; one-line CheckpointError when it does not fit."""
-    try:
-        target.load_state_dict(state)
-    except CheckpointError as exc:
-        raise CheckpointError(f"{path}: entry {entry!r}: {exc}") from None
-    except (RuntimeError, KeyError, ValueError, TypeError, IndexError, AttributeError,
-            AssertionError) as exc:
-        lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
-        detail = "; ".join(lines[:2])[:300] if lines else type(exc).__name__
-        if isinstance(exc, KeyError):
-            detail = f"missing key {exc}"
-        raise CheckpointError(f"{path}: entry {entry!r} does not fit this run's "
-                              f"{type(target).__name__} ({detail})") from None
-
-
-def _load_npy(path: Path) -> np.ndarray:
-    try:
-        return np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise CheckpointError(f"{path}: cannot be read as a .npy array "
-                              f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
-                              ) from None
-
-
-CATALOG_INFO_FIELDS = {"sha256": str, "num_items": int, "dim": int, "normalizer": dict}
-
-
-def read_catalog_info(path: Path) -> dict[str, Any]:
-    """``RUN_DIR/catalog.json``, with its fields type-checked (CheckpointError naming one)."""
-    try:
-        info = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"{path}: cannot be read as JSON ({exc})".splitlines()[0]
-                              ) from None
-    if not isinstance(info, dict):
-        raise CheckpointError(f"{path}: expected a JSON object, got {type(info).__name__}")
-    for name, kind in CATALOG_INFO_FIELDS.items():
-        if name not in info:
-            raise CheckpointError(f"{path}: missing field {name!r}")
-        value = info[name]
-        if not isinstance(value, kind) or isinstance(value, bool) or (
-                kind is int and value < 1):
-            raise CheckpointError(f"{path}: field {name!r} must be "
-                                  f"{'a positive integer' if kind is int else kind.__name__}, "
-                                  f"got {value!r}")
-    source = info.get("source")
-    if source is not None and not isinstance(source, str):
-        raise CheckpointError(f"{path}: field 'source' must be a path or null, got {source!r}")
-    return info
-
-
-def _agent_config(cls: type, config: TrainConfig) -> Any:
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(config.agent_config) - names)
-    if unknown:
-        raise ConfigError(f"agent.{unknown[0]}: unknown agent key; valid: "
-                          f"{', '.join(sorted(names))}")
-    values = {key: tuple(v) if isinstance(v, list) else v for key, v in config.agent_config.items()}
-    return cls(**values)
-
-
-# ----------------------------------------------------------------------------- env helpers
-
-def make_envs(config: TrainConfig, num_envs: int, seed: int, catalog: Any = None) -> Any:
-    """The vector env of ``config`` (native where the env has one)."""
-    from flair_rec.envs import make_vector
-
-    kwargs = dict(config.env_kwargs)
-    if catalog is not None:
-        kwargs["catalog"] = catalog
-    try:
-        return make_vector(config.env_id, num_envs, seed=seed, **kwargs)
-    except TypeError as exc:  # an unknown keyword of the env
-        raise ConfigError(f"env {config.env_id}: {exc}") from None
-
-
-def _autoreset_mode(env: Any) -> str:
-    mode = env.metadata.get("autoreset_mode", "NextStep")
-    return str(getattr(mode, "value", mode))
-
-
-def _to_env_actions(env: Any, actions: np.ndarray) -> np.ndarray:
-    """Agent actions (B, m) positions -> what the vector env's action space takes."""
-    import gymnasium as gym
-
-    space = env.single_action_space
-    if isinstance(space, gym.spaces.Discrete):
-        return actions[:, 0]
-    return actions
-
-
-class _Stepper:
-    """Steps a vector env and resets finished sub-envs at once, under any autoreset mode.
-
-    ``step`` returns ``next_obs`` for the agent to act on next (reset observations
-    where an episode ended) and the *true* next observation of each transition
-    (the final one where an episode ended). In gymnasium's NEXT_STEP (and DISABLED)
-    mode finished sub-envs are reset right away with ``reset(options={"reset_mask"})``
-    so no env step is spent on an auto-reset; in SAME_STEP mode the final
-    observations come from ``info["final_obs"]``.
-    """
-
-    def __init__(self, env: Any) -> None:
-        self.env = env
-        self.mode = _autoreset_mode(env)
-
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, ...]:
-        env = self.env
-        next_obs, rewards, terminated, truncated, info = env.step(_to_env_actions(env, actions))
-        next_obs = np.asarray(next_obs)
-        rewards = np.asarray(rewards, dtype=np.float64)
-        terminated = np.asarray(terminated, dtype=bool)
-        truncated = np.asarray(truncated, dtype=bool)
-        done = terminated | truncated
-        final_obs = next_obs
-        if done.any():
-            final_obs = next_obs.copy()
-            if self.mode == "SameStep":
-                finals = info.get("final_obs", info.get("final_observation"))
-                for i in np.flatnonzero(done):
-                    final_obs[i] = finals[i]
-            else:
-                reset_obs, _ = env.reset(options={"reset_mask": done})
-                next_obs = np.where(done.reshape(-1, *[1] * (next_obs.ndim - 1)),
-                                    np.asarray(reset_obs), next_obs)
-        return next_obs, final_obs, rewards, terminated, truncated, info
-
-
-def _clicks(info: dict, batch: int, slate_size: int) -> np.ndarray | None:
-    clicks = info.get("clicks")
-    if clicks is None:
-        return None
-    return np.asarray(clicks, dtype=np.int8).reshape(batch, slate_size)
-
-
-def recorded_catalog_config(config: TrainConfig) -> TrainConfig:
-    """``config`` as a run records it: the catalog by absolute path (it resumes on it).
-
-    RecSim ignores env.num_items / env.dim (the generated catalog's size) when it simulates
-    a catalog file: dropped, so config.toml never states a wrong size; the file's real size
-    and dim are recorded in its [catalog] table."""
-    if not config.catalog:
-        return config
-    env_kwargs = {key: value for key, value in config.env_kwargs.items()
-                  if key not in ("num_items", "dim")}
-    return dataclasses.replace(config, catalog=str(Path(config.catalog).resolve()),
-                               env_kwargs=env_kwargs)
-
-
-# ----------------------------------------------------------------------------- the trainer
 
 class Trainer:
     """One training run in ``run_dir`` (fresh or resumed)."""
@@ -316,7 +108,7 @@ class Trainer:
         self.eval_env = make_envs(config, min(config.eval_envs, config.eval_episodes),
                                   config.seed + EVAL_SEED_OFFSET, self.catalog)
         self.spec = EnvSpec.from_env(self.env)
-        self.agent_config = _agent_config(AgentConfig, config)
+        self.agent_config = build_agent_config(AgentConfig, config)
         self.agent = make_agent(config.agent, spec=self.spec, config=self.agent_config,
                                 seed=config.seed)
         self.buffer = ReplayBuffer(config.buffer_size, self.spec.obs_shape,
@@ -342,7 +134,7 @@ class Trainer:
         self.recent_returns: deque[float] = deque(maxlen=50)
         self.updates = 0
         self.last_metrics: dict[str, float] = {}
-        self.stepper = _Stepper(self.env)
+        self.stepper = Stepper(self.env)
 
         self.episode_log = EpisodeLog(self.run_dir / "episodes.parquet")
         slates = self.run_dir / "slates"
@@ -386,11 +178,11 @@ class Trainer:
                 saved_config = dataclasses.replace(saved_config, catalog=recorded,
                                                    env_kwargs=env_kwargs)
             if saved_config != self.config:
-                diff = _config_diff(saved_config, self.config)
+                diff = config_diff(saved_config, self.config)
                 raise CheckpointError(f"{self.run_dir}: --resume needs the run's own config; "
                                       f"differs in {diff}")
             if self.ckpt_path.is_file():
-                return _read_checkpoint(self.ckpt_path)
+                return read_run_checkpoint(self.ckpt_path)
         elif resume:
             raise CheckpointError(f"{self.run_dir}: nothing to resume (no config.toml); run "
                                   "without --resume to start")
@@ -485,7 +277,7 @@ class Trainer:
                 f"{info['dim']} (representations sha256 {str(recorded)[:12]}), this env has "
                 f"{reps.shape[0]} of dimension {reps.shape[1]} (sha256 "
                 f"{sha256_arrays(reps)[:12]}); --resume needs the run's catalog")
-        item_ids = _load_npy(self.run_dir / "item_ids.npy")
+        item_ids = load_npy(self.run_dir / "item_ids.npy")
         return np.asarray(item_ids, dtype=np.int64), str(info["sha256"])
 
     # ------------------------------------------------------------------ acting
@@ -525,7 +317,7 @@ class Trainer:
             x = np.asarray(x)[rows]
             return ids[x] if ids is not None else None
 
-        clicks = _clicks(info, len(valid), self.spec.slate_size)
+        clicks = step_clicks(info, len(valid), self.spec.slate_size)
         version = f"{self.run_id}@{self.global_step}"
         now = np.datetime64(int(time.time() * 1e6), "us")
         columns: dict[str, Any] = {
@@ -624,56 +416,47 @@ class Trainer:
             return np.argsort(rng.random((len(obs), n)), axis=1)[:, :m].astype(np.int64) \
                 if m > 1 else rng.integers(0, n, (len(obs), 1), dtype=np.int64)
 
-        out["random_return"] = _rollout_returns(env, random_policy, episodes, seed)
-        reference = _reference_policy(env, self.spec)
+        out["random_return"] = rollout_returns(env, random_policy, episodes, seed)
+        reference = reference_policy(env, self.spec)
         if reference is not None:
             name, policy = reference
             out["reference"] = name
-            out["reference_return"] = _rollout_returns(env, policy, episodes, seed)
+            out["reference_return"] = rollout_returns(env, policy, episodes, seed)
         elif "MineWorld" in self.config.env_id:
-            out["reference_return"] = _planner_return(self.config, episodes, seed)
+            out["reference_return"] = planner_return(self.config, episodes, seed)
             out["reference"] = "planner" if out["reference_return"] is not None else None
         env.close()
         return out
 
     def evaluate(self) -> float:
         """Mean return of ``eval_episodes`` greedy episodes on the eval env (logged)."""
-        config = self.config
-        env = self.eval_env
-        n = env.num_envs
-        quota = np.full(n, config.eval_episodes // n)
-        quota[: config.eval_episodes % n] += 1
-        obs, _ = env.reset(seed=config.seed + EVAL_SEED_OFFSET + 7919 * self.eval_count)
-        stepper = _Stepper(env)
-        finished = np.zeros(n, dtype=np.int64)
-        returns_now = np.zeros(n)
-        lengths = np.zeros(n, dtype=np.int64)
-        ids = self.next_episode + np.arange(n)
+        n = self.eval_env.num_envs
+        ids = self.next_episode + np.arange(n)  # each sub-env's current episode id
         self.next_episode += n
-        returns: list[float] = []
         rows: list[dict[str, Any]] = []
         diagnostics = self._diagnostics()
-        while (finished < quota).any():
-            decision = self.agent.act(obs, explore=False, step=self.global_step)
-            next_obs, _, rewards, terminated, truncated, info = stepper.step(decision.actions)
-            active = finished < quota
+
+        def on_step(step: RolloutStep) -> None:
+            decision = step.output
             if diagnostics is not None:
-                diagnostics.observe(obs, decision.candidate_ids, decision.candidate_scores,
-                                    decision.queries, active)
-            self._log(obs, decision, decision.actions, rewards, terminated, truncated, info,
-                      active, ids, lengths, decision.epsilon, decision.query_noise,
-                      decision.slate_pscore, decision.pscore_item_position)
-            returns_now += np.where(active, rewards, 0.0)
-            lengths += active
-            for i in np.flatnonzero(active & (terminated | truncated)):
-                returns.append(float(returns_now[i]))
-                rows.append(self._episode_row(int(ids[i]), returns_now[i], lengths[i], True))
-                finished[i] += 1
-                returns_now[i] = 0.0
-                lengths[i] = 0
-                ids[i] = self.next_episode
-                self.next_episode += 1
-            obs = next_obs
+                diagnostics.observe(step.obs, decision.candidate_ids, decision.candidate_scores,
+                                    decision.queries, step.active)
+            self._log(step.obs, decision, decision.actions, step.rewards, step.terminated,
+                      step.truncated, step.info, step.active, ids, step.lengths,
+                      decision.epsilon, decision.query_noise, decision.slate_pscore,
+                      decision.pscore_item_position)
+
+        def on_episode(i: int, ret: float, length: int) -> None:
+            rows.append(self._episode_row(int(ids[i]), ret, length, True))
+            ids[i] = self.next_episode
+            self.next_episode += 1
+
+        returns = rollout(
+            self.eval_env, lambda obs: self.agent.act(obs, explore=False, step=self.global_step),
+            self.config.eval_episodes,
+            seed=self.config.seed + EVAL_SEED_OFFSET + 7919 * self.eval_count,
+            actions_of=lambda decision: decision.actions, on_step=on_step,
+            on_episode=on_episode)
         self.episode_log.append(rows)
         self.eval_count += 1
         mean = float(np.mean(returns))
@@ -748,10 +531,10 @@ class Trainer:
         path = self.ckpt_path
         self.global_step = int(saved["global_step"])
         self.vector_step = int(saved["vector_step"])
-        _load_into(path, "agent", self.agent, saved["agent"])
-        _load_into(path, "replay", self.buffer, saved["replay"])
-        _load_into(path, "rng", _BitGeneratorState(self.rng), saved["rng"])
-        _load_into(path, "global_rngs", _GlobalRngs(), saved["global_rngs"])
+        load_into(path, "agent", self.agent, saved["agent"])
+        load_into(path, "replay", self.buffer, saved["replay"])
+        load_into(path, "rng", BitGeneratorState(self.rng), saved["rng"])
+        load_into(path, "global_rngs", GlobalRngs(), saved["global_rngs"])
         self.next_episode = int(saved["next_episode"])
         self.episodes_done = int(saved["episodes_done"])
         self.eval_count = int(saved["eval_count"])
@@ -759,7 +542,7 @@ class Trainer:
         self.recent_returns.extend(saved["recent_returns"])
         self.updates = int(saved["updates"])
         if saved["env_state"] is not None:
-            _load_into(path, "env_state", _EnvState(self.env), saved["env_state"])
+            load_into(path, "env_state", EnvState(self.env), saved["env_state"])
             self.episode_ids = np.asarray(saved["episode_ids"]).copy()
             self.episode_returns = np.asarray(saved["episode_returns"]).copy()
             self.episode_lengths = np.asarray(saved["episode_lengths"]).copy()
@@ -913,102 +696,6 @@ def train(config: TrainConfig, run_dir: str | Path, *, resume: bool = False,
         return trainer.run()
     finally:
         trainer.close()
-
-
-# ----------------------------------------------------------------------------- helpers
-
-class _BitGeneratorState:
-    """``load_state_dict`` adapter: a numpy Generator's ``bit_generator.state``."""
-
-    def __init__(self, rng: np.random.Generator) -> None:
-        self.rng = rng
-
-    def load_state_dict(self, state: dict) -> None:
-        self.rng.bit_generator.state = state
-
-
-class _GlobalRngs:
-    """``load_state_dict`` adapter: python's, numpy's and torch's global RNGs."""
-
-    def load_state_dict(self, state: dict) -> None:
-        set_global_rng_states(state)
-
-
-class _EnvState:
-    """``load_state_dict`` adapter: the training vector env (``checkpoints.env_state``)."""
-
-    def __init__(self, env: Any) -> None:
-        self.env = env
-
-    def load_state_dict(self, state: dict) -> None:
-        load_env_state(self.env, state)
-
-
-def _config_diff(a: TrainConfig, b: TrainConfig) -> str:
-    da, db = a.to_dict(), b.to_dict()
-    diffs = []
-    for table in ("run", "env", "agent"):
-        for key in sorted(set(da[table]) | set(db[table])):
-            if da[table].get(key) != db[table].get(key):
-                diffs.append(f"{table}.{key} ({da[table].get(key)!r} != {db[table].get(key)!r})")
-    return ", ".join(diffs[:3]) + (" ..." if len(diffs) > 3 else "")
-
-
-def _rollout_returns(env: Any, policy: Callable[[np.ndarray], np.ndarray], episodes: int,
-                     seed: int) -> float:
-    """Mean return of ``episodes`` episodes of ``policy`` (obs -> (B, m) actions)."""
-    n = env.num_envs
-    quota = np.full(n, episodes // n)
-    quota[: episodes % n] += 1
-    obs, _ = env.reset(seed=seed)
-    stepper = _Stepper(env)
-    finished = np.zeros(n, dtype=np.int64)
-    running = np.zeros(n)
-    returns: list[float] = []
-    while (finished < quota).any():
-        next_obs, _, rewards, terminated, truncated, _ = stepper.step(policy(obs))
-        active = finished < quota
-        running += np.where(active, rewards, 0.0)
-        for i in np.flatnonzero(active & (terminated | truncated)):
-            returns.append(float(running[i]))
-            running[i] = 0.0
-            finished[i] += 1
-        obs = next_obs
-    return float(np.mean(returns))
-
-
-def _reference_policy(env: Any, spec: Any) -> tuple[str, Callable] | None:
-    """RecSim's best-item policy (``best_item(states)`` on the env), else None."""
-    for target in (env, getattr(env, "unwrapped", env)):
-        best_item = getattr(target, "best_item_reference", getattr(target, "best_item", None))
-        if callable(best_item):
-            def best(obs: np.ndarray, best_item: Callable = best_item) -> np.ndarray:
-                return np.asarray(best_item(obs), dtype=np.int64).reshape(len(obs), -1)
-
-            return "best-item", best
-    return None
-
-
-def _planner_return(config: TrainConfig, episodes: int, seed: int) -> float | None:
-    """MineWorld: mean return of the scripted planner over ``episodes`` resets."""
-    import gymnasium as gym
-
-    import flair_rec.envs  # noqa: F401 - registers the env ids
-
-    try:
-        from flair_rec.envs.mineworld_planner import optimal_return
-    except ImportError:
-        return None
-    returns = []
-    env = gym.make(config.env_id, **config.env_kwargs)
-    for episode in range(episodes):
-        env.reset(seed=seed + episode)
-        try:
-            returns.append(optimal_return(env))
-        except ValueError:  # no plan within the step budget: the episode earns its shaping only
-            returns.append(0.0)
-    env.close()
-    return float(np.mean(returns))
 
 
 class _Progress:

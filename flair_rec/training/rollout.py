@@ -1,0 +1,186 @@
+"""Vector envs for training and evaluation, stepping them, and rolling a policy out
+for a mean return (random, reference and evaluation returns)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from flair_rec.config import TrainConfig
+from flair_rec.errors import ConfigError
+
+
+def make_envs(config: TrainConfig, num_envs: int, seed: int, catalog: Any = None) -> Any:
+    """The vector env of ``config`` (native where the env has one)."""
+    from flair_rec.envs import make_vector
+
+    kwargs = dict(config.env_kwargs)
+    if catalog is not None:
+        kwargs["catalog"] = catalog
+    try:
+        return make_vector(config.env_id, num_envs, seed=seed, **kwargs)
+    except TypeError as exc:  # an unknown keyword of the env
+        raise ConfigError(f"env {config.env_id}: {exc}") from None
+
+
+def _autoreset_mode(env: Any) -> str:
+    mode = env.metadata.get("autoreset_mode", "NextStep")
+    return str(getattr(mode, "value", mode))
+
+
+def _to_env_actions(env: Any, actions: np.ndarray) -> np.ndarray:
+    """Agent actions (B, m) positions -> what the vector env's action space takes."""
+    import gymnasium as gym
+
+    space = env.single_action_space
+    if isinstance(space, gym.spaces.Discrete):
+        return actions[:, 0]
+    return actions
+
+
+class Stepper:
+    """Steps a vector env and resets finished sub-envs at once, under any autoreset mode.
+
+    ``step`` returns ``next_obs`` for the agent to act on next (reset observations
+    where an episode ended) and the *true* next observation of each transition
+    (the final one where an episode ended). In gymnasium's NEXT_STEP (and DISABLED)
+    mode finished sub-envs are reset right away with ``reset(options={"reset_mask"})``
+    so no env step is spent on an auto-reset; in SAME_STEP mode the final
+    observations come from ``info["final_obs"]``.
+    """
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+        self.mode = _autoreset_mode(env)
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, ...]:
+        env = self.env
+        next_obs, rewards, terminated, truncated, info = env.step(_to_env_actions(env, actions))
+        next_obs = np.asarray(next_obs)
+        rewards = np.asarray(rewards, dtype=np.float64)
+        terminated = np.asarray(terminated, dtype=bool)
+        truncated = np.asarray(truncated, dtype=bool)
+        done = terminated | truncated
+        final_obs = next_obs
+        if done.any():
+            final_obs = next_obs.copy()
+            if self.mode == "SameStep":
+                finals = info.get("final_obs", info.get("final_observation"))
+                for i in np.flatnonzero(done):
+                    final_obs[i] = finals[i]
+            else:
+                reset_obs, _ = env.reset(options={"reset_mask": done})
+                next_obs = np.where(done.reshape(-1, *[1] * (next_obs.ndim - 1)),
+                                    np.asarray(reset_obs), next_obs)
+        return next_obs, final_obs, rewards, terminated, truncated, info
+
+
+def step_clicks(info: dict, batch: int, slate_size: int) -> np.ndarray | None:
+    clicks = info.get("clicks")
+    if clicks is None:
+        return None
+    return np.asarray(clicks, dtype=np.int8).reshape(batch, slate_size)
+
+
+
+@dataclass
+class RolloutStep:
+    """One vector step of :func:`rollout`, as ``on_step`` sees it."""
+
+    obs: np.ndarray
+    """``(n, ...)`` the observations acted on."""
+    output: Any
+    """What the policy returned for ``obs`` (its actions, or e.g. an agent's Decision)."""
+    rewards: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    info: dict
+    active: np.ndarray
+    """``(n,)`` bool: the sub-envs whose episode counts (the rest finished their quota)."""
+    lengths: np.ndarray
+    """``(n,)`` int64 steps taken so far in each sub-env's current episode."""
+
+
+def rollout(env: Any, policy: Callable[[np.ndarray], Any], episodes: int, *, seed: int,
+            actions_of: Callable[[Any], np.ndarray] = lambda output: output,
+            on_step: Callable[[RolloutStep], None] | None = None,
+            on_episode: Callable[[int, float, int], None] | None = None) -> list[float]:
+    """Roll ``policy`` out on the vector env for ``episodes`` episodes; their returns.
+
+    The episodes are split evenly over the sub-envs (the first ``episodes % n`` run one
+    more), so the result does not depend on which sub-env finishes first. ``policy(obs)``
+    returns the actions, or anything ``actions_of`` maps to the ``(n, m)`` actions;
+    ``on_step`` sees every vector step, ``on_episode(i, return, length)`` every episode
+    that sub-env ``i`` finishes. The env is reset with ``seed`` and left open.
+    """
+    n = env.num_envs
+    quota = np.full(n, episodes // n)
+    quota[: episodes % n] += 1
+    obs, _ = env.reset(seed=seed)
+    stepper = Stepper(env)
+    finished = np.zeros(n, dtype=np.int64)
+    running = np.zeros(n)
+    lengths = np.zeros(n, dtype=np.int64)
+    returns: list[float] = []
+    while (finished < quota).any():
+        output = policy(obs)
+        next_obs, _, rewards, terminated, truncated, info = stepper.step(actions_of(output))
+        active = finished < quota
+        if on_step is not None:
+            on_step(RolloutStep(obs, output, rewards, terminated, truncated, info, active,
+                                lengths))
+        running += np.where(active, rewards, 0.0)
+        lengths += active
+        for i in np.flatnonzero(active & (terminated | truncated)):
+            returns.append(float(running[i]))
+            if on_episode is not None:
+                on_episode(int(i), float(running[i]), int(lengths[i]))
+            running[i], lengths[i] = 0.0, 0
+            finished[i] += 1
+        obs = next_obs
+    return returns
+
+
+def rollout_returns(env: Any, policy: Callable[[np.ndarray], np.ndarray], episodes: int,
+                    seed: int) -> float:
+    """Mean return of ``episodes`` episodes of ``policy`` (obs -> (B, m) actions)."""
+    return float(np.mean(rollout(env, policy, episodes, seed=seed)))
+
+
+def reference_policy(env: Any, spec: Any) -> tuple[str, Callable] | None:
+    """RecSim's best-item policy (``best_item(states)`` on the env), else None."""
+    for target in (env, getattr(env, "unwrapped", env)):
+        best_item = getattr(target, "best_item_reference", getattr(target, "best_item", None))
+        if callable(best_item):
+            def best(obs: np.ndarray, best_item: Callable = best_item) -> np.ndarray:
+                return np.asarray(best_item(obs), dtype=np.int64).reshape(len(obs), -1)
+
+            return "best-item", best
+    return None
+
+
+def planner_return(config: TrainConfig, episodes: int, seed: int) -> float | None:
+    """MineWorld: mean return of the scripted planner over ``episodes`` resets."""
+    import gymnasium as gym
+
+    import flair_rec.envs  # noqa: F401 - registers the env ids
+
+    try:
+        from flair_rec.envs.mineworld_planner import optimal_return
+    except ImportError:
+        return None
+    returns = []
+    env = gym.make(config.env_id, **config.env_kwargs)
+    for episode in range(episodes):
+        env.reset(seed=seed + episode)
+        try:
+            returns.append(optimal_return(env))
+        except ValueError:  # no plan within the step budget: the episode earns its shaping only
+            returns.append(0.0)
+    env.close()
+    return float(np.mean(returns))
+
+
