@@ -27,8 +27,12 @@ needs ``onnxscript`` and buys nothing for these static MLP graphs.
 
 from __future__ import annotations
 
+# torch (and flair_rec.training, which imports it), onnx, onnxruntime and faiss are imported
+# inside the functions that use them: ``flair-rec bundle update`` uses this module's bundle
+# helpers on a serving host without torch (docs/layout.md "Import rules").
 import copy
 import datetime as _dt
+import json
 import os
 import re
 import shutil
@@ -40,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from flair_rec import __version__
+from flair_rec.catalog import ItemCatalog, ItemIndex, Normalizer, resolve_index_kind
 from flair_rec.errors import BundleError, CheckpointError, FlairError, UsageError
 from flair_rec.item_keys import ITEM_KEYS_FILE, write_item_keys
 from flair_rec.serving.bundle import (
@@ -54,6 +59,7 @@ from flair_rec.serving.bundle import (
     BundleManifest,
     read_manifest,
 )
+from flair_rec.threads import onnx_session_options
 from flair_rec.utils import (
     atomic_write_json,
     current_umask,
@@ -203,8 +209,6 @@ def _check_catalog(run_dir: Path, info: dict[str, Any], item_ids: np.ndarray,
         return
     if not Path(source).is_file():
         return  # the catalog moved; the checkpoint's own representations were checked above
-    from flair_rec.catalog import ItemCatalog, Normalizer
-
     catalog = ItemCatalog.read(source, normalization="none",
                                embedding_cols=info.get("embedding_cols") or None,
                                id_col=info.get("id_col") or None)
@@ -428,8 +432,6 @@ def _add_metadata(directory: Path, fields: dict[str, Any]) -> None:
     ``flair_rec.<field>`` (JSON for objects, text otherwise; ``flair_rec.graph`` names the
     graph). The manifest's ``policy_version`` is a hash of these files, so it cannot be in
     them: ``flair_rec.run_id`` and ``flair_rec.exported_at`` identify the model."""
-    import json
-
     import onnx
 
     for name in (ACTOR_FILE, SELECTION_FILE):
@@ -486,7 +488,6 @@ def _check_parity(retrieval, selection, directory: Path, *, state_dim: int, k: i
     import onnxruntime as ort
     import torch
 
-    from flair_rec.threads import onnx_session_options
 
     rng = np.random.default_rng(seed)
     states = rng.standard_normal((num_states, state_dim)).astype(np.float32)
@@ -528,8 +529,6 @@ def build_index(representations: np.ndarray, item_ids: np.ndarray, *, kind: str 
     catalog's defaults (``HNSW_DEFAULTS``, ``default_ivf_nlist`` / ``default_ivf_nprobe``).
     Returns the index and its description for the manifest.
     """
-    from flair_rec.catalog import ItemIndex, resolve_index_kind
-
     kind = resolve_index_kind(kind, len(representations))
     given = {"hnsw": {"M": hnsw_m, "efConstruction": ef_construction, "efSearch": ef_search},
              "ivf": {"nlist": nlist, "nprobe": nprobe}}.get(kind, {})

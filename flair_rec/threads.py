@@ -8,15 +8,18 @@ counts on purpose:
   tiny batches where OpenMP start-up costs more than it saves);
 * serving: onnxruntime sessions get 1 intra-op thread per session, faiss 1,
   so per-request latency is not spent waking thread pools;
-* benchmarks of batched throughput may raise faiss to all cores.
+* index builds and benchmarks of batched throughput may raise faiss to all cores
+  (``faiss_threads``, a context manager).
 
 ``configure_threads`` is idempotent and imports only what is installed.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
+from collections.abc import Iterator
 
 
 def configure_threads(torch_threads: int | None = None, faiss_threads: int = 1) -> None:
@@ -55,3 +58,16 @@ def onnx_session_options(intra_op_threads: int = 1):
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     return options
+
+
+@contextlib.contextmanager
+def faiss_threads(num_threads: int | None) -> Iterator[None]:
+    """Temporarily run faiss with ``num_threads`` OpenMP threads (``None``: all cores)."""
+    import faiss
+
+    previous = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(max(1, num_threads or os.cpu_count() or 1))
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(previous)

@@ -169,9 +169,10 @@ def test_knn_actor_is_trained_through_its_critic(name):
         # with actor_lr = 0 the retrieval critic still learns
         agent, spec = _agent(name, "m1", actor_lr=0.0)
         batch = _batch(agent, spec)
-        critic, actor = _params(agent.critic.parameters()), _params(agent.actor.parameters())
+        critic = _params(agent.training.critic.parameters())
+        actor = _params(agent.actor.parameters())
         agent.update(batch)
-        assert all(_changed(critic, agent.critic.parameters()))
+        assert all(_changed(critic, agent.training.critic.parameters()))
         assert not any(_changed(actor, agent.actor.parameters()))
 
 

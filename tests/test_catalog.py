@@ -10,7 +10,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from flair_rec import catalog as catalog_module
 from flair_rec.catalog import (
     ItemCatalog,
     ItemIndex,
@@ -359,11 +358,20 @@ def test_fewer_items_than_n_and_bad_queries():
         cat.build_index("flat", metric="cosine")
 
 
-def test_auto_picks_by_size(monkeypatch):
+def test_auto_picks_by_size_with_one_rule_for_catalog_and_bundle():
+    from flair_rec.catalog import AUTO_FLAT_MAX_ITEMS, resolve_index_kind
+    from flair_rec.export import build_index
+
+    assert AUTO_FLAT_MAX_ITEMS == 50_000
+    assert resolve_index_kind("auto", 49_999) == "flat"
+    assert resolve_index_kind("auto", 50_000) == "hnsw"
+    assert resolve_index_kind("ivf", 10) == "ivf"
     x = np.random.default_rng(6).standard_normal((300, 4)).astype(np.float32)
     assert ItemCatalog.from_arrays(x).build_index("auto").kind == "flat"
-    monkeypatch.setattr(catalog_module, "AUTO_FLAT_MAX_ITEMS", 200)
-    assert ItemCatalog.from_arrays(x).build_index("auto").kind == "hnsw"
+    ids = np.arange(1000, 1300, dtype=np.int64)
+    index, info = build_index(x, ids, kind="auto")  # a bundle's index: faiss ids = item ids
+    assert info == {"kind": "flat", "metric": "l2"}
+    assert index.search(x[:3], 1)[1][:, 0].tolist() == [1000, 1001, 1002]
 
 
 def test_recall_is_tie_tolerant():

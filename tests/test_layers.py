@@ -73,3 +73,13 @@ def test_no_import_points_up():
             if there in LAYER_OF and LAYER_OF[there] > LAYER_OF[here]:
                 upward.append(f"{module} -> {target}")
     assert upward == []
+
+
+def test_every_package_ships_in_the_wheel():
+    """pyproject lists the packages explicitly: a new sub-package must be added there."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+                 ["packages"])
+    found = {name for name, path in _modules() if path.name == "__init__.py"}
+    assert found - listed == set()

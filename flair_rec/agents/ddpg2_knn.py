@@ -3,7 +3,8 @@
 As DDPG k-NN (one query, its k nearest items, selection Q picks), but the actor is
 trained through a separate retrieval critic ``Q_ret(s, q)`` (a 2-layer MLP on the state
 and the *query*, not the item) that regresses the same TD target as the selection Q on
-the executed queries stored in the replay buffer; the actor ascends ``Q_ret``.
+the executed queries stored in the replay buffer; the actor ascends ``Q_ret``. The agent
+is DDPG k-NN with this actor training plugged in (``RetrievalCritic``).
 """
 
 from __future__ import annotations
@@ -14,20 +15,23 @@ from flair_rec.agents.ddpg_knn import DDPGKnnAgent
 from flair_rec.agents.selection import adam, clip_and_step, frozen
 from flair_rec.networks import CascadedCritic, initialize
 from flair_rec.replay import Batch
+from flair_rec.spec import AgentConfig, EnvSpec
 
 
-class DDPG2KnnAgent(DDPGKnnAgent):
-    """Wolpertinger with a retrieval critic of its own."""
+class RetrievalCritic:
+    """The actor's own critic ``Q_ret(s, q)`` on the executed queries; the actor ascends it."""
 
-    name = "ddpg2-knn"
+    PARTS = ("critic", "critic_optimizer")
 
-    def _build_extra(self) -> None:
-        self.critic = CascadedCritic(self.spec, self.config, k=1, summary_dim=0)
-        initialize(self.critic, self.config.init, self.config.init_std)
-        self.critic_optimizer = adam(self.critic.parameters(), lr=self.config.critic_lr)
+    def __init__(self, spec: EnvSpec, config: AgentConfig) -> None:
+        self.config = config
+        self.critic = CascadedCritic(spec, config, k=1, summary_dim=0)
+        initialize(self.critic, config.init, config.init_std)
+        self.critic_optimizer = adam(self.critic.parameters(), lr=config.critic_lr)
 
-    def _update_retrieval(self, state: torch.Tensor, batch: Batch,
-                          target: torch.Tensor) -> dict[str, float]:
+    def update(self, state: torch.Tensor, batch: Batch, target: torch.Tensor, *,
+               actor: torch.nn.Module, actor_optimizer: torch.optim.Optimizer,
+               selection_q: torch.nn.Module) -> dict[str, float]:
         assert batch.queries is not None, "DDPG2 k-NN needs the executed queries in the buffer"
         queries = batch.queries  # (B, 1, D)
         empty = queries[:, :, :0]  # (B, 1, 0): no list input
@@ -36,18 +40,16 @@ class DDPG2KnnAgent(DDPGKnnAgent):
         clip_and_step(self.critic_optimizer, critic_loss, list(self.critic.parameters()),
                       self.config.grad_clip)
         with frozen(self.critic):
-            proposed = self.actor(state)  # (B, 1, D)
-            actor_loss = -self.critic(state, empty, proposed).mean()
-            clip_and_step(self.actor_optimizer, actor_loss, list(self.actor.parameters()),
+            actor_loss = -self.critic(state, empty, actor(state)).mean()
+            clip_and_step(actor_optimizer, actor_loss, list(actor.parameters()),
                           self.config.grad_clip)
         return {"losses/critic_0": float(critic_loss.detach()),
                 "losses/actor_0": float(actor_loss.detach()),
                 "charts/critic_mean": float(predicted.detach().mean())}
 
-    def _extra_state(self) -> dict:
-        return {"critic": self.critic.state_dict(),
-                "critic_optimizer": self.critic_optimizer.state_dict()}
 
-    def _load_extra_state(self, state: dict) -> None:
-        self.critic.load_state_dict(state["critic"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+class DDPG2KnnAgent(DDPGKnnAgent):
+    """Wolpertinger with a retrieval critic of its own."""
+
+    name = "ddpg2-knn"
+    actor_training = RetrievalCritic

@@ -24,6 +24,8 @@ from flair_rec.agents.selection import (
     clip_and_step,
     flat_state,
     frozen,
+    load_parts,
+    save_parts,
 )
 from flair_rec.networks import CascadedActor, IdentityListEncoder, initialize
 from flair_rec.replay import Batch
@@ -31,10 +33,30 @@ from flair_rec.spec import AgentConfig, Decision, EnvSpec
 from flair_rec.utils import polyak_update
 
 
+class SelectionAscent:
+    """How DDPG k-NN trains its actor: it ascends the selection Q at its own query."""
+
+    PARTS: tuple[str, ...] = ()  # owns no module: the selection Q is the agent's
+
+    def __init__(self, spec: EnvSpec, config: AgentConfig) -> None:
+        self.config = config
+
+    def update(self, state: torch.Tensor, batch: Batch, target: torch.Tensor, *,
+               actor: torch.nn.Module, actor_optimizer: torch.optim.Optimizer,
+               selection_q: torch.nn.Module) -> dict[str, float]:
+        with frozen(selection_q):
+            loss = -selection_q(state, actor(state)).mean()  # (B, 1) values at the query
+            clip_and_step(actor_optimizer, loss, list(actor.parameters()), self.config.grad_clip)
+        return {"losses/actor_0": float(loss.detach())}
+
+
 class DDPGKnnAgent:
-    """Wolpertinger: one DDPG actor, k-NN candidates, actor trained through Q_sel."""
+    """Wolpertinger: one DDPG actor, k-NN candidates, the actor trained by
+    ``actor_training`` (here through Q_sel; DDPG2 k-NN plugs in its own critic)."""
 
     name = "ddpg-knn"
+    actor_training: type = SelectionAscent
+    PARTS = ("actor", "actor_target", "actor_optimizer")
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
         self.spec, self.config = spec, config
@@ -48,13 +70,10 @@ class DDPGKnnAgent:
             self.actor = CascadedActor(spec, config, k=1,
                                        encoder=IdentityListEncoder(spec.action_dim, 0))
             initialize(self.actor, config.init, config.init_std)
-            self._build_extra()
+            self.training = self.actor_training(spec, config)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.actor_optimizer = adam(self.actor.parameters(), lr=config.actor_lr)
         self.updates = 0
-
-    def _build_extra(self) -> None:
-        """Hook for variants that own more networks (DDPG2's retrieval critic)."""
 
     def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
         state = flat_state(obs, self.spec.state_dim)
@@ -70,47 +89,24 @@ class DDPGKnnAgent:
         target = self.core.next_state_target(batch.rewards, batch.terminated, next_state,
                                               next_queries)
         metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
-        metrics.update(self._update_retrieval(state, batch, target))
+        metrics.update(self.training.update(
+            state, batch, target, actor=self.actor, actor_optimizer=self.actor_optimizer,
+            selection_q=self.core.selection.q))
         polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.config.tau)
         self.updates += 1
         return metrics
 
-    def _update_retrieval(self, state: torch.Tensor, batch: Batch,
-                          target: torch.Tensor) -> dict[str, float]:
-        """Actor ascends the selection Q at its own query."""
-        q_sel = self.core.selection.q
-        with frozen(q_sel):
-            value = q_sel(state, self.actor(state))  # (B, 1)
-            loss = -value.mean()
-            clip_and_step(self.actor_optimizer, loss, list(self.actor.parameters()),
-                          self.config.grad_clip)
-        return {"losses/actor_0": float(loss.detach())}
-
-    def _extra_state(self) -> dict:
-        return {}
-
-    def _load_extra_state(self, state: dict) -> None:
-        """Variants restore their extra networks here."""
-
     def state_dict(self) -> dict:
-        return {
-            "actor": self.actor.state_dict(),
-            "actor_target": self.actor_target.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "selection": self.core.selection.state_dict(),
-            "rng": self.rng.bit_generator.state,
-            "updates": self.updates,
-            **self._extra_state(),
-        }
+        return {**save_parts(self, self.PARTS), **save_parts(self.training, self.training.PARTS),
+                "selection": self.core.selection.state_dict(),
+                "rng": self.rng.bit_generator.state, "updates": self.updates}
 
     def load_state_dict(self, state: dict) -> None:
-        self.actor.load_state_dict(state["actor"])
-        self.actor_target.load_state_dict(state["actor_target"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        load_parts(self, self.PARTS, state)
+        load_parts(self.training, self.training.PARTS, state)
         self.core.selection.load_state_dict(state["selection"])
         self.rng.bit_generator.state = state["rng"]
         self.updates = int(state["updates"])
-        self._load_extra_state(state)
 
     def retrieval_module(self) -> torch.nn.Module:
         """state (B, S) -> one query (B, 1, D); serving searches k neighbours of it."""

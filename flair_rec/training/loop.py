@@ -35,6 +35,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from flair_rec.agents import make_agent
+from flair_rec.catalog import ItemCatalog
 from flair_rec.checkpoints import (
     env_state,
     global_rng_states,
@@ -42,7 +44,12 @@ from flair_rec.checkpoints import (
 )
 from flair_rec.config import TrainConfig, config_from_dict, dumps_toml, read_toml
 from flair_rec.diagnostics import RetrievalDiagnostics, item_value_function
-from flair_rec.errors import CheckpointError
+from flair_rec.errors import CheckpointError, UsageError
+from flair_rec.item_keys import ITEM_KEYS_FILE, KeyMap, write_item_keys
+from flair_rec.logs import DecisionLogWriter, EpisodeLog, prune_parts
+from flair_rec.propensity import prefix_probabilities, uniform_prefix_probabilities
+from flair_rec.replay import ReplayBuffer
+from flair_rec.spec import AgentConfig, EnvSpec
 from flair_rec.threads import configure_threads
 from flair_rec.training.rollout import (
     RolloutStep,
@@ -84,10 +91,6 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, run_dir: str | Path, *, resume: bool = False,
                  progress: bool = False) -> None:
-        from flair_rec.agents import make_agent
-        from flair_rec.logs import DecisionLogWriter, EpisodeLog, prune_parts
-        from flair_rec.replay import ReplayBuffer
-        from flair_rec.spec import AgentConfig, EnvSpec
 
         config = recorded_catalog_config(config)
         self.config = config
@@ -117,7 +120,6 @@ class Trainer:
         self.item_ids, self.index_version = self._write_catalog_files()
         self.key_map = None  # string-id catalogs: the keys logged next to the int64 ids
         if self.catalog is not None and self.catalog.string_ids is not None:
-            from flair_rec.item_keys import KeyMap
 
             self.key_map = KeyMap(self.catalog.item_keys)
 
@@ -202,7 +204,6 @@ class Trainer:
     def _read_catalog(self) -> Any:
         if not self.config.catalog:
             return None
-        from flair_rec.catalog import ItemCatalog
 
         return ItemCatalog.read(self.config.catalog,
                                 embedding_cols=self.config.embedding_cols or None,
@@ -244,7 +245,6 @@ class Trainer:
                     "string_ids": self.catalog.string_ids is not None,
                     **self.catalog.read_options}
             if self.catalog.string_ids is not None:
-                from flair_rec.item_keys import ITEM_KEYS_FILE, write_item_keys
 
                 write_item_keys(self.run_dir / ITEM_KEYS_FILE, self.catalog.string_ids)
                 info["item_keys_file"] = ITEM_KEYS_FILE
@@ -369,8 +369,6 @@ class Trainer:
         ``slate_pscore`` (the DQN oracle always draws from the catalog, the others from
         ``exploration_pool``). None -- a null column, never a made-up number -- if neither does.
         """
-        from flair_rec.errors import UsageError
-        from flair_rec.propensity import prefix_probabilities, uniform_prefix_probabilities
 
         actions = np.asarray(actions, dtype=np.int64).reshape(len(slate_pscore), -1)
         batch, m = actions.shape

@@ -7,16 +7,17 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from flair_rec.config import TrainConfig
+from flair_rec.envs import make_vector  # also registers the env ids
+from flair_rec.envs.mineworld_planner import optimal_return
 from flair_rec.errors import ConfigError
 
 
 def make_envs(config: TrainConfig, num_envs: int, seed: int, catalog: Any = None) -> Any:
     """The vector env of ``config`` (native where the env has one)."""
-    from flair_rec.envs import make_vector
-
     kwargs = dict(config.env_kwargs)
     if catalog is not None:
         kwargs["catalog"] = catalog
@@ -33,8 +34,6 @@ def _autoreset_mode(env: Any) -> str:
 
 def _to_env_actions(env: Any, actions: np.ndarray) -> np.ndarray:
     """Agent actions (B, m) positions -> what the vector env's action space takes."""
-    import gymnasium as gym
-
     space = env.single_action_space
     if isinstance(space, gym.spaces.Discrete):
         return actions[:, 0]
@@ -164,14 +163,6 @@ def reference_policy(env: Any, spec: Any) -> tuple[str, Callable] | None:
 
 def planner_return(config: TrainConfig, episodes: int, seed: int) -> float | None:
     """MineWorld: mean return of the scripted planner over ``episodes`` resets."""
-    import gymnasium as gym
-
-    import flair_rec.envs  # noqa: F401 - registers the env ids
-
-    try:
-        from flair_rec.envs.mineworld_planner import optimal_return
-    except ImportError:
-        return None
     returns = []
     env = gym.make(config.env_id, **config.env_kwargs)
     for episode in range(episodes):

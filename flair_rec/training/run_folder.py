@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from flair_rec.agents import make_agent
 from flair_rec.checkpoints import (
     load_env_state,
     read_checkpoint,
@@ -18,6 +19,8 @@ from flair_rec.checkpoints import (
 )
 from flair_rec.config import TrainConfig, config_from_dict, read_toml
 from flair_rec.errors import CheckpointError, ConfigError
+from flair_rec.item_keys import ITEM_KEYS_FILE, read_item_keys
+from flair_rec.spec import AgentConfig, EnvSpec
 
 CHECKPOINT_FORMAT = 2  # 2: plain data only (weights_only); 1 pickled the env
 CHECKPOINT_KEYS = ("format", "config", "run_id", "spec", "global_step", "vector_step", "agent",
@@ -51,8 +54,6 @@ class LoadedRun:
 
 def load_run(run_dir: str | Path) -> LoadedRun:
     """Load ``RUN_DIR`` (config.toml + checkpoint.pt + catalog files); CheckpointError if bad."""
-    from flair_rec.agents import make_agent
-    from flair_rec.spec import AgentConfig, EnvSpec
 
     run_dir = Path(run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
@@ -75,7 +76,6 @@ def load_run(run_dir: str | Path) -> LoadedRun:
         item_ids = load_npy(run_dir / "item_ids.npy")
         representations = load_npy(run_dir / "representations.npy")
     item_keys = None
-    from flair_rec.item_keys import ITEM_KEYS_FILE, read_item_keys
 
     if info.get("string_ids") and (run_dir / ITEM_KEYS_FILE).is_file():
         # older runs of string-id catalogs have no keys file: their logs hold dense ids only
