@@ -13,10 +13,11 @@ before the first interval prints nothing, work that printed a line ends with a f
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from typing import TextIO
+
+from flair_rec.utils import env_float
 
 DEFAULT_INTERVAL_S = 10.0
 INTERVAL_ENV = "FLAIR_REC_PROGRESS_SECONDS"
@@ -24,11 +25,7 @@ INTERVAL_ENV = "FLAIR_REC_PROGRESS_SECONDS"
 
 def progress_interval() -> float:
     """Seconds between progress lines (``FLAIR_REC_PROGRESS_SECONDS``, default 10)."""
-    try:
-        value = float(os.environ.get(INTERVAL_ENV, DEFAULT_INTERVAL_S))
-    except ValueError:
-        return DEFAULT_INTERVAL_S
-    return max(0.0, value)
+    return max(0.0, env_float(INTERVAL_ENV, DEFAULT_INTERVAL_S))
 
 
 class ProgressLines:

@@ -16,10 +16,11 @@ passes it to its worker processes through their environment.
 from __future__ import annotations
 
 import asyncio
-import os
 from typing import Any
 
 from uvicorn.protocols.http.auto import AutoHTTPProtocol
+
+from flair_rec.utils import env_float
 
 HEADER_TIMEOUT_S = 10.0
 HEADER_TIMEOUT_ENV = "FLAIR_REC_HEADER_TIMEOUT"
@@ -27,10 +28,7 @@ HEADER_TIMEOUT_ENV = "FLAIR_REC_HEADER_TIMEOUT"
 
 def header_timeout() -> float:
     """The header read timeout in seconds (``FLAIR_REC_HEADER_TIMEOUT`` or the default)."""
-    try:
-        value = float(os.environ.get(HEADER_TIMEOUT_ENV, HEADER_TIMEOUT_S))
-    except ValueError:
-        return HEADER_TIMEOUT_S
+    value = env_float(HEADER_TIMEOUT_ENV, HEADER_TIMEOUT_S)
     return value if value > 0 else HEADER_TIMEOUT_S
 
 
