@@ -450,6 +450,9 @@ class SelectionQNetwork(nn.Module):
             width = config.tower_dim + 1
             self.state_tower = mlp(self.state_encoder.out_dim, config.tower_state_hidden, width)
             self.item_tower = mlp(spec.action_dim, config.selection_hidden, width)
+            # a linear path around the item tower's hidden layers (tower_skip)
+            self.item_skip = (nn.Linear(spec.action_dim, width, bias=False)
+                              if config.tower_skip else None)
         else:
             self.q = mlp(self.state_encoder.out_dim + spec.action_dim, config.selection_hidden,
                          1)
@@ -458,14 +461,17 @@ class SelectionQNetwork(nn.Module):
         features = self.state_encoder(state)  # (B, F)
         if self.two_tower:
             left = self.state_tower(features)[:, None, :]  # (B, 1, T + 1)
-            return tower_product(left, self.item_tower(items))  # (B, n)
+            return tower_product(left, self.item_embeddings(items))  # (B, n)
         n = items.shape[1]
         inputs = torch.cat([features[:, None].expand(-1, n, -1), items], dim=-1)
         return self.q(inputs).squeeze(-1)  # (B, n)
 
     def item_embeddings(self, representations: torch.Tensor) -> torch.Tensor:
-        """Two-tower: the item tower's outputs ``(N, T + 1)`` (cache them per update)."""
-        return self.item_tower(representations)
+        """Two-tower: the item tower's outputs ``(..., T + 1)`` (cache them per update)."""
+        embedded = self.item_tower(representations)
+        if self.item_skip is not None:
+            embedded = embedded + self.item_skip(representations)
+        return embedded
 
     def score_embedded(self, state: torch.Tensor, embedded: torch.Tensor) -> torch.Tensor:
         """Two-tower: scores ``(B, N)`` of items whose ``item_embeddings`` are ``embedded``."""

@@ -219,6 +219,13 @@ class AgentConfig:
     selection_form: str = "mlp"
     """Selection Q: mlp (an MLP on [state, item], the paper) | two-tower (state tower . item
     tower + biases; scores a catalog with one matrix product)."""
+    selection_link: str = "identity"
+    """Selection Q: what its output is. identity: the value itself, fitted by squared error
+    (the paper) | logistic: the logit of the reward, fitted by binary cross-entropy; needs
+    gamma = 0 and rewards in [0, 1] (clicks). A RecSim user clicks with probability
+    ``sigmoid(<u, f> - no_click_mass)``: a two-tower logit represents that exactly, while a
+    two-tower fit of the probability is flat wherever it is near 0 and ranks the few good
+    items of a state poorly. Scores rank by the logit (the same order as the probability)."""
     critic_form: str = "mlp"
     """Retrieval critics: mlp (an MLP on [state, list summary, query], the paper) | two-tower
     ([state, summary] tower . query tower + biases: the query gradient depends on the state)."""
@@ -228,6 +235,12 @@ class AgentConfig:
     the target selection Q: the list's own value, independent of ε-explored actions)."""
     tower_dim: int = 32
     """Two-tower forms: width of the inner product."""
+    tower_skip: bool = False
+    """Two-tower selection Q: add a linear map of the item's representation to the item
+    tower's output, a path around its hidden ReLU layers. When the user's response is linear
+    in the representation (``complexity = "identity"``, or a catalog embedded by a dot-product
+    retrieval model) the tower's ReLU layers only approximate that map, and the error
+    mis-ranks the few best items of a state; the skip represents it exactly."""
     tower_state_hidden: tuple[int, ...] = ()
     """Two-tower forms: hidden sizes of the state (critics: state + list summary) tower;
     () = linear, ``u^T W psi(c)``: on RecSim it ranked items best from the fewest updates."""
@@ -335,6 +348,7 @@ class AgentConfig:
             ("anchor_rows", self.anchor_rows >= 0, self.anchor_rows),
             ("selection_form", self.selection_form in FORMS, self.selection_form),
             ("critic_form", self.critic_form in FORMS, self.critic_form),
+            ("selection_link", self.selection_link in LINKS, self.selection_link),
             ("tower_dim", self.tower_dim >= 1, self.tower_dim),
             ("critic_target", self.critic_target in ("td", "selection", "query"),
              self.critic_target),
@@ -350,6 +364,12 @@ class AgentConfig:
         for name, ok, value in checks:
             if not ok:
                 raise ConfigError(f"agent.{name}: invalid value {value!r}")
+        if self.tower_skip and self.selection_form != "two-tower":
+            raise ConfigError("agent.tower_skip=true needs agent.selection_form='two-tower', "
+                              f"got {self.selection_form!r}")
+        if self.selection_link == "logistic" and self.gamma != 0.0:
+            raise ConfigError(f"agent.selection_link='logistic' models a reward probability "
+                              f"and needs agent.gamma=0, got gamma={self.gamma!r}")
         for name in ("selection_hidden", "actor_hidden", "critic_hidden", "tower_state_hidden"):
             value = getattr(self, name)
             value = tuple(int(v) for v in value)
@@ -365,6 +385,7 @@ class AgentConfig:
 LIST_ENCODERS = ("deepset", "bilstm", "transformer", "identity")
 INITS = ("xavier", "gaussian", "xavier+gaussian")
 FORMS = ("mlp", "two-tower")
+LINKS = ("identity", "logistic")
 OFFLINE_SAFEGUARDS = ("cql", "bc", "cql+bc", "none")
 
 

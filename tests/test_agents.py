@@ -358,9 +358,11 @@ def test_flair_td_critic_targets_are_the_executed_td_target():
     np.testing.assert_array_equal(out.numpy(), target[:, None].expand(-1, 4).numpy())
 
 
+@pytest.mark.parametrize("skip", [False, True])
 @pytest.mark.parametrize("name", ["flair", "dqn-oracle"])
-def test_two_tower_forms_score_like_forward(name):
-    agent, spec = _agent(name, "m1", selection_form="two-tower", critic_form="two-tower")
+def test_two_tower_forms_score_like_forward(name, skip):
+    agent, spec = _agent(name, "m1", selection_form="two-tower", critic_form="two-tower",
+                         tower_skip=skip)
     q = (agent.core.selection if name == "flair" else agent.selection).q
     state = torch.rand(3, 6)
     reps = torch.from_numpy(spec.representations)
@@ -371,3 +373,58 @@ def test_two_tower_forms_score_like_forward(name):
     if name == "flair":  # the two-tower critics train like the MLP ones
         metrics = agent.update(_batch(agent, spec))
         assert all(math.isfinite(v) for v in metrics.values())
+
+
+def test_logistic_selection_link_fits_click_probabilities():
+    """selection_link="logistic": the selection Q's output is a logit fitted by binary
+    cross-entropy, so on a fixed batch with a constant click rate its sigmoid converges to
+    that rate (a squared-error fit of the same batch would converge to the rate itself)."""
+    from flair_rec.agents.selection import SelectionLearner
+
+    spec = _spec("m1")
+    config = AgentConfig(**{**SMALL, "gamma": 0.0, "selection_link": "logistic",
+                            "lr": 0.05, "grad_clip": 0.0})
+    torch.manual_seed(0)
+    learner = SelectionLearner(spec, config)
+    state = torch.rand(256, 6)
+    items = torch.as_tensor(spec.representations[np.arange(256) % 60])[:, None, :]
+    clicks = (torch.arange(256) % 4 == 0).to(torch.float32)  # rate 0.25 over the batch
+    for _ in range(300):
+        learner.update(state, items, clicks)
+    with torch.no_grad():
+        logits = learner.q(state, items)[:, 0]
+    assert abs(float(torch.sigmoid(logits).mean()) - 0.25) < 0.02
+    metrics = learner.update(state, items, clicks)
+    # the loss is the cross-entropy of the logits, the chart a probability
+    expected = torch.nn.functional.binary_cross_entropy_with_logits(logits, clicks)
+    assert metrics["losses/selection"] == pytest.approx(float(expected), rel=1e-5)
+    assert metrics["charts/q_mean"] == pytest.approx(float(torch.sigmoid(logits).mean()),
+                                                     rel=1e-5)
+    with pytest.raises(ConfigError, match="rewards in \\[0, 1\\]"):
+        learner.update(state, items, clicks * 2.0)
+
+
+def test_logistic_selection_link_needs_a_bandit_target():
+    with pytest.raises(ConfigError, match="selection_link='logistic'.*gamma=0"):
+        AgentConfig(selection_link="logistic", gamma=0.99)
+    with pytest.raises(ConfigError, match="agent.selection_link"):
+        AgentConfig(selection_link="probit", gamma=0.0)
+
+
+def test_tower_skip_is_a_linear_path_around_the_item_tower():
+    """tower_skip: the item embedding is the tower's output plus a linear map of the item, so
+    with the tower's output layer zeroed the score is exactly bilinear in (state, item)."""
+    agent, spec = _agent("dqn-oracle", "m1", selection_form="two-tower", tower_skip=True)
+    q = agent.selection.q
+    with torch.no_grad():
+        q.item_tower[-1].weight.zero_()
+        q.item_tower[-1].bias.zero_()
+        reps = torch.from_numpy(spec.representations)
+        state = torch.rand(3, 6)
+        left = q.state_tower(q.state_encoder(state))  # (3, T + 1)
+        right = reps @ q.item_skip.weight.T  # (N, T + 1)
+        expected = left[:, :-1] @ right[:, :-1].T + left[:, -1:] + right[None, :, -1]
+        np.testing.assert_allclose(q.score_catalog(state, reps).numpy(), expected.numpy(),
+                                   rtol=1e-5, atol=1e-5)
+    with pytest.raises(ConfigError, match="tower_skip"):
+        AgentConfig(tower_skip=True, selection_form="mlp")

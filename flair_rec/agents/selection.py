@@ -102,6 +102,7 @@ class SelectionLearner:
 
     def __init__(self, spec: EnvSpec, config: AgentConfig) -> None:
         self.config = config
+        self.logistic = config.selection_link == "logistic"
         self.q = SelectionQNetwork(spec, config)
         initialize(self.q, config.init, config.init_std)
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
@@ -123,7 +124,14 @@ class SelectionLearner:
         ``conservative_items (B, n, D)`` with ``conservative_weight`` > 0 (training from logs):
         the loss also holds the CQL penalty (:func:`conservative_penalty`)."""
         q = self.q(state, action_items)  # (B, m)
-        loss = nn.functional.mse_loss(q, target[:, None].expand_as(q))
+        targets = target[:, None].expand_as(q)
+        if self.logistic:
+            if bool(((target < 0) | (target > 1)).any()):
+                raise ConfigError("agent.selection_link='logistic' needs rewards in [0, 1]; "
+                                  f"a batch holds {float(target.min())}..{float(target.max())}")
+            loss = nn.functional.binary_cross_entropy_with_logits(q, targets)
+        else:
+            loss = nn.functional.mse_loss(q, targets)
         metrics = {}
         if conservative_items is not None and conservative_weight > 0:
             penalty = conservative_penalty(q, self.q(state, conservative_items))
@@ -133,10 +141,14 @@ class SelectionLearner:
         polyak_update(self.q.parameters(), self.q_target.parameters(), self.config.tau)
         return {
             "losses/selection": float(loss.detach()),
-            "charts/q_mean": float(q.detach().mean()),
+            "charts/q_mean": float(self.value(q.detach()).mean()),
             "charts/target_mean": float(target.mean()),
             **metrics,
         }
+
+    def value(self, scores: torch.Tensor) -> torch.Tensor:
+        """The selection Q's scores as values: the scores, or their sigmoid (logistic link)."""
+        return scores.sigmoid() if self.logistic else scores
 
     def state_dict(self) -> dict:
         return {"q": self.q.state_dict(), "q_target": self.q_target.state_dict(),
