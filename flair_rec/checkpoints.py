@@ -20,6 +20,7 @@ from __future__ import annotations
 import os
 import random
 import re
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +28,7 @@ import numpy as np
 import torch
 
 from flair_rec.errors import CheckpointError
+from flair_rec.utils import atomic_path
 
 _ARRAY_TAG = "__ndarray__"
 # dtypes torch can hold as a tensor (zero-copy both ways); others go as raw bytes
@@ -86,6 +88,18 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> None:
     with open(path, "wb") as handle:
         torch.save(encode(state), handle)
         handle.flush()
+
+
+def keep_copy(path: str | os.PathLike, copy: str | os.PathLike) -> None:
+    """Make ``copy`` hold the checkpoint ``path`` now holds: a hard link (no bytes written;
+    ``path`` is only ever replaced by a rename, so the link keeps this version), else a
+    copy; either way under a temporary name renamed onto ``copy``."""
+    with atomic_path(copy) as tmp:
+        tmp.unlink()
+        try:
+            os.link(path, tmp)
+        except OSError:  # a file system without hard links
+            shutil.copyfile(path, tmp)
 
 
 def read_checkpoint(path: str | os.PathLike, *, required: tuple[str, ...] = (),

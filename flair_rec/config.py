@@ -86,6 +86,10 @@ class TrainConfig:
     """Episodes used to measure the random-policy and reference returns at the start."""
     checkpoint_every: int = 50_000
     """Write ``checkpoint.pt`` every this many env steps (and at the end); 0 = only at the end."""
+    keep_checkpoints: bool = False
+    """Also keep every checkpoint as ``checkpoint-<global_step>.pt`` beside ``checkpoint.pt``
+    (a hard link of it, else a copy; written atomically), to look at the policy early and late
+    in training (``flair-rec experiment picture RUN/checkpoint-<step>.pt``)."""
     log_decisions: bool = True
     """Write every training and evaluation decision to ``RUN_DIR/slates/``."""
     diagnostics: bool = True

@@ -40,6 +40,7 @@ from flair_rec.catalog import ItemCatalog
 from flair_rec.checkpoints import (
     env_state,
     global_rng_states,
+    keep_copy,
     save_checkpoint,
 )
 from flair_rec.config import TrainConfig, config_from_dict, dumps_toml, read_toml
@@ -523,6 +524,8 @@ class Trainer:
         }
         with atomic_path(self.ckpt_path) as tmp:
             save_checkpoint(tmp, state)
+        if self.config.keep_checkpoints:
+            keep_copy(self.ckpt_path, self.run_dir / f"checkpoint-{self.global_step}.pt")
 
     def _restore(self, saved: dict[str, Any]) -> np.ndarray:
         """Load a checkpoint's state into this trainer; returns the obs to act on."""

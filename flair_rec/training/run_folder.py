@@ -52,13 +52,18 @@ class LoadedRun:
     """``(N,)`` the string ids of a string-id catalog (``item_keys.parquet``), else None."""
 
 
-def load_run(run_dir: str | Path) -> LoadedRun:
-    """Load ``RUN_DIR`` (config.toml + checkpoint.pt + catalog files); CheckpointError if bad."""
+def load_run(run_dir: str | Path, checkpoint: str | Path | None = None) -> LoadedRun:
+    """Load ``RUN_DIR`` (config.toml + checkpoint.pt + catalog files); CheckpointError if bad.
+
+    ``checkpoint``: another checkpoint file of the run instead of its latest, e.g. one kept
+    by ``keep_checkpoints`` (``RUN_DIR/checkpoint-<step>.pt``)."""
 
     run_dir = Path(run_dir)
-    ckpt_path = run_dir / "checkpoint.pt"
-    if not (run_dir / "config.toml").is_file() or not ckpt_path.is_file():
+    if not (run_dir / "config.toml").is_file() or not (run_dir / "checkpoint.pt").is_file():
         raise CheckpointError(f"{run_dir}: not a run folder (needs config.toml and checkpoint.pt)")
+    ckpt_path = run_dir / "checkpoint.pt" if checkpoint is None else Path(checkpoint)
+    if not ckpt_path.is_file():
+        raise CheckpointError(f"{ckpt_path}: checkpoint file not found")
     config = config_from_dict(read_toml(run_dir / "config.toml"), str(run_dir / "config.toml"))
     ckpt = read_run_checkpoint(ckpt_path)
     try:
