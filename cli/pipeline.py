@@ -1,4 +1,5 @@
-"""``flair-rec pipeline`` and ``flair-rec experiment``: offline pipelines and experiment grids."""
+"""``flair-rec pipeline`` and ``flair-rec experiment``: offline pipelines, experiment grids,
+their reports and pictures of retrieval."""
 
 from __future__ import annotations
 
@@ -24,7 +25,8 @@ pipeline_app = typer.Typer(
     help="Offline pipeline: catalog → index → train → export → evaluate.", no_args_is_help=True
 )
 experiment_app = typer.Typer(
-    help="Experiment grids (agents × envs × seeds) and their reports.", no_args_is_help=True
+    help="Experiment grids (agents × envs × seeds), their reports and pictures of retrieval.",
+    no_args_is_help=True
 )
 
 ConfigPath = Annotated[Path, typer.Argument(help="Config TOML.", exists=True, dir_okay=False)]
@@ -156,6 +158,42 @@ def experiment_report(
     """Learning curves (mean ± std over seeds) per env and a Markdown results table."""
     for path in write_report(exp_dir, out):
         typer.echo(f"wrote {path}")
+
+
+@experiment_app.command("picture")
+def experiment_picture(
+    sources: Annotated[list[Path], typer.Argument(
+        help="Run folders (their latest checkpoint.pt) or checkpoint files of runs "
+        "(RUN/checkpoint-<step>.pt, kept with --set keep_checkpoints=true); one panel each.",
+        show_default=False)],
+    out: Annotated[Path, typer.Option("--out", help="The PNG to write.")],
+    seed: Annotated[int, typer.Option(
+        "--seed", min=0, help="The state: the first state of each run's env reset with this "
+        "seed (one user for every run of one env config).")] = 0,
+    label: Annotated[list[str] | None, typer.Option(
+        "--label", help="Panel title, once per source in order (default: agent @ steps).")
+    ] = None,
+    top: Annotated[int, typer.Option("--top", min=1, help="Best items to mark.")] = 10,
+    columns: Annotated[int | None, typer.Option(
+        "--columns", min=1, help="Panels per row (default: 2 for 4 panels, else up to 3).")
+    ] = None,
+    title: Annotated[str | None, typer.Option("--title", help="Title over the panels.")] = None,
+) -> None:
+    """Draw a 2-D picture (PCA of the item representations) of each agent's retrieval for one
+    state: its queries, the items they retrieve, the selection Q's pick and the top items by
+    the env's exact expected reward (RecSim runs)."""
+    if label and len(label) != len(sources):
+        raise UsageError(f"--label given {len(label)} times for {len(sources)} sources; give "
+                         "one per source or none")
+    from flair_rec.picture import draw, snapshot
+    from flair_rec.threads import configure_threads
+
+    configure_threads(torch_threads=1, faiss_threads=1)
+    snapshots = [snapshot(source, seed=seed, top=top) for source in sources]
+    for snap in snapshots:
+        typer.echo(snap.summary())
+    draw(snapshots, out, labels=label, columns=columns, title=title)
+    typer.echo(f"wrote {out}")
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
