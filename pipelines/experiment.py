@@ -17,7 +17,12 @@ seeds, plus ``--set`` overrides for every run, per env and per agent::
     [agent.dqn-oracle]        # runs of one agent
     envs = ["recsim"]         # restrict an agent to some envs (e.g. no oracle on Reacher)
 
-Every run is one ``flair-rec train`` process writing ``EXP/<env>/<agent>/seed-<s>/``.
+    [variant.flair-bilstm]    # an agent with its own overrides, beside the agents
+    agent = "flair"           # (ablations: one variant per setting compared)
+    set = { "agent.list_encoder" = "bilstm" }
+
+Every run is one ``flair-rec train`` process writing ``EXP/<env>/<agent>/seed-<s>/``
+(``<agent>`` is the variant's name for a variant's runs).
 The same folder layout comes out of either executor. A run with a
 ``summary.json`` is finished and skipped; a run folder with a checkpoint but
 no summary was interrupted and is resumed (``--resume``), so a killed grid
@@ -28,6 +33,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -59,15 +65,22 @@ class RunSpec:
     steps: int
     sets: tuple[tuple[str, Any], ...]
     catalog: str | None = None
+    variant: str | None = None
+    """The variant's name (``[variant.<name>]``), None for a run of ``experiment.agents``."""
+
+    @property
+    def label(self) -> str:
+        """What the run's curve is called: the variant's name, else the agent's."""
+        return self.variant or self.agent
 
     @property
     def key(self) -> str:
-        """``env/agent/seed-s``: the run's name in logs and outcomes."""
-        return f"{self.env}/{self.agent}/seed-{self.seed}"
+        """``env/label/seed-s``: the run's name in logs and outcomes."""
+        return f"{self.env}/{self.label}/seed-{self.seed}"
 
     def folder(self, exp_dir: Path) -> Path:
-        """The run folder ``EXP/<env>/<agent>/seed-<s>``."""
-        return Path(exp_dir) / self.env / self.agent / f"seed-{self.seed}"
+        """The run folder ``EXP/<env>/<label>/seed-<s>``."""
+        return Path(exp_dir) / self.env / self.label / f"seed-{self.seed}"
 
     def train_args(self, exp_dir: Path) -> list[str]:
         """``flair-rec train`` arguments of the run (``--resume`` when it was interrupted)."""
@@ -106,6 +119,8 @@ EXPERIMENT_KEYS = {"name": str, "envs": list, "agents": list, "steps": int, "see
                    "first_seed": int}
 ENV_TABLE_KEYS = {"steps": int, "catalog": str, "set": dict}
 AGENT_TABLE_KEYS = {"envs": list, "set": dict}
+VARIANT_TABLE_KEYS = {"agent": str, "envs": list, "set": dict}
+VARIANT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 
 
 def load_experiment_config(path: Path) -> dict[str, Any]:
@@ -127,19 +142,23 @@ def check_experiment_config(config: dict[str, Any], where: str = "experiment con
 
     One-line ConfigError naming the key and the value (with the nearest known key).
     """
+    sections = ("experiment", "set", "env", "agent", "variant")
     for section in config:
-        if section not in ("experiment", "set", "env", "agent"):
-            raise unknown_key_error(f"{where}: [{section}]", section, "...",
-                                    ("experiment", "set", "env", "agent"), "section")
+        if section not in sections:
+            raise unknown_key_error(f"{where}: [{section}]", section, "...", sections,
+                                    "section")
     if "experiment" not in config:
         raise ConfigError(f"{where}: missing [experiment] section")
     experiment = check_table(f"{where}: experiment", config["experiment"], EXPERIMENT_KEYS)
+    variants = config.get("variant", {})
+    if not isinstance(variants, dict):
+        raise ConfigError(f"{where}: variant = {variants!r}: expected [variant.<name>] tables")
     for field_name in ("envs", "agents", "steps"):
-        if field_name not in experiment:
+        if field_name not in experiment and not (field_name == "agents" and variants):
             raise ConfigError(f"{where}: [experiment] needs '{field_name}'")
     for field_name, known in (("envs", ENV_PRESETS), ("agents", AGENT_NAMES)):
-        names = experiment[field_name]
-        if not names:
+        names = experiment.get(field_name, [])
+        if not names and not (field_name == "agents" and variants):
             raise ConfigError(f"{where}: experiment.{field_name} = []: name at least one")
         for name in names:
             if name not in known:
@@ -153,6 +172,8 @@ def check_experiment_config(config: dict[str, Any], where: str = "experiment con
             raise ConfigError(f"{where}: experiment.{field_name} = {experiment[field_name]}: "
                               f"must be >= {low}")
     _check_sets(f"{where}: set", config.get("set", {}))
+    for name, table in variants.items():
+        _check_variant(f"{where}: variant.{name}", name, table, experiment.get("agents", []))
     for section, known, keys in (("env", ENV_PRESETS, ENV_TABLE_KEYS),
                                  ("agent", AGENT_NAMES, AGENT_TABLE_KEYS)):
         tables = check_table(f"{where}: {section}", config.get(section, {}),
@@ -171,6 +192,27 @@ def check_experiment_config(config: dict[str, Any], where: str = "experiment con
                                       f"be >= 1")
 
 
+def _check_variant(where: str, name: str, table: Any, agents: list) -> None:
+    """A ``[variant.<name>]`` table: a folder-safe name that is no agent of the grid, a
+    registered ``agent``, known ``envs`` and ``set`` overrides."""
+    if not VARIANT_NAME.fullmatch(name):
+        raise ConfigError(f"{where}: the name {name!r} must be letters, digits, '.', '_' or "
+                          f"'-' (it names the runs' folder)")
+    if name in agents:
+        raise ConfigError(f"{where}: {name!r} is also in experiment.agents (their runs would "
+                          f"share one folder)")
+    check_table(where, table, VARIANT_TABLE_KEYS)
+    if "agent" not in table:
+        raise ConfigError(f"{where}: needs 'agent' (the registered agent it varies)")
+    if table["agent"] not in AGENT_NAMES:
+        raise unknown_key_error(f"{where}.agent", table["agent"], table["agent"], AGENT_NAMES,
+                                "agent")
+    for env in table.get("envs", []):
+        if env not in ENV_PRESETS:
+            raise unknown_key_error(f"{where}.envs", str(env), table["envs"], ENV_PRESETS, "env")
+    _check_sets(f"{where}.set", table.get("set", {}))
+
+
 def _check_sets(where: str, sets: Any) -> None:
     if not isinstance(sets, dict):
         raise ConfigError(f"{where} = {sets!r}: expected a table of key = value overrides")
@@ -183,7 +225,7 @@ def _check_sets(where: str, sets: Any) -> None:
 def expand_grid(
     config: dict[str, Any], *, seeds: int | None = None, budget: float = 1.0
 ) -> list[RunSpec]:
-    """All runs of the grid, in a stable order (env, agent, seed)."""
+    """All runs of the grid, in a stable order (env, agents then variants, seed)."""
     if budget <= 0:
         raise ConfigError(f"--budget {budget}: must be > 0")
     check_experiment_config(config)
@@ -196,14 +238,20 @@ def expand_grid(
     for env in experiment["envs"]:
         env_table = config.get("env", {}).get(env, {})
         steps = max(1, int(round(int(env_table.get("steps", experiment["steps"])) * budget)))
-        for agent in experiment["agents"]:
+        cells = [(agent, None, {}) for agent in experiment.get("agents", [])]
+        cells += [(table["agent"], name, table)
+                  for name, table in config.get("variant", {}).items()]
+        for agent, variant, variant_table in cells:
             agent_table = config.get("agent", {}).get(agent, {})
             if "envs" in agent_table and env not in agent_table["envs"]:
+                continue
+            if "envs" in variant_table and env not in variant_table["envs"]:
                 continue
             sets = {
                 **config.get("set", {}),
                 **env_table.get("set", {}),
                 **agent_table.get("set", {}),
+                **variant_table.get("set", {}),
             }
             for offset in range(num_seeds):
                 runs.append(
@@ -214,6 +262,7 @@ def expand_grid(
                         steps=steps,
                         sets=tuple(sorted(sets.items())),
                         catalog=env_table.get("catalog"),
+                        variant=variant,
                     )
                 )
     return runs
@@ -334,7 +383,7 @@ def _run_ray(
 # speeds of runs already finished in the experiment folder.
 REFERENCE_STEPS_PER_SECOND: dict[tuple[str, str], float] = {
     ("recsim", "flair"): 357.0, ("recsim", "ddpg-knn"): 1732.0,
-    ("recsim", "dqn-oracle"): 49.0,
+    ("recsim", "dqn-oracle"): 3100.0,
 }
 
 

@@ -107,6 +107,43 @@ def test_grid_expansion_budget_and_restrictions() -> None:
         expand_grid(config, budget=0)
 
 
+def test_grid_variants_are_labelled_runs_of_an_agent_with_their_own_overrides() -> None:
+    config = {
+        "experiment": {"envs": ["recsim", "reacher"], "agents": ["flair"], "steps": 1000,
+                       "seeds": 1},
+        "set": {"eval_every": 100, "agent.k": 4},
+        "agent": {"flair": {"set": {"agent.k": 3}}},
+        "variant": {"flair-bilstm": {"agent": "flair", "set": {"agent.list_encoder": "bilstm"}},
+                    "knn-5": {"agent": "ddpg-knn", "envs": ["recsim"],
+                              "set": {"agent.k": 5}}},
+    }
+    runs = {run.key: run for run in expand_grid(config)}
+    assert list(runs) == ["recsim/flair/seed-0", "recsim/flair-bilstm/seed-0",
+                          "recsim/knn-5/seed-0", "reacher/flair/seed-0",
+                          "reacher/flair-bilstm/seed-0"]
+    bilstm = runs["recsim/flair-bilstm/seed-0"]
+    # the variant trains its agent, in its own folder, over the agent's and the grid's sets
+    assert bilstm.agent == "flair" and bilstm.folder(Path("E")) == Path(
+        "E/recsim/flair-bilstm/seed-0")
+    assert dict(bilstm.sets) == {"eval_every": 100, "agent.k": 3, "agent.list_encoder": "bilstm"}
+    args = bilstm.train_args(Path("E"))
+    assert args[args.index("--agent") + 1] == "flair"
+    assert dict(runs["recsim/knn-5/seed-0"].sets)["agent.k"] == 5
+    # a grid of variants only needs no experiment.agents
+    only = {"experiment": {"envs": ["recsim"], "steps": 10, "seeds": 1},
+            "variant": config["variant"]}
+    assert [r.label for r in expand_grid(only)] == ["flair-bilstm", "knn-5"]
+    bad = [({"flair": {"agent": "flair"}}, "also in experiment.agents"),
+           ({"a/b": {"agent": "flair"}}, "must be letters"),
+           ({"v": {"set": {}}}, "needs 'agent'"),
+           ({"v": {"agent": "flar"}}, "did you mean 'flair'"),
+           ({"v": {"agent": "flair", "envs": ["recsm"]}}, "did you mean 'recsim'"),
+           ({"v": {"agent": "flair", "sett": {}}}, "did you mean 'set'")]
+    for variants, fragment in bad:
+        with pytest.raises(ConfigError, match=fragment):
+            expand_grid({**config, "variant": variants})
+
+
 def test_run_state(tmp_path: Path) -> None:
     assert run_state(tmp_path / "nothing") == "new"
     (tmp_path / "checkpoint.pt").write_bytes(b"x")
