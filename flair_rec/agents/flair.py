@@ -132,7 +132,8 @@ class FlairAgent:
                 anchor = self._anchor_distances(state[:rows], proposed[:rows])  # (k,)
                 actor_losses = actor_losses + self.config.selection_anchor * anchor
                 metrics["charts/anchor_distance"] = float(anchor.detach().mean())
-            clip_and_step(self.actor_optimizer, actor_losses.sum(),
+            extra = self.extra_actor_loss(state, proposed, metrics)
+            clip_and_step(self.actor_optimizer, actor_losses.sum() + extra,
                           self.actor.actor_parameters(), self.config.grad_clip)
         polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.config.tau)
         self.updates += 1
@@ -143,6 +144,12 @@ class FlairAgent:
             metrics[f"losses/actor_{i}"] = value
         metrics["charts/critic_mean"] = float(predicted.detach().mean())
         return metrics
+
+    def extra_actor_loss(self, state: torch.Tensor, proposed: torch.Tensor,
+                         metrics: dict[str, float]) -> torch.Tensor | float:
+        """A list-level term added to the summed actor loss (the variants' hook, e.g.
+        ``flair-diversity``); ``proposed (B, k, D)`` carries each actor's gradient. FLAIR: 0."""
+        return 0.0
 
     @torch.no_grad()
     def _critic_targets(self, state: torch.Tensor, queries: torch.Tensor,
