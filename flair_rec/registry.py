@@ -18,6 +18,7 @@ AGENT_CLASSES: dict[str, str] = {
     "ddpg-knn": "flair_rec.agents.ddpg_knn:DDPGKnnAgent",
     "ddpg2-knn": "flair_rec.agents.ddpg2_knn:DDPG2KnnAgent",
     "savo": "flair_rec.agents.savo:SavoAgent",
+    "sac-knn": "flair_rec.agents.sac_knn:SacKnnAgent",
 }
 AGENT_NAMES: tuple[str, ...] = tuple(AGENT_CLASSES)
 

@@ -21,6 +21,7 @@ read specs and configs cheaply; the agents themselves do.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -312,6 +313,12 @@ class AgentConfig:
     target_noise_clip: float = 0.25
     """SAVO: the target smoothing noise is clipped to +- this, in units of the query range
     (0.25 = TD3's 0.5 on a [-1, 1] action box)."""
+    sac_alpha_init: float = 0.1
+    """sac-knn: initial entropy temperature alpha (then learned towards the target
+    entropy, Haarnoja et al. 2018)."""
+    sac_target_entropy: float = -1.0
+    """sac-knn: target entropy per query dimension, measured on the policy squashed into
+    [-1, 1]^D: the target is ``sac_target_entropy * D`` (-1 = SAC's ``-dim(A)``)."""
 
     def __post_init__(self) -> None:
         checks = [
@@ -346,6 +353,9 @@ class AgentConfig:
             ("policy_delay", self.policy_delay >= 1, self.policy_delay),
             ("target_noise", self.target_noise >= 0.0, self.target_noise),
             ("target_noise_clip", self.target_noise_clip >= 0.0, self.target_noise_clip),
+            ("sac_alpha_init", self.sac_alpha_init > 0.0, self.sac_alpha_init),
+            ("sac_target_entropy", math.isfinite(self.sac_target_entropy),
+             self.sac_target_entropy),
         ]
         for name, ok, value in checks:
             if not ok:
