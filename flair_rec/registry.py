@@ -19,6 +19,7 @@ AGENT_CLASSES: dict[str, str] = {
     "ddpg2-knn": "flair_rec.agents.ddpg2_knn:DDPG2KnnAgent",
     "savo": "flair_rec.agents.savo:SavoAgent",
     "sac-knn": "flair_rec.agents.sac_knn:SacKnnAgent",
+    "joint": "flair_rec.agents.joint:JointAgent",
 }
 AGENT_NAMES: tuple[str, ...] = tuple(AGENT_CLASSES)
 
