@@ -20,6 +20,7 @@ AGENT_CLASSES: dict[str, str] = {
     "savo": "flair_rec.agents.savo:SavoAgent",
     "sac-knn": "flair_rec.agents.sac_knn:SacKnnAgent",
     "joint": "flair_rec.agents.joint:JointAgent",
+    "flair-no-cascade": "flair_rec.agents.flair_no_cascade:FlairNoCascadeAgent",
 }
 AGENT_NAMES: tuple[str, ...] = tuple(AGENT_CLASSES)
 
