@@ -21,6 +21,7 @@ AGENT_CLASSES: dict[str, str] = {
     "sac-knn": "flair_rec.agents.sac_knn:SacKnnAgent",
     "joint": "flair_rec.agents.joint:JointAgent",
     "flair-no-cascade": "flair_rec.agents.flair_no_cascade:FlairNoCascadeAgent",
+    "flair-diversity": "flair_rec.agents.flair_diversity:FlairDiversityAgent",
 }
 AGENT_NAMES: tuple[str, ...] = tuple(AGENT_CLASSES)
 

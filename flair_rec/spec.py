@@ -313,6 +313,10 @@ class AgentConfig:
     target_noise_clip: float = 0.25
     """SAVO: the target smoothing noise is clipped to +- this, in units of the query range
     (0.25 = TD3's 0.5 on a [-1, 1] action box)."""
+    diversity_weight: float = 0.1
+    """flair-diversity: weight lambda of the list diversity in the actors' loss, which
+    becomes FLAIR's minus ``lambda * mean_{i<j} |q_i - q_j|`` (the mean pairwise L2
+    distance of the k queries, in representation units; 0 = FLAIR's loss)."""
     sac_alpha_init: float = 0.1
     """sac-knn: initial entropy temperature alpha (then learned towards the target
     entropy, Haarnoja et al. 2018)."""
@@ -353,6 +357,7 @@ class AgentConfig:
             ("policy_delay", self.policy_delay >= 1, self.policy_delay),
             ("target_noise", self.target_noise >= 0.0, self.target_noise),
             ("target_noise_clip", self.target_noise_clip >= 0.0, self.target_noise_clip),
+            ("diversity_weight", self.diversity_weight >= 0.0, self.diversity_weight),
             ("sac_alpha_init", self.sac_alpha_init > 0.0, self.sac_alpha_init),
             ("sac_target_entropy", math.isfinite(self.sac_target_entropy),
              self.sac_target_entropy),
