@@ -176,7 +176,8 @@ def test_knn_actor_is_trained_through_its_critic(name):
         assert not any(_changed(actor, agent.actor.parameters()))
 
 
-@pytest.mark.parametrize("name", ["flair", "ddpg-knn", "ddpg2-knn", "dqn-oracle"])
+@pytest.mark.parametrize("name", ["flair", "ddpg-knn", "ddpg2-knn", "dqn-oracle", "joint",
+                                  "flair-no-cascade", "flair-diversity"])
 @pytest.mark.parametrize("kind", ["m1", "slate"])
 def test_propensities_none_with_query_noise_exact_without(name, kind):
     obs = np.random.default_rng(2).random((8, 6), dtype=np.float32)

@@ -29,7 +29,9 @@ TINY = [
     "agent.critic_hidden=[32]", "agent.encoder_dim=16", "agent.selection_hidden=[32]",
     "log_decisions=false",
 ]
-EXPORTABLE = ["flair", "ddpg-knn", "ddpg2-knn", "savo"]
+EXPORTABLE = ["flair", "ddpg-knn", "ddpg2-knn", "savo", "sac-knn", "joint", "flair-no-cascade",
+              "flair-diversity"]
+ONE_QUERY = ("ddpg-knn", "ddpg2-knn", "sac-knn")  # one query, its k nearest items
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +59,7 @@ def test_export_parity_and_agreement(runs, agent, tmp_path):
     assert manifest.dim == 8 and manifest.state_dim == loaded.spec.state_dim
     assert manifest.opset >= 17 and manifest.catalog_sha256 == loaded.catalog_info["sha256"]
     assert (manifest.num_queries, manifest.neighbours_per_query) == (
-        (4, 1) if agent in ("flair", "savo") else (1, 4))
+        (1, 4) if agent in ONE_QUERY else (4, 1))
     assert manifest.policy_version and manifest.index_version and manifest.exported_at
     for name in ("actor.onnx", "selection.onnx"):
         onnx.checker.check_model(str(bundle / name), full_check=True)
