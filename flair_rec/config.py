@@ -63,7 +63,7 @@ class TrainConfig:
     """Registered gymnasium id passed to ``flair_rec.envs.make_vector``."""
     agent: str = "flair"
     """Agent name in ``flair_rec.agents.AGENTS`` (flair, dqn-oracle, ddpg-knn, ddpg2-knn,
-    savo)."""
+    savo, sac-knn, joint, flair-no-cascade, flair-diversity)."""
     steps: int = 640_000
     """Total environment steps (summed over the vector envs) to train for."""
     num_envs: int = 16
