@@ -63,6 +63,15 @@ class BatchedLinear(nn.Module):
         return torch.addmm(self.bias[index], x, self.weight[index])  # (B, in) -> (B, out)
 
 
+def share_members(module: nn.Module) -> None:
+    """Make every member of each ``BatchedLinear`` in ``module`` a copy of member 0."""
+    with torch.no_grad():
+        for layer in module.modules():
+            if isinstance(layer, BatchedLinear):
+                layer.weight.copy_(layer.weight[:1].expand_as(layer.weight))
+                layer.bias.copy_(layer.bias[:1].expand_as(layer.bias))
+
+
 class BatchedMLP(nn.Module):
     """``M`` MLPs of the same shape evaluated together (ReLU between layers)."""
 

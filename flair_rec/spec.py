@@ -250,6 +250,11 @@ class AgentConfig:
     (identity = FLAIR w/o cascading: no list input)."""
     encoder_dim: int = 64
     """Width of the list encoder's hidden layers and of its output summary."""
+    cascade_init: str = "diverse"
+    """FLAIR's k actors and k critics at step 0: diverse (each drawn on its own by ``init``)
+    | shared (all k start as copies of the first; the paper's Figure 6 ablation). With shared
+    weights the actors still differ from the first update on, since actor i sees the items
+    of actors < i."""
     init: str = "xavier"
     """Weight init: xavier (uniform, zero bias) | gaussian (N(0, init_std)) |
     xavier+gaussian (xavier hidden layers, N(0, init_std) output layers)."""
@@ -344,6 +349,7 @@ class AgentConfig:
             ("tau", 0.0 < self.tau <= 1.0, self.tau),
             ("batch_size", self.batch_size >= 1, self.batch_size),
             ("list_encoder", self.list_encoder in LIST_ENCODERS, self.list_encoder),
+            ("cascade_init", self.cascade_init in ("diverse", "shared"), self.cascade_init),
             ("init", self.init in INITS, self.init),
             ("exploration_pool", self.exploration_pool in ("candidates", "catalog"),
              self.exploration_pool),

@@ -429,3 +429,18 @@ def test_tower_skip_is_a_linear_path_around_the_item_tower():
                                    rtol=1e-5, atol=1e-5)
     with pytest.raises(ConfigError, match="tower_skip"):
         AgentConfig(tower_skip=True, selection_form="mlp")
+
+
+@pytest.mark.parametrize("init", ["diverse", "shared"])
+def test_cascade_init_shared_starts_every_actor_and_critic_as_the_first(init):
+    agent, _ = _agent("flair", "m1", cascade_init=init)
+    layers = [m for net in (agent.actor, agent.critic) for m in net.modules()
+              if hasattr(m, "forward_member") and hasattr(m, "weight")]
+    assert layers  # the batched layers of the k actors and k critics
+    for layer in layers:
+        same = all(torch.equal(layer.weight[i], layer.weight[0])
+                   for i in range(1, layer.weight.shape[0]))
+        assert same == (init == "shared")
+    # the target actor starts equal to the actor either way
+    for p, t in zip(agent.actor.parameters(), agent.actor_target.parameters(), strict=True):
+        assert torch.equal(p, t)

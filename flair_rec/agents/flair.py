@@ -41,7 +41,13 @@ from flair_rec.agents.selection import (
     load_parts,
     save_parts,
 )
-from flair_rec.networks import CascadedActor, CascadedCritic, initialize, make_list_encoder
+from flair_rec.networks import (
+    CascadedActor,
+    CascadedCritic,
+    initialize,
+    make_list_encoder,
+    share_members,
+)
 from flair_rec.replay import Batch
 from flair_rec.spec import AgentConfig, Decision, EnvSpec
 from flair_rec.utils import polyak_update
@@ -65,6 +71,9 @@ class FlairAgent:
             self.critic = CascadedCritic(spec, config, k=k, summary_dim=encoder.out_dim)
             initialize(self.actor, config.init, config.init_std)
             initialize(self.critic, config.init, config.init_std)
+            if config.cascade_init == "shared":
+                share_members(self.actor)
+                share_members(self.critic)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.actor_optimizer = adam(self.actor.actor_parameters(), lr=config.actor_lr)
         # the shared list encoder is trained by the critic loss
