@@ -247,6 +247,126 @@ def _log_kind(schema: pa.Schema) -> str:
     return "feedback" if schema.equals(FEEDBACK_SCHEMA) else "decision"
 
 
+# ---------------------------------------------------------------------------- decisions -> rows
+
+
+def decision_rows(
+    *,
+    state: Any,
+    run_id: Any,
+    policy_version: Any,
+    index_version: Any,
+    episode_id: Any,
+    step: Any,
+    env_index: Any,
+    timestamp: Any,
+    epsilon: Any,
+    query_noise: Any = 0.0,
+    slate: Any = None,
+    candidates: Any = None,
+    candidate_scores: Any = None,
+    slate_pscore: Any = None,
+    pscore_item_position: Any = None,
+    pscore_cascade: Any = None,
+    clicks: Any = None,
+    reward: Any = None,
+    terminated: Any = None,
+    truncated: Any = None,
+    item_ids: np.ndarray | None = None,
+    item_keys: Any = None,
+    slate_keys: Any = None,
+    candidate_keys: Any = None,
+    request_id: Any = None,
+    user_id: Any = None,
+    session_id: Any = None,
+    rows: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """The decision-log columns of a batch of B decisions (for :meth:`DecisionLogWriter.write`).
+
+    The one place where a decision becomes a row: training, ``flair-rec collect`` and the
+    server all build their rows here (docs/logs.md "Who writes what" says what each fills).
+
+    Per-decision values are arrays over the B decisions (2-D ``(B, L)`` for list columns;
+    ``state`` is flattened to ``(B, S)``) or sequences of B per-row values (ragged lists,
+    the server's); a scalar (``run_id``, ``step``, ``epsilon``, ``timestamp``, ...) holds
+    for every row; None leaves the column null. ``rows`` (indices into the B decisions)
+    keeps only those. ``timestamp``: seconds since the epoch or ``datetime64``.
+
+    ``item_ids`` given: ``slate`` and ``candidates`` are catalog positions, logged as
+    ``item_ids[p]`` (``-1`` padding stays ``-1``), and ``item_keys`` (a
+    :class:`flair_rec.item_keys.KeyMap` of a string-id catalog) gives ``slate_keys`` /
+    ``candidate_keys`` from the same positions. Without ``item_ids`` they are item ids
+    already and the keys are passed as ``slate_keys`` / ``candidate_keys``.
+    """
+    state = np.asarray(state, dtype=np.float32)
+    state = state.reshape(len(state), -1)  # (B, S), e.g. MineWorld's grid flattened
+    count = len(state) if rows is None else len(rows)
+
+    def take(value: Any, dtype: Any = None) -> Any:
+        """One column's value at ``rows``: arrays as ``dtype``, numeric scalars broadcast."""
+        if value is None:
+            return None
+        if _is_scalar(value):
+            return value if dtype is None else np.full(count, value, dtype=dtype)
+        if isinstance(value, np.ndarray):
+            value = value if dtype is None else value.astype(dtype, copy=False)
+            return value if rows is None else value[rows]
+        if rows is None:
+            return value
+        if isinstance(value, pa.Array):
+            return value.take(pa.array(rows))
+        return [value[i] for i in rows]
+
+    if item_ids is None:  # item ids already (the server's), keys as given
+        slate, candidates = take(slate), take(candidates)
+        slate_keys, candidate_keys = take(slate_keys), take(candidate_keys)
+    else:  # catalog positions -> their item ids (and keys, for a string-id catalog)
+        if slate_keys is not None or candidate_keys is not None:
+            raise ValueError("decision_rows: with item_ids the keys come from item_keys")
+        slate, candidates = (None if x is None else take(_positions(x))
+                             for x in (slate, candidates))
+        if item_keys is not None:
+            slate_keys = None if slate is None else item_keys.lists(slate)
+            candidate_keys = None if candidates is None else item_keys.lists(candidates)
+        ids = np.asarray(item_ids, dtype=np.int64)
+        slate, candidates = (None if x is None else np.where(x >= 0, ids[np.maximum(x, 0)], -1)
+                             for x in (slate, candidates))
+    columns = {
+        "run_id": take(run_id),
+        "policy_version": take(policy_version),
+        "index_version": take(index_version),
+        "episode_id": take(episode_id, np.int64),
+        "step": take(step, np.int32),
+        "env_index": take(env_index, np.int32),
+        "timestamp": take(timestamp),
+        "state": take(state),
+        "candidate_ids": candidates,
+        "candidate_scores": take(candidate_scores, np.float32),
+        "slate_ids": slate,
+        "slate_pscore": take(slate_pscore, np.float64),
+        "pscore_item_position": take(pscore_item_position, np.float64),
+        "pscore_cascade": take(pscore_cascade, np.float64),
+        "clicks": take(clicks, np.int8),
+        "reward": take(reward, np.float64),
+        "terminated": take(terminated, np.bool_),
+        "truncated": take(truncated, np.bool_),
+        "epsilon": take(epsilon, np.float32),
+        "query_noise": take(query_noise, np.float32),
+        "slate_keys": slate_keys,
+        "candidate_keys": candidate_keys,
+        "request_id": take(request_id),
+        "user_id": take(user_id),
+        "session_id": take(session_id),
+    }
+    return {name: value for name, value in columns.items() if value is not None}
+
+
+def _positions(value: Any) -> np.ndarray:
+    """Catalog positions as a ``(B, L)`` int64 array."""
+    value = np.asarray(value, dtype=np.int64)
+    return value.reshape(len(value), -1)
+
+
 # ---------------------------------------------------------------------------- writer
 
 

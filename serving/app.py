@@ -247,35 +247,32 @@ class _DecisionLog:
                   flush=True)
 
     def _columns(self, rows: list[tuple]) -> dict[str, Any]:
-        n = len(rows)
+        from flair_rec.logs import decision_rows
+
         columns = list(zip(*rows, strict=True))
         versions = columns[13]  # the _Served of each row: a reload changes it mid-part
         keys = {}
         if versions[0].recommender.item_keys is not None:  # string ids next to the int64 ones
             keys = {"slate_keys": _key_lists(versions, columns[6]),
                     "candidate_keys": _key_lists(versions, columns[4])}
-        return {
+        return decision_rows(
             **keys,
-            "request_id": list(columns[10]),
-            "user_id": list(columns[11]),
-            "session_id": list(columns[12]),
-            "run_id": [v.manifest.run_id for v in versions],
-            "policy_version": [v.manifest.policy_version for v in versions],
-            "index_version": [v.manifest.index_version for v in versions],
-            "timestamp": np.asarray(columns[0], dtype=np.float64),
-            "episode_id": np.asarray(columns[1], dtype=np.int64),  # request id
-            "step": np.zeros(n, dtype=np.int32),
-            "env_index": np.asarray(columns[2], dtype=np.int32),  # row in the request
-            "state": np.stack(columns[3]).astype(np.float32),  # (n, S)
-            "candidate_ids": list(columns[4]),
-            "candidate_scores": list(columns[5]),
-            "slate_ids": list(columns[6]),
-            "slate_pscore": np.asarray(columns[7], dtype=np.float64),
-            "pscore_item_position": list(columns[8]),
-            "pscore_cascade": list(columns[9]),  # P(slate[:j+1]), for RIPS
-            "epsilon": np.full(n, self.epsilon, dtype=np.float32),
-            "query_noise": np.zeros(n, dtype=np.float32),
-        }
+            request_id=list(columns[10]), user_id=list(columns[11]),
+            session_id=list(columns[12]),
+            run_id=[v.manifest.run_id for v in versions],
+            policy_version=[v.manifest.policy_version for v in versions],
+            index_version=[v.manifest.index_version for v in versions],
+            timestamp=np.asarray(columns[0], dtype=np.float64),
+            episode_id=np.asarray(columns[1], dtype=np.int64),  # request id
+            step=0,
+            env_index=np.asarray(columns[2]),  # row in the request
+            state=columns[3],  # (n, S)
+            candidates=list(columns[4]), candidate_scores=list(columns[5]),
+            slate=list(columns[6]),
+            slate_pscore=np.asarray(columns[7], dtype=np.float64),
+            pscore_item_position=list(columns[8]),
+            pscore_cascade=list(columns[9]),  # P(slate[:j+1]), for RIPS
+            epsilon=self.epsilon, query_noise=0.0)
 
     def close(self) -> None:
         self._stop = True

@@ -46,7 +46,7 @@ from flair_rec.config import TrainConfig, config_from_dict, dumps_toml, read_tom
 from flair_rec.diagnostics import RetrievalDiagnostics, item_value_function
 from flair_rec.errors import CheckpointError, UsageError
 from flair_rec.item_keys import ITEM_KEYS_FILE, KeyMap, write_item_keys
-from flair_rec.logs import DecisionLogWriter, EpisodeLog, prune_parts
+from flair_rec.logs import DecisionLogWriter, EpisodeLog, decision_rows, prune_parts
 from flair_rec.propensity import prefix_probabilities, uniform_prefix_probabilities
 from flair_rec.replay import ReplayBuffer
 from flair_rec.spec import AgentConfig, EnvSpec
@@ -307,58 +307,30 @@ class Trainer:
         """Append the valid rows of one vector step to the decision log."""
         if self.writer is None or not valid.any():
             return
-        rows = np.flatnonzero(valid)
-        count = len(rows)
-        ids = self.item_ids
-
-        def item(x: np.ndarray | None) -> np.ndarray | None:
-            if x is None:
-                return None
-            x = np.asarray(x)[rows]
-            return ids[x] if ids is not None else None
-
-        clicks = step_clicks(info, len(valid), self.spec.slate_size)
-        version = f"{self.run_id}@{self.global_step}"
-        now = np.datetime64(int(time.time() * 1e6), "us")
-        columns: dict[str, Any] = {
-            "run_id": [self.run_id] * count,
-            "policy_version": [version] * count,
-            "index_version": [self.index_version] * count,
-            "episode_id": episode_ids[rows],
-            "step": steps[rows].astype(np.int32),
-            "env_index": rows.astype(np.int32),
-            "timestamp": np.full(count, now),
-            "state": np.asarray(obs, dtype=np.float32).reshape(len(valid), -1)[rows],
-            "reward": rewards[rows],
-            "terminated": terminated[rows],
-            "truncated": truncated[rows],
-            "epsilon": np.full(count, epsilon, dtype=np.float32),
-            "query_noise": np.full(count, query_noise, dtype=np.float32),
-        }
-        if self.spec.discrete:
-            columns["slate_ids"] = item(actions)
-            if self.key_map is not None:  # actions are catalog positions
-                columns["slate_keys"] = self.key_map.lists(
-                    np.asarray(actions).reshape(len(valid), -1)[rows])
-            if decision is not None and decision.candidate_ids is not None:
-                columns["candidate_ids"] = item(decision.candidate_ids)
-                if self.key_map is not None:
-                    columns["candidate_keys"] = self.key_map.lists(
-                        np.asarray(decision.candidate_ids).reshape(len(valid), -1)[rows])
-                columns["candidate_scores"] = np.asarray(decision.candidate_scores,
-                                                         dtype=np.float32)[rows]
-            if slate_pscore is not None:
-                slate_pscore = np.asarray(slate_pscore, dtype=np.float64)
-                columns["slate_pscore"] = slate_pscore[rows]
-                cascade = self._pscore_cascade(decision, actions, slate_pscore)
-                if cascade is not None:
-                    columns["pscore_cascade"] = cascade[rows]
-            if pscore_item_position is not None:
-                columns["pscore_item_position"] = np.asarray(pscore_item_position,
-                                                             dtype=np.float64)[rows]
-        if clicks is not None:
-            columns["clicks"] = clicks[rows]
-        self.writer.write(columns)
+        discrete = self.spec.discrete  # continuous envs: no slate, candidates, propensities
+        candidates = decision.candidate_ids if discrete and decision is not None else None
+        scores = None if candidates is None else np.asarray(decision.candidate_scores)
+        cascade = None
+        if not discrete:
+            slate_pscore = pscore_item_position = None
+        elif slate_pscore is not None:
+            slate_pscore = np.asarray(slate_pscore, dtype=np.float64)
+            cascade = self._pscore_cascade(decision, actions, slate_pscore)
+        self.writer.write(decision_rows(
+            rows=np.flatnonzero(valid),
+            run_id=self.run_id, policy_version=f"{self.run_id}@{self.global_step}",
+            index_version=self.index_version,
+            episode_id=episode_ids, step=steps, env_index=np.arange(len(valid)),
+            timestamp=np.datetime64(int(time.time() * 1e6), "us"),
+            state=obs, reward=rewards, terminated=terminated, truncated=truncated,
+            clicks=step_clicks(info, len(valid), self.spec.slate_size),
+            epsilon=epsilon, query_noise=query_noise,
+            item_ids=self.item_ids, item_keys=self.key_map,
+            slate=actions if discrete else None, candidates=candidates,
+            candidate_scores=scores, slate_pscore=slate_pscore,
+            pscore_item_position=(None if pscore_item_position is None
+                                  else np.asarray(pscore_item_position)),
+            pscore_cascade=cascade))
 
     def _pscore_cascade(self, decision: Any, actions: np.ndarray,
                         slate_pscore: np.ndarray) -> np.ndarray | None:
