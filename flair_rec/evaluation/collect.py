@@ -4,8 +4,10 @@ The policy (a bundle through :class:`flair_rec.serving.Recommender`, a run's che
 or any :class:`~flair_rec.evaluation.targets.TargetPolicy`) retrieves and scores its
 candidates deterministically; exploration is epsilon-mixing only (no query noise), so
 every logged slate carries its exact propensities (:func:`flair_rec.propensity.sample_slates`).
-Users are stepped ``num_envs`` at a time in RecSim's native vector env; a slot whose
-episode ended is auto-reset by the env at its next step, which is not logged.
+Users are stepped ``num_envs`` at a time in RecSim's native vector env through the shared
+:func:`flair_rec.training.rollout.rollout` (``queue=True``: a slot whose episode ended takes
+the next one; ``spend_autoreset=True``: it is auto-reset by the env at its next step, which
+is not logged), and every row is built by :func:`flair_rec.logs.decision_rows`.
 """
 
 from __future__ import annotations
@@ -19,7 +21,9 @@ import numpy as np
 
 from flair_rec.errors import UsageError
 from flair_rec.evaluation.targets import TargetPolicy
+from flair_rec.logs import DecisionLogWriter, decision_rows, list_parts
 from flair_rec.propensity import POOLS, sample_slates
+from flair_rec.training.rollout import RolloutStep, rollout, step_clicks
 from flair_rec.utils import atomic_write_json
 
 ENVS = ("recsim",)
@@ -145,17 +149,12 @@ def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig, *,
 
     ``progress``: an optional :class:`flair_rec.progress.ProgressLines` (finished episodes).
     """
-    from flair_rec.logs import DecisionLogWriter, list_parts
-
     out_dir = Path(out_dir)
     if out_dir.exists() and list_parts(out_dir):
         raise UsageError(f"--out: {out_dir} already holds a decision log; choose a new folder")
     num_envs = min(config.num_envs, config.episodes)
     env = make_env(config, num_envs)
     _check(policy, env, config)
-    rng = np.random.default_rng([config.seed, 1])
-    item_ids = policy.item_ids
-    keys = policy.item_keys  # KeyMap of a string-id catalog: its ids logged next to ours
     manifest = getattr(policy, "manifest", {}) or {}
     provenance = {
         "run_id": str(manifest.get("run_id") or manifest.get("run") or policy.name),
@@ -164,78 +163,78 @@ def collect(policy: TargetPolicy, out_dir: str | Path, config: CollectConfig, *,
     }
 
     start = time.perf_counter()
-    obs, _ = env.reset(seed=config.seed)
-    slot_episode = np.arange(num_envs, dtype=np.int64)  # episode id of each slot
-    slot_step = np.zeros(num_envs, dtype=np.int32)
-    slot_return = np.zeros(num_envs)
-    started = num_envs
-    resetting = np.zeros(num_envs, dtype=bool)  # slot is auto-reset at this step (not logged)
-    active = np.ones(num_envs, dtype=bool)      # slot still has an episode to log
-    decisions, returns, rewards_sum = 0, [], 0.0
     with DecisionLogWriter(out_dir, rows_per_part=config.rows_per_part) as writer:
-        while active.any():
-            logged = active & ~resetting
-            cands = policy.candidates(np.asarray(obs, dtype=np.float32), config.m)
-            sample = sample_slates(cands.candidate_pos, cands.candidate_scores, m=config.m,
-                                   epsilon=config.epsilon, pool=config.pool,
-                                   num_items=policy.num_items, rng=rng)
-            next_obs, reward, terminated, truncated, info = env.step(
-                env.to_actions(sample.slate))
-            done = terminated | truncated
-            rows = np.flatnonzero(logged)
-            if rows.size:
-                cand = cands.candidate_pos[rows]
-                key_columns = {} if keys is None else {
-                    "slate_keys": keys.lists(sample.slate[rows]),
-                    "candidate_keys": keys.lists(cand)}
-                writer.write({
-                    **key_columns,
-                    **provenance,
-                    "episode_id": slot_episode[rows],
-                    "step": slot_step[rows],
-                    "env_index": rows.astype(np.int32),
-                    "timestamp": np.full(rows.size, time.time()),
-                    "state": np.asarray(obs, dtype=np.float32)[rows],
-                    "candidate_ids": np.where(cand >= 0, item_ids[np.maximum(cand, 0)], -1),
-                    "candidate_scores": cands.candidate_scores[rows].astype(np.float32),
-                    "slate_ids": item_ids[sample.slate[rows]],
-                    "slate_pscore": sample.slate_pscore[rows],
-                    "pscore_item_position": sample.pscore_item_position[rows],
-                    "pscore_cascade": sample.pscore_cascade[rows],
-                    "clicks": np.asarray(info["clicks"], dtype=np.int8)[rows],
-                    "reward": np.asarray(reward, dtype=np.float64)[rows],
-                    "terminated": np.asarray(terminated)[rows],
-                    "truncated": np.asarray(truncated)[rows],
-                    "epsilon": np.full(rows.size, config.epsilon, dtype=np.float32),
-                    "query_noise": np.zeros(rows.size, dtype=np.float32),
-                })
-                decisions += rows.size
-                rewards_sum += float(np.asarray(reward)[rows].sum())
-            slot_return[rows] += np.asarray(reward)[rows]
-            slot_step[rows] += 1
-            finished = logged & done
-            for slot in np.flatnonzero(finished):
-                returns.append(float(slot_return[slot]))
-                slot_return[slot], slot_step[slot] = 0.0, 0
-                if started < config.episodes:
-                    slot_episode[slot] = started
-                    started += 1
-                else:
-                    active[slot] = False
-            resetting = done & logged
-            obs = next_obs
-            if progress is not None:
-                progress.update(len(returns), f"{decisions} decisions")
+        log = _Collection(policy, config, writer, provenance, num_envs, progress)
+        returns = rollout(env, log.act, config.episodes, seed=config.seed,
+                          actions_of=lambda output: output[1].slate, on_step=log.on_step,
+                          on_episode=log.on_episode, queue=True, spend_autoreset=True)
+        log.report()
     parts = writer.parts  # after close: the last part is visible too
+    decisions = log.decisions
     if progress is not None:
         progress.finish(f"{decisions} decisions")
     seconds = time.perf_counter() - start
     summary = CollectSummary(
         out=str(out_dir), decisions=decisions, episodes=len(returns),
-        mean_reward=rewards_sum / max(decisions, 1),
+        mean_reward=log.rewards_sum / max(decisions, 1),
         mean_return=float(np.mean(returns)) if returns else 0.0,
         parts=parts, seconds=seconds, config=asdict(config),
     )
     # "_": pyarrow.dataset / pandas.read_parquet on the folder skip it (only parts are data)
     atomic_write_json(out_dir / SUMMARY_FILE, summary.to_dict())
     return summary
+
+
+class _Collection:
+    """What :func:`collect` does at each step of the shared :func:`rollout`: the policy's
+    candidates and epsilon-mixing slate (``act``), and one decision-log row per logged
+    sub-env (``on_step``, numbering episodes 0..episodes-1 in the order they start)."""
+
+    def __init__(self, policy: TargetPolicy, config: CollectConfig, writer: Any,
+                 provenance: dict[str, str], num_envs: int, progress: Any) -> None:
+        self.policy, self.config, self.writer = policy, config, writer
+        self.provenance, self.progress = provenance, progress
+        self.rng = np.random.default_rng([config.seed, 1])
+        self.episode_ids = np.arange(num_envs, dtype=np.int64)  # each slot's episode
+        self.next_episode = num_envs
+        self.decisions, self.rewards_sum, self.episodes = 0, 0.0, 0
+        self.stepped = False
+
+    def act(self, obs: np.ndarray) -> tuple[Any, Any]:
+        config = self.config
+        cands = self.policy.candidates(np.asarray(obs, dtype=np.float32), config.m)
+        sample = sample_slates(cands.candidate_pos, cands.candidate_scores, m=config.m,
+                               epsilon=config.epsilon, pool=config.pool,
+                               num_items=self.policy.num_items, rng=self.rng)
+        return cands, sample
+
+    def on_step(self, step: RolloutStep) -> None:
+        self.report()  # the previous step's, now that its episodes are counted
+        self.stepped = True
+        rows = np.flatnonzero(step.active)  # not the slots the env auto-resets now
+        if not rows.size:
+            return
+        cands, sample = step.output
+        self.writer.write(decision_rows(
+            rows=rows, **self.provenance, episode_id=self.episode_ids, step=step.lengths,
+            env_index=np.arange(len(step.active)), timestamp=time.time(), state=step.obs,
+            item_ids=self.policy.item_ids, item_keys=self.policy.item_keys,
+            candidates=cands.candidate_pos, candidate_scores=cands.candidate_scores,
+            slate=sample.slate, slate_pscore=sample.slate_pscore,
+            pscore_item_position=sample.pscore_item_position,
+            pscore_cascade=sample.pscore_cascade,
+            clicks=step_clicks(step.info, len(step.active), self.config.m),
+            reward=step.rewards, terminated=step.terminated, truncated=step.truncated,
+            epsilon=self.config.epsilon, query_noise=0.0))
+        self.decisions += rows.size
+        self.rewards_sum += float(step.rewards[rows].sum())
+
+    def on_episode(self, slot: int, ret: float, length: int) -> None:
+        self.episodes += 1
+        self.episode_ids[slot] = self.next_episode
+        self.next_episode += 1
+
+    def report(self) -> None:
+        """The progress line of the last step (finished episodes, decisions so far)."""
+        if self.progress is not None and self.stepped:
+            self.progress.update(self.episodes, f"{self.decisions} decisions")

@@ -49,11 +49,16 @@ class Stepper:
     mode finished sub-envs are reset right away with ``reset(options={"reset_mask"})``
     so no env step is spent on an auto-reset; in SAME_STEP mode the final
     observations come from ``info["final_obs"]``.
+
+    ``spend_autoreset=True`` (NEXT_STEP mode only; ``spends_autoreset`` says whether it
+    applies) leaves finished sub-envs to the env's own auto-reset at their next step:
+    ``next_obs`` is then their final observation and that next step's action is ignored.
     """
 
-    def __init__(self, env: Any) -> None:
+    def __init__(self, env: Any, *, spend_autoreset: bool = False) -> None:
         self.env = env
         self.mode = _autoreset_mode(env)
+        self.spends_autoreset = bool(spend_autoreset) and self.mode == "NextStep"
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, ...]:
         env = self.env
@@ -64,7 +69,7 @@ class Stepper:
         truncated = np.asarray(truncated, dtype=bool)
         done = terminated | truncated
         final_obs = next_obs
-        if done.any():
+        if done.any() and not self.spends_autoreset:
             final_obs = next_obs.copy()
             if self.mode == "SameStep":
                 finals = info.get("final_obs", info.get("final_observation"))
@@ -98,7 +103,8 @@ class RolloutStep:
     truncated: np.ndarray
     info: dict
     active: np.ndarray
-    """``(n,)`` bool: the sub-envs whose episode counts (the rest finished their quota)."""
+    """``(n,)`` bool: the sub-envs whose step counts (the rest finished their episodes, or
+    are being auto-reset by the env at this step: ``spend_autoreset``)."""
     lengths: np.ndarray
     """``(n,)`` int64 steps taken so far in each sub-env's current episode."""
 
@@ -106,39 +112,55 @@ class RolloutStep:
 def rollout(env: Any, policy: Callable[[np.ndarray], Any], episodes: int, *, seed: int,
             actions_of: Callable[[Any], np.ndarray] = lambda output: output,
             on_step: Callable[[RolloutStep], None] | None = None,
-            on_episode: Callable[[int, float, int], None] | None = None) -> list[float]:
-    """Roll ``policy`` out on the vector env for ``episodes`` episodes; their returns.
+            on_episode: Callable[[int, float, int], None] | None = None,
+            queue: bool = False, spend_autoreset: bool = False) -> list[float]:
+    """Roll ``policy`` out on the vector env for ``episodes`` episodes; their returns, in
+    the order they finish.
 
     The episodes are split evenly over the sub-envs (the first ``episodes % n`` run one
-    more), so the result does not depend on which sub-env finishes first. ``policy(obs)``
-    returns the actions, or anything ``actions_of`` maps to the ``(n, m)`` actions;
-    ``on_step`` sees every vector step, ``on_episode(i, return, length)`` every episode
-    that sub-env ``i`` finishes. The env is reset with ``seed`` and left open.
+    more), so the result does not depend on which sub-env finishes first; ``queue=True``
+    instead hands the next episode to whichever sub-env finishes one, until ``episodes``
+    have started (``flair-rec collect``). ``policy(obs)`` returns the actions, or anything
+    ``actions_of`` maps to the ``(n, m)`` actions; ``on_step`` sees every vector step,
+    ``on_episode(i, return, length)`` every episode that sub-env ``i`` finishes. The env is
+    reset with ``seed`` and left open. ``spend_autoreset``: see :class:`Stepper`; the
+    sub-envs the env auto-resets at a step are not active in it.
     """
     n = env.num_envs
     quota = np.full(n, episodes // n)
     quota[: episodes % n] += 1
     obs, _ = env.reset(seed=seed)
-    stepper = Stepper(env)
+    stepper = Stepper(env, spend_autoreset=spend_autoreset)
     finished = np.zeros(n, dtype=np.int64)
+    counting = finished < quota  # the sub-envs whose current episode counts
+    started = int(counting.sum())
+    resetting = np.zeros(n, dtype=bool)  # auto-reset by the env at this step (spent)
     running = np.zeros(n)
     lengths = np.zeros(n, dtype=np.int64)
     returns: list[float] = []
-    while (finished < quota).any():
+    while counting.any():
         output = policy(obs)
         next_obs, _, rewards, terminated, truncated, info = stepper.step(actions_of(output))
-        active = finished < quota
+        active = counting & ~resetting
         if on_step is not None:
             on_step(RolloutStep(obs, output, rewards, terminated, truncated, info, active,
                                 lengths))
         running += np.where(active, rewards, 0.0)
         lengths += active
-        for i in np.flatnonzero(active & (terminated | truncated)):
+        done = terminated | truncated
+        for i in np.flatnonzero(active & done):
             returns.append(float(running[i]))
             if on_episode is not None:
                 on_episode(int(i), float(running[i]), int(lengths[i]))
             running[i], lengths[i] = 0.0, 0
             finished[i] += 1
+            if queue:
+                counting[i] = started < episodes
+                started += int(counting[i])
+            else:
+                counting[i] = finished[i] < quota[i]
+        if stepper.spends_autoreset:
+            resetting = active & done
         obs = next_obs
     return returns
 
