@@ -24,7 +24,8 @@ from torch import nn
 from typer.testing import CliRunner
 
 from flair_rec.agents import AgentConfig, EnvSpec, make_agent
-from flair_rec.agents.savo import TwinSelectionQ, pruned_targets
+from flair_rec.agents.savo import pruned_targets
+from flair_rec.agents.twin import TwinSelectionQ
 from flair_rec.errors import ConfigError
 from flair_rec.replay import ReplayBuffer
 

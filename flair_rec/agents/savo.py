@@ -42,7 +42,6 @@ import copy
 
 import numpy as np
 import torch
-from torch import nn
 
 from flair_rec.agents.selection import (
     RetrievalCore,
@@ -53,10 +52,10 @@ from flair_rec.agents.selection import (
     load_parts,
     save_parts,
 )
+from flair_rec.agents.twin import TwinSelectionLearner, target_smoothing
 from flair_rec.networks import (
     CascadedActor,
     CascadedCritic,
-    SelectionQNetwork,
     initialize,
     make_list_encoder,
 )
@@ -69,77 +68,6 @@ def pruned_targets(values: torch.Tensor) -> torch.Tensor:
     """Surrogate targets from the target critic's values ``(B, K)`` of a list's candidates:
     column i is ``max(values[:, i], max_{j<i} values[:, j])``, the cumulative max -> ``(B, K)``."""
     return torch.cummax(values, dim=1).values
-
-
-class TwinSelectionQ(nn.Module):
-    """TD3's clipped double Q as a selection critic: ``forward(state (B, S), items (B, n, D))
-    -> (B, n)`` is the minimum of its two members' scores (what acting, the TD target and
-    ``selection.onnx`` use)."""
-
-    def __init__(self, first: nn.Module, second: nn.Module) -> None:
-        super().__init__()
-        self.members = nn.ModuleList([first, second])
-
-    def both(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
-        """Each member's scores: ``(2, B, n)``."""
-        return torch.stack([member(state, items) for member in self.members])
-
-    def forward(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
-        first, second = self.members
-        return torch.minimum(first(state, items), second(state, items))
-
-    def score_catalog(self, state: torch.Tensor, representations: torch.Tensor) -> torch.Tensor:
-        """``(B, S)``, ``(N, D)`` -> ``(B, N)`` twin-min scores of a whole catalog."""
-        first, second = self.members
-        return torch.minimum(first.score_catalog(state, representations),
-                             second.score_catalog(state, representations))
-
-
-class TwinSelectionLearner:
-    """The twin selection critic, its target copy, its optimiser and its TD regression: the
-    ``SelectionLearner`` interface, except that the target's polyak step is the agent's
-    (``polyak``, on TD3's delayed schedule)."""
-
-    def __init__(self, spec: EnvSpec, config: AgentConfig) -> None:
-        self.config = config
-        self.q = TwinSelectionQ(SelectionQNetwork(spec, config), SelectionQNetwork(spec, config))
-        initialize(self.q, config.init, config.init_std)
-        self.q_target = copy.deepcopy(self.q).requires_grad_(False)
-        self.optimizer = adam(self.q.parameters(), lr=config.lr)
-
-    @torch.no_grad()
-    def td_target(self, rewards: torch.Tensor, terminated: torch.Tensor,
-                  next_state: torch.Tensor, next_items: torch.Tensor) -> torch.Tensor:
-        """``r + gamma (1 - d) max_n Q_targ(s', items)``, ``Q_targ`` twin-min; ``next_items
-        (B, n, D)`` -> ``(B,)``."""
-        next_q = self.q_target(next_state, next_items).max(dim=1).values  # (B,)
-        return rewards + self.config.gamma * (1.0 - terminated) * next_q
-
-    def update(self, state: torch.Tensor, action_items: torch.Tensor,
-               target: torch.Tensor) -> dict[str, float]:
-        """Both members regress ``target (B,)`` for every executed item ``action_items
-        (B, m, D)``; one step on the sum of their mean squared errors."""
-        q = self.q.both(state, action_items)  # (2, B, m)
-        losses = ((q - target[None, :, None]) ** 2).mean(dim=(1, 2))  # (2,)
-        clip_and_step(self.optimizer, losses.sum(), list(self.q.parameters()),
-                      self.config.grad_clip)
-        return {
-            "losses/selection": float(losses.detach().sum()),
-            "charts/q_mean": float(q.detach().min(dim=0).values.mean()),
-            "charts/target_mean": float(target.mean()),
-        }
-
-    def polyak(self) -> None:
-        polyak_update(self.q.parameters(), self.q_target.parameters(), self.config.tau)
-
-    def state_dict(self) -> dict:
-        return {"q": self.q.state_dict(), "q_target": self.q_target.state_dict(),
-                "optimizer": self.optimizer.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.q.load_state_dict(state["q"])
-        self.q_target.load_state_dict(state["q_target"])
-        self.optimizer.load_state_dict(state["optimizer"])
 
 
 class SavoAgent:
@@ -216,16 +144,10 @@ class SavoAgent:
         return metrics
 
     def _smoothed(self, proposals: torch.Tensor) -> torch.Tensor:
-        """TD3 target smoothing: ``proposals (B, K, D)`` plus Gaussian noise of std
-        ``target_noise``, clipped to +- ``target_noise_clip`` (both in units of the query
-        range), then clipped to the query box. Drawn from the agent's RNG (checkpointed)."""
-        if self.config.target_noise == 0.0 or self.config.gamma == 0.0:
-            return proposals  # gamma 0: the TD target does not look at s'
-        span = self.query_high - self.query_low  # (D,)
-        noise = torch.from_numpy(self.rng.standard_normal(proposals.shape, dtype=np.float32))
-        clip = self.config.target_noise_clip * span
-        noise = torch.clamp(noise * self.config.target_noise * span, -clip, clip)
-        return torch.clamp(proposals + noise, self.query_low, self.query_high)
+        """TD3 target smoothing of the target actors' ``proposals (B, K, D)``
+        (``flair_rec.agents.twin.target_smoothing``, from the agent's checkpointed RNG)."""
+        return target_smoothing(proposals, self.query_low, self.query_high, self.config,
+                                self.rng)
 
     @torch.no_grad()
     def _surrogate_targets(self, state: torch.Tensor, proposals: torch.Tensor) -> torch.Tensor:

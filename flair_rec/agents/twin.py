@@ -1,0 +1,117 @@
+"""TD3's pieces (Fujimoto et al. 2018, "Addressing Function Approximation Error in
+Actor-Critic Methods"), shared by the agents that use them (``savo``, ``td3``):
+
+* ``TwinSelectionQ``: clipped double Q, two critics scoring ``(state, items)``, their
+  minimum the score every caller sees (acting, TD targets, ``selection.onnx``);
+* ``TwinSelectionLearner``: the twin, its target copy, its optimiser and its TD regression,
+  the ``SelectionLearner`` interface with the target's polyak step left to the agent
+  (TD3 moves the targets on its delayed schedule);
+* ``target_smoothing``: TD3's target policy smoothing, clipped Gaussian noise on the
+  target actors' proposals at ``s'``.
+
+The schedule itself (``policy_delay``) is each agent's: it decides which of its actors
+move on a delayed update.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+from torch import nn
+
+from flair_rec.agents.selection import adam, clip_and_step
+from flair_rec.networks import SelectionQNetwork, initialize
+from flair_rec.spec import AgentConfig, EnvSpec
+from flair_rec.utils import polyak_update
+
+
+class TwinSelectionQ(nn.Module):
+    """TD3's clipped double Q as a selection critic: ``forward(state (B, S), items (B, n, D))
+    -> (B, n)`` is the minimum of its two members' scores (what acting, the TD target and
+    ``selection.onnx`` use)."""
+
+    def __init__(self, first: nn.Module, second: nn.Module) -> None:
+        super().__init__()
+        self.members = nn.ModuleList([first, second])
+
+    def both(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
+        """Each member's scores: ``(2, B, n)``."""
+        return torch.stack([member(state, items) for member in self.members])
+
+    def forward(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
+        first, second = self.members
+        return torch.minimum(first(state, items), second(state, items))
+
+    def score_catalog(self, state: torch.Tensor, representations: torch.Tensor) -> torch.Tensor:
+        """``(B, S)``, ``(N, D)`` -> ``(B, N)`` twin-min scores of a whole catalog."""
+        first, second = self.members
+        return torch.minimum(first.score_catalog(state, representations),
+                             second.score_catalog(state, representations))
+
+
+class TwinSelectionLearner:
+    """The twin selection critic, its target copy, its optimiser and its TD regression: the
+    ``SelectionLearner`` interface, except that the target's polyak step is the agent's
+    (``polyak``, on TD3's delayed schedule)."""
+
+    def __init__(self, spec: EnvSpec, config: AgentConfig) -> None:
+        self.config = config
+        self.q = TwinSelectionQ(SelectionQNetwork(spec, config), SelectionQNetwork(spec, config))
+        initialize(self.q, config.init, config.init_std)
+        self.q_target = copy.deepcopy(self.q).requires_grad_(False)
+        self.optimizer = adam(self.q.parameters(), lr=config.lr)
+
+    @torch.no_grad()
+    def td_target(self, rewards: torch.Tensor, terminated: torch.Tensor,
+                  next_state: torch.Tensor, next_items: torch.Tensor) -> torch.Tensor:
+        """``r + gamma (1 - d) max_n Q_targ(s', items)``, ``Q_targ`` twin-min; ``next_items
+        (B, n, D)`` -> ``(B,)``."""
+        next_q = self.q_target(next_state, next_items).max(dim=1).values  # (B,)
+        return rewards + self.config.gamma * (1.0 - terminated) * next_q
+
+    def update(self, state: torch.Tensor, action_items: torch.Tensor,
+               target: torch.Tensor) -> dict[str, float]:
+        """Both members regress ``target (B,)`` for every executed item ``action_items
+        (B, m, D)``; one step on the sum of their mean squared errors."""
+        q = self.q.both(state, action_items)  # (2, B, m)
+        losses = ((q - target[None, :, None]) ** 2).mean(dim=(1, 2))  # (2,)
+        clip_and_step(self.optimizer, losses.sum(), list(self.q.parameters()),
+                      self.config.grad_clip)
+        return {
+            "losses/selection": float(losses.detach().sum()),
+            "charts/q_mean": float(q.detach().min(dim=0).values.mean()),
+            "charts/target_mean": float(target.mean()),
+        }
+
+    def polyak(self) -> None:
+        polyak_update(self.q.parameters(), self.q_target.parameters(), self.config.tau)
+
+    def state_dict(self) -> dict:
+        return {"q": self.q.state_dict(), "q_target": self.q_target.state_dict(),
+                "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.q.load_state_dict(state["q"])
+        self.q_target.load_state_dict(state["q_target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+
+
+def target_smoothing(proposals: torch.Tensor, low: torch.Tensor, high: torch.Tensor,
+                     config: AgentConfig, rng: np.random.Generator) -> torch.Tensor:
+    """TD3 target smoothing: ``proposals (B, q, D)`` plus Gaussian noise of std
+    ``config.target_noise``, clipped to +- ``config.target_noise_clip`` (both in units of the
+    query range ``high - low``, ``(D,)`` tensors), then clipped to the query box. The noise
+    comes from ``rng`` (the agent's, checkpointed). Unchanged when ``target_noise`` is 0 or
+    ``gamma`` is 0 (the TD target does not look at s'; no draw is made)."""
+    if config.target_noise == 0.0 or config.gamma == 0.0:
+        return proposals
+    span = high - low  # (D,)
+    noise = torch.from_numpy(rng.standard_normal(proposals.shape, dtype=np.float32))
+    clip = config.target_noise_clip * span
+    noise = torch.clamp(noise * config.target_noise * span, -clip, clip)
+    return torch.clamp(proposals + noise, low, high)
+
+
+__all__ = ["TwinSelectionLearner", "TwinSelectionQ", "target_smoothing"]
