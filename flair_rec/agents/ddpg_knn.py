@@ -56,30 +56,43 @@ class DDPGKnnAgent:
 
     name = "ddpg-knn"
     actor_training: type = SelectionAscent
+    selection_learner: type | None = None
+    """The selection critic's learner when not the core's ``SelectionLearner`` (TD3: the twin)."""
+    epsilon_mixing = True
+    """Whether acting ε-mixes over the candidates (DDPG / TD3 have one: the action)."""
     PARTS = ("actor", "actor_target", "actor_optimizer")
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
         self.spec, self.config = spec, config
         self.rng = np.random.default_rng(seed)
         self.query_shape: tuple[int, ...] | None = (1, spec.action_dim)
-        self.neighbours_per_query = config.k
+        self.neighbours_per_query = self.candidates_per_query(config)
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             self.core = RetrievalCore(spec, config, rng=self.rng,
-                                      neighbours_per_query=config.k)
+                                      neighbours_per_query=self.neighbours_per_query)
             self.actor = CascadedActor(spec, config, k=1,
                                        encoder=IdentityListEncoder(spec.action_dim, 0))
             initialize(self.actor, config.init, config.init_std)
             self.training = self.actor_training(spec, config)
+            if self.selection_learner is not None:
+                self.core.selection = self.selection_learner(spec, config)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.actor_optimizer = adam(self.actor.parameters(), lr=config.actor_lr)
         self.updates = 0
+
+    @staticmethod
+    def candidates_per_query(config: AgentConfig) -> int:
+        """Candidates of the one query: its k nearest items (continuous: the query and k-1
+        Gaussian samples around it)."""
+        return config.k
 
     def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
         state = flat_state(obs, self.spec.state_dim)
         with torch.no_grad():
             queries = self.actor(state).numpy()  # (B, 1, D)
-        return self.core.act_from_queries(state, queries, explore=explore, step=step)
+        return self.core.act_from_queries(state, queries, explore=explore, step=step,
+                                          epsilon_mixing=self.epsilon_mixing)
 
     def update(self, batch: Batch) -> dict[str, float]:
         state = flat_state(batch.obs, self.spec.state_dim)

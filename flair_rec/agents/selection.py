@@ -329,10 +329,12 @@ class RetrievalCore:
     # ------------------------------------------------------------------ acting
 
     def act_from_queries(self, state: torch.Tensor, queries: np.ndarray, *, explore: bool,
-                         step: int) -> Decision:
-        """Exploration noise, retrieval, scoring and selection for greedy ``queries``."""
+                         step: int, epsilon_mixing: bool = True) -> Decision:
+        """Exploration noise, retrieval, scoring and selection for greedy ``queries``.
+        ``epsilon_mixing=False``: the query noise is the only exploration (DDPG and TD3,
+        whose one query is the action: there is nothing to mix over)."""
         noise = self.query_noise(step) if explore else 0.0
-        epsilon = self.epsilon(step) if explore else 0.0
+        epsilon = self.epsilon(step) if explore and epsilon_mixing else 0.0
         if noise > 0:
             jitter = self.rng.normal(0.0, 1.0, size=queries.shape) * noise * (self.high - self.low)
             queries = np.clip(queries + jitter, self.low, self.high).astype(np.float32)
