@@ -63,7 +63,7 @@ class TrainConfig:
     """Registered gymnasium id passed to ``flair_rec.envs.make_vector``."""
     agent: str = "flair"
     """Agent name in ``flair_rec.agents.AGENTS`` (flair, dqn-oracle, ddpg-knn, ddpg2-knn,
-    savo)."""
+    savo, ddpg, td3, cem)."""
     steps: int = 640_000
     """Total environment steps (summed over the vector envs) to train for."""
     num_envs: int = 16
@@ -441,7 +441,7 @@ MAX_SEED = 2**32 - 1  # numpy's legacy seeding and gymnasium's take at most 32 b
 _POSITIVE_AGENT_FLOATS = ("lr", "actor_lr", "critic_lr", "init_std")
 _POSITIVE_AGENT_INTS = ("k", "batch_size", "encoder_dim", "tower_dim", "obs_embed_dim",
                         "obs_hidden", "oracle_chunk", "anchor_neighbours", "anchor_rows",
-                        "policy_delay")
+                        "policy_delay", "cem_samples", "cem_elites", "cem_iterations")
 _UNIT_AGENT_FLOATS = ("gamma", "epsilon_start", "epsilon_end")
 
 

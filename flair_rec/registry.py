@@ -18,6 +18,9 @@ AGENT_CLASSES: dict[str, str] = {
     "ddpg-knn": "flair_rec.agents.ddpg_knn:DDPGKnnAgent",
     "ddpg2-knn": "flair_rec.agents.ddpg2_knn:DDPG2KnnAgent",
     "savo": "flair_rec.agents.savo:SavoAgent",
+    "ddpg": "flair_rec.agents.ddpg:DDPGAgent",
+    "td3": "flair_rec.agents.td3:TD3Agent",
+    "cem": "flair_rec.agents.cem:CEMAgent",
 }
 AGENT_NAMES: tuple[str, ...] = tuple(AGENT_CLASSES)
 

@@ -302,16 +302,26 @@ class AgentConfig:
     """Offline ``bc``: TD3+BC's alpha; larger trusts the critics more, smaller stays nearer
     the logged items (2.5: the paper's value)."""
     policy_delay: int = 2
-    """SAVO (TD3): the actors and every target network are updated once per
+    """SAVO and TD3: the actors and every target network are updated once per
     ``policy_delay`` updates of the critics (TD3's delayed policy updates; 1 = every
     update)."""
     target_noise: float = 0.1
-    """SAVO (TD3 target smoothing): std of the Gaussian noise added to the target actors'
-    proposals at s' before their candidates are retrieved for the TD target, in units of
-    the query range (0.1 = TD3's 0.2 on a [-1, 1] action box; 0 = no smoothing)."""
+    """SAVO and TD3 (target policy smoothing): std of the Gaussian noise added to the target
+    actors' proposals at s' before the TD target scores them (SAVO: before their candidates
+    are retrieved), in units of the query range (0.1 = TD3's 0.2 on a [-1, 1] action box;
+    0 = no smoothing)."""
     target_noise_clip: float = 0.25
-    """SAVO: the target smoothing noise is clipped to +- this, in units of the query range
-    (0.25 = TD3's 0.5 on a [-1, 1] action box)."""
+    """SAVO and TD3: the target smoothing noise is clipped to +- this, in units of the query
+    range (0.25 = TD3's 0.5 on a [-1, 1] action box)."""
+    cem_samples: int = 64
+    """CEM: actions sampled from the search Gaussian at each iteration (QT-Opt: 64); in
+    discrete envs each sample is mapped to its nearest item."""
+    cem_elites: int = 6
+    """CEM: the best samples by Q (of ``cem_samples``) that the Gaussian's mean and std are
+    refitted to after each iteration (QT-Opt: 6 of 64)."""
+    cem_iterations: int = 2
+    """CEM: sample-score-refit rounds of one search; the best action scored in any round is
+    the one acted on (QT-Opt: 2)."""
 
     def __post_init__(self) -> None:
         checks = [
@@ -346,10 +356,16 @@ class AgentConfig:
             ("policy_delay", self.policy_delay >= 1, self.policy_delay),
             ("target_noise", self.target_noise >= 0.0, self.target_noise),
             ("target_noise_clip", self.target_noise_clip >= 0.0, self.target_noise_clip),
+            ("cem_samples", self.cem_samples >= 1, self.cem_samples),
+            ("cem_elites", self.cem_elites >= 1, self.cem_elites),
+            ("cem_iterations", self.cem_iterations >= 1, self.cem_iterations),
         ]
         for name, ok, value in checks:
             if not ok:
                 raise ConfigError(f"agent.{name}: invalid value {value!r}")
+        if self.cem_elites > self.cem_samples:
+            raise ConfigError(f"agent.cem_elites: invalid value {self.cem_elites!r} (more "
+                              f"elites than agent.cem_samples = {self.cem_samples})")
         for name in ("selection_hidden", "actor_hidden", "critic_hidden", "tower_state_hidden"):
             value = getattr(self, name)
             value = tuple(int(v) for v in value)

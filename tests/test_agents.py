@@ -32,8 +32,36 @@ def _spec(kind: str) -> EnvSpec:
                    slate_size=3 if kind == "slate" else 1)
 
 
-CASES = [(name, kind) for name in AGENTS for kind in ("m1", "slate", "continuous", "grid")
-         if not (name == "dqn-oracle" and kind == "continuous")]
+KINDS = ("m1", "slate", "continuous", "grid")
+DISCRETE = ("m1", "slate", "grid")
+# The env kinds each agent takes; on the others making it is a ConfigError naming the agent
+# ("agent NAME: needs a ..."). Every registered agent is listed (checked below).
+SUPPORTED = {
+    "flair": KINDS, "dqn-oracle": DISCRETE, "ddpg-knn": KINDS, "ddpg2-knn": KINDS,
+    "savo": KINDS, "ddpg": ("continuous",), "td3": ("continuous",), "cem": KINDS,
+}
+NO_ACTOR = {"dqn-oracle", "cem"}  # no retrieval actor: retrieval_module raises UsageError
+NO_EPSILON = {"ddpg", "td3"}  # one candidate, the action: Gaussian action noise only
+
+
+def _uses_query_noise(name: str, kind: str) -> bool:
+    """Whether exploring adds Gaussian noise to queries / actions (Decision.query_noise)."""
+    return name != "dqn-oracle" and not (name == "cem" and kind != "continuous")
+
+
+CASES = [(name, kind) for name in AGENTS for kind in SUPPORTED.get(name, KINDS)]
+UNSUPPORTED = [(name, kind) for name in AGENTS for kind in KINDS
+               if kind not in SUPPORTED.get(name, KINDS)]
+
+
+def test_every_agent_declares_the_env_kinds_it_takes():
+    assert set(SUPPORTED) == set(AGENTS)
+
+
+@pytest.mark.parametrize("name,kind", UNSUPPORTED)
+def test_unsupported_env_kinds_are_config_errors(name, kind):
+    with pytest.raises(ConfigError, match=f"^agent {name}: needs a"):
+        _agent(name, kind)
 
 
 def _agent(name, kind, **changes):
@@ -74,8 +102,8 @@ def test_act_shapes(name, kind):
             assert d.queries is None
         else:
             assert d.queries.shape == (5, *agent.query_shape)
-        assert (d.epsilon > 0) == explore
-        assert (d.query_noise > 0) == (explore and name != "dqn-oracle")
+        assert (d.epsilon > 0) == (explore and name not in NO_EPSILON)
+        assert (d.query_noise > 0) == (explore and _uses_query_noise(name, kind))
 
 
 @pytest.mark.parametrize("name,kind", CASES)
@@ -85,7 +113,7 @@ def test_update_metrics_and_targets_move_by_polyak(name, kind):
     selection = agent.selection if name == "dqn-oracle" else agent.core.selection
     target_before = [p.detach().clone() for p in selection.q_target.parameters()]
     online_before = [p.detach().clone() for p in selection.q.parameters()]
-    actor_target_before = (None if name == "dqn-oracle"
+    actor_target_before = (None if name in NO_ACTOR
                            else [p.detach().clone() for p in agent.actor_target.parameters()])
     metrics = agent.update(batch)
     assert "losses/selection" in metrics and "charts/q_mean" in metrics
@@ -93,7 +121,7 @@ def test_update_metrics_and_targets_move_by_polyak(name, kind):
     if name == "flair":
         assert {f"losses/critic_{i}" for i in range(4)} <= set(metrics)
         assert {f"losses/actor_{i}" for i in range(4)} <= set(metrics)
-    elif name != "dqn-oracle":
+    elif name not in NO_ACTOR:
         assert "losses/actor_0" in metrics
     # online selection moved; its target moved exactly by polyak towards the new online
     assert any(_changed(online_before, selection.q.parameters()))
@@ -226,7 +254,7 @@ def test_retrieval_and_selection_modules_match_act(name, kind):
     state = torch.from_numpy(obs.reshape(6, -1))
     greedy = agent.act(obs, explore=False)
     selection = agent.selection_module()
-    if name == "dqn-oracle":
+    if name in NO_ACTOR:
         with pytest.raises(UsageError, match="no retrieval actor"):
             agent.retrieval_module()
     else:
@@ -238,8 +266,12 @@ def test_retrieval_and_selection_modules_match_act(name, kind):
         assert first.shape == (6, *agent.query_shape)
     if spec.discrete:
         items = torch.from_numpy(spec.representations[greedy.candidate_ids])
-    else:
-        items = torch.from_numpy(greedy.queries) if name == "flair" else None
+    elif name in ("flair", "savo", "ddpg", "td3"):  # the queries are the candidates
+        items = torch.from_numpy(greedy.queries)
+    elif name == "cem":  # the best action found
+        items = torch.from_numpy(greedy.actions[:, None])
+    else:  # k-NN baselines: the query and Gaussian samples around it
+        items = None
     if items is not None:
         with torch.no_grad():
             scores = selection(state, items)
