@@ -22,6 +22,9 @@ AGENT_CLASSES: dict[str, str] = {
     "joint": "flair_rec.agents.joint:JointAgent",
     "flair-no-cascade": "flair_rec.agents.flair_no_cascade:FlairNoCascadeAgent",
     "flair-diversity": "flair_rec.agents.flair_diversity:FlairDiversityAgent",
+    "ddpg": "flair_rec.agents.ddpg:DDPGAgent",
+    "td3": "flair_rec.agents.td3:TD3Agent",
+    "cem": "flair_rec.agents.cem:CEMAgent",
 }
 AGENT_NAMES: tuple[str, ...] = tuple(AGENT_CLASSES)
 
