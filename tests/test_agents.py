@@ -39,6 +39,7 @@ DISCRETE = ("m1", "slate", "grid")
 SUPPORTED = {
     "flair": KINDS, "dqn-oracle": DISCRETE, "ddpg-knn": KINDS, "ddpg2-knn": KINDS,
     "savo": KINDS, "ddpg": ("continuous",), "td3": ("continuous",), "cem": KINDS,
+    "sac-knn": KINDS, "joint": KINDS, "flair-no-cascade": KINDS, "flair-diversity": KINDS,
 }
 NO_ACTOR = {"dqn-oracle", "cem"}  # no retrieval actor: retrieval_module raises UsageError
 NO_EPSILON = {"ddpg", "td3"}  # one candidate, the action: Gaussian action noise only
