@@ -23,6 +23,14 @@ field, or keyword argument of the env) or a value of the wrong type is a
 one-line ``ConfigError`` naming the key and the value and suggesting the nearest
 known key; then :func:`validate_config` checks the ranges (e.g. ``seed >= 0``,
 finite learning rates > 0, ``buffer_size >= agent.batch_size``).
+
+An [agent] option the user sets (``--set agent.x=V``, a ``--config`` file) must apply to
+the run's agent (``flair_rec.spec.AGENT_OPTIONS``; :func:`check_agent_option`): else a
+one-line ConfigError "--set agent.cem_samples=8: agent flair has no option cem_samples
+(it applies to: cem); see flair-rec agents show flair". The env presets set options for
+every agent of an env (recsim.toml: FLAIR's critic_target) and are not checked; a config
+file's value equal to its preset's is a record of the preset (a run's ``config.toml``),
+not checked either. The agents ignore options that are not theirs.
 :func:`check_table` does the same for the tables of pipeline and experiment
 configs.
 """
@@ -47,7 +55,7 @@ except ImportError:  # pragma: no cover - Python 3.10
 
 from flair_rec.errors import ConfigError
 from flair_rec.registry import check_agent_name
-from flair_rec.spec import AgentConfig
+from flair_rec.spec import AgentConfig, option_agents
 
 ENV_PRESETS = ("recsim", "recsim-5k", "mine-world", "mine-world-small", "reacher", "reacher-d5")
 
@@ -203,8 +211,9 @@ def parse_set(item: str) -> tuple[str, Any]:
     return key, value
 
 
-def _agent_fields(agent: str) -> dict[str, Any]:
-    """AgentConfig field defaults (name -> default)."""
+def _agent_fields() -> dict[str, Any]:
+    """AgentConfig field defaults (name -> default), of every agent: which of them apply
+    to an agent is :func:`check_agent_option`'s question."""
     out = {}
     for f in dataclasses.fields(AgentConfig):
         if f.default is not dataclasses.MISSING:
@@ -214,6 +223,15 @@ def _agent_fields(agent: str) -> dict[str, Any]:
         else:
             out[f.name] = None
     return out
+
+
+def check_agent_option(where: str, key: str, agent: str) -> None:
+    """ConfigError when the AgentConfig field ``key`` (a known one) is no option of ``agent``:
+    "WHERE: agent flair has no option cem_samples (it applies to: cem); see ..."."""
+    agents = option_agents(key)
+    if agents is not None and agent not in agents:
+        raise ConfigError(f"{where}: agent {agent} has no option {key} (it applies to: "
+                          f"{', '.join(agents)}); see flair-rec agents show {agent}")
 
 
 def _show(value: Any) -> str:
@@ -382,10 +400,20 @@ def resolve_config(env: str | None = None, *, agent: str | None = None,
         if key in ("env", "run.env") and isinstance(value, str):
             env = value
     merged: dict[str, dict[str, Any]] = {"run": {}, "env": {}, "agent": {}}
-    agent_fields = _agent_fields(agent or "flair")
+    agent_fields = _agent_fields()
     _apply_layer(merged, load_preset(env), f"preset {env}", agent_fields, strict=True)
+    preset_agent = dict(merged["agent"])
+    user_set: dict[str, str] = {}  # agent option -> where the user set it (checked below)
     if file_layer:
         _apply_layer(merged, file_layer, str(config_file), agent_fields, strict=True)
+        file_agent = file_layer.get("agent", {})
+        for key, value in file_agent.items() if isinstance(file_agent, dict) else ():
+            # a value the preset sets too is a record of it (a run's saved config.toml)
+            if key not in preset_agent or merged["agent"][key] != preset_agent[key]:
+                user_set[key] = f"{config_file}: agent.{key} = {_show(value)}"
+    for item, (key, _value) in zip(sets or [], set_pairs, strict=True):
+        if key.startswith("agent."):
+            user_set[key.partition(".")[2]] = f"--set {item.strip()}"
     for key, value in set_pairs:
         table, _, name = key.partition(".")
         if not name:
@@ -400,6 +428,9 @@ def resolve_config(env: str | None = None, *, agent: str | None = None,
     merged["run"]["env"] = env
     if agent is not None:
         merged["run"]["agent"] = agent
+    chosen = check_agent_name(merged["run"].get("agent", TrainConfig.agent))
+    for key, where in user_set.items():
+        check_agent_option(where, key, chosen)
     config = TrainConfig(**merged["run"], env_kwargs=merged["env"],
                          agent_config=merged["agent"])
     validate_config(config)
@@ -468,7 +499,7 @@ def _validate_agent(config: TrainConfig) -> None:
         if key.endswith("_hidden") and isinstance(value, list | tuple) and not all(
                 isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value):
             raise ConfigError(f"{where}: must be a list of layer sizes >= 1")
-    batch_size = agent.get("batch_size", _agent_fields(config.agent).get("batch_size"))
+    batch_size = agent.get("batch_size", _agent_fields().get("batch_size"))
     if isinstance(batch_size, int) and config.buffer_size < batch_size:
         raise ConfigError(f"buffer_size = {config.buffer_size}: smaller than agent.batch_size = "
                           f"{batch_size}, so no update could ever run")

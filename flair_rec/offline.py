@@ -45,12 +45,11 @@ from flair_rec.errors import ConfigError, LogError
 from flair_rec.evaluation.streaming import RowProblem, _list_matrix
 from flair_rec.logs import EpisodeLog, open_decisions
 from flair_rec.replay import ReplayBuffer
-from flair_rec.spec import AgentConfig, EnvSpec
+from flair_rec.spec import OFFLINE_AGENTS, AgentConfig, EnvSpec
 from flair_rec.threads import configure_threads
 from flair_rec.training import Trainer, build_agent_config, recorded_catalog_config
 from flair_rec.utils import atomic_write_json
 
-OFFLINE_AGENTS = ("flair",)
 OFFLINE_FILE = "offline.json"
 COLUMNS = ("run_id", "episode_id", "step", "timestamp", "state", "slate_ids", "slate_keys",
            "reward", "terminated", "truncated", "session_id")

@@ -426,6 +426,99 @@ LINKS = ("identity", "logistic")
 OFFLINE_SAFEGUARDS = ("cql", "bc", "cql+bc", "none")
 
 
+# ----------------------------------------------------------------------------- options
+
+# Which agents each agent-specific AgentConfig field applies to: the agents that read it.
+# A field not listed is shared (every agent reads it). The one source of truth for the
+# check of what a user sets (``--set agent.x``, a ``--config`` file's [agent] table:
+# flair_rec.config), for ``flair-rec agents show`` and for the grids' filtering of
+# grid-wide sets (flair_rec.pipelines.experiment). tests/test_agent_options.py records the
+# fields every agent reads while it is built, acts and updates, and keeps this table true.
+_FLAIRS = ("flair", "flair-no-cascade", "flair-diversity")
+_KNN = ("ddpg-knn", "ddpg2-knn", "sac-knn")
+_RETRIEVAL = (*_FLAIRS, *_KNN, "savo", "joint", "cem")  # retrieve k candidates, ε-mix them
+_CATALOG = (*_RETRIEVAL, "dqn-oracle")  # every agent but the continuous-only ddpg and td3
+_ACTORS = (*_FLAIRS, *_KNN, "savo", "joint", "ddpg", "td3")  # a trained actor
+_CRITICS = (*_FLAIRS, "ddpg2-knn", "sac-knn", "savo", "joint")  # a retrieval critic
+_QUERY_NOISE = (*_FLAIRS, "ddpg-knn", "ddpg2-knn", "savo", "joint", "cem", "ddpg", "td3")
+OFFLINE_AGENTS: tuple[str, ...] = ("flair",)
+"""Agents ``flair-rec train --logs`` trains (flair_rec.offline)."""
+OFFLINE_OPTIONS: tuple[str, ...] = ("offline_safeguard", "cql_alpha", "cql_samples", "bc_alpha")
+"""Options read only when training from a decision log (``flair-rec train --logs``)."""
+
+AGENT_OPTIONS: dict[str, tuple[str, ...]] = {
+    "k": _CATALOG,
+    "actor_lr": _ACTORS,
+    "critic_lr": _CRITICS,
+    "actor_hidden": _ACTORS,
+    "critic_hidden": _CRITICS,
+    "critic_form": _CRITICS,
+    "critic_target": (*_FLAIRS, "joint"),
+    "list_encoder": (*_FLAIRS, "savo"),
+    "encoder_dim": (*_FLAIRS, "savo"),
+    "cascade_init": _FLAIRS,
+    "query_noise_start": _QUERY_NOISE,
+    "query_noise_end": _QUERY_NOISE,
+    "query_noise_decay": _QUERY_NOISE,
+    "epsilon_start": _CATALOG,
+    "epsilon_end": _CATALOG,
+    "epsilon_decay": _CATALOG,
+    "exploration_pool": _RETRIEVAL,
+    "index_kind": _RETRIEVAL,
+    "obs_embed_dim": _CATALOG,
+    "obs_hidden": _CATALOG,
+    "oracle_chunk": ("dqn-oracle",),
+    "selection_anchor": _FLAIRS,
+    "selection_ascent": _FLAIRS,
+    "anchor_neighbours": _FLAIRS,
+    "anchor_rows": _FLAIRS,
+    **dict.fromkeys(OFFLINE_OPTIONS, OFFLINE_AGENTS),
+    "policy_delay": ("savo", "td3"),
+    "target_noise": ("savo", "td3"),
+    "target_noise_clip": ("savo", "td3"),
+    "diversity_weight": ("flair-diversity",),
+    "sac_alpha_init": ("sac-knn",),
+    "sac_target_entropy": ("sac-knn",),
+    "cem_samples": ("cem",),
+    "cem_elites": ("cem",),
+    "cem_iterations": ("cem",),
+}
+
+
+def option_agents(name: str) -> tuple[str, ...] | None:
+    """The agents the AgentConfig field ``name`` applies to; None: shared by every agent."""
+    return AGENT_OPTIONS.get(name)
+
+
+def option_applies(name: str, agent: str) -> bool:
+    """Whether the AgentConfig field ``name`` is an option of ``agent``."""
+    agents = AGENT_OPTIONS.get(name)
+    return agents is None or agent in agents
+
+
+def agent_options(agent: str) -> tuple[str, ...]:
+    """The AgentConfig fields that apply to ``agent`` (shared and its own), in field order."""
+    return tuple(f.name for f in dataclasses.fields(AgentConfig) if option_applies(f.name, agent))
+
+
+def field_docs(cls: type = AgentConfig) -> dict[str, str]:
+    """``{field: docstring}`` of a dataclass whose fields are documented by a string literal
+    after each (AgentConfig), read from the source with ``ast`` (no import of the agents)."""
+    import ast
+    import inspect
+    import textwrap
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    out: dict[str, str] = {}
+    for node, after in zip(body, body[1:], strict=False):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                and isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)):
+            out[node.target.id] = inspect.cleandoc(after.value.value)
+    return out
+
+
 @runtime_checkable
 class Agent(Protocol):
     """What the training loop, export and rollouts use of an agent."""
@@ -460,4 +553,6 @@ class Agent(Protocol):
         ...
 
 
-__all__ = ["Agent", "AgentConfig", "Decision", "EnvSpec", "INITS", "LIST_ENCODERS"]
+__all__ = ["AGENT_OPTIONS", "OFFLINE_AGENTS", "OFFLINE_OPTIONS", "Agent", "AgentConfig",
+           "Decision", "EnvSpec", "INITS", "LIST_ENCODERS", "agent_options", "field_docs",
+           "option_agents", "option_applies"]

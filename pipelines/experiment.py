@@ -10,8 +10,8 @@ seeds, plus ``--set`` overrides for every run, per env and per agent::
     steps = 640000            # full Table 1 budget; `--budget 0.05` runs 5% of it
     seeds = 3
 
-    [set]                     # every run
-    eval_every = 16000
+    [set]                     # every run (an "agent.x" option only in runs of the
+    eval_every = 16000        # agents it applies to: grid_sets_for)
 
     [env.recsim.set]          # runs of one env
     [agent.dqn-oracle]        # runs of one agent
@@ -50,6 +50,7 @@ from flair_rec.config import (
 from flair_rec.errors import ConfigError, FlairError
 from flair_rec.pipelines.commands import CommandResult, run_flair_rec, set_args
 from flair_rec.registry import AGENT_NAMES
+from flair_rec.spec import option_applies
 from flair_rec.utils import atomic_write_json
 
 EXECUTORS = ("local", "ray")
@@ -248,8 +249,8 @@ def expand_grid(
             if "envs" in variant_table and env not in variant_table["envs"]:
                 continue
             sets = {
-                **config.get("set", {}),
-                **env_table.get("set", {}),
+                **grid_sets_for(agent, config.get("set", {})),
+                **grid_sets_for(agent, env_table.get("set", {})),
                 **agent_table.get("set", {}),
                 **variant_table.get("set", {}),
             }
@@ -266,6 +267,21 @@ def expand_grid(
                     )
                 )
     return runs
+
+
+def grid_sets_for(agent: str, sets: dict[str, Any]) -> dict[str, Any]:
+    """The grid-wide ``sets`` (``[set]``, ``[env.<env>.set]``: every agent's runs) a run of
+    ``agent`` gets: an ``"agent.x"`` option that applies to other agents only
+    (``flair_rec.spec.AGENT_OPTIONS``) is left out, as the env presets set options of some
+    agents for all. ``[agent.<name>.set]`` and ``[variant.<name>.set]`` are one agent's and
+    pass whole: there such an option is an error of ``flair-rec train``."""
+    out = {}
+    for key, value in sets.items():
+        table, _, name = str(key).partition(".")
+        if table == "agent" and name and not option_applies(name, agent):
+            continue
+        out[key] = value
+    return out
 
 
 def run_state(folder: Path) -> str:

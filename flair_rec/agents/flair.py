@@ -108,7 +108,9 @@ class FlairAgent:
             conservative = self._conservative_items(state)
         metrics = self.core.selection.update(state, logged_items, target,
                                              conservative_items=conservative,
-                                             conservative_weight=self.config.cql_alpha)
+                                             conservative_weight=(self.config.cql_alpha
+                                                                  if conservative is not None
+                                                                  else 0.0))
 
         queries = batch.queries  # (B, k, D)
         critic_targets = self._critic_targets(state, queries, target)  # (B, k)

@@ -193,7 +193,8 @@ class SacKnnAgent(DDPGKnnAgent):
         self.query_shape: tuple[int, ...] | None = (1, spec.action_dim)
         self.neighbours_per_query = config.k
         # exploration is the policy's own sampling: the core adds no Gaussian query noise
-        quiet = config.replace(query_noise_start=0.0, query_noise_end=0.0)
+        # (the query_noise_* options do not apply to sac-knn: all three are overridden)
+        quiet = config.replace(query_noise_start=0.0, query_noise_end=0.0, query_noise_decay=0)
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             self.core = RetrievalCore(spec, quiet, rng=self.rng, neighbours_per_query=config.k)

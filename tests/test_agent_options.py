@@ -1,0 +1,244 @@
+"""Which AgentConfig options apply to which agent (``flair_rec.spec.AGENT_OPTIONS``): the
+table is checked against what every agent really reads, and what a user sets is checked
+against the table (``--set agent.x``, a ``--config`` file, experiment grids)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from flair_rec.errors import ConfigError
+from flair_rec.registry import AGENT_NAMES
+from flair_rec.spec import (
+    AGENT_OPTIONS,
+    OFFLINE_AGENTS,
+    OFFLINE_OPTIONS,
+    AgentConfig,
+    agent_options,
+    field_docs,
+)
+
+FIELDS = tuple(f.name for f in dataclasses.fields(AgentConfig))
+# Read by the training loop for every agent (the batch it samples), not by the agents.
+TRAINER_READS = {"batch_size"}
+
+
+def test_the_table_names_fields_and_registered_agents():
+    assert set(AGENT_OPTIONS) <= set(FIELDS)
+    for name, agents in AGENT_OPTIONS.items():
+        assert agents and set(agents) <= set(AGENT_NAMES), name
+        assert len(set(agents)) == len(agents), name
+        assert set(agents) != set(AGENT_NAMES), f"{name} applies to every agent: leave it out"
+    assert set(OFFLINE_OPTIONS) <= set(AGENT_OPTIONS)
+    assert set(field_docs()) == set(FIELDS)  # every field has its docstring
+
+
+# ----------------------------------------------------------------------------- recording
+
+_READ: set[str] = set()
+_QUIET = [0]
+
+
+class RecordingConfig(AgentConfig):
+    """An AgentConfig that records the fields read on it (``dataclasses.replace`` keeps the
+    subclass). Its own validation and copies do not count; on a copy made by ``replace``
+    the fields the copy overrides are not the user's, and reading them does not count."""
+
+    def __post_init__(self) -> None:
+        _QUIET[0] += 1
+        try:
+            super().__post_init__()
+        finally:
+            _QUIET[0] -= 1
+
+    def __getattribute__(self, name: str):
+        if name in FIELDS and not _QUIET[0] and name not in object.__getattribute__(
+                self, "__dict__").get("_overridden", ()):
+            _READ.add(name)
+        return object.__getattribute__(self, name)
+
+    def replace(self, **changes):
+        _QUIET[0] += 1
+        try:
+            new = dataclasses.replace(self, **changes)
+        finally:
+            _QUIET[0] -= 1
+        overridden = frozenset(changes) | self.__dict__.get("_overridden", frozenset())
+        object.__setattr__(new, "_overridden", overridden)
+        return new
+
+
+# Non-default settings that open branches the defaults do not take: the two-tower forms
+# read tower_*; FLAIR's offline update (agent.update(batch, offline=True), what
+# flair_rec.offline's trainer calls) reads the offline options.
+VARIANTS = ({}, {"selection_form": "two-tower", "critic_form": "two-tower", "tower_skip": True,
+                 "tower_state_hidden": (8,)})
+
+
+def _reads(name: str) -> set[str]:
+    """Every AgentConfig field ``name`` reads on the env kinds it supports."""
+    from test_agents import SMALL, SUPPORTED, _batch, _spec
+
+    from flair_rec.agents import make_agent
+
+    reads: set[str] = set()
+    for kind in SUPPORTED[name]:
+        for variant in VARIANTS:
+            spec = _spec(kind)
+            _READ.clear()
+            agent = make_agent(name, spec=spec, config=RecordingConfig(**SMALL, **variant),
+                               seed=3)
+            obs = np.random.default_rng(1).random((5, *spec.obs_shape), dtype=np.float32)
+            agent.act(obs, explore=True, step=10)
+            agent.act(obs, explore=False, step=10)
+            batch = _batch(agent, spec)
+            agent.update(batch)
+            if name in OFFLINE_AGENTS and spec.discrete:
+                agent.update(batch, offline=True)
+            reads |= _READ
+    return reads
+
+
+@pytest.fixture(scope="module")
+def reads() -> dict[str, set[str]]:
+    pytest.importorskip("torch")
+    return {name: _reads(name) for name in AGENT_NAMES}
+
+
+def test_offline_agents_take_the_offline_safeguard_of_their_config(reads):
+    # the offline update reads the safeguard; with "cql+bc" it reads every offline option
+    for name in OFFLINE_AGENTS:
+        assert "offline_safeguard" in reads[name]
+    from test_agents import SMALL, _batch, _spec
+
+    from flair_rec.agents import make_agent
+
+    spec = _spec("m1")
+    agent = make_agent("flair", spec=spec, seed=3,
+                       config=RecordingConfig(**SMALL, offline_safeguard="cql+bc"))
+    batch = _batch(agent, spec)
+    _READ.clear()
+    agent.update(batch, offline=True)
+    assert set(OFFLINE_OPTIONS) <= _READ
+
+
+@pytest.mark.parametrize("name", AGENT_NAMES)
+def test_every_option_an_agent_reads_is_declared_for_it(reads, name):
+    undeclared = sorted(reads[name] - set(agent_options(name)))
+    assert undeclared == [], f"{name} reads {undeclared}: add it to AGENT_OPTIONS"
+
+
+@pytest.mark.parametrize("name", AGENT_NAMES)
+def test_every_option_declared_for_an_agent_is_read_by_it(reads, name):
+    offline = {"cql_alpha", "cql_samples", "bc_alpha"}  # read under their safeguard only
+    extra = offline if name in OFFLINE_AGENTS else set()
+    unread = sorted(set(agent_options(name)) - reads[name] - TRAINER_READS - extra)
+    assert unread == [], f"{name} never reads {unread}: remove it from AGENT_OPTIONS"
+
+
+def test_shared_options_are_read_by_every_agent(reads):
+    shared = set(FIELDS) - set(AGENT_OPTIONS)
+    for name in AGENT_NAMES:
+        assert shared - TRAINER_READS <= reads[name], name
+
+
+def test_the_trainer_reads_batch_size():
+    from pathlib import Path
+
+    source = (Path(__file__).resolve().parents[1] / "flair_rec" / "training" / "loop.py")
+    assert "self.agent_config.batch_size" in source.read_text()
+
+
+# ----------------------------------------------------------------------------- config checks
+
+def test_an_option_of_another_agent_is_a_config_error():
+    from flair_rec.config import resolve_config
+
+    with pytest.raises(ConfigError) as info:
+        resolve_config("recsim", agent="flair", sets=["agent.cem_samples=8"])
+    assert str(info.value) == ("--set agent.cem_samples=8: agent flair has no option "
+                               "cem_samples (it applies to: cem); see flair-rec agents show "
+                               "flair")
+    assert resolve_config("recsim", agent="cem", sets=["agent.cem_samples=8"]).agent_config[
+        "cem_samples"] == 8
+    # the agent may come from --set agent=... too
+    with pytest.raises(ConfigError, match="agent ddpg has no option k "):
+        resolve_config("reacher", sets=["agent=ddpg", "agent.k=2"])
+
+
+def test_a_config_file_is_checked_against_the_agent(tmp_path):
+    from flair_rec.config import resolve_config
+
+    path = tmp_path / "c.toml"
+    path.write_text('[run]\nagent = "ddpg-knn"\n[agent]\ncritic_target = "td"\n')
+    with pytest.raises(ConfigError) as info:
+        resolve_config("recsim", config_file=path)
+    assert str(info.value).startswith(f"{path}: agent.critic_target = 'td': agent ddpg-knn "
+                                      f"has no option critic_target (it applies to: flair, ")
+    # a value the env's preset sets is a record of it (a run's config.toml), not an error
+    path.write_text('[run]\nagent = "ddpg-knn"\n[agent]\ncritic_target = "selection"\n')
+    assert resolve_config("recsim", config_file=path).agent == "ddpg-knn"
+
+
+def test_presets_set_options_of_some_agents_only():
+    from flair_rec.config import load_preset, resolve_config
+
+    preset = load_preset("recsim")["agent"]
+    assert {"critic_target", "selection_anchor"} <= set(preset)
+    config = resolve_config("recsim", agent="ddpg-knn")
+    assert config.agent_config["critic_target"] == preset["critic_target"]
+    from flair_rec.training import build_agent_config
+
+    assert build_agent_config(AgentConfig, config).critic_target == preset["critic_target"]
+
+
+def test_a_saved_run_config_resolves_again(tmp_path):
+    from flair_rec.config import config_from_dict, dumps_toml, resolve_config
+
+    config = resolve_config("recsim", agent="ddpg-knn", sets=["agent.k=3"])
+    path = tmp_path / "config.toml"
+    path.write_text(dumps_toml(config.to_dict()))
+    again = resolve_config(config_file=path)
+    assert again == config
+    assert config_from_dict(config.to_dict(), "config.toml") == config
+
+
+GRID = """
+[experiment]
+name = "t"
+envs = ["recsim"]
+agents = ["flair", "ddpg-knn"]
+steps = 100
+seeds = 1
+
+[set]
+"agent.critic_target" = "td"
+"agent.k" = 3
+
+[variant.flair-shared]
+agent = "flair"
+set = { "agent.cascade_init" = "shared" }
+"""
+
+
+def test_grid_wide_sets_pass_each_run_only_its_agents_options(tmp_path):
+    from flair_rec.pipelines.experiment import expand_grid, load_experiment_config
+
+    path = tmp_path / "grid.toml"
+    path.write_text(GRID)
+    config = load_experiment_config(path)
+    runs = {run.label: dict(run.sets) for run in expand_grid(config)}
+    assert runs["flair"] == {"agent.critic_target": "td", "agent.k": 3}
+    assert runs["ddpg-knn"] == {"agent.k": 3}
+    assert runs["flair-shared"]["agent.cascade_init"] == "shared"
+    # an agent's or a variant's own sets are that agent's: checked, not filtered
+    path.write_text(GRID.replace('agent = "flair"', 'agent = "ddpg-knn"'))
+    with pytest.raises(ConfigError, match="run recsim/flair-shared/seed-0: --set "
+                       'agent.cascade_init="shared": agent ddpg-knn has no option'):
+        load_experiment_config(path)
+    # a typo in a grid-wide set is still an unknown key
+    path.write_text(GRID.replace('"agent.k" = 3', '"agent.kk" = 3'))
+    with pytest.raises(ConfigError, match="unknown agent key 'kk'"):
+        load_experiment_config(path)
