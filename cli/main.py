@@ -55,6 +55,7 @@ COMMAND_MODULES = [
     "evaluate",
     "logs",
     "envs",
+    "agents",
 ]
 
 def _version(value: bool) -> None:

@@ -242,3 +242,80 @@ def test_grid_wide_sets_pass_each_run_only_its_agents_options(tmp_path):
     path.write_text(GRID.replace('"agent.k" = 3', '"agent.kk" = 3'))
     with pytest.raises(ConfigError, match="unknown agent key 'kk'"):
         load_experiment_config(path)
+
+
+# ----------------------------------------------------------------------------- the CLI
+
+def _cli(*args: str):
+    import os
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "flair_rec.cli.main", *map(str, args)],
+                          capture_output=True, text=True, timeout=180,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+def test_cli_option_of_another_agent_is_one_error_line(tmp_path):
+    from test_hostile import one_error_line
+
+    done = _cli("train", "--agent", "flair", "--steps", "10", "--out", tmp_path / "run",
+                "--set", "agent.cem_samples=8")
+    assert done.returncode == 2
+    assert one_error_line(done) == ("error: --set agent.cem_samples=8: agent flair has no "
+                                    "option cem_samples (it applies to: cem); see flair-rec "
+                                    "agents show flair")
+    config = tmp_path / "c.toml"
+    config.write_text("[agent]\npolicy_delay = 3\n")
+    done = _cli("train", "--agent", "ddpg-knn", "--config", config, "--out", tmp_path / "run")
+    assert done.returncode == 2
+    one_error_line(done, f"{config}: agent.policy_delay = 3: agent ddpg-knn has no option "
+                   "policy_delay (it applies to: savo, td3)")
+    assert not (tmp_path / "run").exists()
+
+
+def test_agents_list_and_show(capsys):
+    from test_cli import _run_main
+
+    from flair_rec.registry import AGENT_NAMES
+
+    code, out, _ = _run_main(capsys, "agents", "list")
+    assert code == 0
+    lines = out.splitlines()
+    assert [line.split()[0] for line in lines] == list(AGENT_NAMES)
+    assert lines[0].split(None, 1)[1] == ("Cascaded actor-critic retrieval of k queries + "
+                                          "selection Q-network.")
+    code, out, _ = _run_main(capsys, "agents", "show", "cem")
+    assert code == 0
+    assert out.splitlines()[0].startswith("cem: A TD-trained critic")
+    names = [line.split()[0] for line in out.splitlines() if line.startswith("  ")]
+    assert set(names) == set(agent_options("cem"))
+    assert "  cem_samples" in out and "selection_anchor" not in out
+    row = next(line for line in out.splitlines() if line.startswith("  cem_samples"))
+    assert row.split()[:3] == ["cem_samples", "=", "64"]
+    assert "CEM: actions sampled from the search Gaussian at each iteration" in row
+    code, out, _ = _run_main(capsys, "agents", "show", "flair")
+    assert "[training from logs]" in out and "cem_samples" not in out
+    assert '  selection_hidden   = [64, 32]' in out
+
+
+def test_agents_show_unknown_name_is_one_error_line():
+    from test_hostile import one_error_line
+
+    done = _cli("agents", "show", "flar")
+    assert done.returncode == 2
+    one_error_line(done, "unknown agent 'flar'; did you mean 'flair'?")
+
+
+def test_agents_commands_do_not_import_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom flair_rec.cli.main import main\n"
+            "for args in (['agents', 'list'], ['agents', 'show', 'savo']):\n"
+            "    try:\n        main(args)\n    except SystemExit as exc:\n"
+            "        assert not exc.code, exc.code\n"
+            "assert 'torch' not in sys.modules, 'torch imported'\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
