@@ -234,6 +234,19 @@ def check_agent_option(where: str, key: str, agent: str) -> None:
                           f"{', '.join(agents)}); see flair-rec agents show {agent}")
 
 
+def agent_sets(agent: str, sets: Iterable[str]) -> list[str]:
+    """``--set`` items without the ``agent.x=V`` of options ``agent`` does not read: one list
+    of settings shared by runs of several agents (tests, benchmarks), as a grid-wide [set]."""
+    out = []
+    for item in sets:
+        table, _, name = item.split("=", 1)[0].strip().partition(".")
+        if table == "agent" and name and option_agents(name) is not None \
+                and agent not in option_agents(name):  # type: ignore[operator]
+            continue
+        out.append(item)
+    return out
+
+
 def _show(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= 80 else text[:77] + "..."

@@ -319,3 +319,12 @@ def test_agents_commands_do_not_import_torch():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0, done.stderr
+
+
+def test_agent_sets_keeps_only_the_agents_options():
+    from flair_rec.config import agent_sets
+
+    sets = ["steps=10", "agent.k=2", "agent.encoder_dim=8", "env.dim=4", "agent.kk=1"]
+    assert agent_sets("ddpg-knn", sets) == ["steps=10", "agent.k=2", "env.dim=4", "agent.kk=1"]
+    assert agent_sets("ddpg", sets) == ["steps=10", "env.dim=4", "agent.kk=1"]
+    assert agent_sets("flair", sets) == sets

@@ -401,7 +401,9 @@ def test_cli_trains_on_reacher_and_export_refuses_the_continuous_run(tmp_path, c
 
     runner = CliRunner()
     run_dir = tmp_path / "run"
-    sets = [arg for item in REACHER_TINY for arg in ("--set", item)]
+    from flair_rec.config import agent_sets
+
+    sets = [arg for item in agent_sets(name, REACHER_TINY) for arg in ("--set", item)]
     result = runner.invoke(app, ["train", "--env", "reacher-d5", "--agent", name, "--steps",
                                  "200", "--out", str(run_dir), "--no-progress", *sets])
     assert result.exit_code == 0, result.output

@@ -14,7 +14,7 @@ torch = pytest.importorskip("torch")
 import onnx  # noqa: E402
 import onnxruntime as ort  # noqa: E402
 
-from flair_rec.config import resolve_config  # noqa: E402
+from flair_rec.config import agent_sets, resolve_config  # noqa: E402
 from flair_rec.errors import BundleError, CheckpointError  # noqa: E402
 from flair_rec.export import export_bundle  # noqa: E402
 from flair_rec.serving import Recommender, load_bundle  # noqa: E402
@@ -39,7 +39,8 @@ def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     out = {}
     for agent in [*EXPORTABLE, "dqn-oracle"]:
-        config = resolve_config("recsim", agent=agent, sets=TINY, steps=200, seed=0)
+        config = resolve_config("recsim", agent=agent, sets=agent_sets(agent, TINY), steps=200,
+                                seed=0)
         train(config, root / agent)
         out[agent] = root / agent
     return out

@@ -342,8 +342,9 @@ TINY = [
 @pytest.mark.parametrize("name", NEW_AGENTS)
 def test_cli_trains_each_agent(name, tmp_path, capsys):
     from flair_rec.cli.main import app, main
+    from flair_rec.config import agent_sets
 
-    sets = [arg for item in TINY for arg in ("--set", item)]
+    sets = [arg for item in agent_sets(name, TINY) for arg in ("--set", item)]
     result = CliRunner().invoke(app, ["train", "--env", "recsim", "--agent", name, "--steps",
                                       "200", "--out", str(tmp_path / "run"), "--no-progress",
                                       *sets])

@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from flair_rec.config import resolve_config  # noqa: E402
+from flair_rec.config import agent_sets, resolve_config  # noqa: E402
 from flair_rec.errors import CheckpointError  # noqa: E402
 from flair_rec.picture import Projection, draw, snapshot  # noqa: E402
 from flair_rec.training import load_run, make_envs, train  # noqa: E402
@@ -30,7 +30,8 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("picture-runs")
     train(resolve_config("recsim", agent="flair", sets=[*TINY, "keep_checkpoints=true"],
                          steps=2000, seed=0), root / "flair")
-    train(resolve_config("recsim", agent="ddpg-knn", sets=TINY, steps=1000, seed=0),
+    train(resolve_config("recsim", agent="ddpg-knn", sets=agent_sets("ddpg-knn", TINY),
+                         steps=1000, seed=0),
           root / "ddpg-knn")
     train(resolve_config("reacher", agent="flair", steps=100, seed=0, sets=[
         "num_envs=2", "warmup_steps=50", "eval_every=0", "eval_episodes=1", "eval_envs=1",

@@ -37,7 +37,10 @@ def test_training_logs_exact_prefix_propensities(tmp_path, agent, pool):
     sets = TINY + ["env.slate_size=2", "agent.query_noise_start=0.0", "agent.query_noise_end=0.0",
                    f"agent.exploration_pool={pool}", "agent.epsilon_start=0.5",
                    "agent.epsilon_end=0.5", "eval_every=0", "reference_episodes=0"]
-    train(resolve_config("recsim", agent=agent, sets=sets, steps=160, seed=0), tmp_path / "run")
+    from flair_rec.config import agent_sets
+
+    train(resolve_config("recsim", agent=agent, sets=agent_sets(agent, sets), steps=160,
+                         seed=0), tmp_path / "run")
     table = open_decisions(tmp_path / "run" / "slates").to_table()
     cascade = _check_cascade(table, 2)
     warmup = ~np.asarray(table["candidate_ids"].is_valid())
