@@ -438,24 +438,6 @@ def test_cli_refuses_ddpg_on_a_catalog_and_export_refuses_cem(tmp_path, capsys):
     assert not (tmp_path / "bundle").exists()
 
 
-def test_experiment_grid_runs_the_continuous_agents(tmp_path):
-    from flair_rec.pipelines.experiment import run_experiment
-
-    grid = {
-        "experiment": {"name": "tiny", "envs": ["reacher-d5"], "agents": ["ddpg", "td3", "cem"],
-                       "steps": 120, "seeds": 1},
-        "set": {"num_envs": 2, "warmup_steps": 60, "eval_every": 60, "eval_episodes": 2,
-                "eval_envs": 2, "reference_episodes": 2, "checkpoint_every": 0,
-                "buffer_size": 2000, "env.max_episode_steps": 20, "agent.batch_size": 16,
-                "agent.selection_hidden": [16, 16], "agent.actor_hidden": [16, 16],
-                "agent.cem_samples": 16, "agent.cem_elites": 4},
-    }
-    outcomes = run_experiment(grid, tmp_path / "grid", executor="local", workers=1)
-    assert [o.status for o in outcomes] == ["finished"] * 3
-    for name in ("ddpg", "td3", "cem"):
-        assert (tmp_path / "grid" / "reacher-d5" / name / "seed-0" / "summary.json").is_file()
-
-
 # ------------------------------------------------------------------ learning
 
 # Reacher with D = 5 (the paper's Table 1 action size) and 50-step episodes: the random

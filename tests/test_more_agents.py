@@ -361,20 +361,30 @@ def test_cli_trains_each_agent(name, tmp_path, capsys):
         assert len(err.strip().splitlines()) == 1
 
 
-def test_experiment_grid_runs_the_new_agents(tmp_path):
-    from flair_rec.config import parse_set
-    from flair_rec.pipelines.experiment import run_experiment
-    from flair_rec.pipelines.report import write_report
+def test_experiment_grids_take_every_new_agent(tmp_path):
+    """A grid names the new agents like any other: every run's config resolves, with the
+    grid-wide settings each agent reads (``flair-rec train --agent`` itself is tested per
+    agent above, and a grid run is one such process: tests/test_pipelines.py)."""
+    from flair_rec.pipelines.experiment import expand_grid, load_experiment_config
 
-    grid = {"experiment": {"name": "more", "envs": ["recsim"], "agents": NEW_AGENTS,
-                           "steps": 200, "seeds": 1},
-            "set": dict(parse_set(item) for item in TINY)}
-    outcomes = run_experiment(grid, tmp_path / "exp", executor="local", workers=1)
-    assert [o.status for o in outcomes] == ["finished"] * 4
-    report = (tmp_path / "exp" / "report.md")
-    write_report(tmp_path / "exp")
-    for name in NEW_AGENTS:
-        assert f"| {name} | 1 |" in report.read_text()
+    agents = [*NEW_AGENTS, "cem", "ddpg"]
+    names = ", ".join(f'"{name}"' for name in agents)
+    path = tmp_path / "grid.toml"
+    path.write_text(f"""
+[experiment]
+envs = ["recsim", "reacher-d5"]
+agents = [{names}]
+steps = 200
+seeds = 1
+[agent.ddpg]
+envs = ["reacher-d5"]
+[set]
+"agent.cem_samples" = 16
+"agent.diversity_weight" = 0.2
+""")
+    runs = {run.key: run for run in expand_grid(load_experiment_config(path))}
+    assert {key.split("/")[1] for key in runs} == set(agents)
+    assert "recsim/ddpg/seed-0" not in runs and "reacher-d5/ddpg/seed-0" in runs
 
 
 # ----------------------------------------------------------------- learning tests

@@ -26,6 +26,10 @@ from flair_rec.evaluation.distributed import split_slices  # noqa: E402
 from flair_rec.evaluation.streaming import LogSlice  # noqa: E402
 from flair_rec.logs import DecisionLogWriter  # noqa: E402
 
+# make test runs the suite on 2 workers (pytest-xdist, --dist loadgroup): every test that
+# starts Ray runs on one of them, so two Ray clusters never share the 2 cores
+pytestmark = pytest.mark.xdist_group("ray")
+
 ESTIMATORS = "ips,snips,dm,dr,iips,rips,cascade-dr"
 
 

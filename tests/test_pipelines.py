@@ -80,6 +80,7 @@ def _finished_runs(exp_dir: Path) -> set[str]:
     return {str(p.parent.relative_to(exp_dir)) for p in exp_dir.glob("*/*/seed-*/summary.json")}
 
 
+@pytest.mark.xdist_group("ray")  # with tests/test_ope_ray.py on one worker of make test
 def test_grid_local_and_ray_give_the_same_runs(tmp_path: Path) -> None:
     local_dir, ray_dir = tmp_path / "local", tmp_path / "ray"
     local = run_experiment(_tiny_grid(), local_dir, executor="local", workers=2)
