@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from flair_rec.catalog import ItemCatalog, Normalizer
 from flair_rec.errors import BundleError, CatalogError
 from flair_rec.export import (
     _check_index,
@@ -220,7 +221,6 @@ def _read_added(add: str | Path | None, bundle: Bundle, embedding_cols: list[str
     if add is None:
         empty = np.zeros(0, dtype=object) if string_ids else None
         return (np.zeros(0, np.int64), np.zeros((0, manifest.dim), np.float32), empty, "")
-    from flair_rec.catalog import ItemCatalog, Normalizer
 
     options = manifest.catalog_options
     catalog = ItemCatalog.read(add, normalization="none", expected_dim=manifest.dim,

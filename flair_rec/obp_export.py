@@ -25,8 +25,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from flair_rec.errors import LogError, UsageError
+from flair_rec.logs import open_decisions, to_obp_long
+from flair_rec.utils import atomic_path
 
 FORMATS = ("obp", "obp-slate", "long")
 
@@ -123,15 +126,12 @@ def export_log(log_dir: str | Path, out: str | Path, *, fmt: str,
                item_ids: np.ndarray | None = None, representations: np.ndarray | None = None,
                item_keys: np.ndarray | None = None) -> dict[str, int]:
     """Write the decision log ``log_dir`` in format ``fmt`` to the file ``out``."""
-    from flair_rec.logs import open_decisions, to_obp_long
-    from flair_rec.utils import atomic_path
 
     if fmt not in FORMATS:
         raise UsageError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
     table = open_decisions(log_dir).to_table()
     out = Path(out)
     if fmt == "long":
-        import pyarrow.parquet as pq
 
         long = to_obp_long(table)
         with atomic_path(out) as tmp:

@@ -24,7 +24,7 @@ import numpy as np
 from flair_rec.errors import CheckpointError
 
 if TYPE_CHECKING:  # pragma: no cover
-    import torch
+    import torch  # on first use: the buffer's numpy side is torch-free
 
 
 class Batch(NamedTuple):

@@ -38,7 +38,7 @@ def configure_threads(torch_threads: int | None = None, faiss_threads: int = 1) 
         torch_threads = min(2, cores)
     # Only touch torch if the caller already uses it: never import it on the serving path.
     if sys.modules.get("torch") is not None:
-        import torch
+        import torch  # only when asked to: serving configures threads without torch
 
         torch.set_num_threads(max(1, torch_threads))
         try:

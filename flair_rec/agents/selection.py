@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from flair_rec import candidates as candidate_rule
+from flair_rec.catalog import ItemCatalog
 from flair_rec.errors import ConfigError
 from flair_rec.networks import SelectionQNetwork, initialize
 from flair_rec.propensity import sample_slates
@@ -201,7 +202,6 @@ class CandidateRetriever:
     """
 
     def __init__(self, spec: EnvSpec, config: AgentConfig, *, chunk: int = 64) -> None:
-        from flair_rec.catalog import ItemCatalog
 
         assert spec.representations is not None
         self.num_items = spec.num_items

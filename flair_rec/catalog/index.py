@@ -43,7 +43,7 @@ def default_ivf_nprobe(nlist: int) -> int:
 def trained_ivf_flat(x: np.ndarray, nlist: int, *, metric: str = "l2", seed: int = 0) -> Any:
     """An empty ``IndexIVFFlat`` with ``nlist`` lists, its coarse quantizer trained on ``x``
     (N, D) float32 (k-means on a sample of ~64 points per list: plenty, and fast at 1M)."""
-    import faiss
+    import faiss  # imported on first use: `import flair_rec` stays cheap (no faiss load)
 
     count, dim = x.shape
     faiss_metric = faiss.METRIC_L2 if metric == "l2" else faiss.METRIC_INNER_PRODUCT

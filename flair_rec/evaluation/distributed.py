@@ -92,7 +92,7 @@ class RayExecutor:
             # driver's node under the machine's network address (it would wait for it).
             os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
         try:
-            import ray
+            import ray  # optional dependency (flair-rec[ray])
         except ImportError:
             raise UsageError("--executor ray needs Ray: pip install 'flair-rec[ray]'") from None
         if tasks < 0:

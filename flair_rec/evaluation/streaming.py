@@ -57,6 +57,7 @@ from flair_rec.evaluation.estimators import (
 from flair_rec.evaluation.metrics import RankingMetrics
 from flair_rec.evaluation.reward_model import CascadeRewardModel, RidgeRewardModel
 from flair_rec.evaluation.targets import TargetPolicy
+from flair_rec.logs import conform, open_decisions, read_row_groups
 
 BatchSource = Callable[[Sequence[str]], Iterator[pa.RecordBatch]]
 Stream = Callable[[Sequence[str]], Iterator[tuple[int, pa.RecordBatch]]]
@@ -180,7 +181,6 @@ def plan_slices(files: Sequence[str | Path], batch_size: int) -> list[LogSlice]:
 def slice_batches(slices: Sequence[LogSlice], columns: Sequence[str],
                   batch_size: int) -> Iterator[tuple[int, pa.RecordBatch]]:
     """``(first_row, batch)`` for every slice, one batch per slice (``batch_size`` at most)."""
-    from flair_rec.logs import read_row_groups
 
     for part in slices:
         table = read_row_groups(part.path, part.row_groups, columns).combine_chunks()
@@ -920,7 +920,6 @@ def _read_ahead(items: Iterator[Any], depth: int) -> Iterator[Any]:
 
 def log_slices(log_dir: str | Path, batch_size: int) -> tuple[list[LogSlice], Callable[[int], str]]:
     """The slices of a decision log directory and a function naming a row's place in it."""
-    from flair_rec.logs import open_decisions
 
     # LogError: missing directory, no parts, a part missing a column or with another type.
     files = open_decisions(log_dir).files
@@ -997,7 +996,6 @@ def evaluate_batches(source: BatchSource, target: TargetPolicy, config: Evaluati
 def evaluate_table(table: pa.Table, target: TargetPolicy,
                    config: EvaluationConfig | None = None) -> EvaluationReport:
     """In-memory evaluation of a decision table (one batch per ``config.batch_size`` rows)."""
-    from flair_rec.logs import conform
 
     config = config or EvaluationConfig()
 

@@ -234,7 +234,7 @@ class RunTarget(TargetPolicy):
     def __init__(self, run_dir: str | Path, *, epsilon: float = 0.0, pool: str = "catalog"):
         _check_target_settings(epsilon, pool)
         try:
-            from flair_rec.training import load_run
+            from flair_rec.training import load_run  # a run target needs torch; a bundle does not
         except ImportError as exc:  # pragma: no cover - training ships with the package
             raise CheckpointError(f"{run_dir}: cannot load runs ({exc})") from exc
         run = load_run(run_dir)
