@@ -21,11 +21,11 @@ import torch
 from flair_rec.agents.selection import (
     RetrievalCore,
     adam,
+    agent_state,
     clip_and_step,
     flat_state,
     frozen,
-    load_parts,
-    save_parts,
+    load_agent_state,
 )
 from flair_rec.networks import CascadedActor, IdentityListEncoder, initialize
 from flair_rec.replay import Batch
@@ -110,16 +110,10 @@ class DDPGKnnAgent:
         return metrics
 
     def state_dict(self) -> dict:
-        return {**save_parts(self, self.PARTS), **save_parts(self.training, self.training.PARTS),
-                "selection": self.core.selection.state_dict(),
-                "rng": self.rng.bit_generator.state, "updates": self.updates}
+        return agent_state(self, self, self.training)
 
     def load_state_dict(self, state: dict) -> None:
-        load_parts(self, self.PARTS, state)
-        load_parts(self.training, self.training.PARTS, state)
-        self.core.selection.load_state_dict(state["selection"])
-        self.rng.bit_generator.state = state["rng"]
-        self.updates = int(state["updates"])
+        load_agent_state(self, state, self, self.training)
 
     def retrieval_module(self) -> torch.nn.Module:
         """state (B, S) -> one query (B, 1, D); serving searches k neighbours of it."""

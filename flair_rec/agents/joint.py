@@ -36,11 +36,11 @@ from torch import nn
 from flair_rec.agents.selection import (
     RetrievalCore,
     adam,
+    agent_state,
     clip_and_step,
     flat_state,
     frozen,
-    load_parts,
-    save_parts,
+    load_agent_state,
 )
 from flair_rec.networks import CascadedCritic, QuerySquash, StateEncoder, initialize, mlp
 from flair_rec.replay import Batch
@@ -150,14 +150,10 @@ class JointAgent:
         return values.max(dim=1).values
 
     def state_dict(self) -> dict:
-        return {**save_parts(self, self.PARTS), "selection": self.core.selection.state_dict(),
-                "rng": self.rng.bit_generator.state, "updates": self.updates}
+        return agent_state(self, self)
 
     def load_state_dict(self, state: dict) -> None:
-        load_parts(self, self.PARTS, state)
-        self.core.selection.load_state_dict(state["selection"])
-        self.rng.bit_generator.state = state["rng"]
-        self.updates = int(state["updates"])
+        load_agent_state(self, state, self)
 
     def retrieval_module(self) -> torch.nn.Module:
         """state (B, S) -> queries (B, k, D); serving searches one neighbour of each."""

@@ -46,11 +46,11 @@ import torch
 from flair_rec.agents.selection import (
     RetrievalCore,
     adam,
+    agent_state,
     clip_and_step,
     flat_state,
     frozen,
-    load_parts,
-    save_parts,
+    load_agent_state,
 )
 from flair_rec.agents.twin import TwinSelectionLearner, target_smoothing
 from flair_rec.networks import (
@@ -174,14 +174,10 @@ class SavoAgent:
     """What ``state_dict`` saves besides the selection learner, the RNG and the counter."""
 
     def state_dict(self) -> dict:
-        return {**save_parts(self, self.PARTS), "selection": self.core.selection.state_dict(),
-                "rng": self.rng.bit_generator.state, "updates": self.updates}
+        return agent_state(self, self)
 
     def load_state_dict(self, state: dict) -> None:
-        load_parts(self, self.PARTS, state)
-        self.core.selection.load_state_dict(state["selection"])
-        self.rng.bit_generator.state = state["rng"]
-        self.updates = int(state["updates"])
+        load_agent_state(self, state, self)
 
     # ------------------------------------------------------------------ export
 

@@ -79,6 +79,26 @@ def load_parts(owner: object, names: tuple[str, ...], state: dict) -> None:
         getattr(owner, name).load_state_dict(state[name])
 
 
+def agent_state(agent, *owners: object) -> dict:  # noqa: ANN001 - a RetrievalCore agent
+    """The ``state_dict`` of an agent built on ``RetrievalCore``: the ``PARTS`` of each of
+    ``owners`` (the agent, its actor-training part), the selection learner, the RNG and the
+    update counter."""
+    state: dict = {}
+    for owner in owners:
+        state.update(save_parts(owner, owner.PARTS))
+    return {**state, "selection": agent.core.selection.state_dict(),
+            "rng": agent.rng.bit_generator.state, "updates": agent.updates}
+
+
+def load_agent_state(agent, state: dict, *owners: object) -> None:  # noqa: ANN001
+    """Restore what :func:`agent_state` returned."""
+    for owner in owners:
+        load_parts(owner, owner.PARTS, state)
+    agent.core.selection.load_state_dict(state["selection"])
+    agent.rng.bit_generator.state = state["rng"]
+    agent.updates = int(state["updates"])
+
+
 def flat_state(obs: np.ndarray | torch.Tensor, state_dim: int) -> torch.Tensor:
     """Observations ``(B, *obs_shape)`` -> float32 ``(B, S)`` tensor."""
     tensor = torch.as_tensor(np.asarray(obs) if not torch.is_tensor(obs) else obs)
