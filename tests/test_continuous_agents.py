@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from test_agents import _batch as agent_batch
 from test_learning import RECSIM, RECSIM_CONFIG, agent_policy, evaluate, recsim_references, train
 from torch import nn
 from typer.testing import CliRunner
@@ -22,7 +23,6 @@ from flair_rec.agents import AgentConfig, EnvSpec, make_agent
 from flair_rec.agents.cem import cem_search, top_distinct
 from flair_rec.agents.twin import TwinSelectionQ, target_smoothing
 from flair_rec.errors import ConfigError
-from flair_rec.replay import ReplayBuffer
 
 SMALL = dict(k=3, batch_size=32, selection_hidden=(16, 8), actor_hidden=(16, 16),
              critic_hidden=(16,), encoder_dim=8)
@@ -45,16 +45,7 @@ def _agent(name: str, spec: EnvSpec | None = None, seed: int = 3, **changes):
 
 
 def _batch(agent, rows: int = 64, seed: int = 0):
-    spec = agent.spec
-    rng = np.random.default_rng(seed)
-    buffer = ReplayBuffer(1000, spec.obs_shape, spec.action_shape, spec.action_dtype,
-                          query_shape=agent.query_shape)
-    for _ in range(rows // 16):
-        obs = rng.random((16, *spec.obs_shape), dtype=np.float32)
-        decision = agent.act(obs, explore=True, step=0)
-        buffer.add(obs, decision.actions, rng.random(16), rng.random(obs.shape),
-                   rng.random(16) < 0.2, queries=decision.queries)
-    return buffer.sample(32, rng)
+    return agent_batch(agent, agent.spec, rows, seed)
 
 
 def _copy(module) -> list[torch.Tensor]:

@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from test_agents import _batch
 from test_learning import (
     FLAIR_RECSIM_CONFIG,
     RECSIM,
@@ -28,7 +29,6 @@ from flair_rec.agents import AgentConfig, EnvSpec, make_agent
 from flair_rec.agents.flair_diversity import query_diversity
 from flair_rec.errors import ConfigError
 from flair_rec.propensity import slate_probability
-from flair_rec.replay import ReplayBuffer
 
 NEW_AGENTS = ["sac-knn", "joint", "flair-no-cascade", "flair-diversity"]
 SMALL = dict(k=4, batch_size=32, selection_hidden=(16, 8), actor_hidden=(16, 16, 16),
@@ -46,16 +46,6 @@ def _agent(name: str, *, slate: int = 1, seed: int = 3, **changes):
     return make_agent(name, spec=spec, config=AgentConfig(**{**SMALL, **changes}), seed=seed), spec
 
 
-def _batch(agent, spec: EnvSpec, rows: int = 64, seed: int = 0):
-    rng = np.random.default_rng(seed)
-    buffer = ReplayBuffer(1000, spec.obs_shape, spec.action_shape, spec.action_dtype,
-                          query_shape=agent.query_shape)
-    for _ in range(rows // 16):
-        obs = rng.random((16, *spec.obs_shape), dtype=np.float32)
-        decision = agent.act(obs, explore=True, step=0)
-        buffer.add(obs, decision.actions, rng.random(16), rng.random(obs.shape),
-                   rng.random(16) < 0.2, queries=decision.queries)
-    return buffer.sample(32, rng)
 
 
 def _params(parameters) -> list[torch.Tensor]:

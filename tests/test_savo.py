@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from test_agents import _batch
 from test_learning import (
     RECSIM,
     RECSIM_CONFIG,
@@ -27,7 +28,6 @@ from flair_rec.agents import AgentConfig, EnvSpec, make_agent
 from flair_rec.agents.savo import pruned_targets
 from flair_rec.agents.twin import TwinSelectionQ
 from flair_rec.errors import ConfigError
-from flair_rec.replay import ReplayBuffer
 
 SMALL = dict(k=3, batch_size=32, selection_hidden=(16, 8), actor_hidden=(16, 16, 16),
              critic_hidden=(16,), encoder_dim=8)
@@ -38,16 +38,6 @@ def _spec(seed: int = 0) -> EnvSpec:
     return EnvSpec(obs_shape=(6,), discrete=True, representations=reps, action_dim=5)
 
 
-def _batch(agent, spec: EnvSpec, rows: int = 64, seed: int = 0):
-    rng = np.random.default_rng(seed)
-    buffer = ReplayBuffer(1000, spec.obs_shape, spec.action_shape, spec.action_dtype,
-                          query_shape=agent.query_shape)
-    for _ in range(rows // 16):
-        obs = rng.random((16, *spec.obs_shape), dtype=np.float32)
-        decision = agent.act(obs, explore=True, step=0)
-        buffer.add(obs, decision.actions, rng.random(16), rng.random(obs.shape),
-                   rng.random(16) < 0.2, queries=decision.queries)
-    return buffer.sample(32, rng)
 
 
 class _Coordinate(nn.Module):
