@@ -11,7 +11,10 @@ Table columns per (env, agent): final return mean ± std over seeds, area
 under the curve (mean return over the evaluation points, i.e. the
 step-weighted trapezoid normalised by the step range), and steps to reach 80%
 of the reference return (first evaluation at or above it; mean over the seeds
-that reached it, with the count).
+that reached it, with the count). Where the runs measured the reference on their final
+evaluation's own users (RecSim's best item: ``final_eval_reference_return`` in
+``summary.json``), a last column gives the final return as a share of it, mean ± std over
+seeds: one evaluation's user draw moves the return and this reference together.
 """
 
 from __future__ import annotations
@@ -47,6 +50,8 @@ class AgentResult:
     env: str
     agent: str
     curves: dict[int, Curve] = field(default_factory=dict)  # seed -> curve
+    # seed -> final evaluation return / the reference's return on that evaluation's users
+    final_shares: dict[int, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -104,7 +109,8 @@ def collect_results(exp_dir: Path) -> dict[str, EnvResult]:
         if curve is None:
             continue
         env_result = results.setdefault(env, EnvResult(env))
-        env_result.agents.setdefault(agent, AgentResult(env, agent)).curves[seed] = curve
+        agent_result = env_result.agents.setdefault(agent, AgentResult(env, agent))
+        agent_result.curves[seed] = curve
         summary_path = run_dir / "summary.json"
         if summary_path.exists():
             try:
@@ -118,6 +124,10 @@ def collect_results(exp_dir: Path) -> dict[str, EnvResult]:
                 value = _summary_value(summary, name)
                 if value is not None:
                     values.append(value)
+            final = _summary_value(summary, "final_eval_return")
+            same_users = _summary_value(summary, "final_eval_reference_return")
+            if final is not None and same_users is not None and same_users > 0:
+                agent_result.final_shares[seed] = final / same_users
     # Each run measures its env's anchors on its own episodes: the report shows their mean.
     for env, env_result in results.items():
         random_values, reference_values = (
@@ -164,13 +174,16 @@ def render_table(env_result: EnvResult) -> str:
     """Markdown section of one env: final return, AUC and steps to 80% of the reference."""
     reference = env_result.reference_return
     target = None if reference is None else REFERENCE_FRACTION * reference
+    # runs that measured the reference on their final evaluation's own users get a column
+    shares = any(result.final_shares for result in env_result.agents.values())
     lines = [
         f"### {env_result.env}",
         "",
         f"Random policy: {_fmt(env_result.random_return)}; reference: {_fmt(reference)}.",
         "",
-        "| agent | seeds | final return (mean ± std) | AUC | steps to 80% of reference |",
-        "|---|---|---|---|---|",
+        "| agent | seeds | final return (mean ± std) | AUC | steps to 80% of reference |"
+        + (" final / reference on the same users |" if shares else ""),
+        "|---|---|---|---|---|" + ("---|" if shares else ""),
     ]
     for agent, result in sorted(env_result.agents.items()):
         finals = np.array([c.returns[-1] for c in result.curves.values()])
@@ -184,10 +197,13 @@ def render_table(env_result: EnvResult) -> str:
                 if reached
                 else f"not reached (0/{len(hits)})"
             )
-        lines.append(
-            f"| {agent} | {len(result.curves)} | {finals.mean():.3f} ± {finals.std():.3f} "
-            f"| {aucs.mean():.3f} | {reach} |"
-        )
+        row = (f"| {agent} | {len(result.curves)} | {finals.mean():.3f} ± {finals.std():.3f} "
+               f"| {aucs.mean():.3f} | {reach} |")
+        if shares:
+            values = np.array(list(result.final_shares.values()))
+            row += (f" {100 * values.mean():.0f}% ± {100 * values.std():.0f}% "
+                    f"({len(values)}/{len(result.curves)} seeds) |" if len(values) else " — |")
+        lines.append(row)
     return "\n".join(lines) + "\n"
 
 

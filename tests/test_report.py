@@ -23,7 +23,8 @@ from flair_rec.pipelines.report import (
 
 
 def _write_run(folder: Path, steps: list[int], returns: list[float], *, episodes_per_eval=2,
-               random_return=0.1, reference_return=1.0) -> None:
+               random_return=0.1, reference_return=1.0,
+               same_users_reference: float | None = None) -> None:
     folder.mkdir(parents=True)
     rows = {"global_step": [], "return": [], "eval": []}
     for step, value in zip(steps, returns, strict=True):
@@ -42,7 +43,8 @@ def _write_run(folder: Path, steps: list[int], returns: list[float], *, episodes
     })
     pq.write_table(table, folder / "episodes.parquet")
     (folder / "summary.json").write_text(json.dumps(
-        {"random_return": random_return, "reference_return": reference_return, "finished": True}))
+        {"random_return": random_return, "reference_return": reference_return, "finished": True,
+         "final_eval_return": returns[-1], "final_eval_reference_return": same_users_reference}))
 
 
 @pytest.fixture
@@ -80,6 +82,27 @@ def test_report_writes_png_and_table(exp_dir: Path, tmp_path: Path) -> None:
     assert "| ddpg-knn | 1 | 0.400 ± 0.000 |" in report
     assert "not reached (0/1)" in report
     assert "Random policy: 0.1; reference: 1." in report
+
+
+def test_report_gives_the_final_share_of_the_same_users_reference(tmp_path: Path) -> None:
+    steps = [0, 100]
+    _write_run(tmp_path / "recsim" / "flair" / "seed-0", steps, [0.1, 0.9],  # 75%
+               same_users_reference=1.2)
+    _write_run(tmp_path / "recsim" / "flair" / "seed-1", steps, [0.1, 0.7],
+               same_users_reference=1.4)
+    _write_run(tmp_path / "recsim" / "ddpg-knn" / "seed-0", steps, [0.1, 0.4])  # none measured
+    report = (tmp_path / "out" / "report.md")
+    write_report(tmp_path, tmp_path / "out")
+    text = report.read_text()
+    assert "final / reference on the same users |" in text
+    assert "| flair | 2 | 0.800 ± 0.100 | 0.450 | 100 (1/2 seeds) | 62% ± 12% (2/2 seeds) |" in text
+    assert text.count("| — |") == 1  # ddpg-knn's row
+
+
+def test_report_without_same_users_references_has_no_share_column(exp_dir: Path,
+                                                                  tmp_path: Path) -> None:
+    write_report(exp_dir, tmp_path / "out")
+    assert "same users" not in (tmp_path / "out" / "report.md").read_text()
 
 
 def test_report_on_empty_folder_is_a_clear_error(tmp_path: Path) -> None:

@@ -195,6 +195,31 @@ def test_same_seed_same_returns(tmp_path: Path) -> None:
     assert other["run_id"] != first["run_id"]
 
 
+def test_each_evaluation_measures_the_best_item_on_its_own_users(tmp_path: Path) -> None:
+    """Every evaluation also runs the best-item policy on its users (same seed, same episode
+    count); the extra episodes leave the agent's evaluations and training untouched."""
+    from flair_rec.training import make_envs, train
+    from flair_rec.training.loop import EVAL_SEED_OFFSET
+    from flair_rec.training.rollout import reference_policy, rollout_returns
+
+    config = tiny_config(seed=3)
+    with_reference = train(config, tmp_path / "a")
+    without = train(tiny_config(seed=3, extra=["reference_episodes=0"]), tmp_path / "b")
+    history = with_reference["eval_history"]
+    assert len(history) == 2 and all("reference_return" not in h for h in without["eval_history"])
+    assert [h["return"] for h in history] == [h["return"] for h in without["eval_history"]]
+    assert (pq.read_table(tmp_path / "a" / "episodes.parquet")["return"].to_pylist()
+            == pq.read_table(tmp_path / "b" / "episodes.parquet")["return"].to_pylist())
+    env = make_envs(config, config.eval_envs, config.seed + EVAL_SEED_OFFSET)
+    _, best = reference_policy(env, None)
+    for count, entry in enumerate(history):  # evaluation i's users: seed offset + 7919 i
+        seed = config.seed + EVAL_SEED_OFFSET + 7919 * count
+        assert entry["reference_return"] == rollout_returns(env, best, config.eval_episodes, seed)
+    assert with_reference["final_eval_reference_return"] == history[-1]["reference_return"]
+    assert history[0]["reference_return"] != history[1]["reference_return"]  # other users
+    assert without["final_eval_reference_return"] is None
+
+
 def test_resume_in_process_equals_uninterrupted(tmp_path: Path) -> None:
     """Stopping after a checkpoint and resuming gives the very same run."""
     from flair_rec.training import Trainer, train

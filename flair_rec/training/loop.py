@@ -422,20 +422,37 @@ class Trainer:
             ids[i] = self.next_episode
             self.next_episode += 1
 
+        seed = self.config.seed + EVAL_SEED_OFFSET + 7919 * self.eval_count
         returns = rollout(
             self.eval_env, lambda obs: self.agent.act(obs, explore=False, step=self.global_step),
-            self.config.eval_episodes,
-            seed=self.config.seed + EVAL_SEED_OFFSET + 7919 * self.eval_count,
+            self.config.eval_episodes, seed=seed,
             actions_of=lambda decision: decision.actions, on_step=on_step,
             on_episode=on_episode)
         self.episode_log.append(rows)
         self.eval_count += 1
         mean = float(np.mean(returns))
         entry: dict[str, Any] = {"global_step": self.global_step, "return": mean}
+        reference = self._eval_reference(seed)
+        if reference is not None:
+            entry["reference_return"] = reference
         if diagnostics is not None:
             entry["diagnostics"] = diagnostics.summary()
         self.eval_history.append(entry)
         return mean
+
+    def _eval_reference(self, seed: int) -> float | None:
+        """The reference policy's (RecSim: best item's) mean return on this evaluation's own
+        users: the same seed and episode count as the agent's greedy episodes, so a single
+        evaluation reads as a share of the best item without the noise of the user draw
+        (users differ between evaluations, and the run's ``reference_return`` is measured on
+        users of its own). None when the env has no reference policy or references are off
+        (``reference_episodes = 0``)."""
+        if self.config.reference_episodes == 0:
+            return None
+        reference = reference_policy(self.eval_env, self.spec)
+        if reference is None:
+            return None
+        return rollout_returns(self.eval_env, reference[1], self.config.eval_episodes, seed)
 
     def _diagnostics(self) -> RetrievalDiagnostics | None:
         """Retrieval diagnostics for this evaluation, when the eval env knows item values."""
@@ -644,6 +661,8 @@ class Trainer:
             "episodes": self.episodes_done, "updates": self.updates,
             "random_return": rnd, "reference_return": ref, "reference": refs.get("reference"),
             "final_eval_return": final_return, "gap_closed_percent": gap,
+            "final_eval_reference_return": (self.eval_history[-1].get("reference_return")
+                                            if self.eval_history else None),
             "best_eval_return": best["return"] if best else None,
             "best_eval_step": best["global_step"] if best else None,
             "eval_history": self.eval_history,
