@@ -40,6 +40,10 @@ def format_summary(summary: dict[str, Any]) -> str:
     if summary.get("gap_closed_percent") is not None:
         lines.append(f"  closed {summary['gap_closed_percent']:.1f}% of the random -> "
                      "reference gap")
+    final, same_users = summary.get("final_eval_return"), summary.get("final_eval_reference_return")
+    if final is not None and same_users:
+        lines.append(f"  final eval's users: reference {same_users:.3f}, the run "
+                     f"{100 * final / same_users:.0f}% of it")
     history = summary.get("eval_history") or []
     if len(history) > 1:
         curve = ", ".join(f"{h['global_step']}: {h['return']:.2f}" for h in history[-8:])

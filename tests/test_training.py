@@ -336,6 +336,9 @@ def test_cli_trains_over_a_catalog(tmp_path: Path) -> None:
                           capture_output=True, text=True, timeout=180)
     assert done.returncode == 0, done.stderr
     assert "final eval return" in done.stdout and "random policy" in done.stdout
+    summary = json.loads((run / "summary.json").read_text())
+    share = 100 * summary["final_eval_return"] / summary["final_eval_reference_return"]
+    assert f"the run {share:.0f}% of it" in done.stdout  # the final evaluation's own users
     catalog = json.loads((run / "catalog.json").read_text())
     assert catalog["num_items"] == 150 and catalog["dim"] == 6
     assert catalog["source"].endswith("items.parquet")
