@@ -223,6 +223,10 @@ class OfflineTrainer(Trainer):
         self.show_progress = False
         self.ckpt_path = self.run_dir / "checkpoint.pt"
         self.agent_config = build_agent_config(AgentConfig, config)
+        if "twin" in self.agent_config.td3 and "cql" in self.agent_config.offline_safeguard:
+            raise ConfigError(f"agent.td3 'twin' with agent.offline_safeguard "
+                              f"{self.agent_config.offline_safeguard!r}: the twin has no "
+                              f"conservative penalty; use offline_safeguard 'bc' or drop 'twin'")
         self.catalog = self._read_catalog()
         self.transitions = read_transitions(self.logs, self.catalog)  # before any file is written
         obs, actions = self.transitions.obs, self.transitions.actions

@@ -320,18 +320,28 @@ class AgentConfig:
     bc_alpha: float = 2.5
     """Offline ``bc``: TD3+BC's alpha; larger trusts the critics more, smaller stays nearer
     the logged items (2.5: the paper's value)."""
+    td3: tuple[str, ...] = ()
+    """FLAIR (and its variants), DDPG k-NN, DDPG2 k-NN and DDPG: which of TD3's three changes
+    to run, a list of any of twin | smoothing | delay ([] = none: the agent as published).
+    The changes of TD3 (Fujimoto et al. 2018): twin, the selection Q is a clipped double Q
+    (two critics; their minimum scores the candidates, the TD target and selection.onnx; its
+    target moves with the actors); smoothing, clipped Gaussian noise (``target_noise``,
+    ``target_noise_clip``) on the target actors' queries at s' before the TD target
+    retrieves their candidates; delay, the actors and their targets (and the twin's target)
+    move once per ``policy_delay`` updates, the selection Q and the retrieval critics every
+    update. The savo and td3 agents always run all three."""
     policy_delay: int = 2
-    """SAVO and TD3: the actors and every target network are updated once per
-    ``policy_delay`` updates of the critics (TD3's delayed policy updates; 1 = every
-    update)."""
+    """SAVO and TD3 (and ``td3 = ["delay"]``): the actors and their target networks are
+    updated once per ``policy_delay`` updates of the critics (TD3's delayed policy updates;
+    1 = every update)."""
     target_noise: float = 0.1
-    """SAVO and TD3 (target policy smoothing): std of the Gaussian noise added to the target
-    actors' proposals at s' before the TD target scores them (SAVO: before their candidates
-    are retrieved), in units of the query range (0.1 = TD3's 0.2 on a [-1, 1] action box;
-    0 = no smoothing)."""
+    """SAVO and TD3 (and ``td3 = ["smoothing"]``; target policy smoothing): std of the
+    Gaussian noise added to the target actors' proposals at s' before the TD target scores
+    them (the retrieval agents: before their candidates are retrieved), in units of the
+    query range (0.1 = TD3's 0.2 on a [-1, 1] action box; 0 = no smoothing)."""
     target_noise_clip: float = 0.25
-    """SAVO and TD3: the target smoothing noise is clipped to +- this, in units of the query
-    range (0.25 = TD3's 0.5 on a [-1, 1] action box)."""
+    """SAVO and TD3 (and ``td3 = ["smoothing"]``): the target smoothing noise is clipped to
+    +- this, in units of the query range (0.25 = TD3's 0.5 on a [-1, 1] action box)."""
     diversity_weight: float = 0.1
     """flair-diversity: weight lambda of the list diversity in the actors' loss, which
     becomes FLAIR's minus ``lambda * mean_{i<j} |q_i - q_j|`` (the mean pairwise L2
@@ -404,6 +414,15 @@ class AgentConfig:
         if self.selection_link == "logistic" and self.gamma != 0.0:
             raise ConfigError(f"agent.selection_link='logistic' models a reward probability "
                               f"and needs agent.gamma=0, got gamma={self.gamma!r}")
+        if isinstance(self.td3, str) or not isinstance(self.td3, list | tuple) or any(
+                trick not in TD3_TRICKS for trick in self.td3):
+            raise ConfigError(f"agent.td3: invalid value {self.td3!r} (expected a list of "
+                              f"any of: {', '.join(TD3_TRICKS)})")
+        object.__setattr__(self, "td3", tuple(self.td3))
+        if "twin" in self.td3 and self.selection_link != "identity":
+            raise ConfigError(f"agent.td3 = {list(self.td3)!r}: the twin regresses values by "
+                              f"squared error and needs agent.selection_link='identity', got "
+                              f"{self.selection_link!r}")
         if self.cem_elites > self.cem_samples:
             raise ConfigError(f"agent.cem_elites: invalid value {self.cem_elites!r} (more "
                               f"elites than agent.cem_samples = {self.cem_samples})")
@@ -424,6 +443,9 @@ INITS = ("xavier", "gaussian", "xavier+gaussian")
 FORMS = ("mlp", "two-tower")
 LINKS = ("identity", "logistic")
 OFFLINE_SAFEGUARDS = ("cql", "bc", "cql+bc", "none")
+TD3_TRICKS = ("twin", "smoothing", "delay")
+"""The values of ``AgentConfig.td3``: TD3's clipped double Q, target smoothing and delayed
+actor updates."""
 
 
 # ----------------------------------------------------------------------------- options
@@ -440,6 +462,7 @@ _RETRIEVAL = (*_FLAIRS, *_KNN, "savo", "joint", "cem")  # retrieve k candidates,
 _CATALOG = (*_RETRIEVAL, "dqn-oracle")  # every agent but the continuous-only ddpg and td3
 _ACTORS = (*_FLAIRS, *_KNN, "savo", "joint", "ddpg", "td3")  # a trained actor
 _CRITICS = (*_FLAIRS, "ddpg2-knn", "sac-knn", "savo", "joint")  # a retrieval critic
+_TD3_OPTION = (*_FLAIRS, "ddpg-knn", "ddpg2-knn", "ddpg")  # agent.td3: TD3's tricks as options
 _QUERY_NOISE = (*_FLAIRS, "ddpg-knn", "ddpg2-knn", "savo", "joint", "cem", "ddpg", "td3")
 OFFLINE_AGENTS: tuple[str, ...] = ("flair",)
 """Agents ``flair-rec train --logs`` trains (flair_rec.offline)."""
@@ -473,9 +496,11 @@ AGENT_OPTIONS: dict[str, tuple[str, ...]] = {
     "anchor_neighbours": _FLAIRS,
     "anchor_rows": _FLAIRS,
     **dict.fromkeys(OFFLINE_OPTIONS, OFFLINE_AGENTS),
-    "policy_delay": ("savo", "td3"),
-    "target_noise": ("savo", "td3"),
-    "target_noise_clip": ("savo", "td3"),
+    "td3": _TD3_OPTION,
+    # savo and td3 always; the agents of the td3 option when it holds "delay" / "smoothing"
+    # (tests/test_agent_options.py's td3 variant opens those branches)
+    **dict.fromkeys(("policy_delay", "target_noise", "target_noise_clip"),
+                    (*_FLAIRS, "ddpg-knn", "ddpg2-knn", "savo", "ddpg", "td3")),
     "diversity_weight": ("flair-diversity",),
     "sac_alpha_init": ("sac-knn",),
     "sac_target_entropy": ("sac-knn",),
@@ -553,6 +578,6 @@ class Agent(Protocol):
         ...
 
 
-__all__ = ["AGENT_OPTIONS", "OFFLINE_AGENTS", "OFFLINE_OPTIONS", "Agent", "AgentConfig",
-           "Decision", "EnvSpec", "INITS", "LIST_ENCODERS", "agent_options", "field_docs",
-           "option_agents", "option_applies"]
+__all__ = ["AGENT_OPTIONS", "OFFLINE_AGENTS", "OFFLINE_OPTIONS", "TD3_TRICKS", "Agent",
+           "AgentConfig", "Decision", "EnvSpec", "INITS", "LIST_ENCODERS", "agent_options",
+           "field_docs", "option_agents", "option_applies"]

@@ -71,10 +71,11 @@ class RecordingConfig(AgentConfig):
 
 
 # Non-default settings that open branches the defaults do not take: the two-tower forms
-# read tower_*; FLAIR's offline update (agent.update(batch, offline=True), what
-# flair_rec.offline's trainer calls) reads the offline options.
+# read tower_*; TD3's changes (agent.td3) read policy_delay and target_noise*; FLAIR's
+# offline update (agent.update(batch, offline=True), what flair_rec.offline's trainer
+# calls) reads the offline options.
 VARIANTS = ({}, {"selection_form": "two-tower", "critic_form": "two-tower", "tower_skip": True,
-                 "tower_state_hidden": (8,)})
+                 "tower_state_hidden": (8,)}, {"td3": ("twin", "smoothing", "delay")})
 
 
 def _reads(name: str) -> set[str]:
@@ -266,11 +267,11 @@ def test_cli_option_of_another_agent_is_one_error_line(tmp_path):
                                     "option cem_samples (it applies to: cem); see flair-rec "
                                     "agents show flair")
     config = tmp_path / "c.toml"
-    config.write_text("[agent]\npolicy_delay = 3\n")
+    config.write_text("[agent]\ncem_elites = 3\n")
     done = _cli("train", "--agent", "ddpg-knn", "--config", config, "--out", tmp_path / "run")
     assert done.returncode == 2
-    one_error_line(done, f"{config}: agent.policy_delay = 3: agent ddpg-knn has no option "
-                   "policy_delay (it applies to: savo, td3)")
+    one_error_line(done, f"{config}: agent.cem_elites = 3: agent ddpg-knn has no option "
+                   "cem_elites (it applies to: cem)")
     assert not (tmp_path / "run").exists()
 
 

@@ -248,6 +248,11 @@ def test_options_are_checked(tmp_path, catalog, capsys):
     code, _, err = _run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
                              str(path), "--agent", "ddpg-knn", "--out", str(tmp_path / "run"))
     assert code == 2 and "training from logs supports flair" in err
+    code, _, err = _run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
+                             str(path), "--set", 'agent.td3=["twin"]', "--set",
+                             "agent.offline_safeguard=cql", "--out", str(tmp_path / "run"))
+    assert code == 2 and "agent.td3 'twin' with agent.offline_safeguard 'cql'" in err
+    assert not (tmp_path / "run").exists()
 
 
 def test_offline_policy_beats_random_in_the_simulator(tmp_path):

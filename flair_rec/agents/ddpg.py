@@ -13,6 +13,7 @@ around it) and no ε-mixing: the same actor, critic, actor training (``Selection
 exploration noise and state. ``retrieval_module()`` is the actor, ``state (B, S) ->
 actions (B, 1, A)``, as continuous FLAIR's is its k candidate actions; ``flair-rec export``
 refuses continuous runs (bundles serve item catalogs). A discrete env is a ConfigError.
+``agent.td3`` adds TD3's changes as for DDPG k-NN; all three make it the ``td3`` agent.
 """
 
 from __future__ import annotations

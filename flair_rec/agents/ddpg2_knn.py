@@ -31,7 +31,9 @@ class RetrievalCritic:
 
     def update(self, state: torch.Tensor, batch: Batch, target: torch.Tensor, *,
                actor: torch.nn.Module, actor_optimizer: torch.optim.Optimizer,
-               selection_q: torch.nn.Module) -> dict[str, float]:
+               selection_q: torch.nn.Module, move_actor: bool = True) -> dict[str, float]:
+        """A step of the retrieval critic, then (unless ``move_actor`` is False: an off
+        update of ``agent.td3``'s delay) one of the actor."""
         assert batch.queries is not None, "DDPG2 k-NN needs the executed queries in the buffer"
         queries = batch.queries  # (B, 1, D)
         empty = queries[:, :, :0]  # (B, 1, 0): no list input
@@ -39,6 +41,9 @@ class RetrievalCritic:
         critic_loss = ((predicted[:, 0] - target) ** 2).mean()
         clip_and_step(self.critic_optimizer, critic_loss, list(self.critic.parameters()),
                       self.config.grad_clip)
+        if not move_actor:
+            return {"losses/critic_0": float(critic_loss.detach()),
+                    "charts/critic_mean": float(predicted.detach().mean())}
         with frozen(self.critic):
             actor_loss = -self.critic(state, empty, actor(state)).mean()
             clip_and_step(actor_optimizer, actor_loss, list(actor.parameters()),

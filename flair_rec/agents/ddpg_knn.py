@@ -7,6 +7,13 @@ target over the *target* actor's candidates at ``s'``; the actor ascends
 ``Q_sel(s, actor(s))`` directly (Wolpertinger's actor is trained through the critic
 that selects).
 
+``agent.td3`` adds TD3's changes (``flair_rec.agents.twin.TD3Tricks``): ``twin`` makes the
+selection Q a clipped double Q (acting, the TD target and export use the min of the two;
+the actor ascends the first, as TD3's; the twin's target moves with the actor);
+``smoothing`` adds clipped noise to the target actor's query at ``s'``; ``delay`` moves the
+actor and its target once per ``policy_delay`` updates (ddpg2-knn's retrieval critic and
+the selection Q every update). DDPG with all three is the ``td3`` agent.
+
 Export: ``retrieval_module`` outputs ``(B, 1, D)``; serving must search
 ``neighbours_per_query = k`` neighbours of the query (the bundle manifest field).
 """
@@ -27,6 +34,7 @@ from flair_rec.agents.selection import (
     frozen,
     load_agent_state,
 )
+from flair_rec.agents.twin import TD3Tricks, TwinSelectionLearner
 from flair_rec.networks import CascadedActor, IdentityListEncoder, initialize
 from flair_rec.replay import Batch
 from flair_rec.spec import AgentConfig, Decision, EnvSpec
@@ -43,7 +51,11 @@ class SelectionAscent:
 
     def update(self, state: torch.Tensor, batch: Batch, target: torch.Tensor, *,
                actor: torch.nn.Module, actor_optimizer: torch.optim.Optimizer,
-               selection_q: torch.nn.Module) -> dict[str, float]:
+               selection_q: torch.nn.Module, move_actor: bool = True) -> dict[str, float]:
+        """One step of the actor; ``move_actor`` False (an off update of ``agent.td3``'s
+        delay): nothing to do, the selection Q is the agent's."""
+        if not move_actor:
+            return {}
         with frozen(selection_q):
             loss = -selection_q(state, actor(state)).mean()  # (B, 1) values at the query
             clip_and_step(actor_optimizer, loss, list(actor.parameters()), self.config.grad_clip)
@@ -56,8 +68,9 @@ class DDPGKnnAgent:
 
     name = "ddpg-knn"
     actor_training: type = SelectionAscent
-    selection_learner: type | None = None
-    """The selection critic's learner when not the core's ``SelectionLearner`` (TD3: the twin)."""
+    td3_tricks: tuple[str, ...] | None = None
+    """TD3's changes the agent runs (``TD3Tricks``): None = the user's ``agent.td3``; the
+    ``td3`` agent: all three."""
     epsilon_mixing = True
     """Whether acting ε-mixes over the candidates (DDPG / TD3 have one: the action)."""
     PARTS = ("actor", "actor_target", "actor_optimizer")
@@ -67,6 +80,7 @@ class DDPGKnnAgent:
         self.rng = np.random.default_rng(seed)
         self.query_shape: tuple[int, ...] | None = (1, spec.action_dim)
         self.neighbours_per_query = self.candidates_per_query(config)
+        self.tricks = TD3Tricks(spec, config, self.td3_tricks)
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             self.core = RetrievalCore(spec, config, rng=self.rng,
@@ -75,8 +89,8 @@ class DDPGKnnAgent:
                                        encoder=IdentityListEncoder(spec.action_dim, 0))
             initialize(self.actor, config.init, config.init_std)
             self.training = self.actor_training(spec, config)
-            if self.selection_learner is not None:
-                self.core.selection = self.selection_learner(spec, config)
+            if self.tricks.twin:
+                self.core.selection = TwinSelectionLearner(spec, config)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.actor_optimizer = adam(self.actor.parameters(), lr=config.actor_lr)
         self.updates = 0
@@ -98,14 +112,21 @@ class DDPGKnnAgent:
         state = flat_state(batch.obs, self.spec.state_dim)
         next_state = flat_state(batch.next_obs, self.spec.state_dim)
         with torch.no_grad():
-            next_queries = self.actor_target(next_state)  # (B, 1, D)
+            next_queries = self.tricks.smooth(self.actor_target(next_state), self.rng)  # (B,1,D)
         target = self.core.next_state_target(batch.rewards, batch.terminated, next_state,
                                               next_queries)
         metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
+        actor_turn = self.tricks.actor_turn(self.updates)
+        selection_q = self.core.selection.q
+        if self.tricks.twin:  # TD3: the actor ascends the first of the two critics
+            selection_q = selection_q.members[0]
         metrics.update(self.training.update(
             state, batch, target, actor=self.actor, actor_optimizer=self.actor_optimizer,
-            selection_q=self.core.selection.q))
-        polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.config.tau)
+            selection_q=selection_q, move_actor=actor_turn))
+        if actor_turn:
+            polyak_update(self.actor.parameters(), self.actor_target.parameters(),
+                          self.config.tau)
+            self.tricks.move_targets(self.core.selection)
         self.updates += 1
         return metrics
 

@@ -23,6 +23,14 @@ Update, top to bottom:
    the candidates froze without the move the selection Q preferred;
 5. polyak update of the target cascade (the critics need no targets: their target is
    the selection's).
+
+``agent.td3`` adds TD3's changes (``flair_rec.agents.twin.TD3Tricks``; default none):
+``twin`` makes the selection Q a clipped double Q (``TwinSelectionLearner``: both regress
+``y``; their min scores the candidates, the TD target's ``Q_sel_targ``, the critic targets
+of step 3, the anchor and ``selection.onnx``; its target moves with the actors' targets);
+``smoothing`` adds clipped Gaussian noise to the k target queries at ``s'`` before step 1
+retrieves their candidates; ``delay`` runs steps 4 and 5 (and the twin's target step) once
+per ``policy_delay`` updates, steps 2 and 3 every update.
 """
 
 from __future__ import annotations
@@ -41,6 +49,8 @@ from flair_rec.agents.selection import (
     frozen,
     load_agent_state,
 )
+from flair_rec.agents.twin import TD3Tricks, TwinSelectionLearner
+from flair_rec.errors import ConfigError
 from flair_rec.networks import (
     CascadedActor,
     CascadedCritic,
@@ -63,6 +73,7 @@ class FlairAgent:
         self.rng = np.random.default_rng(seed)
         k = config.k
         self.query_shape: tuple[int, ...] | None = (k, spec.action_dim)
+        self.tricks = TD3Tricks(spec, config)
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             self.core = RetrievalCore(spec, config, rng=self.rng)
@@ -74,6 +85,8 @@ class FlairAgent:
             if config.cascade_init == "shared":
                 share_members(self.actor)
                 share_members(self.critic)
+            if self.tricks.twin:  # drawn last: the cascade starts as without the twin
+                self.core.selection = TwinSelectionLearner(spec, config)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.actor_optimizer = adam(self.actor.actor_parameters(), lr=config.actor_lr)
         # the shared list encoder is trained by the critic loss
@@ -99,18 +112,22 @@ class FlairAgent:
         state = flat_state(batch.obs, self.spec.state_dim)
         next_state = flat_state(batch.next_obs, self.spec.state_dim)
         with torch.no_grad():
-            next_queries = self.actor_target(next_state)  # (B, k, D)
+            next_queries = self.tricks.smooth(self.actor_target(next_state),
+                                              self.rng)  # (B, k, D)
         target = self.core.next_state_target(batch.rewards, batch.terminated, next_state,
                                               next_queries)  # (B,)
         logged_items = self.core.action_items(batch.actions)  # (B, m, D)
         conservative = None
         if "cql" in safeguard and self.spec.discrete:
+            if self.tricks.twin:
+                raise ConfigError(f"agent.td3 'twin' with agent.offline_safeguard "
+                                  f"{safeguard!r}: the twin has no conservative penalty; "
+                                  f"use offline_safeguard 'bc' or drop 'twin'")
             conservative = self._conservative_items(state)
         metrics = self.core.selection.update(state, logged_items, target,
-                                             conservative_items=conservative,
-                                             conservative_weight=(self.config.cql_alpha
-                                                                  if conservative is not None
-                                                                  else 0.0))
+                                             **({} if conservative is None else {
+                                                 "conservative_items": conservative,
+                                                 "conservative_weight": self.config.cql_alpha}))
 
         queries = batch.queries  # (B, k, D)
         critic_targets = self._critic_targets(state, queries, target)  # (B, k)
@@ -120,8 +137,27 @@ class FlairAgent:
         clip_and_step(self.critic_optimizer, critic_losses.sum(), self.critic_params,
                       self.config.grad_clip)
 
-        # actors: actor i ascends critic i given the current (detached) list prefix; one
-        # cascade pass gives both the prefix and the queries with their gradients
+        actor_losses = None
+        if self.tricks.actor_turn(self.updates):
+            actor_losses = self._update_actors(state, logged_items, safeguard, metrics)
+            polyak_update(self.actor.parameters(), self.actor_target.parameters(),
+                          self.config.tau)
+            self.tricks.move_targets(self.core.selection)
+        self.updates += 1
+
+        for i, value in enumerate(critic_losses.detach().tolist()):
+            metrics[f"losses/critic_{i}"] = value
+        if actor_losses is not None:
+            for i, value in enumerate(actor_losses.detach().tolist()):
+                metrics[f"losses/actor_{i}"] = value
+        metrics["charts/critic_mean"] = float(predicted.detach().mean())
+        return metrics
+
+    def _update_actors(self, state: torch.Tensor, logged_items: torch.Tensor, safeguard: str,
+                       metrics: dict[str, float]) -> torch.Tensor:
+        """Step 4: one step of every actor; returns the losses ``(k,)``. Actor i ascends
+        critic i given the current (detached) list prefix; one cascade pass gives both the
+        prefix and the queries with their gradients."""
         with frozen(self.critic):
             proposed, prefix = self.actor.cascade_detached_prefixes(state)  # (B,k,D), (B,k,E)
             actor_values = self.critic(state, prefix, proposed)  # (B, k)
@@ -146,15 +182,7 @@ class FlairAgent:
             extra = self.extra_actor_loss(state, proposed, metrics)
             clip_and_step(self.actor_optimizer, actor_losses.sum() + extra,
                           self.actor.actor_parameters(), self.config.grad_clip)
-        polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.config.tau)
-        self.updates += 1
-
-        for i, value in enumerate(critic_losses.detach().tolist()):
-            metrics[f"losses/critic_{i}"] = value
-        for i, value in enumerate(actor_losses.detach().tolist()):
-            metrics[f"losses/actor_{i}"] = value
-        metrics["charts/critic_mean"] = float(predicted.detach().mean())
-        return metrics
+        return actor_losses
 
     def extra_actor_loss(self, state: torch.Tensor, proposed: torch.Tensor,
                          metrics: dict[str, float]) -> torch.Tensor | float:

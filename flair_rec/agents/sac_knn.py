@@ -52,6 +52,7 @@ from torch import nn
 
 from flair_rec.agents.ddpg_knn import DDPGKnnAgent
 from flair_rec.agents.selection import RetrievalCore, adam, clip_and_step, flat_state, frozen
+from flair_rec.agents.twin import TD3Tricks
 from flair_rec.networks import CascadedCritic, StateEncoder, initialize, mlp
 from flair_rec.replay import Batch
 from flair_rec.spec import AgentConfig, Decision, EnvSpec
@@ -144,7 +145,9 @@ class SoftRetrievalCritic:
 
     def update(self, state: torch.Tensor, batch: Batch, target: torch.Tensor, *,
                actor: SquashedGaussianPolicy, actor_optimizer: torch.optim.Optimizer,
-               selection_q: torch.nn.Module) -> dict[str, float]:
+               selection_q: torch.nn.Module, move_actor: bool = True) -> dict[str, float]:
+        """Steps 2-4; ``move_actor`` False: step 2 only (the shared k-NN update's delayed
+        schedule; sac-knn runs none of TD3's changes, so it is always True here)."""
         assert batch.queries is not None, "SAC k-NN needs the executed queries in the buffer"
         alpha = self.temperature.alpha.detach()
         soft_target = target
@@ -159,6 +162,10 @@ class SoftRetrievalCritic:
         critic_losses = ((predicted - soft_target[:, None]) ** 2).mean(dim=0)  # (2,)
         clip_and_step(self.critic_optimizer, critic_losses.sum(),
                       list(self.critic.parameters()), self.config.grad_clip)
+        if not move_actor:
+            return {"losses/critic_0": float(critic_losses[0].detach()),
+                    "losses/critic_1": float(critic_losses[1].detach()),
+                    "charts/critic_mean": float(predicted.detach().mean())}
 
         with frozen(self.critic):
             queries, log_prob = actor.sample(state, self.noise((len(state), 1, actor.dim)))
@@ -186,12 +193,14 @@ class SacKnnAgent(DDPGKnnAgent):
 
     name = "sac-knn"
     actor_training = SoftRetrievalCritic
+    td3_tricks = ()  # SAC's own twin critics and entropy; no agent.td3
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
         self.spec, self.config = spec, config
         self.rng = np.random.default_rng(seed)
         self.query_shape: tuple[int, ...] | None = (1, spec.action_dim)
         self.neighbours_per_query = config.k
+        self.tricks = TD3Tricks(spec, config, self.td3_tricks)
         # exploration is the policy's own sampling: the core adds no Gaussian query noise
         # (the query_noise_* options do not apply to sac-knn: all three are overridden)
         quiet = config.replace(query_noise_start=0.0, query_noise_end=0.0, query_noise_decay=0)

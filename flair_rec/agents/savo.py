@@ -52,7 +52,7 @@ from flair_rec.agents.selection import (
     frozen,
     load_agent_state,
 )
-from flair_rec.agents.twin import TwinSelectionLearner, target_smoothing
+from flair_rec.agents.twin import TD3Tricks, TwinSelectionLearner
 from flair_rec.networks import (
     CascadedActor,
     CascadedCritic,
@@ -60,7 +60,7 @@ from flair_rec.networks import (
     make_list_encoder,
 )
 from flair_rec.replay import Batch
-from flair_rec.spec import AgentConfig, Decision, EnvSpec
+from flair_rec.spec import TD3_TRICKS, AgentConfig, Decision, EnvSpec
 from flair_rec.utils import polyak_update
 
 
@@ -95,8 +95,7 @@ class SavoAgent:
         # the list encoder is shared by actors and surrogates and trained by the surrogate loss
         self.surrogate_params = list(self.surrogate.parameters()) + list(encoder.parameters())
         self.surrogate_optimizer = adam(self.surrogate_params, lr=config.critic_lr)
-        low, high = spec.query_bounds()
-        self.query_low, self.query_high = torch.from_numpy(low), torch.from_numpy(high)  # (D,)
+        self.tricks = TD3Tricks(spec, config, TD3_TRICKS)  # the smoothing and the schedule
         self.updates = 0
 
     # ------------------------------------------------------------------ acting
@@ -114,7 +113,8 @@ class SavoAgent:
         state = flat_state(batch.obs, self.spec.state_dim)
         next_state = flat_state(batch.next_obs, self.spec.state_dim)
         with torch.no_grad():
-            next_proposals = self._smoothed(self.actor_target(next_state))  # (B, K, D)
+            next_proposals = self.tricks.smooth(self.actor_target(next_state),
+                                                self.rng)  # (B, K, D)
         target = self.core.next_state_target(batch.rewards, batch.terminated, next_state,
                                               next_proposals)  # (B,)
         metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
@@ -127,13 +127,13 @@ class SavoAgent:
         clip_and_step(self.surrogate_optimizer, surrogate_losses.sum(), self.surrogate_params,
                       self.config.grad_clip)
 
-        if self.updates % self.config.policy_delay == 0:
+        if self.tricks.actor_turn(self.updates):
             actor_losses = self._actor_losses(state)  # (K,)
             clip_and_step(self.actor_optimizer, actor_losses.sum(),
                           self.actor.actor_parameters(), self.config.grad_clip)
             polyak_update(self.actor.parameters(), self.actor_target.parameters(),
                           self.config.tau)
-            self.core.selection.polyak()
+            self.tricks.move_targets(self.core.selection)
             for i, value in enumerate(actor_losses.detach().tolist()):
                 metrics[f"losses/actor_{i}"] = value
         self.updates += 1
@@ -142,12 +142,6 @@ class SavoAgent:
             metrics[f"losses/surrogate_{i}"] = value
         metrics["charts/surrogate_mean"] = float(predicted.detach().mean())
         return metrics
-
-    def _smoothed(self, proposals: torch.Tensor) -> torch.Tensor:
-        """TD3 target smoothing of the target actors' ``proposals (B, K, D)``
-        (``flair_rec.agents.twin.target_smoothing``, from the agent's checkpointed RNG)."""
-        return target_smoothing(proposals, self.query_low, self.query_high, self.config,
-                                self.rng)
 
     @torch.no_grad()
     def _surrogate_targets(self, state: torch.Tensor, proposals: torch.Tensor) -> torch.Tensor:

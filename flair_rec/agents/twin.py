@@ -1,5 +1,6 @@
 """TD3's pieces (Fujimoto et al. 2018, "Addressing Function Approximation Error in
-Actor-Critic Methods"), shared by the agents that use them (``savo``, ``td3``):
+Actor-Critic Methods"), shared by the agents that use them (``savo`` and ``td3`` always;
+``flair``, ``ddpg-knn`` and their subclasses by the option ``agent.td3``):
 
 * ``TwinSelectionQ``: clipped double Q, two critics scoring ``(state, items)``, their
   minimum the score every caller sees (acting, TD targets, ``selection.onnx``);
@@ -7,10 +8,13 @@ Actor-Critic Methods"), shared by the agents that use them (``savo``, ``td3``):
   the ``SelectionLearner`` interface with the target's polyak step left to the agent
   (TD3 moves the targets on its delayed schedule);
 * ``target_smoothing``: TD3's target policy smoothing, clipped Gaussian noise on the
-  target actors' proposals at ``s'``.
+  target actors' proposals at ``s'``;
+* ``TD3Tricks``: which of the three an agent runs (``agent.td3``, or all three for savo and
+  td3) and the rule of each: the smoothing of the target actors' queries, which updates
+  move the actors (``policy_delay``) and the twin target's polyak step with them.
 
-The schedule itself (``policy_delay``) is each agent's: it decides which of its actors
-move on a delayed update.
+What moves on an actor update is each agent's: its actors, their targets, and
+``TD3Tricks.move_targets`` for the selection learner's target.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from torch import nn
 
 from flair_rec.agents.selection import adam, clip_and_step
 from flair_rec.networks import SelectionQNetwork, initialize
-from flair_rec.spec import AgentConfig, EnvSpec
+from flair_rec.spec import TD3_TRICKS, AgentConfig, EnvSpec
 from flair_rec.utils import polyak_update
 
 
@@ -114,4 +118,44 @@ def target_smoothing(proposals: torch.Tensor, low: torch.Tensor, high: torch.Ten
     return torch.clamp(proposals + noise, low, high)
 
 
-__all__ = ["TwinSelectionLearner", "TwinSelectionQ", "target_smoothing"]
+class TD3Tricks:
+    """Which of TD3's changes an agent runs and their rules. ``tricks`` None: the user's
+    ``config.td3`` (the option of the retrieval agents); savo and td3 pass ``TD3_TRICKS``.
+
+    * ``twin``: the agent installs a ``TwinSelectionLearner`` as its core's selection
+      learner; its target then moves by :meth:`move_targets`, on the actors' updates
+      (``SelectionLearner`` moves its own target inside every ``update``);
+    * ``smoothing``: :meth:`smooth` the target actors' queries at ``s'``;
+    * ``delay``: :meth:`actor_turn` is true on every ``policy_delay``-th update only.
+
+    With none of them every method is the identity of the plain agent: no RNG draw, no
+    config read."""
+
+    def __init__(self, spec: EnvSpec, config: AgentConfig,
+                 tricks: tuple[str, ...] | None = None) -> None:
+        self.config = config
+        tricks = config.td3 if tricks is None else tricks
+        self.twin, self.smoothing, self.delay = (name in tricks for name in TD3_TRICKS)
+        low, high = spec.query_bounds()
+        self.low, self.high = torch.from_numpy(low), torch.from_numpy(high)  # (D,)
+
+    def smooth(self, queries: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+        """The target actors' ``queries (B, q, D)`` at ``s'``, smoothed (``target_smoothing``,
+        noise from ``rng``) when ``smoothing`` is on."""
+        if not self.smoothing:
+            return queries
+        return target_smoothing(queries, self.low, self.high, self.config, rng)
+
+    def actor_turn(self, updates: int) -> bool:
+        """Whether update number ``updates`` (0, 1, ...) moves the actors and their targets:
+        every update, or with ``delay`` updates 0, ``policy_delay``, 2 ``policy_delay``..."""
+        return not self.delay or updates % self.config.policy_delay == 0
+
+    def move_targets(self, selection: TwinSelectionLearner) -> None:
+        """On an actor turn: the twin's target polyak step (without the twin the core's
+        ``SelectionLearner`` moved its target in its own update: nothing to do)."""
+        if self.twin:
+            selection.polyak()
+
+
+__all__ = ["TD3Tricks", "TwinSelectionLearner", "TwinSelectionQ", "target_smoothing"]
