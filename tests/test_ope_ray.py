@@ -44,6 +44,10 @@ def ray_cluster():
     """``ray start --head --block`` on 127.0.0.1 with 2 CPUs; SIGTERM stops all it started."""
     port = _free_port()
     temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths
+    # Ray >= 2.5x starts clusters with token authentication; this one lives on 127.0.0.1 for
+    # the module's tests only: without it, for the head and for this process's client
+    saved_auth = os.environ.get("RAY_AUTH_MODE")
+    os.environ["RAY_AUTH_MODE"] = "disabled"
     env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "OMP_NUM_THREADS": "1"}
     head = subprocess.Popen(
         [str(Path(sys.executable).with_name("ray")), "start", "--head", "--block",
@@ -70,6 +74,10 @@ def ray_cluster():
         except subprocess.TimeoutExpired:
             os.killpg(head.pid, signal.SIGKILL)
         shutil.rmtree(temp_dir, ignore_errors=True)
+        if saved_auth is None:
+            os.environ.pop("RAY_AUTH_MODE", None)
+        else:
+            os.environ["RAY_AUTH_MODE"] = saved_auth
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
