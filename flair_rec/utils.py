@@ -212,6 +212,26 @@ def seed_everything(seed: int) -> None:
         torch.manual_seed(seed)
 
 
+#: The packages whose versions can move a seeded result; recorded in every run's summary.
+RESULT_PACKAGES = ("flair-rec", "torch", "numpy", "faiss-cpu", "gymnasium", "mujoco",
+                   "pyarrow", "onnxruntime")
+
+
+def package_versions(names: tuple[str, ...] = RESULT_PACKAGES) -> dict[str, str | None]:
+    """Installed version of each distribution in ``names`` (``None`` where not installed),
+    with the Python version under ``"python"``: the provenance a seeded result needs."""
+    import importlib.metadata
+    import platform
+
+    versions: dict[str, str | None] = {"python": platform.python_version()}
+    for name in names:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
 def polyak_update(params, target_params, tau: float) -> None:
     """``target <- tau * online + (1 - tau) * target``, in place, without grad.
 

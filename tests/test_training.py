@@ -136,6 +136,11 @@ def test_tiny_run_writes_the_run_folder(tmp_path: Path) -> None:
     assert isinstance(saved["random_return"], float) and saved["random_return"] >= 0
     assert saved["reference"] == "best-item"
     assert saved["reference_return"] > saved["random_return"]
+    import faiss
+    import torch
+    versions = saved["versions"]  # provenance: the installed versions behind the result
+    assert versions["torch"] == torch.__version__
+    assert versions["faiss-cpu"] == faiss.__version__ and versions["numpy"] == np.__version__
 
     episodes = pq.read_table(run / "episodes.parquet")
     assert episodes.schema.names == EPISODE_SCHEMA.names

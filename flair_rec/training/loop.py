@@ -79,6 +79,7 @@ from flair_rec.utils import (
     atomic_path,
     atomic_write_json,
     atomic_write_text,
+    package_versions,
     seed_everything,
     sha256_arrays,
 )
@@ -670,6 +671,7 @@ class Trainer:
                                     if self.recent_returns else None),
             "wall_time_s": getattr(self, "wall_time", None),
             "steps_per_second": getattr(self, "steps_per_second", None),
+            "versions": package_versions(),
         }
         atomic_write_json(self.run_dir / "summary.json", summary)
         return summary
