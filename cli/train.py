@@ -57,9 +57,19 @@ def format_summary(summary: dict[str, Any]) -> str:
 FIRST_RUN_STEPS = 60_000
 """``train --catalog`` without ``--steps``: a budget that shows learning within minutes (the
 RecSim preset's Table 1 budget, 640 000 steps, is ``--steps 640000``)."""
-TYPICAL_STEPS_PER_SECOND = 350
-"""FLAIR on the RecSim preset, one torch thread on this project's 2-core reference machine
-(benchmarks/RESULTS.md "Training throughput"): only for the time estimate printed at start."""
+
+
+def _time_estimate(env: str, agent: str, steps: int) -> str:
+    """``"about N min at ~S env steps/s; "`` from the speed measured for ``agent`` on ``env``
+    (flair_rec/training/speeds.py), or nothing where none was measured."""
+    from flair_rec.training.speeds import reference_speed
+
+    speed = reference_speed(env, agent)
+    if speed is None:
+        return ""
+    minutes = steps / speed / 60
+    duration = f"about {minutes:.0f} min" if minutes >= 1 else "under a minute"
+    return f"{duration} at ~{speed:.0f} env steps/s, as measured for {agent} on {env}; "
 
 
 def _steps_left_default(steps: int | None, config: Path | None, sets: list[str] | None) -> bool:
@@ -134,10 +144,9 @@ def train_command(
         # a user's first run on their own catalog: minutes, not the Table 1 half hour
         resolved = dataclasses.replace(resolved, steps=FIRST_RUN_STEPS)
     if not resume:
-        minutes = resolved.steps / TYPICAL_STEPS_PER_SECOND / 60
         typer.echo(f"training {resolved.agent} on {resolved.env} for {resolved.steps} env steps "
-                   f"(about {minutes:.0f} min at ~{TYPICAL_STEPS_PER_SECOND} env steps/s; "
-                   f"--steps to change)")
+                   f"({_time_estimate(resolved.env, resolved.agent, resolved.steps)}--steps to "
+                   f"change)")
 
     import sys
 

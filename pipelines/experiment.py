@@ -51,6 +51,7 @@ from flair_rec.errors import ConfigError, FlairError
 from flair_rec.pipelines.commands import CommandResult, run_flair_rec, set_args
 from flair_rec.registry import AGENT_NAMES
 from flair_rec.spec import option_applies
+from flair_rec.training.speeds import reference_speed
 from flair_rec.utils import atomic_write_json
 
 EXECUTORS = ("local", "ray")
@@ -392,17 +393,6 @@ def _run_ray(
             ray.shutdown()
 
 
-# Env steps/s of a whole `flair-rec train` run (evaluations and checkpoints included), one
-# torch thread on the 2-core reference machine: benchmarks/RESULTS.md, "The full Table 1
-# budget, run" (flair: 357) and the `flair-rec bench train` table beside it (ddpg-knn,
-# dqn-oracle). Rough: other envs, presets and machines differ; the estimate prefers the
-# speeds of runs already finished in the experiment folder.
-REFERENCE_STEPS_PER_SECOND: dict[tuple[str, str], float] = {
-    ("recsim", "flair"): 357.0, ("recsim", "ddpg-knn"): 1732.0,
-    ("recsim", "dqn-oracle"): 3100.0,
-}
-
-
 @dataclass
 class CostEstimate:
     """What a grid costs: runs, env steps, and a rough time from measured speeds."""
@@ -434,7 +424,8 @@ class CostEstimate:
 
 def estimate_cost(runs: list[RunSpec], exp_dir: Path, *, workers: int) -> CostEstimate:
     """The cost of the unfinished ``runs``: speeds of finished runs of the same env and agent
-    in ``exp_dir`` (their ``summary.json``) first, else :data:`REFERENCE_STEPS_PER_SECOND`."""
+    in ``exp_dir`` (their ``summary.json``) first, else the reference speeds of
+    :mod:`flair_rec.training.speeds`."""
     measured: dict[tuple[str, str], list[float]] = {}
     todo = []
     for run in runs:
@@ -455,10 +446,10 @@ def estimate_cost(runs: list[RunSpec], exp_dir: Path, *, workers: int) -> CostEs
             speeds[pair] = sum(measured[pair]) / len(measured[pair])
             sources.append(f"{pair[0]}/{pair[1]} {speeds[pair]:.0f} steps/s from "
                            f"{len(measured[pair])} finished run(s)")
-        elif pair in REFERENCE_STEPS_PER_SECOND:
-            speeds[pair] = REFERENCE_STEPS_PER_SECOND[pair]
-            sources.append(f"{pair[0]}/{pair[1]} {speeds[pair]:.0f} steps/s measured on 2 cores "
-                           f"(benchmarks/RESULTS.md)")
+        elif (reference := reference_speed(*pair)) is not None:
+            speeds[pair] = reference
+            sources.append(f"{pair[0]}/{pair[1]} {reference:.0f} steps/s measured on 2 cores "
+                           f"(flair_rec/training/speeds.py)")
         else:
             unknown.add(f"{pair[0]}/{pair[1]}")
     seconds = None

@@ -98,3 +98,18 @@ def test_cost_estimate_prefers_speeds_of_finished_runs(tmp_path):
     cost = estimate_cost(runs[:3], tmp_path, workers=2)
     assert cost.run_seconds == pytest.approx(120.0) and cost.wall_seconds == pytest.approx(60)
     assert "600 steps/s from 1 finished run" in " ".join(cost.lines())
+
+
+def test_reference_speeds_name_real_pairs_and_give_the_train_estimate():
+    from flair_rec.cli.train import _time_estimate
+    from flair_rec.config import ENV_PRESETS
+    from flair_rec.registry import AGENT_NAMES
+    from flair_rec.training.speeds import REFERENCE_STEPS_PER_SECOND
+
+    for env, agent in REFERENCE_STEPS_PER_SECOND:  # a typo here would be a silent "unknown"
+        assert env in ENV_PRESETS and agent in AGENT_NAMES, (env, agent)
+    speed = REFERENCE_STEPS_PER_SECOND[("mine-world-small", "cem")]
+    assert _time_estimate("mine-world-small", "cem", round(speed * 180)) == (
+        f"about 3 min at ~{speed:.0f} env steps/s, as measured for cem on mine-world-small; ")
+    assert _time_estimate("recsim", "flair", 1000).startswith("under a minute at ~357")
+    assert _time_estimate("mine-world", "flair", 1000) == ""  # never measured: no guess
