@@ -14,7 +14,10 @@ of the reference return (first evaluation at or above it; mean over the seeds
 that reached it, with the count). Where the runs measured the reference on their final
 evaluation's own users (RecSim's best item: ``final_eval_reference_return`` in
 ``summary.json``), a last column gives the final return as a share of it, mean ± std over
-seeds: one evaluation's user draw moves the return and this reference together.
+seeds: one evaluation's user draw moves the return and this reference together. Where
+the runs recorded their wall time, a last column gives its range per run in minutes, and
+the report names the package versions the runs recorded (``versions`` in ``summary.json``):
+a seeded result repeats only on the same ones.
 """
 
 from __future__ import annotations
@@ -52,6 +55,7 @@ class AgentResult:
     curves: dict[int, Curve] = field(default_factory=dict)  # seed -> curve
     # seed -> final evaluation return / the reference's return on that evaluation's users
     final_shares: dict[int, float] = field(default_factory=dict)
+    wall_times: dict[int, float] = field(default_factory=dict)  # seed -> run seconds
 
 
 @dataclass
@@ -128,6 +132,9 @@ def collect_results(exp_dir: Path) -> dict[str, EnvResult]:
             same_users = _summary_value(summary, "final_eval_reference_return")
             if final is not None and same_users is not None and same_users > 0:
                 agent_result.final_shares[seed] = final / same_users
+            wall = _summary_value(summary, "wall_time_s")
+            if wall is not None:
+                agent_result.wall_times[seed] = wall
     # Each run measures its env's anchors on its own episodes: the report shows their mean.
     for env, env_result in results.items():
         random_values, reference_values = (
@@ -170,20 +177,59 @@ def _fmt(value: float | None, digits: int = 3) -> str:
     return "—" if value is None else f"{value:.{digits}g}"
 
 
+def _minutes_range(seconds: list[float]) -> str:
+    """``"1.1-1.2"`` (minutes, one decimal), one number where they round alike, ``—`` if none."""
+    if not seconds:
+        return "—"
+    low, high = f"{min(seconds) / 60:.1f}", f"{max(seconds) / 60:.1f}"
+    return low if low == high else f"{low}-{high}"
+
+
+def recorded_versions(exp_dir: Path) -> list[dict[str, str | None]]:
+    """The distinct package-version sets the grid's runs recorded, most runs first."""
+    counts: dict[str, int] = {}
+    for summary_path in sorted(Path(exp_dir).glob("*/*/seed-*/summary.json")):
+        try:
+            versions = json.loads(summary_path.read_text()).get("versions")
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+            continue  # collect_results names a broken summary
+        if isinstance(versions, dict):
+            key = json.dumps(versions, sort_keys=True)
+            counts[key] = counts.get(key, 0) + 1
+    return [json.loads(key) for key in sorted(counts, key=lambda key: -counts[key])]
+
+
+def _packages(versions: dict[str, str | None]) -> str:
+    return ", ".join(f"{name} {version}" for name, version in versions.items()
+                     if version is not None)
+
+
+def _versions_line(exp_dir: Path) -> str:
+    sets = recorded_versions(exp_dir)
+    if not sets:
+        return "Packages: not recorded by these runs."
+    if len(sets) == 1:
+        return f"Packages: {_packages(sets[0])}."
+    return (f"Packages: the runs recorded {len(sets)} different sets (results across them "
+            f"need not match seed for seed): " + "; ".join(map(_packages, sets)) + ".")
+
+
 def render_table(env_result: EnvResult) -> str:
     """Markdown section of one env: final return, AUC and steps to 80% of the reference."""
     reference = env_result.reference_return
     target = None if reference is None else REFERENCE_FRACTION * reference
     # runs that measured the reference on their final evaluation's own users get a column
     shares = any(result.final_shares for result in env_result.agents.values())
+    walls = any(result.wall_times for result in env_result.agents.values())
     lines = [
         f"### {env_result.env}",
         "",
         f"Random policy: {_fmt(env_result.random_return)}; reference: {_fmt(reference)}.",
         "",
         "| agent | seeds | final return (mean ± std) | AUC | steps to 80% of reference |"
-        + (" final / reference on the same users |" if shares else ""),
-        "|---|---|---|---|---|" + ("---|" if shares else ""),
+        + (" final / reference on the same users |" if shares else "")
+        + (" wall time per run (min) |" if walls else ""),
+        "|---|---|---|---|---|" + ("---|" if shares else "") + ("---|" if walls else ""),
     ]
     for agent, result in sorted(env_result.agents.items()):
         finals = np.array([c.returns[-1] for c in result.curves.values()])
@@ -203,6 +249,8 @@ def render_table(env_result: EnvResult) -> str:
             values = np.array(list(result.final_shares.values()))
             row += (f" {100 * values.mean():.0f}% ± {100 * values.std():.0f}% "
                     f"({len(values)}/{len(result.curves)} seeds) |" if len(values) else " — |")
+        if walls:
+            row += f" {_minutes_range(list(result.wall_times.values()))} |"
         lines.append(row)
     return "\n".join(lines) + "\n"
 
@@ -242,7 +290,8 @@ def write_report(exp_dir: Path, out_dir: Path | None = None) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     results = collect_results(exp_dir)
     written = []
-    sections = ["# Experiment report", "", f"Source: `{exp_dir}`", ""]
+    sections = ["# Experiment report", "", f"Source: `{exp_dir}`", "", _versions_line(exp_dir),
+                ""]
     for env, env_result in sorted(results.items()):
         png = out_dir / f"{env}.png"
         plot_env(env_result, png)

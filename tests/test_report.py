@@ -24,7 +24,8 @@ from flair_rec.pipelines.report import (
 
 def _write_run(folder: Path, steps: list[int], returns: list[float], *, episodes_per_eval=2,
                random_return=0.1, reference_return=1.0,
-               same_users_reference: float | None = None) -> None:
+               same_users_reference: float | None = None, wall_time_s: float | None = None,
+               versions: dict | None = None) -> None:
     folder.mkdir(parents=True)
     rows = {"global_step": [], "return": [], "eval": []}
     for step, value in zip(steps, returns, strict=True):
@@ -44,7 +45,8 @@ def _write_run(folder: Path, steps: list[int], returns: list[float], *, episodes
     pq.write_table(table, folder / "episodes.parquet")
     (folder / "summary.json").write_text(json.dumps(
         {"random_return": random_return, "reference_return": reference_return, "finished": True,
-         "final_eval_return": returns[-1], "final_eval_reference_return": same_users_reference}))
+         "final_eval_return": returns[-1], "final_eval_reference_return": same_users_reference,
+         "wall_time_s": wall_time_s, "versions": versions}))
 
 
 @pytest.fixture
@@ -103,6 +105,30 @@ def test_report_without_same_users_references_has_no_share_column(exp_dir: Path,
                                                                   tmp_path: Path) -> None:
     write_report(exp_dir, tmp_path / "out")
     assert "same users" not in (tmp_path / "out" / "report.md").read_text()
+
+
+def test_report_gives_wall_times_and_the_recorded_packages(tmp_path: Path) -> None:
+    steps, old, new = [0, 100], {"torch": "2.13.0", "numpy": "2.4.6"}, {"torch": "2.13.0",
+                                                                      "numpy": "2.5.0"}
+    _write_run(tmp_path / "recsim" / "flair" / "seed-0", steps, [0.1, 0.9], wall_time_s=65.0,
+               versions=new)
+    _write_run(tmp_path / "recsim" / "flair" / "seed-1", steps, [0.1, 0.7], wall_time_s=73.0,
+               versions=new)
+    _write_run(tmp_path / "recsim" / "ddpg-knn" / "seed-0", steps, [0.1, 0.4], versions=old)
+    write_report(tmp_path, tmp_path / "out")
+    text = (tmp_path / "out" / "report.md").read_text()
+    assert "| wall time per run (min) |" in text
+    assert "| flair | 2 | 0.800 ± 0.100 | 0.450 | 100 (1/2 seeds) | 1.1-1.2 |" in text
+    assert "| ddpg-knn | 1 | 0.400 ± 0.000 | 0.250 | not reached (0/1) | — |" in text
+    # two version sets: named, the one most runs used first
+    assert ("Packages: the runs recorded 2 different sets (results across them need not "
+            "match seed for seed): numpy 2.5.0, torch 2.13.0; numpy 2.4.6, torch 2.13.0.") in text
+
+
+def test_report_of_runs_without_times_or_versions_says_so(exp_dir: Path, tmp_path: Path) -> None:
+    write_report(exp_dir, tmp_path / "out")
+    text = (tmp_path / "out" / "report.md").read_text()
+    assert "wall time" not in text and "Packages: not recorded by these runs." in text
 
 
 def test_report_on_empty_folder_is_a_clear_error(tmp_path: Path) -> None:
