@@ -212,3 +212,27 @@ def test_report_names_a_corrupt_episode_log_or_summary(tmp_path: Path) -> None:
     (run_dir / "summary.json").write_text("{")
     with pytest.raises(FlairError, match="summary.json: not valid JSON"):
         collect_results(tmp_path)
+
+
+RESULTS_DIR = Path(__file__).resolve().parent.parent / "docs" / "results"
+RESULT_CONFIGS = sorted(RESULTS_DIR.glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", RESULT_CONFIGS, ids=lambda path: path.name)
+def test_every_shipped_results_config_still_loads(path: Path) -> None:
+    # docs/results/ reports name these configs as their commands: each must still expand to
+    # the grid (or train run) it describes on today's code, and a grid's header must carry
+    # its own run and report commands and its measured wall time.
+    from flair_rec.config import read_toml, resolve_config
+    from flair_rec.pipelines.experiment import load_experiment_config
+
+    text = path.read_text()
+    if "experiment" in read_toml(path):
+        runs = expand_grid(load_experiment_config(path))
+        assert runs and all(run.steps > 0 for run in runs)
+        header = "".join(line for line in text.splitlines(keepends=True) if line.startswith("#"))
+        assert f"flair-rec experiment run docs/results/{path.name}" in header
+        assert "flair-rec experiment report runs/" in header
+        assert " min" in header, "the header gives the grid's measured wall time"
+    else:
+        assert resolve_config(config_file=path).steps > 0

@@ -14,8 +14,9 @@ Sources:
   worker next to one other job, 2026-12-20);
 * MineWorld-small: the median run of docs/results/fig4-mineworld.toml (24 000 steps, one
   worker, 2026-12-20);
-* Reacher: the median runs of docs/results/fig4-reacher.toml, fig4-reacher-td3.toml and
-  fig4-reacher-cem.toml (30 000 steps, loaded machine).
+* Reacher, CEM: the median run of docs/results/fig4-reacher-cem.toml (30 000 steps, two
+  workers, 2026-12-20). The other Reacher agents' runs predate ``summary.json``'s speeds
+  being kept: no estimate.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ REFERENCE_STEPS_PER_SECOND: dict[tuple[str, str], float] = {
     ("mine-world-small", "savo"): 363.0, ("mine-world-small", "sac-knn"): 402.0,
     ("mine-world-small", "joint"): 560.0, ("mine-world-small", "flair-no-cascade"): 455.0,
     ("mine-world-small", "flair-diversity"): 353.0, ("mine-world-small", "cem"): 228.0,
+    ("reacher-d5", "cem"): 71.0, ("reacher", "cem"): 44.0,
 }
 
 
