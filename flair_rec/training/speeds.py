@@ -10,6 +10,9 @@ Sources:
 
 * RecSim flair, ddpg-knn and dqn-oracle: benchmarks/RESULTS.md, "The full Table 1 budget,
   run" and the `flair-rec bench train` table beside it (idle machine);
+* joint, ddpg2-knn, flair-no-cascade and the recsim-5k preset: the median run of
+  docs/results/fig5-action-set.toml and fig6-ablations.toml (40 000 steps, two workers,
+  2026-12-20);
 * the other RecSim agents: the run times of docs/results/fig4-recsim.toml (40 000 steps, one
   worker next to one other job, 2026-12-20);
 * MineWorld-small: the median run of docs/results/fig4-mineworld.toml (24 000 steps, one
@@ -25,8 +28,10 @@ REFERENCE_STEPS_PER_SECOND: dict[tuple[str, str], float] = {
     ("recsim", "flair"): 357.0, ("recsim", "ddpg-knn"): 1732.0,
     ("recsim", "dqn-oracle"): 3100.0,
     ("recsim", "cem"): 300.0, ("recsim", "flair-diversity"): 270.0,
-    ("recsim", "flair-no-cascade"): 325.0, ("recsim", "ddpg2-knn"): 950.0,
-    ("recsim", "savo"): 300.0, ("recsim", "sac-knn"): 670.0, ("recsim", "joint"): 420.0,
+    ("recsim", "flair-no-cascade"): 514.0, ("recsim", "ddpg2-knn"): 2268.0,
+    ("recsim", "savo"): 300.0, ("recsim", "sac-knn"): 670.0, ("recsim", "joint"): 744.0,
+    ("recsim-5k", "flair"): 484.0, ("recsim-5k", "ddpg-knn"): 2021.0,
+    ("recsim-5k", "ddpg2-knn"): 1651.0, ("recsim-5k", "joint"): 679.0,
     ("mine-world-small", "flair"): 360.0, ("mine-world-small", "dqn-oracle"): 855.0,
     ("mine-world-small", "ddpg-knn"): 668.0, ("mine-world-small", "ddpg2-knn"): 491.0,
     ("mine-world-small", "savo"): 363.0, ("mine-world-small", "sac-knn"): 402.0,
