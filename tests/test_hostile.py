@@ -644,14 +644,22 @@ def test_full_log_disk_keeps_serving_and_counts_dropped_rows(tmp_path):
     process, base = start_server(path, "--log-dir", str(log / "log"), prefix=prefix)
     try:
         client = httpx.Client(base_url=base, timeout=10.0)
-        states = np.abs(random_states(20, seed=5)).repeat(67, axis=1)[:, :400]
+        rng = np.random.default_rng(5)
         served = 0
-        for _ in range(6):  # ~6 flush intervals of rows far larger than the disk
+        deadline = time.monotonic() + 60
+        # Rows far larger than the disk, fresh values every request (the log compresses
+        # repeated ones), until a flush has met the full disk: on a loaded machine fewer
+        # requests land per flush interval, so wait for it rather than for a fixed time.
+        while True:
             for _ in range(20):
+                states = np.abs(rng.standard_normal((20, 400))).astype(np.float32)
                 response = client.post("/v1/recommend", json={"states": states.tolist()})
                 assert response.status_code == 200, response.text
                 served += len(states)
             time.sleep(0.5)
+            dropped = client.get("/healthz").json()["decision_log"]["rows_dropped"]
+            if dropped > 0 or time.monotonic() > deadline:
+                break
         time.sleep(1.5)
         health = client.get("/healthz").json()
         log_stats = health["decision_log"]
