@@ -56,6 +56,7 @@ class AgentResult:
     # seed -> final evaluation return / the reference's return on that evaluation's users
     final_shares: dict[int, float] = field(default_factory=dict)
     wall_times: dict[int, float] = field(default_factory=dict)  # seed -> run seconds
+    versions: dict[int, dict] = field(default_factory=dict)  # seed -> recorded package versions
 
 
 @dataclass
@@ -135,6 +136,8 @@ def collect_results(exp_dir: Path) -> dict[str, EnvResult]:
             wall = _summary_value(summary, "wall_time_s")
             if wall is not None:
                 agent_result.wall_times[seed] = wall
+            if isinstance(summary.get("versions"), dict):
+                agent_result.versions[seed] = summary["versions"]
     # Each run measures its env's anchors on its own episodes: the report shows their mean.
     for env, env_result in results.items():
         random_values, reference_values = (
@@ -185,17 +188,14 @@ def _minutes_range(seconds: list[float]) -> str:
     return low if low == high else f"{low}-{high}"
 
 
-def recorded_versions(exp_dir: Path) -> list[dict[str, str | None]]:
-    """The distinct package-version sets the grid's runs recorded, most runs first."""
+def recorded_versions(results: dict[str, EnvResult]) -> list[dict[str, str | None]]:
+    """The distinct package-version sets the reported runs recorded, most runs first."""
     counts: dict[str, int] = {}
-    for summary_path in sorted(Path(exp_dir).glob("*/*/seed-*/summary.json")):
-        try:
-            versions = json.loads(summary_path.read_text()).get("versions")
-        except (json.JSONDecodeError, UnicodeDecodeError, OSError):
-            continue  # collect_results names a broken summary
-        if isinstance(versions, dict):
-            key = json.dumps(versions, sort_keys=True)
-            counts[key] = counts.get(key, 0) + 1
+    for env_result in results.values():
+        for agent_result in env_result.agents.values():
+            for versions in agent_result.versions.values():
+                key = json.dumps(versions, sort_keys=True)
+                counts[key] = counts.get(key, 0) + 1
     return [json.loads(key) for key in sorted(counts, key=lambda key: -counts[key])]
 
 
@@ -204,8 +204,8 @@ def _packages(versions: dict[str, str | None]) -> str:
                      if version is not None)
 
 
-def _versions_line(exp_dir: Path) -> str:
-    sets = recorded_versions(exp_dir)
+def _versions_line(results: dict[str, EnvResult]) -> str:
+    sets = recorded_versions(results)
     if not sets:
         return "Packages: not recorded by these runs."
     if len(sets) == 1:
@@ -290,7 +290,7 @@ def write_report(exp_dir: Path, out_dir: Path | None = None) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     results = collect_results(exp_dir)
     written = []
-    sections = ["# Experiment report", "", f"Source: `{exp_dir}`", "", _versions_line(exp_dir),
+    sections = ["# Experiment report", "", f"Source: `{exp_dir}`", "", _versions_line(results),
                 ""]
     for env, env_result in sorted(results.items()):
         png = out_dir / f"{env}.png"
