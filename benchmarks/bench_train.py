@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 
 FULL_BUDGET = 640_000  # Table 1 RecSim: 2000 epochs x 16 envs x 20 steps
-TARGET_MINUTES = 30.0
 
 
 class _Timed:
@@ -45,9 +44,12 @@ class _Timed:
             self.calls += 1
 
 
-def bench_agent(agent: str, steps: int, threads: int, profile: bool = False) -> dict:
-    """Time ``steps`` learning env steps of ``agent`` on the RecSim preset."""
+def bench_agent(agent: str, steps: int, threads: int, profile: bool = False,
+                sets: list[str] | None = None) -> dict:
+    """Time ``steps`` learning env steps of ``agent`` on the RecSim preset (``sets``: extra
+    ``--set`` items); the stage clock (``flair_rec.profiling``) splits each vector step."""
     from flair_rec.config import resolve_config
+    from flair_rec.profiling import clock, stage_table
     from flair_rec.training import Trainer
 
     warmup = 4096  # 256 vector steps of random actions: enough for batch 256
@@ -55,35 +57,40 @@ def bench_agent(agent: str, steps: int, threads: int, profile: bool = False) -> 
         # one vector step more than timed: the run never reaches its final eval / checkpoint
         "recsim", agent=agent, steps=warmup + steps + 16,
         sets=[f"warmup_steps={warmup}", "eval_every=0", "checkpoint_every=0",
-              "reference_episodes=0", "eval_episodes=16", f"threads={threads}"],
+              "reference_episodes=0", "eval_episodes=16", f"threads={threads}",
+              *(sets or [])],
     )
     run_dir = Path(tempfile.mkdtemp(prefix=f"bench-train-{agent}-"))
     try:
         trainer = Trainer(config, run_dir / "run")
         trainer.run(stop_after_vector_steps=warmup // config.num_envs)
-        act = trainer.agent.act = _Timed(trainer.agent.act)
-        update = trainer.agent.update = _Timed(trainer.agent.update)
         vector_steps = steps // config.num_envs
         profiler = cProfile.Profile() if profile else None
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         if profiler is not None:
             profiler.enable()
-        trainer.run(stop_after_vector_steps=vector_steps)
+        with clock.recording() as stages:
+            trainer.run(stop_after_vector_steps=vector_steps)
         if profiler is not None:
             profiler.disable()
-        seconds = time.perf_counter() - start
+        seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
         trainer.close()
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)
-    per_vector_step = seconds / vector_steps
+    env_steps = vector_steps * config.num_envs
+    act, update = stages.get("act"), stages.get("update")
+    act_cpu = act.cpu_s if act else 0.0
+    update_cpu = update.cpu_s if update else 0.0
     result = {
         "agent": agent,
-        "env_steps_per_s": vector_steps * config.num_envs / seconds,
-        "updates_per_s": update.calls / max(update.seconds, 1e-9),
-        "act_ms": 1e3 * act.seconds / max(act.calls, 1),
-        "update_ms": 1e3 * update.seconds / max(update.calls, 1),
-        "other_ms": 1e3 * (seconds - act.seconds - update.seconds) / vector_steps,
-        "full_budget_min": per_vector_step * FULL_BUDGET / config.num_envs / 60.0,
+        "env_steps_per_s": env_steps / seconds,
+        "cpu_ms_per_env_step": 1e3 * cpu_seconds / env_steps,
+        "act_ms": 1e3 * act_cpu / vector_steps,
+        "update_ms": 1e3 * update_cpu / max(update.calls if update else 0, 1),
+        "other_ms": 1e3 * (cpu_seconds - act_cpu - update_cpu) / vector_steps,
+        # CPU minutes of the whole Table 1 budget at this per-env-step CPU time
+        "full_budget_min": cpu_seconds / env_steps * FULL_BUDGET / 60.0,
+        "stages": stage_table(stages, per=vector_steps),
     }
     if profiler is not None:
         result["profile"] = _profile_text(profiler)
@@ -99,7 +106,7 @@ def _profile_text(profiler: cProfile.Profile, top: int = 18) -> str:
 
 
 def main(steps: int = 1600, agents: list[str] | None = None, threads: int = 1,
-         profile: bool = True) -> list[dict]:
+         profile: bool = False, sets: list[str] | None = None) -> list[dict]:
     """Run the benchmark and print a Markdown table (plus the FLAIR profile)."""
     import platform
 
@@ -111,19 +118,23 @@ def main(steps: int = 1600, agents: list[str] | None = None, threads: int = 1,
           f"{threads} torch thread(s), faiss 1 thread, "
           f"{platform.processor() or platform.machine()}")
     print()
-    print("| agent | env steps/s | updates/s | act ms / vector step | update ms | other ms "
-          "| 640k-step budget (min) | load avg (1 min) |", flush=True)
+    print("CPU times are this process's (user + sys); wall-clock speeds move with the load.")
+    print()
+    print("| agent | env steps/s | CPU ms / env step | act CPU ms / vector step | update CPU ms "
+          "| other CPU ms / vector step | 640k-step budget (CPU min) | load avg (1 min) |",
+          flush=True)
     print("|---|---:|---:|---:|---:|---:|---:|---:|", flush=True)
     results = []
     for name in agents:  # one row as soon as each agent is measured
-        r = bench_agent(name, steps, threads, profile=profile and name == "flair")
+        r = bench_agent(name, steps, threads, profile=profile and name == "flair", sets=sets)
         r["load_avg"] = os.getloadavg()[0]  # the machine is shared: figures move with load
         results.append(r)
-        verdict = " (target <= 30)" if r["agent"] == "flair" else ""
-        print(f"| {r['agent']} | {r['env_steps_per_s']:.0f} | {r['updates_per_s']:.1f} | "
-              f"{r['act_ms']:.1f} | {r['update_ms']:.1f} | {r['other_ms']:.1f} | "
-              f"{r['full_budget_min']:.0f}{verdict} | {r['load_avg']:.1f} |", flush=True)
+        print(f"| {r['agent']} | {r['env_steps_per_s']:.0f} | {r['cpu_ms_per_env_step']:.2f} | "
+              f"{r['act_ms']:.2f} | {r['update_ms']:.2f} | {r['other_ms']:.2f} | "
+              f"{r['full_budget_min']:.1f} | {r['load_avg']:.1f} |", flush=True)
     for r in results:
+        print(f"\nStages of the {r['agent']} run (per vector step of 16 env steps):\n"
+              f"{r['stages']}")
         if "profile" in r:
             print(f"\ncProfile of the {r['agent']} run:\n{r['profile']}")
     return results
@@ -136,9 +147,10 @@ if __name__ == "__main__":
     parser.add_argument("--steps", type=int, default=1600)
     parser.add_argument("--agents", default="flair,ddpg-knn,dqn-oracle")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--no-profile", action="store_true")
+    parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--set", action="append", default=[], dest="sets")
     args = parser.parse_args()
     from flair_rec.threads import configure_threads
 
     configure_threads(args.threads, 1)
-    main(args.steps, args.agents.split(","), args.threads, not args.no_profile)
+    main(args.steps, args.agents.split(","), args.threads, args.profile, args.sets)

@@ -44,6 +44,9 @@ def format_summary(summary: dict[str, Any]) -> str:
     if final is not None and same_users:
         lines.append(f"  final eval's users: reference {same_users:.3f}, the run "
                      f"{100 * final / same_users:.0f}% of it")
+    if summary.get("retrieval_recall_at_1") is not None:
+        lines.append(f"  training index recall@1 {summary['retrieval_recall_at_1']:.3f} "
+                     "(approximate search against exact, on the final eval's queries)")
     history = summary.get("eval_history") or []
     if len(history) > 1:
         curve = ", ".join(f"{h['global_step']}: {h['return']:.2f}" for h in history[-8:])
@@ -252,6 +255,8 @@ class _progress_lines:
             parts.append(f"return {sum(recent) / len(recent):.2f}")
         if history:
             parts.append(f"eval {history[-1]['return']:.2f}")
+            if history[-1].get("retrieval_recall_at_1") is not None:
+                parts.append(f"index recall@1 {history[-1]['retrieval_recall_at_1']:.3f}")
         return ", ".join(parts)
 
     def _run(self) -> None:
@@ -273,15 +278,21 @@ def bench_train_command(
         "--agents", help="Comma-separated agents.")] = "flair,ddpg-knn,dqn-oracle",
     threads: Annotated[int, typer.Option("--threads", help="torch threads.")] = 1,
     profile: Annotated[bool, typer.Option(
-        "--profile/--no-profile", help="cProfile the FLAIR run and print the top functions.")
-    ] = True,
+        "--profile/--no-profile", help="Also cProfile the FLAIR run and print the top "
+        "functions.")] = False,
+    sets: Annotated[list[str] | None, typer.Option(
+        "--set", help="A setting for every agent's run, as in train (repeatable), e.g. "
+        "--set agent.index_kind=ivf.")] = None,
 ) -> None:
-    """Env steps/s and updates/s on the RecSim Table 1 preset; extrapolates the full budget."""
+    """CPU time per env step of each agent on the RecSim Table 1 preset, with the table of
+    where a vector step's time goes (act, env step, log, replay, and inside the update
+    each forward, backward and optimiser step); extrapolates the full budget."""
     from flair_rec.utils import load_benchmark
 
     module = load_benchmark("bench_train")
     start = time.perf_counter()
-    module.main(steps=steps, agents=agents.split(","), threads=threads, profile=profile)
+    module.main(steps=steps, agents=agents.split(","), threads=threads, profile=profile,
+                sets=sets or [])
     typer.echo(f"(benchmark wall time {time.perf_counter() - start:.0f} s)")
 
 

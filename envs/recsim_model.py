@@ -377,12 +377,21 @@ class RecSimModel:
     # ------------------------------------------------------------------ references
     def item_values(self, states: np.ndarray) -> np.ndarray:
         """Expected reward of every single item (B, N) float32 for states (B, F)."""
+        return self._values_of_scores(self._catalog_scores(states))
+
+    def _catalog_scores(self, states: np.ndarray) -> np.ndarray:
+        """``score_scale * <u, f_j>`` of every item (B, N) float32 (one BLAS product)."""
         states = np.asarray(states, dtype=np.float32)
-        s = self.config.score_scale * (states @ self.features.T)  # (B, N) float32
+        return self.config.score_scale * (states @ self.features.T)
+
+    def _values_of_scores(self, s: np.ndarray, items: np.ndarray | None = None) -> np.ndarray:
+        """Single-item expected rewards (b, n) float32 of scores ``s (b, n)`` of ``items
+        (b, n)`` (None: every item of the catalog, n = N)."""
         probs, _ = self.choice_from_scores(s.reshape(-1, 1).astype(np.float64))
         values = probs.reshape(s.shape)
         if self.config.reward == "watch_time":
-            values = values * self.video_lengths[None, :]
+            values = values * (self.video_lengths[None, :] if items is None
+                               else self.video_lengths[items])
         return values.astype(np.float32)
 
     def best_items(self, states: np.ndarray, m: int = 1) -> np.ndarray:
@@ -396,8 +405,37 @@ class RecSimModel:
         out = np.empty((len(states), m), dtype=np.int64)
         chunk = max(1, _SCAN_CHUNK_ELEMENTS // max(self.num_items, 1))
         for start in range(0, len(states), chunk):
-            values = self.item_values(states[start:start + chunk])  # (b, N)
-            out[start:start + chunk] = _top_m(values, m)
+            if m == 1 and self._value_rises_with_score():
+                out[start:start + chunk, 0] = self._best_by_score(
+                    self._catalog_scores(states[start:start + chunk]))
+            else:
+                values = self.item_values(states[start:start + chunk])  # (b, N)
+                out[start:start + chunk] = _top_m(values, m)
+        return out
+
+    def _value_rises_with_score(self) -> bool:
+        """Whether an item's single-item expected reward is a non-decreasing function of its
+        score alone (clicks; mnl / cascade: a logistic of the score; not watch time, whose
+        lengths differ per item, nor proportional, flat at 0 below its normaliser)."""
+        return self.config.reward == "click" and self.config.choice_model in ("mnl", "cascade")
+
+    def _best_by_score(self, s: np.ndarray, pool: int = 64) -> np.ndarray:
+        """``item_values(...).argmax(axis=1)`` from the scores ``s (b, N)``, exactly (the
+        first index of the largest float32 value), valuing only each row's ``pool``
+        highest-scored items: the value rises with the score, so an item outside them can
+        tie the best value only if the pool's lowest does too -- then the row is valued
+        whole."""
+        b, n = s.shape
+        if n <= pool:
+            return self._values_of_scores(s).argmax(axis=1)
+        rows = np.arange(b)[:, None]
+        top = np.argpartition(-s, pool - 1, axis=1)[:, :pool]  # (b, pool) highest scores
+        values = self._values_of_scores(s[rows, top], top)  # (b, pool)
+        best = values.max(axis=1)
+        lowest = values[rows[:, 0], s[rows, top].argmin(axis=1)]
+        out = np.where(values == best[:, None], top, n).min(axis=1)  # first index of the best
+        for row in np.flatnonzero(lowest >= best):  # saturated: the pool may not hold them all
+            out[row] = self._values_of_scores(s[row:row + 1]).argmax(axis=1)[0]
         return out
 
     def nearest_items(self, states: np.ndarray, m: int = 1) -> np.ndarray:

@@ -11,6 +11,7 @@ grid. Constants (query bounds, observation scaling) are ``register_buffer``s so
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -495,18 +496,32 @@ class SelectionQNetwork(nn.Module):
         ``chunk`` bounds the items per step; steps are further cut so each ``(B, n, H)``
         hidden block holds at most ``cache_floats`` floats (1 MiB: it stays in cache; a
         whole-catalog block of 10k items x 256 states was 655 MB of page faults)."""
+        return self.catalog_scorer(representations, chunk=chunk,
+                                   cache_floats=cache_floats)(state)
+
+    def catalog_scorer(self, representations: torch.Tensor, chunk: int = 65_536, *,
+                       cache_floats: int = 1 << 18) -> Callable[[torch.Tensor], torch.Tensor]:
+        """``score_catalog`` of fixed ``representations (N, D)`` as a function of the states,
+        with the catalog's side (the item tower, or the MLP's first-layer item part)
+        computed once: for scoring one catalog at many states with unchanged weights (an
+        evaluation's diagnostics)."""
         if self.two_tower:
-            return self.score_embedded(state, self.item_embeddings(representations))
-        features = self.state_encoder(state)  # (B, F)
+            embedded = self.item_embeddings(representations)  # (N, T + 1)
+            return lambda state: self.score_embedded(state, embedded)
         first: nn.Linear = self.q[0]
-        f_dim = features.shape[1]
-        state_part = features @ first.weight[:, :f_dim].T + first.bias  # (B, H)
+        f_dim = self.state_encoder.out_dim
         item_part_all = representations @ first.weight[:, f_dim:].T  # (N, H)
         rest = self.q[1:]
-        step = max(1, min(chunk, cache_floats // max(1, state_part.numel())))
-        outputs = []
-        for start in range(0, representations.shape[0], step):
-            item_part = item_part_all[start : start + step]  # (n, H)
-            hidden = state_part[:, None, :] + item_part[None]  # (B, n, H)
-            outputs.append(rest(hidden).squeeze(-1))
-        return torch.cat(outputs, dim=1)
+
+        def score(state: torch.Tensor) -> torch.Tensor:
+            features = self.state_encoder(state)  # (B, F)
+            state_part = features @ first.weight[:, :f_dim].T + first.bias  # (B, H)
+            step = max(1, min(chunk, cache_floats // max(1, state_part.numel())))
+            outputs = []
+            for start in range(0, representations.shape[0], step):
+                item_part = item_part_all[start : start + step]  # (n, H)
+                hidden = state_part[:, None, :] + item_part[None]  # (B, n, H)
+                outputs.append(rest(hidden).squeeze(-1))
+            return torch.cat(outputs, dim=1)
+
+        return score

@@ -244,10 +244,15 @@ class OfflineTrainer(Trainer):
         self.agent = make_agent(config.agent, spec=self.spec, config=self.agent_config,
                                 seed=config.seed)
         count = len(obs)
+        candidate_shape = getattr(self.agent, "candidate_shape", None)
         self.buffer = ReplayBuffer(count, self.spec.obs_shape, self.spec.action_shape,
-                                   self.spec.action_dtype, query_shape=self.agent.query_shape)
+                                   self.spec.action_dtype, query_shape=self.agent.query_shape,
+                                   candidate_shape=candidate_shape)
+        queries = self._logged_queries(actions)
         self.buffer.add(obs, actions, self.transitions.rewards, self.transitions.next_obs,
-                        self.transitions.terminated, queries=self._logged_queries(actions))
+                        self.transitions.terminated, queries=queries,
+                        candidates=(None if candidate_shape is None
+                                    else self.agent.stored_candidates(queries)))
         self.item_ids, self.index_version = self._write_catalog_files()
         atomic_write_json(self.run_dir / OFFLINE_FILE, {
             "logs": str(self.logs.resolve()), **self.transitions.stats,

@@ -36,9 +36,12 @@ class Batch(NamedTuple):
     next_obs: torch.Tensor  # (B, *obs_shape) float32
     terminated: torch.Tensor  # (B,) float32, 1.0 where the episode really ended
     queries: torch.Tensor | None  # (B, *query_shape) float32, or None without queries
+    # (B, *candidate_shape) int64 catalog positions the stored queries retrieved when they
+    # were executed, or None: FLAIR's critic targets score them instead of searching again
+    candidates: torch.Tensor | None = None
 
 
-_FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated", "queries")
+_FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated", "queries", "candidates")
 
 
 class ReplayBuffer:
@@ -52,6 +55,7 @@ class ReplayBuffer:
         action_dtype: np.dtype | type = np.int64,
         query_shape: tuple[int, ...] | None = None,
         *,
+        candidate_shape: tuple[int, ...] | None = None,
         obs_dtype: np.dtype | type = np.float32,
     ) -> None:
         if capacity < 1:
@@ -60,6 +64,8 @@ class ReplayBuffer:
         self.obs_shape = tuple(int(v) for v in obs_shape)
         self.action_shape = tuple(int(v) for v in action_shape)
         self.query_shape = None if query_shape is None else tuple(int(v) for v in query_shape)
+        self.candidate_shape = (None if candidate_shape is None
+                                else tuple(int(v) for v in candidate_shape))
         self.obs = np.zeros((self.capacity, *self.obs_shape), dtype=obs_dtype)
         self.next_obs = np.zeros((self.capacity, *self.obs_shape), dtype=obs_dtype)
         self.actions = np.zeros((self.capacity, *self.action_shape), dtype=action_dtype)
@@ -70,6 +76,14 @@ class ReplayBuffer:
             if self.query_shape is None
             else np.zeros((self.capacity, *self.query_shape), dtype=np.float32)
         )
+        self.candidates = (
+            None
+            if self.candidate_shape is None
+            else np.zeros((self.capacity, *self.candidate_shape), dtype=np.int64)
+        )
+        # fields a loaded checkpoint did not hold (written before they existed): the owner
+        # recomputes them (``Trainer`` fills ``candidates`` from the stored queries)
+        self.missing: set[str] = set()
         self.pos = 0  # next write position
         self.size = 0  # number of valid transitions
 
@@ -84,6 +98,7 @@ class ReplayBuffer:
         next_obs: np.ndarray,
         terminated: np.ndarray,
         queries: np.ndarray | None = None,
+        candidates: np.ndarray | None = None,
     ) -> None:
         """Append a batch of B transitions (B = number of vector envs)."""
         obs = np.asarray(obs).reshape(-1, *self.obs_shape)
@@ -97,12 +112,19 @@ class ReplayBuffer:
                 "queries must be given exactly when the buffer has a query_shape "
                 f"(query_shape={self.query_shape})"
             )
+        if (candidates is None) != (self.candidates is None):
+            raise ValueError(
+                "candidates must be given exactly when the buffer has a candidate_shape "
+                f"(candidate_shape={self.candidate_shape})"
+            )
         if batch > self.capacity:  # only the newest `capacity` survive
             keep = slice(batch - self.capacity, batch)
             obs, actions, rewards = obs[keep], actions[keep], rewards[keep]
             next_obs, terminated = next_obs[keep], terminated[keep]
             if queries is not None:
                 queries = np.asarray(queries)[keep]
+            if candidates is not None:
+                candidates = np.asarray(candidates)[keep]
             batch = self.capacity
         index = (self.pos + np.arange(batch)) % self.capacity
         self.obs[index] = obs
@@ -113,6 +135,10 @@ class ReplayBuffer:
         if self.queries is not None:
             self.queries[index] = np.asarray(queries, dtype=np.float32).reshape(
                 batch, *self.query_shape
+            )
+        if self.candidates is not None:
+            self.candidates[index] = np.asarray(candidates, dtype=np.int64).reshape(
+                batch, *self.candidate_shape
             )
         self.pos = int((self.pos + batch) % self.capacity)
         self.size = int(min(self.size + batch, self.capacity))
@@ -131,6 +157,8 @@ class ReplayBuffer:
             next_obs=torch.from_numpy(self.next_obs[index].astype(np.float32, copy=False)),
             terminated=torch.from_numpy(self.terminated[index]),
             queries=None if self.queries is None else torch.from_numpy(self.queries[index]),
+            candidates=(None if self.candidates is None
+                        else torch.from_numpy(self.candidates[index])),
         )
 
     def _ordered(self) -> np.ndarray:
@@ -147,6 +175,7 @@ class ReplayBuffer:
             "obs_shape": self.obs_shape,
             "action_shape": self.action_shape,
             "query_shape": self.query_shape,
+            "candidate_shape": self.candidate_shape,
             "size": self.size,
         }
         for name in _FIELDS:
@@ -156,7 +185,10 @@ class ReplayBuffer:
 
     def load_state_dict(self, state: dict) -> None:
         """Restore a ``state_dict``; the buffer must have the same shapes (capacity may differ)."""
-        for name in ("obs_shape", "action_shape", "query_shape"):
+        self.missing = set()
+        for name in ("obs_shape", "action_shape", "query_shape", "candidate_shape"):
+            if name == "candidate_shape" and "candidate_shape" not in state:
+                continue  # a checkpoint from before candidates were stored: see below
             saved = state.get(name)
             saved = None if saved is None else tuple(saved)
             if saved != getattr(self, name):
@@ -169,6 +201,9 @@ class ReplayBuffer:
         for name in _FIELDS:
             array = getattr(self, name)
             if array is None:
+                continue
+            if state.get(name) is None:
+                self.missing.add(name)
                 continue
             array[:count] = np.asarray(state[name])[keep]
         self.size = count

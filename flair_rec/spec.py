@@ -275,7 +275,15 @@ class AgentConfig:
     exploration_pool: str = "candidates"
     """Pool of the ε-mixing draws: candidates (the retrieved k) | catalog (all items)."""
     index_kind: str = "flat"
-    """faiss index over the representations: flat | hnsw | ivf | auto."""
+    """faiss index the agent retrieves with in training (acting and every target search):
+    flat (exact) | hnsw | ivf (approximate; each evaluation reports its recall@1 against the
+    exact search on the evaluation's queries) | auto (flat below 50 000 items, else hnsw)."""
+    index_nlist: int = 0
+    """IVF index: inverted lists (0: about 4 sqrt(N))."""
+    index_nprobe: int = 0
+    """IVF index: lists probed per query (0: max(8, nlist / 64))."""
+    index_ef_search: int = 0
+    """HNSW index: efSearch, the candidate pool of a query (0: 64)."""
     obs_embed_dim: int = 8
     """MineWorld observation encoder: size of each grid cell's embedding."""
     obs_hidden: int = 128
@@ -374,6 +382,9 @@ class AgentConfig:
             ("exploration_pool", self.exploration_pool in ("candidates", "catalog"),
              self.exploration_pool),
             ("index_kind", self.index_kind in ("flat", "hnsw", "ivf", "auto"), self.index_kind),
+            ("index_nlist", self.index_nlist >= 0, self.index_nlist),
+            ("index_nprobe", self.index_nprobe >= 0, self.index_nprobe),
+            ("index_ef_search", self.index_ef_search >= 0, self.index_ef_search),
             ("encoder_dim", self.encoder_dim >= 1, self.encoder_dim),
             ("epsilon_start", 0.0 <= self.epsilon_start <= 1.0, self.epsilon_start),
             ("epsilon_end", 0.0 <= self.epsilon_end <= 1.0, self.epsilon_end),
@@ -488,6 +499,9 @@ AGENT_OPTIONS: dict[str, tuple[str, ...]] = {
     "epsilon_decay": _CATALOG,
     "exploration_pool": _RETRIEVAL,
     "index_kind": _RETRIEVAL,
+    "index_nlist": _RETRIEVAL,
+    "index_nprobe": _RETRIEVAL,
+    "index_ef_search": _RETRIEVAL,
     "obs_embed_dim": _CATALOG,
     "obs_hidden": _CATALOG,
     "oracle_chunk": ("dqn-oracle",),

@@ -22,12 +22,19 @@ import sys
 from collections.abc import Iterator
 
 
-def configure_threads(torch_threads: int | None = None, faiss_threads: int = 1) -> None:
-    """Set thread counts for torch (if imported/installed) and faiss.
+def configure_threads(torch_threads: int | None = None, faiss_threads: int = 1,
+                      blas_threads: int = 1) -> None:
+    """Set thread counts for torch (if imported/installed), faiss and numpy's BLAS.
 
-    ``torch_threads=None`` leaves torch at ``min(2, cores)``.
+    ``torch_threads=None`` leaves torch at ``min(2, cores)``. numpy's BLAS (OpenBLAS) gets
+    ``blas_threads``: its idle threads spin while torch or faiss computes, so with one
+    thread per core each a (16 x 30) @ (30 x 10 000) product in RecSim's references cost
+    10x the CPU time of the one-thread product (4.4 ms against 0.4 ms, measured).
     """
     cores = os.cpu_count() or 1
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=max(1, blas_threads), user_api="blas")
     try:
         import faiss
 

@@ -240,9 +240,13 @@ def polyak_update(params, target_params, tau: float) -> None:
     """
     import torch
 
-    with torch.no_grad():
-        for param, target in zip(params, target_params, strict=True):
-            target.mul_(1.0 - tau).add_(param, alpha=tau)
+    params, target_params = list(params), list(target_params)
+    if len(params) != len(target_params):
+        raise ValueError(f"polyak_update: {len(params)} parameters, {len(target_params)} "
+                         "targets")
+    with torch.no_grad():  # the per-tensor mul_ / add_, as two calls over every tensor
+        torch._foreach_mul_(target_params, 1.0 - tau)
+        torch._foreach_add_(target_params, params, alpha=tau)
 
 
 def linear_schedule(start: float, end: float, duration: int, step: int) -> float:

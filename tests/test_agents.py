@@ -72,13 +72,15 @@ def _agent(name, kind, **changes):
 
 def _batch(agent, spec, rows: int = 64, seed: int = 0):
     rng = np.random.default_rng(seed)
+    candidate_shape = getattr(agent, "candidate_shape", None)
     buffer = ReplayBuffer(1000, spec.obs_shape, spec.action_shape, spec.action_dtype,
-                          query_shape=agent.query_shape)
+                          query_shape=agent.query_shape, candidate_shape=candidate_shape)
     for _ in range(rows // 16):
         obs = rng.random((16, *spec.obs_shape), dtype=np.float32)
         decision = agent.act(obs, explore=True, step=0)
         buffer.add(obs, decision.actions, rng.random(16), rng.random(obs.shape),
-                   rng.random(16) < 0.2, queries=decision.queries)
+                   rng.random(16) < 0.2, queries=decision.queries,
+                   candidates=None if candidate_shape is None else decision.candidate_ids)
     return buffer.sample(32, rng)
 
 

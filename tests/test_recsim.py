@@ -221,6 +221,23 @@ def test_best_item_scans_the_whole_catalog():
     np.testing.assert_array_equal(slates, np.argsort(-values, axis=1)[:, :3])
 
 
+@pytest.mark.parametrize("choice_model,score_scale,reward", [
+    ("mnl", 1.0, "click"), ("cascade", 1.0, "click"), ("mnl", 40.0, "click"),
+    ("cascade", 40.0, "click"), ("proportional", 1.0, "click"), ("mnl", 1.0, "watch_time")])
+def test_best_item_from_scores_is_the_argmax_of_the_item_values(choice_model, score_scale,
+                                                                reward):
+    """For clicks under mnl / cascade the best item is found from the scores (the value of
+    its pool of highest-scored items only); it is the first arg-max of the float32 item
+    values, also where the click probability saturates and many items tie (scale 40)."""
+    env = RecSimEnv(num_items=500, dim=8, choice_model=choice_model, score_scale=score_scale,
+                    reward=reward)
+    states = np.random.default_rng(1).uniform(-1, 1, (64, 8)).astype(np.float32)
+    values = env.model.item_values(states)
+    np.testing.assert_array_equal(env.model.best_items(states)[:, 0], values.argmax(axis=1))
+    ties = (values == values.max(axis=1, keepdims=True)).sum(axis=1)
+    assert (ties > 1).all() if score_scale > 1 else (ties == 1).all()
+
+
 def _returns(envs: RecSimVectorEnv, policy: str, episodes_per_user: int = 1) -> float:
     obs, _ = envs.reset(seed=123)
     rng = np.random.default_rng(0)

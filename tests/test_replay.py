@@ -88,6 +88,30 @@ def test_state_dict_round_trip_only_filled_part():
     np.testing.assert_array_equal(again.queries[:5], partial.queries[:5])
 
 
+def test_candidates_are_stored_sampled_and_round_trip():
+    buffer = ReplayBuffer(10, (3,), (1,), np.int64, query_shape=(2, 3), candidate_shape=(2,))
+    for start in range(0, 12, 4):
+        rows = np.arange(start, start + 4)
+        buffer.add(np.repeat(rows[:, None], 3, 1).astype(np.float32), rows[:, None],
+                   np.zeros(4), np.zeros((4, 3)), np.zeros(4),
+                   queries=np.zeros((4, 2, 3)), candidates=np.stack([rows, rows + 100], 1))
+    batch = buffer.sample(16, np.random.default_rng(0))
+    np.testing.assert_array_equal(batch.candidates[:, 0], batch.obs[:, 0].long())
+    np.testing.assert_array_equal(batch.candidates[:, 1], batch.obs[:, 0].long() + 100)
+    restored = ReplayBuffer(10, (3,), (1,), np.int64, query_shape=(2, 3), candidate_shape=(2,))
+    restored.load_state_dict(buffer.state_dict())
+    assert restored.missing == set()
+    np.testing.assert_array_equal(np.sort(restored.candidates[:, 0]),
+                                  np.sort(buffer.candidates[:, 0]))
+    with pytest.raises(ValueError, match="candidates must be given"):
+        buffer.add(np.zeros((1, 3)), np.zeros((1, 1)), np.zeros(1), np.zeros((1, 3)),
+                   np.zeros(1), queries=np.zeros((1, 2, 3)))
+    old = buffer.state_dict()  # a checkpoint from before candidates were kept
+    del old["candidates"], old["candidate_shape"]
+    restored.load_state_dict(old)
+    assert restored.missing == {"candidates"} and len(restored) == 10
+
+
 def test_load_state_dict_rejects_other_shapes():
     buffer = _buffer(10)
     _fill(buffer, 0, 3)

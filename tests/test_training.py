@@ -242,6 +242,27 @@ def test_resume_in_process_equals_uninterrupted(tmp_path: Path) -> None:
     assert full["eval_history"] == resumed["eval_history"]
 
 
+def test_resume_of_a_checkpoint_without_stored_candidates_refills_them(tmp_path: Path) -> None:
+    """A checkpoint written before the replay buffer kept FLAIR's candidates: the resumed run
+    searches the stored queries once and continues exactly as an uninterrupted run."""
+    from flair_rec.checkpoints import read_checkpoint, save_checkpoint
+    from flair_rec.training import Trainer, train
+
+    config = tiny_config(steps=480)
+    full = train(config, tmp_path / "full")
+    trainer = Trainer(config, tmp_path / "cut")
+    assert trainer.buffer.candidates is not None  # the preset's critic_target = "selection"
+    trainer.run(stop_after_vector_steps=50)
+    trainer.close()
+    path = tmp_path / "cut" / "checkpoint.pt"
+    state = read_checkpoint(path)
+    assert state["replay"]["candidates"] is not None
+    del state["replay"]["candidates"], state["replay"]["candidate_shape"]
+    save_checkpoint(path, state)
+    resumed = train(config, tmp_path / "cut", resume=True)
+    assert full["eval_history"] == resumed["eval_history"]
+
+
 def test_resume_refuses_another_config(tmp_path: Path) -> None:
     from flair_rec.training import Trainer, train
 

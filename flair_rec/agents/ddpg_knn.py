@@ -111,10 +111,8 @@ class DDPGKnnAgent:
     def update(self, batch: Batch) -> dict[str, float]:
         state = flat_state(batch.obs, self.spec.state_dim)
         next_state = flat_state(batch.next_obs, self.spec.state_dim)
-        with torch.no_grad():
-            next_queries = self.tricks.smooth(self.actor_target(next_state), self.rng)  # (B,1,D)
-        target = self.core.next_state_target(batch.rewards, batch.terminated, next_state,
-                                              next_queries)
+        target = self.core.td_target(batch, next_state, lambda: self.tricks.smooth(
+            self.actor_target(next_state), self.rng), draws=self.tricks.smoothing)  # (B,)
         metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
         actor_turn = self.tricks.actor_turn(self.updates)
         selection_q = self.core.selection.q

@@ -58,6 +58,7 @@ from flair_rec.networks import (
     make_list_encoder,
     share_members,
 )
+from flair_rec.profiling import stage
 from flair_rec.replay import Batch
 from flair_rec.spec import AgentConfig, Decision, EnvSpec
 from flair_rec.utils import polyak_update
@@ -73,6 +74,10 @@ class FlairAgent:
         self.rng = np.random.default_rng(seed)
         k = config.k
         self.query_shape: tuple[int, ...] | None = (k, spec.action_dim)
+        # the critics' "selection" targets score the items the stored queries retrieved:
+        # the replay buffer keeps them from acting instead of the update searching again
+        self.candidate_shape: tuple[int, ...] | None = (
+            (k,) if spec.discrete and config.critic_target == "selection" else None)
         self.tricks = TD3Tricks(spec, config)
         with torch.random.fork_rng():
             torch.manual_seed(seed)
@@ -98,7 +103,7 @@ class FlairAgent:
 
     def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
         state = flat_state(obs, self.spec.state_dim)  # (B, S)
-        with torch.no_grad():
+        with stage("act/actor"), torch.no_grad():
             queries = self.actor(state).numpy()  # (B, k, D)
         return self.core.act_from_queries(state, queries, explore=explore, step=step)
 
@@ -111,11 +116,9 @@ class FlairAgent:
         safeguard = self.config.offline_safeguard if offline else "none"
         state = flat_state(batch.obs, self.spec.state_dim)
         next_state = flat_state(batch.next_obs, self.spec.state_dim)
-        with torch.no_grad():
-            next_queries = self.tricks.smooth(self.actor_target(next_state),
-                                              self.rng)  # (B, k, D)
-        target = self.core.next_state_target(batch.rewards, batch.terminated, next_state,
-                                              next_queries)  # (B,)
+        with stage("update/next_state_target"):
+            target = self.core.td_target(batch, next_state, lambda: self.tricks.smooth(
+                self.actor_target(next_state), self.rng), draws=self.tricks.smoothing)  # (B,)
         logged_items = self.core.action_items(batch.actions)  # (B, m, D)
         conservative = None
         if "cql" in safeguard and self.spec.discrete:
@@ -130,18 +133,22 @@ class FlairAgent:
                                                  "conservative_weight": self.config.cql_alpha}))
 
         queries = batch.queries  # (B, k, D)
-        critic_targets = self._critic_targets(state, queries, target)  # (B, k)
-        summaries = self.actor.encoder.encode_prefixes(queries)  # (B, k, E)
-        predicted = self.critic(state, summaries, queries)  # (B, k)
-        critic_losses = ((predicted - critic_targets) ** 2).mean(dim=0)  # (k,)
+        with stage("update/critic_targets"):
+            critic_targets = self._critic_targets(state, queries, target,
+                                                  batch.candidates)  # (B, k)
+        with stage("update/critic/forward"):
+            summaries = self.actor.encoder.encode_prefixes(queries)  # (B, k, E)
+            predicted = self.critic(state, summaries, queries)  # (B, k)
+            critic_losses = ((predicted - critic_targets) ** 2).mean(dim=0)  # (k,)
         clip_and_step(self.critic_optimizer, critic_losses.sum(), self.critic_params,
-                      self.config.grad_clip)
+                      self.config.grad_clip, name="update/critic")
 
         actor_losses = None
         if self.tricks.actor_turn(self.updates):
             actor_losses = self._update_actors(state, logged_items, safeguard, metrics)
-            polyak_update(self.actor.parameters(), self.actor_target.parameters(),
-                          self.config.tau)
+            with stage("update/polyak"):
+                polyak_update(self.actor.parameters(), self.actor_target.parameters(),
+                              self.config.tau)
             self.tricks.move_targets(self.core.selection)
         self.updates += 1
 
@@ -159,8 +166,9 @@ class FlairAgent:
         critic i given the current (detached) list prefix; one cascade pass gives both the
         prefix and the queries with their gradients."""
         with frozen(self.critic):
-            proposed, prefix = self.actor.cascade_detached_prefixes(state)  # (B,k,D), (B,k,E)
-            actor_values = self.critic(state, prefix, proposed)  # (B, k)
+            with stage("update/actor/forward"):
+                proposed, prefix = self.actor.cascade_detached_prefixes(state)  # (B,k,D),(B,k,E)
+                actor_values = self.critic(state, prefix, proposed)  # (B, k)
             actor_losses = -actor_values.mean(dim=0)  # (k,)
             if self.config.selection_ascent > 0:
                 with frozen(self.core.selection.q):
@@ -181,7 +189,8 @@ class FlairAgent:
                 metrics["charts/anchor_distance"] = float(anchor.detach().mean())
             extra = self.extra_actor_loss(state, proposed, metrics)
             clip_and_step(self.actor_optimizer, actor_losses.sum() + extra,
-                          self.actor.actor_parameters(), self.config.grad_clip)
+                          self.actor.actor_parameters(), self.config.grad_clip,
+                          name="update/actor")
         return actor_losses
 
     def extra_actor_loss(self, state: torch.Tensor, proposed: torch.Tensor,
@@ -190,9 +199,14 @@ class FlairAgent:
         ``flair-diversity``); ``proposed (B, k, D)`` carries each actor's gradient. FLAIR: 0."""
         return 0.0
 
+    def stored_candidates(self, queries: np.ndarray) -> np.ndarray | None:
+        """The replay buffer's ``candidates`` of stored queries the agent did not act on."""
+        return self.core.stored_candidates(queries)
+
     @torch.no_grad()
     def _critic_targets(self, state: torch.Tensor, queries: torch.Tensor,
-                        target: torch.Tensor) -> torch.Tensor:
+                        target: torch.Tensor, candidates: torch.Tensor | None = None
+                        ) -> torch.Tensor:
         """What critic i regresses for the stored list ``queries (B, k, D)`` -> ``(B, k)``.
 
         ``td`` (the paper): every critic regresses the executed action's TD target ``target
@@ -200,13 +214,14 @@ class FlairAgent:
         the queries, so those rows teach the critics the value of a random item at the
         actor's queries. ``selection``: critic i regresses ``max_{j<=i} Q_sel_targ(s,
         item(q_j))``, the value the selection Q gets from the list's first i+1 candidates:
-        the value of the list itself, whatever was executed."""
+        the value of the list itself, whatever was executed. ``candidates (B, k)``: the
+        positions the stored queries retrieved (the replay buffer's; None: searched again)."""
         if self.config.critic_target == "td" or not self.spec.discrete:
             return target[:, None].expand(-1, queries.shape[1])
         if self.config.critic_target == "query":
             return torch.cummax(self.core.selection.q_target(state, queries), dim=1).values
-        _, items = self.core.candidates(queries.numpy())  # (B, k, D)
-        values = self.core.selection.q_target(state, torch.as_tensor(items))  # (B, k)
+        items = self.core.stored_items(queries, candidates)  # (B, k, D)
+        values = self.core.selection.q_target(state, items)  # (B, k)
         return torch.cummax(values, dim=1).values
 
     @torch.no_grad()

@@ -114,10 +114,8 @@ class JointAgent:
         assert batch.queries is not None, "Joint needs the executed queries in the buffer"
         state = flat_state(batch.obs, self.spec.state_dim)
         next_state = flat_state(batch.next_obs, self.spec.state_dim)
-        with torch.no_grad():
-            next_queries = self.actor_target(next_state)  # (B, k, D)
-        target = self.core.next_state_target(batch.rewards, batch.terminated, next_state,
-                                              next_queries)
+        target = self.core.td_target(batch, next_state,
+                                     lambda: self.actor_target(next_state))  # (B,)
         metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
 
         queries = batch.queries  # (B, k, D) the stored (explored) list

@@ -80,6 +80,8 @@ class SavoAgent:
         self.rng = np.random.default_rng(seed)
         k = config.k  # K actors, one candidate each
         self.query_shape: tuple[int, ...] | None = (k, spec.action_dim)
+        # the surrogate targets score the stored proposals' candidates: kept from acting
+        self.candidate_shape: tuple[int, ...] | None = (k,) if spec.discrete else None
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             self.core = RetrievalCore(spec, config, rng=self.rng)
@@ -112,15 +114,13 @@ class SavoAgent:
         assert batch.queries is not None, "SAVO needs the executed proposals in the replay buffer"
         state = flat_state(batch.obs, self.spec.state_dim)
         next_state = flat_state(batch.next_obs, self.spec.state_dim)
-        with torch.no_grad():
-            next_proposals = self.tricks.smooth(self.actor_target(next_state),
-                                                self.rng)  # (B, K, D)
-        target = self.core.next_state_target(batch.rewards, batch.terminated, next_state,
-                                              next_proposals)  # (B,)
+        target = self.core.td_target(batch, next_state, lambda: self.tricks.smooth(
+            self.actor_target(next_state), self.rng), draws=self.tricks.smoothing)  # (B,)
         metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
 
         proposals = batch.queries  # (B, K, D) the stored (explored) list
-        surrogate_targets = self._surrogate_targets(state, proposals)  # (B, K)
+        surrogate_targets = self._surrogate_targets(state, proposals,
+                                                    batch.candidates)  # (B, K)
         summaries = self.actor.encoder.encode_prefixes(proposals)  # (B, K, E)
         predicted = self.surrogate(state, summaries, proposals)  # (B, K)
         surrogate_losses = ((predicted - surrogate_targets) ** 2).mean(dim=0)  # (K,)
@@ -144,13 +144,15 @@ class SavoAgent:
         return metrics
 
     @torch.no_grad()
-    def _surrogate_targets(self, state: torch.Tensor, proposals: torch.Tensor) -> torch.Tensor:
+    def _surrogate_targets(self, state: torch.Tensor, proposals: torch.Tensor,
+                           candidates: torch.Tensor | None = None) -> torch.Tensor:
         """What surrogate i regresses for the stored list ``proposals (B, K, D)`` -> ``(B, K)``:
         ``max(Q_targ(s, c_i), max_{j<i} Q_targ(s, c_j))`` with ``Q_targ`` the twin-min target
         critic and ``c_j`` the candidate of proposal j (its 1-NN item, distinct per row for
-        slates; continuous envs: the proposal itself)."""
-        _, items = self.core.candidates(proposals.numpy())  # (B, K, D)
-        values = self.core.selection.q_target(state, torch.as_tensor(items))  # (B, K)
+        slates; continuous envs: the proposal itself), ``candidates (B, K)`` the replay buffer's
+        positions of them (None: searched again)."""
+        items = self.core.stored_items(proposals, candidates)  # (B, K, D)
+        values = self.core.selection.q_target(state, items)  # (B, K)
         return pruned_targets(values)
 
     def _actor_losses(self, state: torch.Tensor) -> torch.Tensor:
@@ -161,6 +163,10 @@ class SavoAgent:
         with frozen(self.surrogate):
             proposed, prefix = self.actor.cascade_detached_prefixes(state)  # (B,K,D), (B,K,E)
             return -self.surrogate(state, prefix, proposed).mean(dim=0)
+
+    def stored_candidates(self, queries: np.ndarray) -> np.ndarray | None:
+        """The replay buffer's ``candidates`` of stored proposals the agent did not act on."""
+        return self.core.stored_candidates(queries)
 
     # ------------------------------------------------------------------ state
 

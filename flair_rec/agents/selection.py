@@ -24,7 +24,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import torch
@@ -34,7 +34,9 @@ from flair_rec import candidates as candidate_rule
 from flair_rec.catalog import ItemCatalog
 from flair_rec.errors import ConfigError
 from flair_rec.networks import SelectionQNetwork, initialize
+from flair_rec.profiling import stage
 from flair_rec.propensity import sample_slates
+from flair_rec.replay import Batch
 from flair_rec.spec import AgentConfig, Decision, EnvSpec
 from flair_rec.utils import linear_schedule, polyak_update
 
@@ -53,13 +55,16 @@ def frozen(module: nn.Module) -> Iterator[None]:
 
 
 def clip_and_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params: list,
-                  max_norm: float) -> None:
-    """zero_grad, backward, optional global-norm clipping, step."""
+                  max_norm: float, *, name: str = "update/other") -> None:
+    """zero_grad, backward, optional global-norm clipping, step; timed as the stages
+    ``{name}/backward`` and ``{name}/optimiser`` (``flair_rec.profiling``)."""
     optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    if max_norm > 0:
-        nn.utils.clip_grad_norm_(params, max_norm)
-    optimizer.step()
+    with stage(f"{name}/backward"):
+        loss.backward()
+    with stage(f"{name}/optimiser"):
+        if max_norm > 0:
+            nn.utils.clip_grad_norm_(params, max_norm, foreach=True)
+        optimizer.step()
 
 
 def adam(params, lr: float) -> torch.optim.Optimizer:  # noqa: ANN001 - parameters
@@ -144,7 +149,8 @@ class SelectionLearner:
 
         ``conservative_items (B, n, D)`` with ``conservative_weight`` > 0 (training from logs):
         the loss also holds the CQL penalty (:func:`conservative_penalty`)."""
-        q = self.q(state, action_items)  # (B, m)
+        with stage("update/selection/forward"):
+            q = self.q(state, action_items)  # (B, m)
         targets = target[:, None].expand_as(q)
         if self.logistic:
             if bool(((target < 0) | (target > 1)).any()):
@@ -158,8 +164,10 @@ class SelectionLearner:
             penalty = conservative_penalty(q, self.q(state, conservative_items))
             loss = loss + conservative_weight * penalty
             metrics["losses/cql_penalty"] = float(penalty.detach())
-        clip_and_step(self.optimizer, loss, list(self.q.parameters()), self.config.grad_clip)
-        polyak_update(self.q.parameters(), self.q_target.parameters(), self.config.tau)
+        clip_and_step(self.optimizer, loss, list(self.q.parameters()), self.config.grad_clip,
+                      name="update/selection")
+        with stage("update/polyak"):
+            polyak_update(self.q.parameters(), self.q_target.parameters(), self.config.tau)
         return {
             "losses/selection": float(loss.detach()),
             "charts/q_mean": float(self.value(q.detach()).mean()),
@@ -211,6 +219,17 @@ def _smallest(scores: torch.Tensor, n: int) -> torch.Tensor:
     return block_of * _BLOCK + inside % _BLOCK
 
 
+def index_params(config: AgentConfig, num_items: int) -> dict[str, int]:
+    """The faiss parameters of ``config``'s training index (its non-zero ``index_*``
+    settings that apply to the kind ``index_kind`` resolves to at ``num_items``)."""
+    from flair_rec.catalog.index import resolve_index_kind
+
+    kind = resolve_index_kind(config.index_kind, num_items)
+    wanted = {"ivf": {"nlist": config.index_nlist, "nprobe": config.index_nprobe},
+              "hnsw": {"efSearch": config.index_ef_search}}.get(kind, {})
+    return {key: value for key, value in wanted.items() if value > 0}
+
+
 class CandidateRetriever:
     """Queries -> catalog positions over ``spec.representations``.
 
@@ -228,7 +247,8 @@ class CandidateRetriever:
         self.slate_size = spec.slate_size
         self.chunk = chunk
         self.representations = torch.from_numpy(spec.representations)  # (N, D)
-        self.index = ItemCatalog.from_arrays(spec.representations).build_index(config.index_kind)
+        self.index = ItemCatalog.from_arrays(spec.representations).build_index(
+            config.index_kind, **index_params(config, spec.num_items))
         self.exact = self.index.kind == "flat"
         # [q, 1] @ [-2c; |c|^2] = |c|^2 - 2 q.c ranks items like |q - c|^2 (|q|^2 is constant
         # per query): one plain matmul, no broadcast add. The columns are padded to whole
@@ -249,6 +269,34 @@ class CandidateRetriever:
         """``(B, q, D)`` -> ``(B, q, n)`` positions of the n nearest items (L2)."""
         if not self.exact:
             return self.index.search_positions(queries, n)[1].astype(np.int64)
+        return self._exact_search(queries, n)
+
+    def recall_at_1(self, queries: np.ndarray, *, limit: int = 1024,
+                    seed: int = 0) -> float | None:
+        """Share of ``queries (..., D)`` (at most ``limit`` of them, drawn with ``seed``)
+        whose nearest item by the index is a nearest item by the exact search (ties
+        count: an item as near as the exact one is a hit); None when the index is exact."""
+        if self.exact:
+            return None
+        flat = np.asarray(queries, dtype=np.float32).reshape(-1, queries.shape[-1])
+        if len(flat) == 0:
+            return None
+        if len(flat) > limit:
+            flat = flat[np.random.default_rng(seed).choice(len(flat), limit, replace=False)]
+        approx = self._search(flat[:, None], 1)[:, 0, 0]  # (Q,)
+        exact = self._exact_search(flat[:, None], 1)[:, 0, 0]
+        reps = self.representations.numpy().astype(np.float64)
+        q = flat.astype(np.float64)
+
+        def distance(positions: np.ndarray) -> np.ndarray:
+            safe = np.maximum(positions, 0)
+            return np.where(positions >= 0, ((q - reps[safe]) ** 2).sum(axis=1), np.inf)
+
+        nearest = distance(exact)
+        return float(np.mean(distance(approx) <= nearest * (1 + 1e-6) + 1e-9))
+
+    def _exact_search(self, queries: np.ndarray, n: int) -> np.ndarray:
+        """The exact ``_search``: chunked ``[q, 1] @ [-2c; |c|^2]`` and a blocked arg-min."""
         flat = torch.from_numpy(np.ascontiguousarray(queries, dtype=np.float32)).reshape(
             -1, queries.shape[-1])
         flat = torch.cat([flat, torch.ones(flat.shape[0], 1)], dim=1)  # (B*q, D + 1)
@@ -342,15 +390,52 @@ class RetrievalCore:
         stacked = np.concatenate([queries[:, :, None, :], samples], axis=2)
         return None, stacked.reshape(queries.shape[0], -1, queries.shape[2])
 
+    @property
+    def bootstraps(self) -> bool:
+        """Whether TD targets look at the next state (gamma > 0): with gamma = 0 the target is
+        the reward, and neither the target actors nor a next-state retrieval need to run."""
+        return self.config.gamma != 0.0
+
     @torch.no_grad()
     def next_state_target(self, rewards: torch.Tensor, terminated: torch.Tensor,
-                          next_state: torch.Tensor, next_queries: torch.Tensor) -> torch.Tensor:
-        """TD target ``(B,)`` over the candidates retrieved from ``next_queries (B, q, D)``."""
-        if self.config.gamma == 0.0:  # a bandit target: no next-state retrieval to pay for
+                          next_state: torch.Tensor, next_queries: torch.Tensor | None
+                          ) -> torch.Tensor:
+        """TD target ``(B,)`` over the candidates retrieved from ``next_queries (B, q, D)``
+        (None allowed when not ``bootstraps``)."""
+        if not self.bootstraps:  # a bandit target: no next-state retrieval to pay for
             return rewards.to(torch.float32)
         _, items = self.candidates(next_queries.numpy())
         items_t = torch.as_tensor(items, dtype=torch.float32)
         return self.selection.td_target(rewards, terminated, next_state, items_t)
+
+    @torch.no_grad()
+    def td_target(self, batch: Batch, next_state: torch.Tensor,
+                  target_queries: Callable[[], torch.Tensor], *, draws: bool = False
+                  ) -> torch.Tensor:
+        """The TD target ``(B,)`` of ``batch``. ``target_queries()`` gives the target actors'
+        queries at ``next_state`` ``(B, q, D)``; it runs only when the target bootstraps, or
+        when ``draws`` (it takes random numbers, TD3's target smoothing: later updates
+        depend on the generator's state, so it draws as it always did)."""
+        next_queries = target_queries() if self.bootstraps or draws else None
+        return self.next_state_target(batch.rewards, batch.terminated, next_state,
+                                      next_queries)
+
+    def stored_candidates(self, queries: np.ndarray) -> np.ndarray | None:
+        """Candidate positions ``(B, k)`` of stored queries ``(B, q, D)``, as acting retrieves
+        them: what the replay buffer keeps for transitions the agent did not act on (the
+        random warm-up, logged decisions, an older checkpoint). None in continuous envs."""
+        positions, _ = self.candidates(np.asarray(queries, dtype=np.float32))
+        return positions
+
+    def stored_items(self, queries: torch.Tensor, candidates: torch.Tensor | None
+                     ) -> torch.Tensor:
+        """Representations ``(B, k, D)`` of the candidates that stored ``queries (B, q, D)``
+        retrieved: gathered from the replay buffer's ``candidates (B, k)`` when it keeps
+        them, else searched again (the same search of the same queries: the same items)."""
+        if candidates is not None:
+            return self.retriever.items(candidates)
+        _, items = self.candidates(queries.numpy())
+        return torch.as_tensor(items)
 
     def action_items(self, actions: torch.Tensor) -> torch.Tensor:
         """Executed actions of a batch -> representations ``(B, m, D)`` the selection Q scores."""
@@ -370,8 +455,9 @@ class RetrievalCore:
         if noise > 0:
             jitter = self.rng.normal(0.0, 1.0, size=queries.shape) * noise * (self.high - self.low)
             queries = np.clip(queries + jitter, self.low, self.high).astype(np.float32)
-        positions, items = self.candidates(queries)
-        with torch.no_grad():
+        with stage("act/retrieve"):
+            positions, items = self.candidates(queries)
+        with stage("act/select"), torch.no_grad():
             scores = self.selection.q(state, torch.as_tensor(items, dtype=torch.float32))
         scores_np = scores.numpy().astype(np.float32)  # (B, k)
         batch = scores_np.shape[0]

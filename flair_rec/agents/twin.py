@@ -20,6 +20,7 @@ What moves on an actor update is each agent's: its actors, their targets, and
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -50,9 +51,14 @@ class TwinSelectionQ(nn.Module):
 
     def score_catalog(self, state: torch.Tensor, representations: torch.Tensor) -> torch.Tensor:
         """``(B, S)``, ``(N, D)`` -> ``(B, N)`` twin-min scores of a whole catalog."""
-        first, second = self.members
-        return torch.minimum(first.score_catalog(state, representations),
-                             second.score_catalog(state, representations))
+        return self.catalog_scorer(representations)(state)
+
+    def catalog_scorer(self, representations: torch.Tensor
+                       ) -> Callable[[torch.Tensor], torch.Tensor]:
+        """``score_catalog`` of fixed ``representations`` as a function of the states, each
+        member's catalog side computed once (``SelectionQNetwork.catalog_scorer``)."""
+        first, second = (member.catalog_scorer(representations) for member in self.members)
+        return lambda state: torch.minimum(first(state), second(state))
 
 
 class TwinSelectionLearner:

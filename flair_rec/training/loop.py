@@ -48,6 +48,7 @@ from flair_rec.diagnostics import RetrievalDiagnostics, item_value_function
 from flair_rec.errors import CheckpointError, UsageError
 from flair_rec.item_keys import ITEM_KEYS_FILE, KeyMap, write_item_keys
 from flair_rec.logs import DecisionLogWriter, EpisodeLog, decision_rows, prune_parts
+from flair_rec.profiling import stage
 from flair_rec.propensity import prefix_probabilities, uniform_prefix_probabilities
 from flair_rec.replay import ReplayBuffer
 from flair_rec.spec import AgentConfig, EnvSpec
@@ -118,7 +119,8 @@ class Trainer:
                                 seed=config.seed)
         self.buffer = ReplayBuffer(config.buffer_size, self.spec.obs_shape,
                                    self.spec.action_shape, self.spec.action_dtype,
-                                   query_shape=getattr(self.agent, "query_shape", None))
+                                   query_shape=getattr(self.agent, "query_shape", None),
+                                   candidate_shape=getattr(self.agent, "candidate_shape", None))
         self.item_ids, self.index_version = self._write_catalog_files()
         self.key_map = None  # string-id catalogs: the keys logged next to the int64 ids
         if self.catalog is not None and self.catalog.string_ids is not None:
@@ -407,9 +409,12 @@ class Trainer:
         self.next_episode += n
         rows: list[dict[str, Any]] = []
         diagnostics = self._diagnostics()
+        queries: list[np.ndarray] = []  # the greedy queries, for the index's recall@1
 
         def on_step(step: RolloutStep) -> None:
             decision = step.output
+            if decision.queries is not None:
+                queries.append(np.asarray(decision.queries)[step.active])
             if diagnostics is not None:
                 diagnostics.observe(step.obs, decision.candidate_ids, decision.candidate_scores,
                                     decision.queries, step.active)
@@ -438,8 +443,19 @@ class Trainer:
             entry["reference_return"] = reference
         if diagnostics is not None:
             entry["diagnostics"] = diagnostics.summary()
+        recall = self._retrieval_recall(queries)
+        if recall is not None:
+            entry["retrieval_recall_at_1"] = recall
         self.eval_history.append(entry)
         return mean
+
+    def _retrieval_recall(self, queries: list[np.ndarray]) -> float | None:
+        """recall@1 of an approximate training index (``agent.index_kind`` hnsw / ivf) on
+        this evaluation's queries against the exact search; None for an exact index."""
+        retriever = getattr(getattr(self.agent, "core", None), "retriever", None)
+        if retriever is None or not queries or not self.spec.discrete:
+            return None
+        return retriever.recall_at_1(np.concatenate(queries), seed=self.eval_count)
 
     def _eval_reference(self, seed: int) -> float | None:
         """The reference policy's (RecSim: best item's) mean return on this evaluation's own
@@ -464,13 +480,14 @@ class Trainer:
         learner = getattr(getattr(self.agent, "core", self.agent), "selection", None)
         teacher = None
         if learner is not None and hasattr(learner, "q"):
-            reps = torch.from_numpy(self.spec.representations)
+            with torch.no_grad():  # the catalog's side once per evaluation
+                scorer = learner.q.catalog_scorer(torch.from_numpy(self.spec.representations))
 
             def teacher(states: np.ndarray) -> np.ndarray:
                 with torch.no_grad():
                     state = torch.as_tensor(states, dtype=torch.float32).reshape(
                         len(states), -1)
-                    return learner.q.score_catalog(state, reps).argmax(dim=1).numpy()
+                    return scorer(state).argmax(dim=1).numpy()
         return RetrievalDiagnostics(values, low, high, teacher)
 
     def _episode_row(self, episode: int, ret: float, length: int, is_eval: bool) -> dict:
@@ -524,6 +541,10 @@ class Trainer:
         self.vector_step = int(saved["vector_step"])
         load_into(path, "agent", self.agent, saved["agent"])
         load_into(path, "replay", self.buffer, saved["replay"])
+        if "candidates" in self.buffer.missing:  # a checkpoint from before they were stored
+            filled = len(self.buffer)
+            self.buffer.candidates[:filled] = self.agent.stored_candidates(
+                self.buffer.queries[:filled])
         load_into(path, "rng", BitGeneratorState(self.rng), saved["rng"])
         load_into(path, "global_rngs", GlobalRngs(), saved["global_rngs"])
         self.next_episode = int(saved["next_episode"])
@@ -565,12 +586,13 @@ class Trainer:
                 if stop_after_vector_steps is not None:
                     stop_after_vector_steps -= 1
                 before, after = self.global_step - n, self.global_step
-                if config.eval_every and before // config.eval_every != after // config.eval_every:
-                    self.evaluate()
                 last = self.vector_step >= total
-                if last and (not self.eval_history
-                             or self.eval_history[-1]["global_step"] != self.global_step):
-                    self.evaluate()
+                if (config.eval_every and before // config.eval_every
+                        != after // config.eval_every) or (last and (
+                        not self.eval_history
+                        or self.eval_history[-1]["global_step"] != self.global_step)):
+                    with stage("evaluate"):
+                        self.evaluate()
                 if last or (config.checkpoint_every and
                             before // config.checkpoint_every != after // config.checkpoint_every):
                     self.checkpoint()
@@ -599,7 +621,8 @@ class Trainer:
             queries = None
             epsilon, query_noise = 1.0, 0.0
         else:
-            decision = self.agent.act(obs, explore=True, step=self.global_step)
+            with stage("act"):
+                decision = self.agent.act(obs, explore=True, step=self.global_step)
             actions = decision.actions
             slate_pscore, item_pscore = decision.slate_pscore, decision.pscore_item_position
             queries = decision.queries
@@ -607,11 +630,19 @@ class Trainer:
         if queries is None and self.buffer.queries is not None:
             # warm-up: the query that "retrieved" a random item is its representation
             queries = self._random_queries(actions)
-        next_obs, final_obs, rewards, terminated, truncated, info = self.stepper.step(actions)
-        self._log(obs, decision, actions, rewards, terminated, truncated, info,
-                  np.ones(config.num_envs, dtype=bool), self.episode_ids, self.episode_lengths,
-                  epsilon, query_noise, slate_pscore, item_pscore)
-        self.buffer.add(obs, actions, rewards, final_obs, terminated, queries=queries)
+        candidates = None
+        if self.buffer.candidates is not None:
+            candidates = (decision.candidate_ids if decision is not None
+                          else self.agent.stored_candidates(queries))
+        with stage("env_step"):
+            next_obs, final_obs, rewards, terminated, truncated, info = self.stepper.step(actions)
+        with stage("log"):
+            self._log(obs, decision, actions, rewards, terminated, truncated, info,
+                      np.ones(config.num_envs, dtype=bool), self.episode_ids,
+                      self.episode_lengths, epsilon, query_noise, slate_pscore, item_pscore)
+        with stage("replay/add"):
+            self.buffer.add(obs, actions, rewards, final_obs, terminated, queries=queries,
+                            candidates=candidates)
         self.episode_returns += rewards
         self.episode_lengths += 1
         self.vector_step += 1
@@ -632,8 +663,10 @@ class Trainer:
         batch_size = self.agent_config.batch_size
         if self.global_step > config.warmup_steps and len(self.buffer) >= batch_size:
             for _ in range(config.updates_per_step):
-                batch = self.buffer.sample(batch_size, self.rng)
-                self.last_metrics = self.agent.update(batch)
+                with stage("replay/sample"):
+                    batch = self.buffer.sample(batch_size, self.rng)
+                with stage("update"):
+                    self.last_metrics = self.agent.update(batch)
                 self.updates += 1
 
     def _random_queries(self, actions: np.ndarray) -> np.ndarray:
@@ -665,6 +698,8 @@ class Trainer:
             "final_eval_reference_return": (self.eval_history[-1].get("reference_return")
                                             if self.eval_history else None),
             "best_eval_return": best["return"] if best else None,
+            "retrieval_recall_at_1": (self.eval_history[-1].get("retrieval_recall_at_1")
+                                      if self.eval_history else None),
             "best_eval_step": best["global_step"] if best else None,
             "eval_history": self.eval_history,
             "recent_train_return": (float(np.mean(self.recent_returns))
@@ -726,6 +761,8 @@ class _Progress:
         self.last = elapsed
         ret = f"{np.mean(t.recent_returns):.2f}" if t.recent_returns else "-"
         ev = f"{t.eval_history[-1]['return']:.2f}" if t.eval_history else "-"
+        if t.eval_history and t.eval_history[-1].get("retrieval_recall_at_1") is not None:
+            ev += f" (index recall@1 {t.eval_history[-1]['retrieval_recall_at_1']:.3f})"
         sps = f"{(t.global_step - start_step) / max(elapsed, 1e-9):.0f}"
         self.progress.update(self.task, completed=min(t.global_step, t.config.steps), ret=ret,
                              eval=ev, sps=sps)
