@@ -69,6 +69,29 @@ clock = StageClock()
 stage = clock.stage
 
 
+def _with_parents(stages: dict[str, StageTime]) -> dict[str, StageTime]:
+    """``stages`` plus the parents of its paths that are no stage of their own (e.g.
+    ``update/critic`` of ``update/critic/forward``), each the sum of its children, and for
+    each stage with sub-stages a ``(rest)`` child: its time outside them."""
+    merged = dict(stages)
+    parents = {"/".join(name.split("/")[:depth]) for name in stages
+               for depth in range(1, name.count("/") + 1)}
+    for parent in sorted(parents - set(stages), key=lambda n: -n.count("/")):  # deepest first
+        children = [entry for name, entry in merged.items()
+                    if name.rpartition("/")[0] == parent]
+        merged[parent] = StageTime(calls=max(child.calls for child in children),
+                                   cpu_s=sum(child.cpu_s for child in children),
+                                   wall_s=sum(child.wall_s for child in children))
+    for name in stages:  # a stage's own time outside its sub-stages, as one more child
+        children = [entry for child, entry in merged.items() if child.rpartition("/")[0] == name]
+        if children:
+            merged[f"{name}/(rest)"] = StageTime(
+                calls=stages[name].calls,
+                cpu_s=max(0.0, stages[name].cpu_s - sum(c.cpu_s for c in children)),
+                wall_s=max(0.0, stages[name].wall_s - sum(c.wall_s for c in children)))
+    return merged
+
+
 def stage_table(stages: dict[str, StageTime], *, per: int, unit: str = "vector step",
                 total: str | None = None) -> str:
     """A Markdown table of ``stages``: ms of CPU and wall time per ``per`` occurrences (e.g.
@@ -76,7 +99,9 @@ def stage_table(stages: dict[str, StageTime], *, per: int, unit: str = "vector s
     (of ``total`` for top-level stages when given)."""
     lines = [f"| stage | calls / {unit} | CPU ms / {unit} | wall ms / {unit} | share of parent |",
              "|---|---:|---:|---:|---:|"]
-    for name in sorted(stages, key=lambda n: n.split("/")):
+    stages = _with_parents(stages)
+    for name in sorted(stages, key=lambda n: [part.replace("(rest)", "\uffff")
+                                              for part in n.split("/")]):  # (rest) last
         entry = stages[name]
         parent = name.rpartition("/")[0] or total
         base = stages.get(parent) if parent else None
