@@ -16,6 +16,7 @@ import typer
 
 from flair_rec.cli.catalog import EmbeddingCols, IdCol, split_cols
 from flair_rec.errors import FlairError, UsageError
+from flair_rec.serving.batching import MAX_BATCH_DEFAULT, MAX_WAIT_MS_DEFAULT
 
 SERVE_CONFIG_ENV = "FLAIR_REC_SERVE_CONFIG"
 
@@ -105,12 +106,13 @@ def recommend_command(
     rec = recommender.recommend(array, recommender.manifest.m if m is None else m, excluded,
                                 epsilon=epsilon, rng=np.random.default_rng(seed))
     for b in range(len(rec)):
-        valid = rec.candidate_ids[b] >= 0
-        row = {"row": b, "items": recommender.public_ids(rec.item_ids[b]),
+        valid = rec.candidate_positions[b] >= 0
+        row = {"row": b, "items": rec.item_ids[b].tolist(),
                "scores": [round(float(v), 6) if np.isfinite(v) else None
                           for v in rec.scores[b]],
-               "candidates": recommender.public_ids(rec.candidate_ids[b][valid]),
-               "slate_pscore": float(rec.slate_pscore[b])}
+               "candidates": rec.candidate_ids[b][valid].tolist(),
+               "slate_pscore": float(rec.slate_pscore[b]),
+               "excluded_unknown": int(rec.excluded_unknown[b])}
         if as_json:
             typer.echo(json.dumps(row))
         else:
@@ -194,15 +196,28 @@ def serve_command(
         "--reload-watch", help="Every this many seconds, reload the bundle if its "
                                "manifest.json changed (every worker does; for --workers N).")
     ] = None,
+    faiss_threads: Annotated[int, typer.Option(
+        "--faiss-threads", help="OpenMP threads of each faiss search, per worker (1: a "
+                                "request's few queries cost less than waking a pool).")] = 1,
+    ort_threads: Annotated[int, typer.Option(
+        "--ort-threads", help="onnxruntime intra-op threads of each graph, per worker.")] = 1,
+    max_batch: Annotated[int, typer.Option(
+        "--max-batch", help="Most states one micro-batch of recommend requests gathers "
+                            "(1: each request on its own).")] = MAX_BATCH_DEFAULT,
+    max_wait_ms: Annotated[float, typer.Option(
+        "--max-wait-ms", help="How long (0..1 ms) a request waits for others to share its "
+                              "call (0: only those already waiting).")] = MAX_WAIT_MS_DEFAULT,
+    strict_exclude: Annotated[bool, typer.Option(
+        "--strict-exclude", help="Refuse (422) exclude ids the catalog does not hold, "
+                                 "instead of ignoring and counting them.")] = False,
 ) -> None:
     """Serve a bundle over HTTP: POST /v1/recommend, POST /v1/feedback, GET /healthz,
     GET /readyz, GET /metrics, GET /v1/metadata, POST /v1/admin/reload."""
     import math
+    import shutil
+    import tempfile
 
-    import uvicorn
-
-    from flair_rec.serving.app import create_app
-    from flair_rec.serving.timeouts import HEADER_TIMEOUT_ENV
+    from flair_rec.serving.metrics import MULTIPROC_ENV, SUPERVISOR_ENV
 
     if workers < 1:
         raise UsageError(f"--workers {workers}: must be >= 1")
@@ -211,17 +226,41 @@ def serve_command(
     if not (math.isfinite(header_timeout) and header_timeout > 0):
         raise UsageError(f"--header-timeout {header_timeout}: must be a positive number of "
                          "seconds")
-    # The cores are shared by the workers: each one's faiss searches get its share.
     settings = {"bundle_dir": str(bundle), "log_dir": None if log_dir is None else str(log_dir),
                 "epsilon": epsilon, "explore_pool": explore_pool, "seed": seed,
-                "faiss_threads": max(1, (os.cpu_count() or 1) // workers),
+                "faiss_threads": faiss_threads, "ort_threads": ort_threads,
+                "max_batch": max_batch, "max_wait_ms": max_wait_ms,
+                "strict_exclude": strict_exclude,
                 "body_timeout": body_timeout, "log_flush_seconds": log_flush_seconds,
                 "feedback_dir": None if feedback_dir is None else str(feedback_dir),
                 "admin_token": admin_token, "reload_watch_seconds": reload_watch}
+    # GET /metrics totals every worker: prometheus_client's multiprocess mode, whose folder
+    # must be named before prometheus_client is imported (by create_app)
+    metrics_dir = tempfile.mkdtemp(prefix="flair-rec-metrics-")
+    os.environ[MULTIPROC_ENV] = metrics_dir
+    try:
+        _serve(settings, host=host, port=port, workers=workers, access_log=access_log,
+               header_timeout=header_timeout)
+    finally:
+        shutil.rmtree(metrics_dir, ignore_errors=True)
+        os.environ.pop(MULTIPROC_ENV, None)
+        os.environ.pop(SUPERVISOR_ENV, None)
+
+
+def _serve(settings: dict, *, host: str, port: int, workers: int, access_log: bool,
+           header_timeout: float) -> None:
+    """Open the bundle (and the logs), then run uvicorn with ``workers`` processes."""
+    import uvicorn
+
+    from flair_rec.serving.app import create_app
+    from flair_rec.serving.metrics import SUPERVISOR_ENV
+    from flair_rec.serving.timeouts import HEADER_TIMEOUT_ENV
+
     app = create_app(**settings)  # validates the bundle (and log folder) before binding the port
     _check_bindable(host, port)
-    typer.echo(f"serving {bundle} (model {app.state.recommender.manifest.policy_version}) on "
-               f"http://{host}:{port} with {workers} worker(s)", err=True)
+    typer.echo(f"serving {settings['bundle_dir']} (model "
+               f"{app.state.recommender.manifest.policy_version}) on http://{host}:{port} with "
+               f"{workers} worker(s)", err=True)
     os.environ[HEADER_TIMEOUT_ENV] = str(header_timeout)  # read by each worker's connections
     options = {"host": host, "port": port, "access_log": access_log, "log_level": "warning",
                "timeout_graceful_shutdown": 10,
@@ -230,6 +269,7 @@ def serve_command(
         uvicorn.run(app, **options)
     else:
         os.environ[SERVE_CONFIG_ENV] = json.dumps(settings)
+        os.environ[SUPERVISOR_ENV] = str(os.getpid())  # its process metrics are shown too
         uvicorn.run("flair_rec.serving.app:app_from_env", factory=True, workers=workers,
                     **options)
 

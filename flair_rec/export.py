@@ -431,12 +431,18 @@ def _add_metadata(directory: Path, fields: dict[str, Any]) -> None:
     ``producer_name`` / ``producer_version``, a ``doc_string`` and ``metadata_props``
     ``flair_rec.<field>`` (JSON for objects, text otherwise; ``flair_rec.graph`` names the
     graph). The manifest's ``policy_version`` is a hash of these files, so it cannot be in
-    them: ``flair_rec.run_id`` and ``flair_rec.exported_at`` identify the model."""
+    them: ``flair_rec.run_id`` and ``flair_rec.exported_at`` identify the model. ONNX's own
+    ``model_version`` (an integer) is the export time in seconds since the epoch, so a later
+    export has a larger one; the graphs are named ``flair_rec_actor`` /
+    ``flair_rec_selection``."""
     import onnx
 
+    exported = _dt.datetime.fromisoformat(str(fields["exported_at"]))
     for name in (ACTOR_FILE, SELECTION_FILE):
         model = onnx.load(str(directory / name))
         model.producer_name, model.producer_version = "flair-rec", __version__
+        model.model_version = int(exported.timestamp())
+        model.graph.name = "flair_rec_" + name.removesuffix(".onnx")
         model.doc_string = GRAPH_DOCS[name]
         values = {"graph": name.removesuffix(".onnx"), "flair_rec_version": __version__,
                   **fields}

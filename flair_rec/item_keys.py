@@ -73,6 +73,9 @@ class KeyMap:
     def __len__(self) -> int:
         return len(self.keys)
 
+    def __contains__(self, key: object) -> bool:
+        return isinstance(key, str) and key in self._position
+
     def positions(self, keys: Iterable[object], what: str = "item") -> np.ndarray:
         """Keys -> positions (int64); UsageError naming the first key not in the catalog."""
         out = []

@@ -62,7 +62,7 @@ def main() -> None:
                 clicks_sent += 1
             events.append({"request_id": request_id, "clicks": clicks})
         client.post("/v1/feedback", json={"feedback": events}).raise_for_status()
-    greedy = recommender.positions(recommender.recommend(states, m).item_ids)
+    greedy = recommender.recommend(states, m).item_positions
     on_policy = float(model.expected_reward(states, greedy).mean())
     print(f"{args.users} slates served, {clicks_sent} clicked; the greedy bundle's exact "
           f"on-policy value on these users: {on_policy:.4f}", file=sys.stderr)

@@ -4,9 +4,12 @@
 
 ``create_app(bundle_dir, log_dir=None)`` opens one :class:`Recommender` per
 process. Requests are validated before they reach it -- wrong state
-dimension, NaN/inf, missing fields, ``m`` outside ``1..k``, bodies over
-``max_body_bytes`` (413) -- and every error is a 4xx with a one-line
-``detail``.
+dimension, NaN/inf, JSON values of the wrong type (``true`` or ``"2"`` are not numbers),
+missing fields, ``m`` outside ``1..k``, bodies over ``max_body_bytes`` (413) -- and every
+error is a 4xx with a one-line ``detail``. The event loop only parses and validates:
+recommend requests are answered in one compute thread per process, micro-batched
+(``flair_rec.serving.batching``), together with their log rows and their JSON, so
+``/healthz`` and ``/readyz`` answer at once whatever the recommend load.
 
 Limits per request (422 beyond them): at most :data:`MAX_BATCH` states, at most
 :data:`MAX_EXCLUDE` ids in one ``exclude`` list, and at most
@@ -53,6 +56,13 @@ from pydantic_core import to_json
 
 from flair_rec import __version__
 from flair_rec.errors import FlairError, UsageError
+from flair_rec.serving.batching import (
+    MAX_BATCH_DEFAULT,
+    MAX_WAIT_LIMIT_S,
+    MAX_WAIT_MS_DEFAULT,
+    Job,
+    MicroBatcher,
+)
 from flair_rec.serving.recommender import Recommendation, Recommender
 
 MAX_BODY_BYTES = 1 << 20  # 1 MiB
@@ -65,12 +75,16 @@ BODY_TIMEOUT_S = 10.0
 LOG_FLUSH_SECONDS = 1.0
 LOG_PART_ROWS = 10_000
 
+MAX_PATH_BYTES = 4096
+"""Longest bundle path ``POST /v1/admin/reload`` takes (Linux's PATH_MAX)."""
+
 MAX_FEEDBACK = 1024
 """Most feedback events in one ``POST /v1/feedback``."""
 MAX_ID_LENGTH = 256
 """Longest ``user_id`` / ``session_id`` / ``request_id`` / string item id accepted."""
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+# strict: JSON numbers only (``true`` or ``"2"`` are refused, not read as 1.0 / 2)
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 # exact int64 ids: strict (no floats, which hold ids exactly only up to 2^53); a string-id
 # catalog's ids are strings
 ItemId = Annotated[int, Field(strict=True, ge=-(2**63), le=2**63 - 1)]
@@ -89,8 +103,8 @@ class RecommendRequest(BaseModel):
     states: list[list[FiniteFloat]] | None = Field(
         default=None, description="A batch of states (instead of `state`).",
         max_length=MAX_BATCH)
-    m: int | None = Field(default=None, ge=1, description="Slate size (1..k; default: the "
-                                                         "bundle's m).")
+    m: Annotated[int, Field(strict=True, ge=1)] | None = Field(
+        default=None, description="Slate size, a JSON integer (1..k; default: the bundle's m).")
     exclude: ExcludeList | list[ExcludeList] | None = Field(
         default=None, description="Item ids not to recommend (integers, or strings for a "
                                   "catalog with string ids): one list for `state`, or one "
@@ -115,6 +129,8 @@ class RecommendResponse(BaseModel):
     candidate_scores: list[float | None] | list[list[float | None]]
     slate_pscore: float | list[float]
     pscore_item_position: list[float] | list[list[float]]
+    excluded_unknown: int | list[int]
+    """How many ``exclude`` ids the served catalog does not hold (ignored; e.g. retired)."""
     model_version: str
     index_version: str
 
@@ -156,7 +172,7 @@ class _DecisionLog:
 
     def __init__(self, directory: Path, *, epsilon: float = 0.0,
                  flush_seconds: float = LOG_FLUSH_SECONDS,
-                 part_rows: int = LOG_PART_ROWS) -> None:
+                 part_rows: int = LOG_PART_ROWS, counters: tuple | None = None) -> None:
         from flair_rec.logs import FEEDBACK_SCHEMA, DecisionLogWriter
 
         # shared: with --workers N every worker process appends parts to the same folder
@@ -175,6 +191,8 @@ class _DecisionLog:
         self.rows_dropped = 0
         self.last_error: str | None = None
         self._last_report = -math.inf
+        # (logged, dropped, pending) callbacks of GET /metrics (ServerMetrics.log_counter)
+        self._logged, self._dropped, self._pending = counters or (_ignore, _ignore, _ignore)
         self.lock = threading.Lock()  # self.rows
         self.write_lock = threading.Lock()  # the writer
         self._wake = threading.Event()
@@ -186,23 +204,27 @@ class _DecisionLog:
             user_id: str | None = None, session_id: str | None = None, *,
             served: _Served) -> None:
         """Buffer the rows of one answered request; ``served`` is the bundle version that
-        answered it (its run id, policy and index versions go into every row)."""
+        answered it (its run id, policy and index versions go into every row). Slates and
+        candidates are kept as bundle positions (their ids are looked up at flush time)."""
         now = time.time()  # seconds since the epoch (the log converts to timestamp[us])
         try:
             with self.lock:
                 self.requests += 1
                 request_number = self.request_base + self.requests
                 for b in range(len(rec)):
-                    valid = rec.candidate_ids[b] >= 0
-                    self.rows.append((now, request_number, b, states[b],
-                                      rec.candidate_ids[b][valid],
-                                      _nullable(rec.candidate_scores[b][valid]), rec.item_ids[b],
+                    candidates = rec.candidate_positions[b]
+                    valid = candidates >= 0
+                    self.rows.append((now, request_number, b, states[b], candidates[valid],
+                                      _nullable(rec.candidate_scores[b][valid]),
+                                      rec.item_positions[b],
                                       float(rec.slate_pscore[b]), rec.pscore_item_position[b],
                                       None if rec.pscore_cascade is None
                                       else rec.pscore_cascade[b],
                                       request_ids[b], user_id, session_id, served))
-                if len(self.rows) >= self.part_rows:
+                pending = len(self.rows)
+                if pending >= self.part_rows:
                     self._wake.set()
+            self._pending(pending)
         except Exception as exc:  # noqa: BLE001 - logging never fails a request
             self._failed(exc, len(rec))
 
@@ -233,10 +255,14 @@ class _DecisionLog:
                     self.writer.abort_part()
                     self._failed(exc, len(rows) - start)
                     return
+                finally:
+                    self._pending(len(self.rows))
                 self.rows_logged += len(chunk)
+                self._logged(len(chunk))
 
     def _failed(self, exc: BaseException, dropped: int) -> None:
         self.rows_dropped += dropped
+        self._dropped(dropped)
         message = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
         self.last_error = message
         now = time.monotonic()
@@ -255,6 +281,10 @@ class _DecisionLog:
         if versions[0].recommender.item_keys is not None:  # string ids next to the int64 ones
             keys = {"slate_keys": _key_lists(versions, columns[6]),
                     "candidate_keys": _key_lists(versions, columns[4])}
+        # bundle positions -> the int64 ids of each row's own version
+        slates = [v.recommender.item_ids[p] for v, p in zip(versions, columns[6], strict=True)]
+        candidates = [v.recommender.item_ids[p]
+                      for v, p in zip(versions, columns[4], strict=True)]
         return decision_rows(
             **keys,
             request_id=list(columns[10]), user_id=list(columns[11]),
@@ -267,8 +297,8 @@ class _DecisionLog:
             step=0,
             env_index=np.asarray(columns[2]),  # row in the request
             state=columns[3],  # (n, S)
-            candidates=list(columns[4]), candidate_scores=list(columns[5]),
-            slate=list(columns[6]),
+            candidates=candidates, candidate_scores=list(columns[5]),
+            slate=slates,
             slate_pscore=np.asarray(columns[7], dtype=np.float64),
             pscore_item_position=list(columns[8]),
             pscore_cascade=list(columns[9]),  # P(slate[:j+1]), for RIPS
@@ -297,8 +327,10 @@ class _FeedbackLog(_DecisionLog):
             with self.lock:
                 for event in events:
                     self.rows.append((now, event.request_id, event.reward, event.clicks))
-                if len(self.rows) >= self.part_rows:
+                pending = len(self.rows)
+                if pending >= self.part_rows:
                     self._wake.set()
+            self._pending(pending)
         except Exception as exc:  # noqa: BLE001 - logging never fails a request
             self._failed(exc, len(events))
 
@@ -326,7 +358,7 @@ class _Served:
 
 def _key_lists(versions: tuple[_Served, ...], rows: tuple) -> Any:
     """The ``slate_keys`` / ``candidate_keys`` column of rows that may come from several
-    bundle versions (each row's ids map to keys through its own version's key table)."""
+    bundle versions (each row's positions map to keys through its own version's table)."""
     import pyarrow as pa
 
     parts, start = [], 0
@@ -335,6 +367,10 @@ def _key_lists(versions: tuple[_Served, ...], rows: tuple) -> Any:
             parts.append(versions[start].recommender.key_lists(list(rows[start:end])))
             start = end
     return parts[0] if len(parts) == 1 else pa.concat_arrays(parts)
+
+
+def _ignore(_: float) -> None:
+    """A metrics callback that counts nothing (a log made without ``counters``)."""
 
 
 def _nullable(scores: np.ndarray) -> list:
@@ -452,7 +488,9 @@ async def _reply(send, status: int, detail: str) -> None:
 
 def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
                epsilon: float = 0.0, explore_pool: str = "catalog", seed: int | None = None,
-               max_body_bytes: int = MAX_BODY_BYTES, faiss_threads: int | None = None,
+               max_body_bytes: int = MAX_BODY_BYTES, faiss_threads: int = 1,
+               ort_threads: int = 1, max_batch: int = MAX_BATCH_DEFAULT,
+               max_wait_ms: float = MAX_WAIT_MS_DEFAULT, strict_exclude: bool = False,
                body_timeout: float = BODY_TIMEOUT_S,
                log_flush_seconds: float = LOG_FLUSH_SECONDS,
                feedback_dir: str | Path | None = None, admin_token: str | None = None,
@@ -462,6 +500,12 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
 
     ``epsilon`` > 0 serves ε-mixing slates (pool ``explore_pool``) drawn from an
     RNG seeded by ``seed``; their exact propensities are returned and logged.
+
+    Recommend requests are answered in a compute thread (``flair_rec.serving.batching``),
+    micro-batched: up to ``max_batch`` states of requests that wait at once, gathered for
+    at most ``max_wait_ms`` (<= 1 ms); ``max_batch=1`` answers each on its own. faiss and
+    onnxruntime get ``faiss_threads`` / ``ort_threads`` threads; ``strict_exclude`` refuses
+    ``exclude`` ids the catalog does not hold (else they are ignored and counted).
 
     A new version of the bundle is picked up by ``POST /v1/admin/reload`` (allowed from
     loopback clients only, or with ``Authorization: Bearer <admin_token>`` when a token is
@@ -476,15 +520,22 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
     for name, value in (("--reload-watch", reload_watch_seconds),):
         if value is not None and not (math.isfinite(value) and value > 0):
             raise UsageError(f"{name} {value}: must be a positive number of seconds")
+    for name, value, top in (("--faiss-threads", faiss_threads, 256),
+                             ("--ort-threads", ort_threads, 256),
+                             ("--max-batch", max_batch, MAX_BATCH)):
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= top:
+            raise UsageError(f"{name} {value}: must be an integer in 1..{top}")
+    if not (math.isfinite(max_wait_ms) and 0 <= max_wait_ms <= MAX_WAIT_LIMIT_S * 1e3):
+        raise UsageError(f"--max-wait-ms {max_wait_ms}: must be in 0..{MAX_WAIT_LIMIT_S * 1e3:g}")
     if admin_token is not None and len(admin_token) < 16:
         raise UsageError("--admin-token: use at least 16 characters")
 
     def open_bundle(path: str | Path) -> _Served:
-        return _Served(Recommender(path, explore_pool=explore_pool,
-                                   faiss_threads=faiss_threads))
+        return _Served(Recommender(path, explore_pool=explore_pool, faiss_threads=faiss_threads,
+                                   intra_op_threads=ort_threads, strict_exclude=strict_exclude))
 
     first = open_bundle(bundle_dir)
-    recommender, manifest = first.recommender, first.manifest  # start-up checks only
+    recommender = first.recommender
     if log_dir is not None and feedback_dir is not None and (
             Path(log_dir).resolve() == Path(feedback_dir).resolve()):
         raise UsageError(f"--feedback-dir {feedback_dir}: must not be the --log-dir (a log "
@@ -492,24 +543,82 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
     from flair_rec.logs import FEEDBACK_SCHEMA, DecisionLogWriter
 
     # Fail here, before the server binds its port, not in the lifespan start-up (where
-    # uvicorn would print a traceback): opening a writer creates and checks the folder.
+    # uvicorn would print a traceback): opening a writer creates and checks the folder, and
+    # a file is written there (a read-only folder would otherwise drop every row).
     if log_dir is not None:
         DecisionLogWriter(log_dir).close()
+        _check_writable(Path(log_dir), "--log-dir")
     if feedback_dir is not None:
         DecisionLogWriter(feedback_dir, schema=FEEDBACK_SCHEMA).close()
+        _check_writable(Path(feedback_dir), "--feedback-dir")
     rng = np.random.default_rng(seed)
     state: dict[str, Any] = {"log": None, "feedback": None, "ready": False}
     # request ids: a random token per worker process + the slate's number in the process
     token = secrets.token_hex(8)
     counter = itertools.count(1)
+    from flair_rec.serving.metrics import ServerMetrics
+
+    metrics = ServerMetrics()
+
+    def answer(jobs: list[Job]) -> None:
+        """The compute thread: answer a micro-batch of recommend jobs (each job's payload is
+        ``(served, request, states, batched)``); jobs of one bundle version share one call."""
+        start = 0
+        while start < len(jobs):  # a reload mid-batch: one call per version
+            served = jobs[start].payload[0]
+            end = start + 1
+            while end < len(jobs) and jobs[end].payload[0] is served:
+                end += 1
+            answer_version(served, jobs[start:end])
+            start = end
+
+    def answer_version(served: _Served, jobs: list[Job]) -> None:
+        recommender = served.recommender
+        checked, asked = [], []
+        for job in jobs:  # each request is checked on its own: a bad one fails alone
+            _, request, states, _ = job.payload
+            m = served.manifest.m if request.m is None else request.m
+            try:
+                checked.append(recommender.request(states, m, request.exclude,
+                                                   epsilon=epsilon, rng=rng))
+                asked.append(job)
+            except FlairError as exc:
+                job.fail(exc)
+        if not asked:
+            return
+        recs = recommender.recommend_many(checked)
+        metrics.observe_recommend(len(asked), sum(len(rec) for rec in recs),
+                                  int(sum(int(rec.excluded_unknown.sum()) for rec in recs)),
+                                  recommender.last_timings)
+        for job, rec in zip(asked, recs, strict=True):
+            _, request, states, batched = job.payload
+            request_ids = [f"{token}-{next(counter)}" for _ in range(len(rec))]
+            if state["log"] is not None:
+                state["log"].add(states, rec, request_ids, request.user_id,
+                                 request.session_id, served=served)
+            # Serialised here (pydantic-core's JSON encoder), off the event loop: FastAPI
+            # would otherwise re-validate the body against RecommendResponse, which
+            # documents it in the OpenAPI schema.
+            job.finish(to_json(_response(rec, batched, request_ids,
+                                         served.manifest.policy_version,
+                                         served.manifest.index_version)))
+
+    batcher = MicroBatcher(answer, max_batch=max_batch, max_wait=max_wait_ms / 1e3)
+    settings = {"epsilon": epsilon, "logging": log_dir is not None, "max_batch": max_batch,
+                "max_wait_ms": max_wait_ms}
 
     @asynccontextmanager
     async def lifespan(_: FastAPI):
         if log_dir is not None:
             state["log"] = _DecisionLog(Path(log_dir), epsilon=epsilon,
-                                        flush_seconds=log_flush_seconds)
+                                        flush_seconds=log_flush_seconds,
+                                        counters=metrics.log_counter("decision"))
         if feedback_dir is not None:
-            state["feedback"] = _FeedbackLog(Path(feedback_dir), flush_seconds=log_flush_seconds)
+            state["feedback"] = _FeedbackLog(Path(feedback_dir), flush_seconds=log_flush_seconds,
+                                             counters=metrics.log_counter("feedback"))
+        served = app.state.served.manifest
+        metrics.set_model(model_version=served.policy_version,
+                          index_version=served.index_version, agent=served.agent)
         state["ready"] = True
         watcher = None
         if reload_watch_seconds is not None:
@@ -520,10 +629,12 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
             state["ready"] = False
             if watcher is not None:
                 watcher.cancel()
+            await asyncio.to_thread(batcher.close)  # answers what is queued, then stops
             for name in ("log", "feedback"):
                 if state[name] is not None:
                     state[name].close()
                     state[name] = None
+            metrics.stop()
 
     app = FastAPI(title="flair-rec", version=__version__, lifespan=lifespan,
                   description="FLAIR slates from a model bundle (retrieval actor + ANN index + "
@@ -531,10 +642,6 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
     # The version requests are answered from: one reference, replaced by reload().
     app.state.served = first
     app.state.recommender = recommender
-    from flair_rec.serving.metrics import CONTENT_TYPE, ServerMetrics
-
-    metrics = ServerMetrics(model_version=manifest.policy_version,
-                            index_version=manifest.index_version, agent=manifest.agent)
     app.state.metrics = metrics
     reload_lock = asyncio.Lock()
     watched = {"bundle": Path(bundle_dir), "stamp": _manifest_stamp(Path(bundle_dir))}
@@ -552,6 +659,11 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
             except FlairError:
                 metrics.observe_reload(ok=False)
                 raise
+            except Exception as exc:  # noqa: BLE001 - whatever a broken bundle raises
+                metrics.observe_reload(ok=False)
+                raise FlairError(f"{str(path)[:300]}: cannot be served ({type(exc).__name__}: "
+                                 f"{str(exc).splitlines()[0] if str(exc) else ''})"[:600]
+                                 ) from None
             app.state.served = new  # the swap: one reference assignment
             app.state.recommender = new.recommender
             watched.update(bundle=path, stamp=stamp)
@@ -626,16 +738,17 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
 
     @app.get("/metrics")
     async def prometheus() -> Response:
-        """This worker's counters in the Prometheus text format (docs/bundle.md)."""
-        logs = {"decision": None if state["log"] is None else state["log"].stats(),
-                "feedback": None if state["feedback"] is None else state["feedback"].stats()}
-        return Response(metrics.render(logs), media_type=CONTENT_TYPE)
+        """Every worker's counters, totalled, in the Prometheus text format (docs/bundle.md)."""
+        from prometheus_client.exposition import CONTENT_TYPE_PLAIN_0_0_4
+
+        return Response(await asyncio.to_thread(metrics.render),
+                        media_type=CONTENT_TYPE_PLAIN_0_0_4)
 
     @app.get("/v1/metadata")
     async def metadata() -> dict[str, Any]:
         """The bundle manifest and serving settings."""
         info = app.state.served.recommender.metadata()
-        info.update(epsilon=epsilon, logging=log_dir is not None)
+        info.update(settings)
         return info
 
     @app.post("/v1/recommend", response_model=RecommendResponse)
@@ -675,17 +788,8 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
                              f"{recommender.num_queries} x (max(neighbours per query, m) + "
                              f"excluded)); the limit is {MAX_NEIGHBOURS}: send fewer states "
                              f"or exclusions per request")
-        rec = recommender.recommend(states, m, exclude, epsilon=epsilon, rng=rng)
-        metrics.observe_recommend(len(rec), recommender.last_timings)
-        request_ids = [f"{token}-{next(counter)}" for _ in range(len(rec))]
-        if state["log"] is not None:
-            state["log"].add(states, rec, request_ids, request.user_id, request.session_id,
-                             served=served)
-        # Serialised here (pydantic-core's JSON encoder): FastAPI would otherwise re-validate
-        # the body against RecommendResponse, which documents it in the OpenAPI schema.
-        return Response(to_json(_response(recommender, rec, batched, request_ids,
-                                          manifest.policy_version, manifest.index_version)),
-                        media_type="application/json")
+        body = await batcher.submit(Job(len(rows), (served, request, states, batched)))
+        return Response(body, media_type="application/json")
 
     @app.post("/v1/feedback")
     async def feedback(request: FeedbackRequest) -> dict[str, Any]:
@@ -739,13 +843,19 @@ def create_app(bundle_dir: str | Path, log_dir: str | Path | None = None, *,
         if body.strip():
             try:
                 data = json.loads(body)
-            except ValueError:
+            except (ValueError, RecursionError):  # RecursionError: nested too deep
                 raise UsageError("body: expected JSON, e.g. {\"bundle\": \"/path/to/bundle\"}"
                                  ) from None
             if not isinstance(data, dict) or set(data) - {"bundle"} or not isinstance(
                     data.get("bundle", ""), str):
                 raise UsageError("body: the only field is 'bundle', a path (string)")
-            path = Path(data.get("bundle") or path)
+            given = data.get("bundle") or ""
+            if "\0" in given:
+                raise UsageError("bundle: a path cannot hold a NUL character")
+            if len(os.fsencode(given)) > MAX_PATH_BYTES:
+                raise UsageError(f"bundle: a path of {len(given)} characters; at most "
+                                 f"{MAX_PATH_BYTES} bytes")
+            path = Path(given or path)
         try:
             return JSONResponse(await reload(path))
         except FlairError as exc:
@@ -811,32 +921,49 @@ def _check_id_kinds(exclude: Any, *, string_ids: bool) -> None:
                                  f"ids are {kind})"[:300])
 
 
-def _response(recommender: Recommender, rec: Recommendation, batched: bool,
-              request_ids: list[str], model_version: str, index_version: str) -> dict[str, Any]:
-    valid = rec.candidate_ids >= 0
-    if recommender.item_keys is None:
-        candidates = [row[ok].tolist() for row, ok in zip(rec.candidate_ids, valid, strict=True)]
-    else:
-        candidates = [recommender.public_ids(row[ok])
-                      for row, ok in zip(rec.candidate_ids, valid, strict=True)]
+def _response(rec: Recommendation, batched: bool, request_ids: list[str],
+              model_version: str, index_version: str) -> dict[str, Any]:
+    """The JSON answer of one request: the catalog's own ids, candidates without padding."""
+    valid = rec.candidate_positions >= 0
+    padded = not valid.all()
+    candidates = ([row[ok].tolist() for row, ok in zip(rec.candidate_ids, valid, strict=True)]
+                  if padded else rec.candidate_ids.tolist())
     candidate_scores = [_nullable(row[ok].astype(np.float64))
                         for row, ok in zip(rec.candidate_scores, valid, strict=True)]
     out = {
         "request_id": request_ids,
-        "items": recommender.public_ids(rec.item_ids),
+        "items": rec.item_ids.tolist(),
         "scores": [_nullable(row) for row in rec.scores.astype(np.float64)],
         "candidates": candidates,
         "candidate_scores": candidate_scores,
         "slate_pscore": rec.slate_pscore.tolist(),
         "pscore_item_position": rec.pscore_item_position.tolist(),
+        "excluded_unknown": rec.excluded_unknown.tolist(),
         "model_version": model_version,
         "index_version": index_version,
     }
     if not batched:
         for key in ("request_id", "items", "scores", "candidates", "candidate_scores",
-                    "slate_pscore", "pscore_item_position"):
+                    "slate_pscore", "pscore_item_position", "excluded_unknown"):
             out[key] = out[key][0]
     return out
+
+
+def _check_writable(directory: Path, option: str) -> None:
+    """UsageError naming ``option`` when no file can be written in ``directory`` (a read-only
+    mount, no permission): the server would start and then drop every log row."""
+    import tempfile
+
+    try:
+        with tempfile.NamedTemporaryFile(dir=directory, prefix=".flair-rec-write-check-"):
+            pass
+    except OSError as exc:
+        import errno
+
+        name = errno.errorcode.get(exc.errno or 0, "")
+        raise UsageError(f"{option} {directory}: cannot write there ({exc.strerror}"
+                         f"{f' ({name})' if name else ''}); every log row would be lost"
+                         ) from None
 
 
 def app_from_env() -> FastAPI:

@@ -163,8 +163,16 @@ def read_manifest(bundle_dir: str | Path) -> BundleManifest:
     """Read and validate ``BUNDLE/manifest.json``."""
     bundle_dir = Path(bundle_dir)
     path = bundle_dir / MANIFEST_FILE
-    if not bundle_dir.is_dir():
-        raise BundleError(f"{bundle_dir}: not a bundle directory (run `flair-rec export` first)")
+    text = str(bundle_dir)
+    if "\0" in text:
+        raise BundleError(f"{text[:200]!r}: a path cannot hold a NUL character")
+    try:
+        is_dir = bundle_dir.is_dir()
+    except OSError as exc:  # e.g. ENAMETOOLONG
+        raise BundleError(f"{text[:200]}: cannot be opened ({exc.strerror})") from None
+    if not is_dir:
+        raise BundleError(f"{text[:300]}: not a bundle directory (run `flair-rec export` "
+                          f"first)")
     if not path.is_file():
         raise BundleError(f"{bundle_dir}: missing {MANIFEST_FILE}; not a flair-rec bundle")
     try:
@@ -241,8 +249,33 @@ def load_bundle(bundle_dir: str | Path, *, verify_hash: bool = True) -> Bundle:
     if index.ntotal != n or index.d != d:
         raise BundleError(f"{bundle_dir / INDEX_FILE}: holds {index.ntotal} vectors of dimension "
                           f"{index.d}, manifest says {n} of dimension {d}")
+    ids = index_ids(index)
+    if not np.array_equal(np.sort(ids), np.sort(item_ids)):
+        stray = np.setdiff1d(ids, item_ids)
+        what = (f"id {int(stray[0])}, which {ITEM_IDS_FILE} does not hold" if len(stray)
+                else f"other ids than {ITEM_IDS_FILE}")
+        raise BundleError(f"{bundle_dir / INDEX_FILE}: the index returns {what}; re-export "
+                          f"the bundle")
     return Bundle(directory=bundle_dir, manifest=manifest, item_ids=item_ids,
                   representations=representations, index=index, item_keys=item_keys)
+
+
+def index_ids(index: Any) -> np.ndarray:
+    """The item ids a faiss index answers with (any order): its id map (``IndexIDMap``), the
+    ids in an IVF index's inverted lists, or ``0..ntotal-1`` for an index without ids."""
+    import faiss
+
+    if hasattr(index, "id_map"):
+        return faiss.vector_to_array(index.id_map).astype(np.int64)
+    ivf = faiss.try_extract_index_ivf(index)
+    if ivf is None:
+        return np.arange(index.ntotal, dtype=np.int64)
+    parts = [np.zeros(0, dtype=np.int64)]
+    for lst in range(ivf.nlist):
+        size = ivf.invlists.list_size(lst)
+        if size:
+            parts.append(faiss.rev_swig_ptr(ivf.invlists.get_ids(lst), size).copy())
+    return np.concatenate(parts).astype(np.int64)
 
 
 def _verify_files(bundle_dir: Path, manifest: BundleManifest) -> None:
@@ -279,5 +312,5 @@ def _verify_files(bundle_dir: Path, manifest: BundleManifest) -> None:
 def _load_npy(path: Path) -> np.ndarray:
     try:
         return np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, EOFError) as exc:  # an empty file is an EOFError
         raise BundleError(f"{path}: cannot be read as a .npy array ({exc})") from exc

@@ -37,21 +37,29 @@ Scores. A non-finite selection score ranks below every finite one; the arrays
 keep it as ``-inf`` / NaN, and the HTTP app, the decision log and the CLI write it
 as null (JSON and Parquet never get a non-finite number).
 
-Item ids stay int64 end to end: ``exclude`` is parsed as integers (never through
-float64, which cannot tell ids apart above 2^53). A bundle of a string-id catalog
-(``manifest.id_type == "string"``) works on its dense int64 ids internally;
-``exclude`` also takes its string ids, and :meth:`Recommender.public_ids` turns
-result ids back into the catalog's strings (what the HTTP app and the CLI show).
+Item ids. :class:`Recommendation` speaks the catalog's own ids, as the CLI and the HTTP
+app do: ``item_ids`` / ``candidate_ids`` are int64 for an int64-id catalog and the strings
+of a string-id catalog (``manifest.id_type == "string"``; None pads candidates there).
+The bundle's rows (positions in ``item_ids.npy`` / ``representations.npy``) are
+``item_positions`` / ``candidate_positions``. Integer ids stay int64 end to end:
+``exclude`` is parsed as integers (never through float64, which cannot tell ids apart
+above 2^53). ``exclude`` ids the catalog does not hold (an item retired by ``bundle
+update``) are ignored and counted (``excluded_unknown``), or refused with
+``strict_exclude=True``.
+
+Batching. :meth:`Recommender.recommend_many` answers several requests (each its own
+states, ``m``, ``exclude`` and ε) with one actor and one selection call; each request's
+faiss search is its own call, so every answer is the one :meth:`Recommender.recommend`
+gives for that request alone (the HTTP app's micro-batching relies on it; tested).
 
 Never imports torch (tested in a process where ``import torch`` fails).
 """
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -60,29 +68,59 @@ from flair_rec import candidates as candidate_rule
 from flair_rec.errors import BundleError, UsageError
 from flair_rec.serving.bundle import Bundle, BundleManifest, load_bundle
 
+PROBE_BATCH = 2
+"""States of the probe run that opening a bundle makes (every output shape checked)."""
+
 
 @dataclass
 class Recommendation:
-    """Slates for a batch of B states (``K`` = candidate slots, ``-1``/``-inf`` padded)."""
+    """Slates for a batch of B states (``K`` = candidate slots, padded at the end).
 
-    item_ids: np.ndarray  # (B, m) int64 slate item ids, in slate order
+    Ids are the catalog's own: int64 arrays for an int64-id catalog (candidates ``-1``
+    padded), object arrays of strings for a string-id catalog (candidates None padded).
+    Positions are rows of the bundle (``item_ids.npy`` / ``representations.npy``).
+    """
+
+    item_ids: np.ndarray  # (B, m) slate item ids, in slate order
     scores: np.ndarray  # (B, m) float32 selection Q of each slate item
-    candidate_ids: np.ndarray  # (B, K) int64 retrieved candidates, -1 padded at the end
+    candidate_ids: np.ndarray  # (B, K) retrieved candidates, padded at the end
     candidate_scores: np.ndarray  # (B, K) float32 selection Q of each candidate, -inf padded
     slate_pscore: np.ndarray  # (B,) float64 probability of the whole slate
     pscore_item_position: np.ndarray  # (B, m) float64 marginal probability per position
     epsilon: float  # exploration used
     pscore_cascade: np.ndarray | None = None  # (B, m) float64 P(slate[:j+1]); last = slate_pscore
+    item_positions: np.ndarray | None = None  # (B, m) int64 bundle rows of the slate items
+    candidate_positions: np.ndarray | None = None  # (B, K) int64 bundle rows, -1 padded
+    excluded_unknown: np.ndarray | None = None  # (B,) int64 exclude ids the catalog lacks
 
     def __len__(self) -> int:
         return int(self.item_ids.shape[0])
 
 
+@dataclass
+class SlateRequest:
+    """One checked request of :meth:`Recommender.recommend_many` (:meth:`Recommender.request`)."""
+
+    states: np.ndarray  # (b, S) float32, finite
+    m: int
+    excluded: list[np.ndarray] | None  # per row: the bundle ids to exclude the catalog holds
+    excluded_unknown: np.ndarray  # (b,) int64: exclude ids of each row the catalog lacks
+    fetch: int  # neighbours asked from the index per query
+    epsilon: float = 0.0
+    rng: np.random.Generator | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.states.shape[0])
+
+
 class Recommender:
     """Serve slates from a bundle (see the module docstring for the algorithm).
 
-    Not thread-safe: keep one per thread / event loop (the HTTP app has one per
-    worker process).
+    ``faiss_threads``: OpenMP threads of each faiss search (1 by default: a request's few
+    queries cost less than waking a thread pool, benchmarks/RESULTS.md "Serving");
+    ``intra_op_threads``: onnxruntime's threads per graph. Not thread-safe: call it from
+    one thread at a time (the HTTP app has one compute thread per worker process).
     """
 
     def __init__(
@@ -90,9 +128,10 @@ class Recommender:
         bundle_dir: str | Path,
         *,
         intra_op_threads: int = 1,
-        faiss_threads: int | None = None,
+        faiss_threads: int = 1,
         ef_search: int | None = None,
         explore_pool: str = "catalog",
+        strict_exclude: bool = False,
     ) -> None:
         import faiss
         import onnxruntime as ort
@@ -102,10 +141,16 @@ class Recommender:
         if explore_pool not in ("catalog", "candidates"):
             raise UsageError(f"explore_pool must be 'catalog' or 'candidates', "
                              f"got {explore_pool!r}")
+        for name, value in (("intra_op_threads", intra_op_threads),
+                            ("faiss_threads", faiss_threads)):
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 256:
+                raise UsageError(f"{name} must be an integer in 1..256, got {value!r}")
         self.bundle: Bundle = load_bundle(bundle_dir)
         self.manifest: BundleManifest = self.bundle.manifest
         self.explore_pool = explore_pool
-        options = onnx_session_options(intra_op_threads)
+        self.strict_exclude = bool(strict_exclude)
+        self.intra_op_threads = int(intra_op_threads)
+        options = onnx_session_options(self.intra_op_threads)
         providers = ["CPUExecutionProvider"]
         try:
             self._actor = ort.InferenceSession(str(self.bundle.actor_path), options,
@@ -125,14 +170,10 @@ class Recommender:
         m = self.manifest
         self.state_dim, self.dim, self.k = m.state_dim, m.dim, m.k
         self.num_queries = m.num_queries
-        # One request searches num_queries vectors; faiss splits them over its threads. The
-        # HNSW walks are memory-latency bound, so on an otherwise idle machine two threads
-        # halve the search (1M items: p50 0.15 -> 0.11 ms). A server with several workers
-        # passes cores // workers instead (flair-rec serve).
-        if faiss_threads is None:
-            faiss_threads = min(os.cpu_count() or 1, max(1, m.num_queries))
-        self.faiss_threads = max(1, int(faiss_threads))
-        faiss.omp_set_num_threads(self.faiss_threads)
+        # OpenMP thread counts belong to the calling thread: recommend_many sets this one
+        # in whichever thread calls it (the HTTP app's compute thread, not the loader's).
+        self.faiss_threads = int(faiss_threads)
+        self._set_faiss_threads = faiss.omp_set_num_threads
         self.num_items = m.num_items
         self.neighbours_per_query = m.neighbours_per_query
         self.item_ids = self.bundle.item_ids  # (N,) int64
@@ -146,7 +187,8 @@ class Recommender:
         self._identity_ids = bool(np.array_equal(self.item_ids, np.arange(self.num_items)))
         self._id_order = np.argsort(self.item_ids, kind="stable")
         self._sorted_ids = self.item_ids[self._id_order]
-        self.last_timings: dict[str, float] = {}  # seconds per stage of the last recommend
+        self.last_timings: dict[str, float] = {}  # seconds per stage of the last call
+        self._probe()
 
     # ------------------------------------------------------------------ checks
     def _check_graphs(self) -> None:
@@ -169,8 +211,30 @@ class Recommender:
         _check_shape(self.bundle.selection_path, "state", sel_in[0].shape, [None, m.state_dim])
         _check_shape(self.bundle.selection_path, "items", sel_in[1].shape, [None, None, m.dim])
 
+    def _probe(self) -> None:
+        """Run both graphs once on a probe batch and check what they return: a graph whose
+        declared shapes are right but whose outputs are not (a hand-edited bundle) is refused
+        here, at load or reload, instead of failing every request."""
+        states = np.zeros((PROBE_BATCH, self.state_dim), dtype=np.float32)
+        items = np.broadcast_to(self.representations[:1], (PROBE_BATCH, self.k, self.dim))
+        for path, session, feeds, want in (
+                (self.bundle.actor_path, self._actor, {self._actor_input: states},
+                 (PROBE_BATCH, self.num_queries, self.dim)),
+                (self.bundle.selection_path, self._selection,
+                 {self._sel_state: states, self._sel_items: np.ascontiguousarray(items)},
+                 (PROBE_BATCH, self.k))):
+            try:
+                outputs = session.run(None, feeds)
+            except Exception as exc:  # onnxruntime's own error types
+                raise BundleError(f"{path}: fails on a probe batch of {PROBE_BATCH} states "
+                                  f"({str(exc).splitlines()[0][:200]})") from exc
+            got = outputs[0]
+            if got.shape != want or got.dtype != np.float32:
+                raise BundleError(f"{path}: returns {got.dtype} {tuple(got.shape)} for a probe "
+                                  f"batch of {PROBE_BATCH} states, expected float32 {want}")
+
     def positions(self, item_ids: np.ndarray) -> np.ndarray:
-        """Item ids (any shape, all in the catalog) -> row positions in representations."""
+        """Bundle item ids (any shape, all in the catalog) -> rows of representations."""
         if self._identity_ids:
             return item_ids
         return self._id_order[np.searchsorted(self._sorted_ids, item_ids)]
@@ -180,7 +244,7 @@ class Recommender:
         self,
         states: np.ndarray | Sequence[float] | Sequence[Sequence[float]],
         m: int = 1,
-        exclude: Sequence[int] | Sequence[Sequence[int]] | None = None,
+        exclude: Sequence | None = None,
         *,
         epsilon: float = 0.0,
         rng: np.random.Generator | None = None,
@@ -188,11 +252,19 @@ class Recommender:
         """Slates of ``m`` items for each state.
 
         ``states``: ``(B, S)`` (or one state ``(S,)``), finite floats.
-        ``exclude``: item ids never to recommend -- one sequence per row, or one
-        flat sequence applied to every row.
+        ``exclude``: item ids never to recommend (the catalog's own ids) -- one sequence
+        per row, or one flat sequence applied to every row; ids the catalog does not hold
+        are ignored and counted in ``excluded_unknown`` (``UsageError`` with
+        ``strict_exclude``).
         ``epsilon``: ε-mixing exploration (docs/propensities.md) with exact propensities;
         ``rng`` is required when ``epsilon > 0``.
         """
+        request = self.request(states, m, exclude, epsilon=epsilon, rng=rng)
+        return self.recommend_many([request])[0]
+
+    def request(self, states, m: int = 1, exclude: Sequence | None = None, *,
+                epsilon: float = 0.0, rng: np.random.Generator | None = None) -> SlateRequest:
+        """Check one request (``UsageError`` naming what is wrong) for :meth:`recommend_many`."""
         states = self._check_states(states)
         batch = states.shape[0]
         if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or not 1 <= m <= self.k:
@@ -201,77 +273,110 @@ class Recommender:
             raise UsageError(f"epsilon must be in [0, 1], got {epsilon!r}")
         if epsilon > 0 and rng is None:
             raise UsageError("epsilon > 0 needs an rng (numpy Generator) for exploration")
-        excluded = self._check_exclude(exclude, batch)
+        excluded, unknown = self._check_exclude(exclude, batch)
         max_excluded = max((len(row) for row in excluded), default=0) if excluded else 0
-        self._check_enough_items(excluded, m)
+        self._check_enough_items(excluded, int(m))
+        return SlateRequest(states=states, m=int(m), excluded=excluded, excluded_unknown=unknown,
+                            fetch=self.fetch_size(int(m), max_excluded), epsilon=float(epsilon),
+                            rng=rng)
 
+    def recommend_many(self, requests: Sequence[SlateRequest]) -> list[Recommendation]:
+        """The answers to several checked requests, each the one :meth:`recommend` gives it
+        alone: one actor and one selection call over all their states, one faiss search per
+        request (a search's answer can depend on its batch), each request's own ``m``,
+        ``exclude`` and ε. ``last_timings`` holds the stages of this call."""
+        self._set_faiss_threads(self.faiss_threads)  # this thread's OpenMP setting
         clock = time.perf_counter
+        states = requests[0].states if len(requests) == 1 else np.concatenate(
+            [r.states for r in requests])
         t0 = clock()
         queries = self._actor.run([self._actor_output], {self._actor_input: states})[0]
         t1 = clock()
-        # queries: (B, q, D) float32
+        # queries: (B, q, D) float32; each request's rows are searched on their own
         q = self.num_queries
-        fetch = self.fetch_size(m, max_excluded)
-        flat = np.ascontiguousarray(queries.reshape(batch * q, self.dim))
-        finite = np.isfinite(flat).all(axis=1)  # (B*q,)
-        if not finite.all():
-            flat = np.where(finite[:, None], flat, np.float32(0.0))
-        _, neighbour_ids = self.index.search(flat, fetch)  # (B*q, fetch) item ids, -1 = none
-        t2 = clock()
-        if not finite.all():
-            neighbour_ids[~finite] = -1  # a non-finite query retrieves nothing
-        neighbour_ids = neighbour_ids.reshape(batch, q, fetch)
-        candidate_ids = self._candidates(neighbour_ids, excluded, m)  # (B, K), -1 padded
+        parts, search, start = [], 0.0, 0
+        for r in requests:
+            rows = slice(start, start + len(r))
+            start += len(r)
+            flat = np.ascontiguousarray(queries[rows].reshape(len(r) * q, self.dim))
+            finite = np.isfinite(flat).all(axis=1)  # (b*q,)
+            if not finite.all():
+                flat = np.where(finite[:, None], flat, np.float32(0.0))
+            s0 = clock()
+            _, neighbour_ids = self.index.search(flat, r.fetch)  # (b*q, fetch), -1 = none
+            search += clock() - s0
+            if not finite.all():
+                neighbour_ids[~finite] = -1  # a non-finite query retrieves nothing
+            parts.append(self._candidates(neighbour_ids.reshape(len(r), q, r.fetch),
+                                          r.excluded, r.m))
+        candidate_ids = parts[0] if len(parts) == 1 else np.concatenate(parts)  # (B, K)
         valid = candidate_ids >= 0
         padded = not valid.all()
         candidate_pos = self.positions(np.where(valid, candidate_ids, self.item_ids[0])
                                        if padded else candidate_ids)
         items = self.representations[candidate_pos]  # (B, K, D)
-        t3 = clock()
+        if padded:
+            candidate_pos = np.where(valid, candidate_pos, -1)
+        t2 = clock()
         candidate_scores = np.asarray(self._selection.run(
             [self._sel_output], {self._sel_state: states, self._sel_items: items})[0],
             dtype=np.float32)
-        t4 = clock()
-        # stage timings of this call (GET /metrics); the slate stage is set on return
-        self.last_timings = {"actor": t1 - t0, "search": t2 - t1, "candidates": t3 - t2,
-                             "selection": t4 - t3}
+        t3 = clock()
         if padded:
             candidate_scores = np.where(valid, candidate_scores, np.float32(-np.inf))
-        finite_scores = bool(np.isfinite(candidate_scores[valid]).all()) if padded else bool(
-            np.isfinite(candidate_scores).all())
+        out, start = [], 0
+        for r in requests:
+            rows = slice(start, start + len(r))
+            start += len(r)
+            out.append(self._slate(r, candidate_pos[rows], candidate_scores[rows], valid[rows]))
+        self.last_timings = {"actor": t1 - t0, "search": search,
+                             "candidates": t2 - t1 - search, "selection": t3 - t2,
+                             "slate": clock() - t3}
+        return out
 
-        if epsilon > 0:
-            explored = self._explore(states, candidate_ids, candidate_scores, m,
-                                     float(epsilon), rng, excluded)
-            self.last_timings["slate"] = clock() - t4
-            return explored
-        # Greedy: top-m by score; ties go to the earlier candidate.
-        if not finite_scores:  # non-finite scores rank last, padding after them
+    def _slate(self, r: SlateRequest, candidate_pos: np.ndarray, candidate_scores: np.ndarray,
+               valid: np.ndarray) -> Recommendation:
+        """One request's slate from its scored candidates: top ``m`` (ties to the earlier
+        candidate; non-finite scores rank last, padding after them) or ε-mixing."""
+        m, batch = r.m, len(r)
+        if r.epsilon > 0:
+            return self._explore(r, candidate_pos, candidate_scores)
+        if not np.isfinite(candidate_scores).all():
             key = np.where(np.isfinite(candidate_scores), -candidate_scores.astype(np.float64),
                            np.finfo(np.float64).max)
             order = np.argsort(np.where(valid, key, np.inf), axis=1, kind="stable")[:, :m]
-            slate_ids = np.take_along_axis(candidate_ids, order, axis=1)
-            slate_scores = np.take_along_axis(candidate_scores, order, axis=1)
         elif m == 1:
-            rows = np.arange(batch)
-            best = np.argmax(candidate_scores, axis=1)  # first max wins
-            slate_ids = candidate_ids[rows, best][:, None]
-            slate_scores = candidate_scores[rows, best][:, None]
+            order = np.argmax(candidate_scores, axis=1)[:, None]  # first max wins
         else:
             order = np.argsort(-candidate_scores, axis=1, kind="stable")[:, :m]  # (B, m)
-            slate_ids = np.take_along_axis(candidate_ids, order, axis=1)
-            slate_scores = np.take_along_axis(candidate_scores, order, axis=1)
-        self.last_timings["slate"] = clock() - t4
+        slate_pos = np.take_along_axis(candidate_pos, order, axis=1)
+        ones = np.ones((batch, m), dtype=np.float64)
+        return self._answer(r, slate_pos, np.take_along_axis(candidate_scores, order, axis=1),
+                            candidate_pos, candidate_scores, slate_pscore=ones[:, 0].copy(),
+                            pscore_item_position=ones, pscore_cascade=ones.copy(), epsilon=0.0)
+
+    def _answer(self, r: SlateRequest, slate_pos, slate_scores, candidate_pos,
+                candidate_scores, **pscores) -> Recommendation:
+        """A :class:`Recommendation` in the catalog's own ids, positions beside them."""
         return Recommendation(
-            item_ids=slate_ids,
-            scores=slate_scores,
-            candidate_ids=candidate_ids,
-            candidate_scores=candidate_scores,
-            slate_pscore=np.ones(batch, dtype=np.float64),
-            pscore_item_position=np.ones((batch, m), dtype=np.float64),
-            epsilon=0.0,
-            pscore_cascade=np.ones((batch, m), dtype=np.float64),
-        )
+            item_ids=self.catalog_ids(slate_pos), scores=slate_scores,
+            candidate_ids=self.catalog_ids(candidate_pos), candidate_scores=candidate_scores,
+            item_positions=slate_pos, candidate_positions=candidate_pos,
+            excluded_unknown=r.excluded_unknown, **pscores)
+
+    def catalog_ids(self, positions: np.ndarray) -> np.ndarray:
+        """Bundle rows (any shape, ``-1`` = none) -> the catalog's own ids: int64 (``-1``
+        kept), or the strings of a string-id catalog in an object array (None for ``-1``)."""
+        positions = np.asarray(positions, dtype=np.int64)
+        none = positions < 0
+        safe = np.where(none, 0, positions) if none.any() else positions
+        if self.item_keys is None:
+            ids = self.item_ids[safe]
+            return np.where(none, -1, ids) if none.any() else ids
+        keys = self.item_keys.keys[safe]
+        if none.any():
+            keys[none] = None
+        return keys
 
     def fetch_size(self, m: int, max_excluded: int = 0) -> int:
         """Neighbours asked from the index per query for slate size ``m`` when a row
@@ -287,7 +392,7 @@ class Recommender:
         if excluded is None or self.num_items - max(len(row) for row in excluded) >= m:
             return
         for b, row in enumerate(excluded):
-            left = self.num_items - int(self.contains(row).sum())
+            left = self.num_items - len(row)
             if left < m:
                 raise UsageError(f"exclude row {b} leaves {left} of the catalog's "
                                  f"{self.num_items} items, fewer than m={m}")
@@ -308,49 +413,70 @@ class Recommender:
         return np.ascontiguousarray(array)
 
     def public_ids(self, item_ids: np.ndarray) -> list:
-        """Item ids (any shape, ``-1`` = none) as the catalog's own ids, nested lists:
+        """Bundle item ids (any shape, ``-1`` = none) as the catalog's own ids, nested lists:
         ints, or the strings of a string-id catalog; ``-1`` becomes None for strings."""
         ids = np.asarray(item_ids, dtype=np.int64)
         if self.item_keys is None:
             return ids.tolist()
         valid = ids >= 0
-        positions = np.where(valid, self.positions(np.where(valid, ids, self.item_ids[0])), -1)
-        keys = np.where(valid, self.item_keys.keys[np.maximum(positions, 0)], None)
-        return keys.tolist()
+        return self.catalog_ids(np.where(valid, self.positions(np.where(
+            valid, ids, self.item_ids[0])), -1)).tolist()
 
     def key_lists(self, rows: list[np.ndarray]):
-        """Rows of item ids -> a pyarrow list<string> of their string ids (a decision log's
-        ``slate_keys`` / ``candidate_keys``); None for an int64-id catalog."""
+        """Rows of bundle positions -> a pyarrow list<string> of their string ids (a decision
+        log's ``slate_keys`` / ``candidate_keys``); None for an int64-id catalog."""
         if self.item_keys is None:
             return None
-        return self.item_keys.ragged_lists([self.positions(np.asarray(row, dtype=np.int64))
-                                            for row in rows])
+        return self.item_keys.ragged_lists([np.asarray(row, dtype=np.int64) for row in rows])
 
-    def _check_exclude(self, exclude, batch: int) -> list[np.ndarray] | None:
+    def _check_exclude(self, exclude, batch: int) -> tuple[list[np.ndarray] | None, np.ndarray]:
+        """``exclude`` -> per row the bundle ids the catalog holds, and per row the count of
+        ids it does not hold (``UsageError`` for those with ``strict_exclude``)."""
+        unknown = np.zeros(batch, dtype=np.int64)
         if exclude is None:
-            return None
+            return None, unknown
         rows = list(exclude) if not isinstance(exclude, np.ndarray) else exclude
         if len(rows) == 0:
-            return None
+            return None, unknown
         nested = isinstance(rows[0], (Sequence, np.ndarray)) and not isinstance(rows[0], str)
         if not nested:
             rows = [rows] * batch
         if len(rows) != batch:
             raise UsageError(f"exclude has {len(rows)} rows, states have {batch}")
-        return [np.unique(self._exclude_ids(row, i)) for i, row in enumerate(rows)]
+        known = []
+        for i, row in enumerate(rows):
+            ids, missing = self._exclude_ids(row, i)
+            known.append(ids)
+            unknown[i] = missing
+        return known, unknown
 
-    def _exclude_ids(self, row, i: int) -> np.ndarray:
-        """One ``exclude`` row as int64 ids: integers, or a string-id catalog's strings."""
+    def _exclude_ids(self, row, i: int) -> tuple[np.ndarray, int]:
+        """One ``exclude`` row -> (the distinct bundle ids of it the catalog holds, how many
+        distinct ids it names that the catalog does not hold)."""
         items = row.tolist() if isinstance(row, np.ndarray) else list(row)
         strings = [item for item in items if isinstance(item, str)]
-        if not strings:
-            return _int64_ids(row, i)
-        if self.item_keys is None:
+        if strings and self.item_keys is None:
             raise UsageError(f"exclude row {i}: {strings[0]!r} is not an item id (this "
                              f"catalog's ids are integers)"[:300])
-        if len(strings) != len(items):
-            raise UsageError(f"exclude row {i} mixes string and integer item ids")
-        return self.item_ids[self.item_keys.positions(strings, what=f"exclude row {i}: item")]
+        if self.item_keys is not None and items:
+            if len(strings) != len(items):
+                bad = next(item for item in items if not isinstance(item, str))
+                raise UsageError(f"exclude row {i}: {bad!r} is not an item id of this catalog "
+                                 f"(its ids are strings)"[:300])
+            names = set(strings)
+            held = [key for key in names if key in self.item_keys]
+            if self.strict_exclude and len(held) != len(names):
+                self.item_keys.positions(sorted(names - set(held)), what=f"exclude row {i}: item")
+            return np.unique(self.item_ids[self.item_keys.positions(held)]), len(names) - len(
+                held)
+        ids = np.unique(_int64_ids(row, i))
+        inside = self.contains(ids)
+        if inside.all():
+            return ids, 0
+        if self.strict_exclude:
+            raise UsageError(f"exclude row {i}: {int(ids[~inside][0])} is not an item id of "
+                             f"this catalog")
+        return ids[inside], int((~inside).sum())
 
     def _candidates(self, neighbour_ids: np.ndarray, excluded: list[np.ndarray] | None,
                     m: int) -> np.ndarray:
@@ -384,38 +510,30 @@ class Recommender:
         free = head[~np.isin(head, banned)]
         return [int(item) for item in free[:count]]
 
-    def _explore(self, states, candidate_ids, candidate_scores, m, epsilon, rng, excluded):
+    def _explore(self, r: SlateRequest, candidate_pos: np.ndarray,
+                 candidate_scores: np.ndarray) -> Recommendation:
         """ε-mixing slates with exact propensities (``flair_rec.propensity``, in positions)."""
         from flair_rec.propensity import sample_slates
 
-        valid = candidate_ids >= 0
-        candidate_pos = np.where(valid, self.positions(np.where(valid, candidate_ids,
-                                                                self.item_ids[0])), -1)
         exclude_pos = None
-        if excluded is not None:
-            exclude_pos = [self.positions(row[self.contains(row)]) for row in excluded]
+        if r.excluded is not None:
+            exclude_pos = [self.positions(row) for row in r.excluded]
         ranking_scores = np.where(np.isfinite(candidate_scores), candidate_scores, -np.inf)
-        sample = sample_slates(candidate_pos, ranking_scores, m=m, epsilon=epsilon,
-                               pool=self.explore_pool, num_items=self.num_items, rng=rng,
+        sample = sample_slates(candidate_pos, ranking_scores, m=r.m, epsilon=r.epsilon,
+                               pool=self.explore_pool, num_items=self.num_items, rng=r.rng,
                                exclude=exclude_pos)
         slate_pos = sample.slate  # (B, m) positions
         # An explored catalog item need not be a candidate: score the slate itself.
         items = self.representations[slate_pos]  # (B, m, D)
         scores = self._selection.run(
-            [self._sel_output], {self._sel_state: states, self._sel_items: items})[0]
-        return Recommendation(
-            item_ids=self.item_ids[slate_pos],
-            scores=scores.astype(np.float32),
-            candidate_ids=candidate_ids,
-            candidate_scores=candidate_scores,
-            slate_pscore=sample.slate_pscore,
-            pscore_item_position=sample.pscore_item_position,
-            epsilon=epsilon,
-            pscore_cascade=sample.pscore_cascade,
-        )
+            [self._sel_output], {self._sel_state: r.states, self._sel_items: items})[0]
+        return self._answer(r, slate_pos, scores.astype(np.float32), candidate_pos,
+                            candidate_scores, slate_pscore=sample.slate_pscore,
+                            pscore_item_position=sample.pscore_item_position,
+                            pscore_cascade=sample.pscore_cascade, epsilon=r.epsilon)
 
     def contains(self, item_ids: np.ndarray) -> np.ndarray:
-        """Whether each item id is in the bundle's catalog. Same shape, bool."""
+        """Whether each bundle item id is in the catalog. Same shape, bool."""
         if self._identity_ids:
             return (item_ids >= 0) & (item_ids < self.num_items)
         where = np.minimum(np.searchsorted(self._sorted_ids, item_ids), self.num_items - 1)
@@ -425,8 +543,8 @@ class Recommender:
     def metadata(self) -> dict:
         """What ``GET /v1/metadata`` shows: the manifest plus the serving settings."""
         info = self.manifest.to_dict()
-        info["explore_pool"] = self.explore_pool
-        info["faiss_threads"] = self.faiss_threads
+        info.update(explore_pool=self.explore_pool, faiss_threads=self.faiss_threads,
+                    ort_threads=self.intra_op_threads, strict_exclude=self.strict_exclude)
         return info
 
 

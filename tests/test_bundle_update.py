@@ -160,7 +160,7 @@ def test_string_id_bundle(tmp_path):
     assert "sku-8" not in updated.item_keys.keys.tolist()
     assert updated.item_ids[-3:].tolist() == [NUM_ITEMS, NUM_ITEMS + 1, NUM_ITEMS + 2]
     rec = Recommender(bundle)
-    shown = set(sum(rec.public_ids(rec.recommend(random_states(400), m=2).item_ids), []))
+    shown = set(rec.recommend(random_states(400), m=2).item_ids.ravel().tolist())
     assert "sku-8" not in shown and shown <= set(updated.item_keys.keys.tolist())
 
 

@@ -3,6 +3,7 @@ when stdout is not a terminal, and pipelines streaming their children's output."
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import re
@@ -30,14 +31,13 @@ def cli(*args, env: dict | None = None) -> subprocess.CompletedProcess:
 
 
 def metric(text: str, name: str, **labels: str) -> float:
-    """The value of one sample of the exposition ``text``."""
-    want = ",".join(f'{k}="{v}"' for k, v in labels.items())
-    pattern = re.escape(name) + (r"\{" + re.escape(want) + r"\}" if labels else "") + r" (\S+)$"
+    """The value of one sample of the exposition ``text`` (labels in any order)."""
     for line in text.splitlines():
-        found = re.match(pattern, line)
-        if found:
-            return float(found.group(1))
-    raise AssertionError(f"no sample {name}{{{want}}} in\n{text}")
+        found = re.fullmatch(r"([a-z_]+)(?:\{(.*)\})? (\S+)", line)
+        if found and found.group(1) == name and dict(
+                re.findall(r'([a-z_]+)="([^"]*)"', found.group(2) or "")) == labels:
+            return float(found.group(3))
+    raise AssertionError(f"no sample {name}{labels} in\n{text}")
 
 
 def test_metrics_and_readiness(tmp_path):
@@ -95,6 +95,9 @@ def test_onnx_graphs_carry_their_metadata(tmp_path):
         props = meta.custom_metadata_map
         assert meta.producer_name == "flair-rec" and "flair-rec" in meta.description
         assert props["flair_rec.graph"] == graph and props["flair_rec.k"] == "4"
+        assert meta.graph_name == f"flair_rec_{graph}"
+        exported = datetime.datetime.fromisoformat(props["flair_rec.exported_at"])
+        assert meta.version == int(exported.timestamp()) > 0  # ONNX model_version
         assert props["flair_rec.state_dim"] == str(STATE_DIM) and props["flair_rec.m"] == "2"
         assert props["flair_rec.run_id"] == "test-run"
         assert json.loads(props["flair_rec.normalization"]) == {}  # tiny bundles: none

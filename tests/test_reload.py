@@ -9,6 +9,7 @@ served once the new version answers, and the decision log carries the version of
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -96,9 +97,11 @@ def test_reload_under_load(tmp_path):
         for thread in threads:
             thread.join()
         metrics = httpx.get(f"{base}/metrics").text
-        assert f'index_version="{v2}"' in metrics and f'index_version="{v1}"' not in metrics
-        assert 'flair_rec_bundle_reloads_total{outcome="ok"} 1' in metrics
-        assert 'flair_rec_bundle_reloads_total{outcome="failed"} 1' in metrics
+        info = {line.split('index_version="')[1][:16]: line.rsplit(" ", 1)[1]
+                for line in metrics.splitlines() if line.startswith("flair_rec_model_info{")}
+        assert info == {v2: "1.0", v1: "0.0"}  # served now / before the reload
+        assert 'flair_rec_bundle_reloads_total{outcome="ok"} 1.0' in metrics
+        assert 'flair_rec_bundle_reloads_total{outcome="failed"} 1.0' in metrics
         assert httpx.get(f"{base}/healthz").json()["index_version"] == v2
     finally:
         stop.set()
@@ -160,3 +163,40 @@ def test_admin_reload_needs_loopback_or_token_and_watch_reloads(tmp_path):
         assert before != after
         assert client.get("/v1/metadata").json()["num_items"] == 90
 
+
+
+def test_hostile_reload_bodies_get_one_line_4xx(tmp_path):
+    from fastapi.testclient import TestClient
+    from test_serving import ShortSelection, TinyActor
+
+    from flair_rec.export import write_bundle
+
+    bundle, *_ = make_tiny_bundle(tmp_path / "bundle", num_items=60)
+    empty = tmp_path / "empty-ids"
+    shutil.copytree(bundle, empty)
+    (empty / "item_ids.npy").write_bytes(b"")
+    short = write_bundle(tmp_path / "short", retrieval=TinyActor(6, 4, 5).eval(),
+                         selection=ShortSelection(6, 5).eval(), state_dim=6,
+                         item_ids=np.arange(60), representations=np.random.default_rng(0)
+                         .random((60, 5), dtype=np.float32), agent="tiny", k=4)
+    token = "s3cret-token-of-sixteen"
+    auth = {"Authorization": f"Bearer {token}", "content-type": "application/json"}
+    cases = [
+        (b'{"bundle": ' * 50_000 + b"1" + b"}" * 50_000, 422, "body: expected JSON"),
+        ('{"bundle": "%s"}' % ("x" * 10_000), 422, "bundle: a path of 10000 characters"),
+        (json.dumps({"bundle": str(bundle) + "\0x"}), 422, "cannot hold a NUL character"),
+        (json.dumps({"bundle": str(empty)}), 409, "item_ids.npy: cannot be read as a .npy"),
+        (json.dumps({"bundle": str(short)}), 409, "selection.onnx: returns float32 (2, 1)"),
+        (json.dumps({"bundle": "/" + "y" * 300}), 409, "cannot be opened (File name too long)"),
+    ]
+    with TestClient(create_app(bundle, admin_token=token), raise_server_exceptions=False
+                    ) as client:
+        for body, status, fragment in cases:
+            answer = client.post("/v1/admin/reload", content=body, headers=auth)
+            detail = answer.json()["detail"]
+            assert answer.status_code == status and fragment in detail, (status, detail[:300])
+            assert "\n" not in detail and len(detail) <= 1000
+        # the served version never changed, and still answers
+        assert client.post("/v1/recommend", json={"state": [0.1] * 6}).status_code == 200
+        assert 'flair_rec_bundle_reloads_total{outcome="failed"} 3.0' in client.get(
+            "/metrics").text

@@ -337,3 +337,131 @@ def test_cli_serve_start_up_errors_are_one_line(tiny, tmp_path):
             assert done.returncode == 1, done.stderr
             assert done.stderr.startswith("error: ") and message in done.stderr, done.stderr
             assert len(done.stderr.strip().splitlines()) == 1, done.stderr
+
+
+# ----------------------------------------------------------- ids, exclusions, batching
+
+
+def test_string_catalog_answers_in_its_own_ids(tmp_path):
+    keys = np.asarray([f"sku-{i:03d}" for i in range(60)], dtype=object)
+    path, *_ = make_tiny_bundle(tmp_path / "b", num_items=60, item_keys=keys, seed=2)
+    rec = Recommender(path)
+    states = random_states(12, seed=3)
+    out = rec.recommend(states, m=2, exclude=["sku-007", "sku-999"])
+    assert out.item_ids.dtype == object and out.item_positions.dtype == np.int64
+    np.testing.assert_array_equal(out.item_ids, keys[out.item_positions])
+    valid = out.candidate_positions >= 0
+    np.testing.assert_array_equal(out.candidate_ids[valid], keys[out.candidate_positions[valid]])
+    assert (out.candidate_ids[~valid] == None).all()  # noqa: E711 - padding of strings
+    assert "sku-007" not in out.item_ids and out.excluded_unknown.tolist() == [1] * 12
+    # the same answer as without the unknown id
+    plain = rec.recommend(states, m=2, exclude=["sku-007"])
+    np.testing.assert_array_equal(plain.item_ids, out.item_ids)
+    assert plain.excluded_unknown.tolist() == [0] * 12
+    with pytest.raises(UsageError, match="exclude row 0: item 'sku-999' is not an item id"):
+        Recommender(path, strict_exclude=True).recommend(states, exclude=["sku-999"])
+    with pytest.raises(UsageError, match="exclude row 0: 7 is not an item id of this catalog"):
+        rec.recommend(states, exclude=[7])
+
+
+def test_unknown_exclude_ids_are_ignored_and_counted(tiny):
+    rec = Recommender(tiny[0])
+    states = random_states(6, seed=4)
+    out = rec.recommend(states, m=2, exclude=[[5, 99_999, -3, 99_999]] * 6)
+    want = rec.recommend(states, m=2, exclude=[5])
+    for name in ("item_ids", "candidate_ids", "candidate_scores", "slate_pscore"):
+        np.testing.assert_array_equal(getattr(out, name), getattr(want, name))
+    assert out.excluded_unknown.tolist() == [2] * 6  # distinct ids: 99 999 and -3
+    strict = Recommender(tiny[0], strict_exclude=True)
+    with pytest.raises(UsageError, match="exclude row 0: -3 is not an item id"):
+        strict.recommend(states, exclude=[5, 99_999, -3])
+    assert strict.metadata()["strict_exclude"] is True
+
+
+@pytest.mark.parametrize("index_kind", ["flat", "hnsw"])
+def test_recommend_many_answers_each_request_as_alone(tmp_path, index_kind):
+    path, *_ = make_tiny_bundle(tmp_path / "b", num_items=300, index_kind=index_kind, seed=6)
+    rec = Recommender(path)
+    states = random_states(40, seed=8)
+    asks = [  # (rows, m, exclude, epsilon)
+        (slice(0, 1), 1, None, 0.0), (slice(1, 4), 3, [[1, 2], [3], [4, 5, 6]], 0.0),
+        (slice(4, 5), 2, [7, 8, 999], 0.3), (slice(5, 15), 1, [0], 0.0),
+        (slice(15, 16), 4, None, 0.5), (slice(16, 40), 2, None, 0.0)]
+
+    def requests(seed):
+        rng = np.random.default_rng(seed)
+        return [(states[rows], m, exclude, epsilon, rng) for rows, m, exclude, epsilon in asks]
+
+    alone = [rec.recommend(s, m, e, epsilon=eps, rng=rng) for s, m, e, eps, rng in requests(3)]
+    together = rec.recommend_many([rec.request(s, m, e, epsilon=eps, rng=rng)
+                                   for s, m, e, eps, rng in requests(3)])
+    assert rec.last_timings.keys() == {"actor", "search", "candidates", "selection", "slate"}
+    for one, many in zip(alone, together, strict=True):
+        for name in ("item_ids", "scores", "candidate_ids", "candidate_scores", "slate_pscore",
+                     "pscore_item_position", "pscore_cascade", "item_positions",
+                     "candidate_positions", "excluded_unknown"):
+            np.testing.assert_array_equal(getattr(one, name), getattr(many, name), name)
+        assert one.epsilon == many.epsilon
+    assert together[2].excluded_unknown.tolist() == [1]
+
+
+def test_faiss_threads_hold_in_the_calling_thread(tiny):
+    import threading
+
+    import faiss
+
+    rec = Recommender(tiny[0], faiss_threads=1, intra_op_threads=1)
+    assert (rec.metadata()["faiss_threads"], rec.metadata()["ort_threads"]) == (1, 1)
+    seen = []
+
+    def call():  # OpenMP settings are per thread: a new one starts with every core
+        rec.recommend(random_states(2))
+        seen.append(faiss.omp_get_max_threads())
+
+    thread = threading.Thread(target=call)
+    thread.start()
+    thread.join()
+    assert seen == [1]
+    with pytest.raises(UsageError, match="faiss_threads must be an integer in 1..256"):
+        Recommender(tiny[0], faiss_threads=0)
+
+
+class ShortSelection(TinySelection):
+    """Scores only the first candidate: output (B, 1) instead of (B, n)."""
+
+    def forward(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
+        return super().forward(state, items)[:, :1]
+
+
+def test_loading_runs_the_graphs_on_a_probe_batch(tmp_path):
+    from flair_rec.export import write_bundle
+
+    torch.manual_seed(0)
+    reps = np.random.default_rng(0).random((50, DIM), dtype=np.float32)
+    path = write_bundle(tmp_path / "short", retrieval=TinyActor(STATE_DIM, 4, DIM).eval(),
+                        selection=ShortSelection(STATE_DIM, DIM).eval(), state_dim=STATE_DIM,
+                        item_ids=np.arange(50), representations=reps, agent="tiny", k=4)
+    with pytest.raises(BundleError, match=r"selection.onnx: returns float32 \(2, 1\) for a "
+                                          r"probe batch of 2 states, expected float32 \(2, 4\)"):
+        Recommender(path)
+
+
+def test_index_ids_must_be_the_bundles_item_ids(tmp_path):
+    from flair_rec.export import part_hashes
+    from flair_rec.utils import sha256_arrays
+
+    path, *_ = make_tiny_bundle(tmp_path / "b", num_items=40)
+    ids = np.load(path / "item_ids.npy")
+    ids[0] = -1  # the index still answers id 0
+    np.save(path / "item_ids.npy", ids)
+    manifest = json.loads((path / "manifest.json").read_text())  # re-hashed, as an attacker
+    manifest.update(files=part_hashes(path), representations_sha256=sha256_arrays(
+        ids, np.load(path / "representations.npy")))
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(BundleError, match="index.faiss: the index returns id 0, which "
+                                          "item_ids.npy does not hold"):
+        load_bundle(path)
+    np.save(path / "item_ids.npy", np.zeros(0, dtype=np.int64))
+    (path / "item_ids.npy").write_bytes(b"")  # an empty file
+    with pytest.raises(BundleError, match="item_ids.npy: cannot be read as a .npy array"):
+        load_bundle(path, verify_hash=False)

@@ -217,14 +217,10 @@ class BundleTarget(TargetPolicy):
                                       for name in ("candidate_pos", "candidate_scores",
                                                    "greedy")))
         rec = self.recommender.recommend(states, m)
-        cand_ids = rec.candidate_ids
-        valid = cand_ids >= 0
-        cand_pos = np.where(valid, self.recommender.positions(np.where(valid, cand_ids,
-                                                                       self.item_ids[0])), -1)
         return TargetCandidates(
-            candidate_pos=cand_pos.astype(np.int64),
+            candidate_pos=rec.candidate_positions.astype(np.int64),
             candidate_scores=rec.candidate_scores.astype(np.float64),
-            greedy=self.recommender.positions(rec.item_ids).astype(np.int64),
+            greedy=rec.item_positions.astype(np.int64),
         )
 
 
