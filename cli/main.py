@@ -58,6 +58,11 @@ COMMAND_MODULES = [
     "agents",
 ]
 
+TRAIN_EXTRA_MODULES = ("torch", "gymnasium", "mujoco", "matplotlib", "onnx", "imageio")
+"""What ``pip install 'flair-rec[train]'`` adds to the base (serving and evaluation) install:
+a command that needs one of them says so in one line."""
+
+
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"flair-rec {__version__}")
@@ -132,6 +137,15 @@ def main(argv: list[str] | None = None) -> None:
         else:
             typer.echo(f"error: {exc.format_message()}", err=True)
         sys.exit(exc.exit_code)
+    except ModuleNotFoundError as exc:
+        missing = (exc.name or "").split(".")[0]
+        if debug or missing not in TRAIN_EXTRA_MODULES:
+            raise
+        command = next((a for a in args if not a.startswith("-")), "")
+        typer.echo(f"error: flair-rec {command} needs {missing}, which this installation "
+                   f"lacks (it serves and evaluates bundles): pip install 'flair-rec[train]'",
+                   err=True)
+        sys.exit(1)
     except OSError as exc:  # a file the user named cannot be read or written
         if debug:
             raise

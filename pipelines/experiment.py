@@ -51,7 +51,6 @@ from flair_rec.errors import ConfigError, FlairError
 from flair_rec.pipelines.commands import CommandResult, run_flair_rec, set_args
 from flair_rec.registry import AGENT_NAMES
 from flair_rec.spec import option_applies
-from flair_rec.training.speeds import reference_speed
 from flair_rec.utils import atomic_write_json
 
 EXECUTORS = ("local", "ray")
@@ -440,6 +439,10 @@ def estimate_cost(runs: list[RunSpec], exp_dir: Path, *, workers: int) -> CostEs
                 measured.setdefault((run.env, run.agent), []).append(float(speed))
         else:
             todo.append(run)
+    # imported here: flair_rec.training's package imports gymnasium, which the base
+    # (serving) install lacks, and `import flair_rec.cli.main` imports this module
+    from flair_rec.training.speeds import reference_speed
+
     speeds, sources, unknown = {}, [], set()
     for pair in sorted({(run.env, run.agent) for run in todo}):
         if pair in measured:

@@ -672,6 +672,24 @@ def test_full_log_disk_keeps_serving_and_counts_dropped_rows(tmp_path):
     assert "No space left on device" in stderr and "Traceback" not in stderr
 
 
+def test_read_only_log_folder_is_refused_at_start(tmp_path):
+    if shutil.which("unshare") is None or subprocess.run(
+            ["unshare", "-Urm", "true"], capture_output=True).returncode != 0:
+        pytest.skip("user + mount namespaces are not available here")
+    path, _ = make_hostile_bundle(tmp_path / "bundle", state_dim=8)
+    log = tmp_path / "ro"
+    log.mkdir()
+    for option in ("--log-dir", "--feedback-dir"):
+        # a read-only mount (root ignores permission bits, not a read-only file system)
+        done = subprocess.run(["unshare", "-Urm", "sh", "-c",
+                               f"mount -t tmpfs -o ro,size=64k tmpfs '{log}' && exec "
+                               f"'{sys.executable}' -m flair_rec.cli.main serve '{path}' "
+                               f"--port 1 {option} '{log}'"],
+                              capture_output=True, text=True, timeout=120)
+        one_error_line(done, f"error: {option} {log}: cannot write there (Read-only file "
+                             f"system (EROFS)); every log row would be lost")
+
+
 # ----------------------------------------------------------------------------- 10. configs
 
 
