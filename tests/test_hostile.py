@@ -349,8 +349,10 @@ def test_json_files_are_always_valid_json(tmp_path):
         "ips": None, "ess": None, "curve": [1.0, None]}
 
 
-def _full_disk_command(mount: Path, size: str, args: list[str]) -> list[str]:
-    """``flair-rec ARGS`` in a private mount namespace where ``mount`` is a tiny tmpfs."""
+def _full_disk_command(mount: Path, size: str, args: list[str], *,
+                       read_only: bool = False) -> list[str]:
+    """``flair-rec ARGS`` in a private mount namespace where ``mount`` is a tiny tmpfs
+    (``read_only``: mounted read-only; root ignores permission bits, not a read-only mount)."""
     if shutil.which("unshare") is None:
         pytest.skip("needs unshare(1)")
     if subprocess.run(["unshare", "-Urm", "true"], capture_output=True).returncode != 0:
@@ -358,7 +360,8 @@ def _full_disk_command(mount: Path, size: str, args: list[str]) -> list[str]:
     mount.mkdir(exist_ok=True)
     quoted = " ".join(f"'{a}'" for a in args)
     return ["unshare", "-Urm", "sh", "-c",
-            f"mount -t tmpfs -o size={size} tmpfs '{mount}' && exec '{sys.executable}' -m "
+            f"mount -t tmpfs -o {'ro,' if read_only else ''}size={size} tmpfs '{mount}' && exec "
+            f"'{sys.executable}' -m "
             f"flair_rec.cli.main {quoted}"]
 
 
@@ -673,19 +676,12 @@ def test_full_log_disk_keeps_serving_and_counts_dropped_rows(tmp_path):
 
 
 def test_read_only_log_folder_is_refused_at_start(tmp_path):
-    if shutil.which("unshare") is None or subprocess.run(
-            ["unshare", "-Urm", "true"], capture_output=True).returncode != 0:
-        pytest.skip("user + mount namespaces are not available here")
     path, _ = make_hostile_bundle(tmp_path / "bundle", state_dim=8)
     log = tmp_path / "ro"
-    log.mkdir()
     for option in ("--log-dir", "--feedback-dir"):
-        # a read-only mount (root ignores permission bits, not a read-only file system)
-        done = subprocess.run(["unshare", "-Urm", "sh", "-c",
-                               f"mount -t tmpfs -o ro,size=64k tmpfs '{log}' && exec "
-                               f"'{sys.executable}' -m flair_rec.cli.main serve '{path}' "
-                               f"--port 1 {option} '{log}'"],
-                              capture_output=True, text=True, timeout=120)
+        done = subprocess.run(_full_disk_command(log, "64k", [
+            "serve", str(path), "--port", "1", option, str(log)], read_only=True),
+            capture_output=True, text=True, timeout=120)
         one_error_line(done, f"error: {option} {log}: cannot write there (Read-only file "
                              f"system (EROFS)); every log row would be lost")
 
