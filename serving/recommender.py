@@ -108,10 +108,13 @@ class SlateRequest:
     fetch: int  # neighbours asked from the index per query
     epsilon: float = 0.0
     rng: np.random.Generator | None = None
-    timings: dict[str, float] = field(default_factory=dict)
+    rows: int = field(init=False)  # b
+
+    def __post_init__(self) -> None:
+        self.rows = int(self.states.shape[0])
 
     def __len__(self) -> int:
-        return int(self.states.shape[0])
+        return self.rows
 
 
 class Recommender:
@@ -294,20 +297,21 @@ class Recommender:
         t1 = clock()
         # queries: (B, q, D) float32; each request's rows are searched on their own
         q = self.num_queries
+        all_finite = bool(np.isfinite(queries.sum()))  # one pass; a NaN/inf makes it so
         parts, search, start = [], 0.0, 0
         for r in requests:
-            rows = slice(start, start + len(r))
-            start += len(r)
-            flat = np.ascontiguousarray(queries[rows].reshape(len(r) * q, self.dim))
-            finite = np.isfinite(flat).all(axis=1)  # (b*q,)
-            if not finite.all():
+            b = r.rows
+            flat = queries[start: start + b].reshape(b * q, self.dim)
+            start += b
+            finite = None if all_finite else np.isfinite(flat).all(axis=1)  # (b*q,)
+            if finite is not None:
                 flat = np.where(finite[:, None], flat, np.float32(0.0))
             s0 = clock()
-            _, neighbour_ids = self.index.search(flat, r.fetch)  # (b*q, fetch), -1 = none
-            search += clock() - s0
-            if not finite.all():
+            _, neighbour_ids = self.index.search(np.ascontiguousarray(flat), r.fetch)
+            search += clock() - s0  # neighbour_ids: (b*q, fetch), -1 = none
+            if finite is not None:
                 neighbour_ids[~finite] = -1  # a non-finite query retrieves nothing
-            parts.append(self._candidates(neighbour_ids.reshape(len(r), q, r.fetch),
+            parts.append(self._candidates(neighbour_ids.reshape(b, q, r.fetch),
                                           r.excluded, r.m))
         candidate_ids = parts[0] if len(parts) == 1 else np.concatenate(parts)  # (B, K)
         valid = candidate_ids >= 0
@@ -326,8 +330,8 @@ class Recommender:
             candidate_scores = np.where(valid, candidate_scores, np.float32(-np.inf))
         out, start = [], 0
         for r in requests:
-            rows = slice(start, start + len(r))
-            start += len(r)
+            rows = slice(start, start + r.rows)
+            start += r.rows
             out.append(self._slate(r, candidate_pos[rows], candidate_scores[rows], valid[rows]))
         self.last_timings = {"actor": t1 - t0, "search": search,
                              "candidates": t2 - t1 - search, "selection": t3 - t2,
@@ -338,22 +342,29 @@ class Recommender:
                valid: np.ndarray) -> Recommendation:
         """One request's slate from its scored candidates: top ``m`` (ties to the earlier
         candidate; non-finite scores rank last, padding after them) or ε-mixing."""
-        m, batch = r.m, len(r)
+        m, batch = r.m, r.rows
         if r.epsilon > 0:
             return self._explore(r, candidate_pos, candidate_scores)
-        if not np.isfinite(candidate_scores).all():
+        if not np.isfinite(candidate_scores.sum()):  # (an overflowing sum only costs time)
             key = np.where(np.isfinite(candidate_scores), -candidate_scores.astype(np.float64),
                            np.finfo(np.float64).max)
             order = np.argsort(np.where(valid, key, np.inf), axis=1, kind="stable")[:, :m]
+        elif m == 1 and batch == 1:  # one user, one item: views, no fancy indexing
+            best = int(np.argmax(candidate_scores[0]))  # first max wins
+            return self._answer(r, candidate_pos[:, best: best + 1],
+                                candidate_scores[:, best: best + 1], candidate_pos,
+                                candidate_scores, **_greedy_pscores(1, 1))
         elif m == 1:
-            order = np.argmax(candidate_scores, axis=1)[:, None]  # first max wins
+            rows = np.arange(batch)
+            best = np.argmax(candidate_scores, axis=1)  # first max wins
+            return self._answer(r, candidate_pos[rows, best][:, None],
+                                candidate_scores[rows, best][:, None], candidate_pos,
+                                candidate_scores, **_greedy_pscores(batch, 1))
         else:
             order = np.argsort(-candidate_scores, axis=1, kind="stable")[:, :m]  # (B, m)
-        slate_pos = np.take_along_axis(candidate_pos, order, axis=1)
-        ones = np.ones((batch, m), dtype=np.float64)
-        return self._answer(r, slate_pos, np.take_along_axis(candidate_scores, order, axis=1),
-                            candidate_pos, candidate_scores, slate_pscore=ones[:, 0].copy(),
-                            pscore_item_position=ones, pscore_cascade=ones.copy(), epsilon=0.0)
+        return self._answer(r, np.take_along_axis(candidate_pos, order, axis=1),
+                            np.take_along_axis(candidate_scores, order, axis=1), candidate_pos,
+                            candidate_scores, **_greedy_pscores(batch, m))
 
     def _answer(self, r: SlateRequest, slate_pos, slate_scores, candidate_pos,
                 candidate_scores, **pscores) -> Recommendation:
@@ -368,6 +379,8 @@ class Recommender:
         """Bundle rows (any shape, ``-1`` = none) -> the catalog's own ids: int64 (``-1``
         kept), or the strings of a string-id catalog in an object array (None for ``-1``)."""
         positions = np.asarray(positions, dtype=np.int64)
+        if self._identity_ids and self.item_keys is None:
+            return positions  # ids 0..N-1: a position is its id (-1 stays -1)
         none = positions < 0
         safe = np.where(none, 0, positions) if none.any() else positions
         if self.item_keys is None:
@@ -487,6 +500,8 @@ class Recommender:
         candidates = candidate_rule.candidates(
             neighbour_ids, per_query=self.neighbours_per_query,
             distinct=self._distinct(m), exclude=excluded)
+        if candidates.min() >= 0:
+            return candidates
         short = np.flatnonzero((candidates >= 0).sum(axis=1) < m)
         for b in short:  # rare
             have = [int(c) for c in candidates[b] if c >= 0]
@@ -546,6 +561,12 @@ class Recommender:
         info.update(explore_pool=self.explore_pool, faiss_threads=self.faiss_threads,
                     ort_threads=self.intra_op_threads, strict_exclude=self.strict_exclude)
         return info
+
+
+def _greedy_pscores(batch: int, m: int) -> dict[str, np.ndarray]:
+    """The propensities of greedy slates: every one is certain."""
+    return {"slate_pscore": np.ones(batch), "pscore_item_position": np.ones((batch, m)),
+            "pscore_cascade": np.ones((batch, m)), "epsilon": 0.0}
 
 
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
