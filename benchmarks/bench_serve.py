@@ -9,7 +9,7 @@ bundle with ``flair_rec.export.write_bundle``. The index and the bundles are
 cached in ``work_dir``.
 
 1. Latency: one user per call (batch 1), m = 1, onnxruntime 1 intra-op thread,
-   faiss at ``Recommender``'s default (min(cores, queries per request) threads);
+   faiss at ``Recommender``'s default (1 thread);
    ``requests`` timed calls after a warm-up, and the p50 of each stage (actor,
    search, selection, the rest) run in sequence.
 2. HTTP: ``flair-rec serve`` with ``workers`` processes in a subprocess on
@@ -102,7 +102,7 @@ def measure_latency(bundle: Path, requests: int) -> dict:
     """In-process ``recommend`` latency of one state (p50/p99/mean ms) and of a 256 batch."""
     from flair_rec.serving import Recommender
 
-    rec = Recommender(bundle, intra_op_threads=1)  # faiss: min(cores, queries) threads
+    rec = Recommender(bundle, intra_op_threads=1)  # faiss: 1 thread, the default
     rng = np.random.default_rng(1)
     states = rng.standard_normal((requests, STATE_DIM)).astype(np.float32)
     for state in states[:500]:  # warm-up
@@ -312,7 +312,7 @@ def main(*, items: int = 1_000_000, dim: int = 32, k: int = 4, requests: int = 2
     work_dir.mkdir(parents=True, exist_ok=True)
     bundle = build_bundle(work_dir, items=items, dim=dim, k=k, actor_hidden=actor_hidden)
     results: dict = {"setup": {"items": items, "dim": dim, "k": k, "m": 1,
-                               "latency_faiss_threads": min(os.cpu_count() or 1, k),
+                               "latency_faiss_threads": 1,
                                "bundle": bundle.name,
                                "catalog": "synthesize_catalog (minmax)",
                                "index": f"HNSW M={HNSW_M} efConstruction={HNSW_EF_CONSTRUCTION} "
