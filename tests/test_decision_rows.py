@@ -103,16 +103,17 @@ def _serving_path(tmp_path, d: SimpleNamespace) -> pa.Table:
     from flair_rec.serving.app import _DecisionLog
     from flair_rec.serving.recommender import Recommendation
 
-    position = {int(item): p for p, item in enumerate(ITEM_IDS)}
-    recommender = SimpleNamespace(item_keys=KEYS, key_lists=lambda rows: KEYS.ragged_lists(
-        [[position[int(i)] for i in row] for row in rows]))
+    # the log keeps bundle positions and looks their ids and keys up when it writes
+    recommender = SimpleNamespace(item_keys=KEYS, item_ids=ITEM_IDS,
+                                  key_lists=lambda rows: KEYS.ragged_lists(rows))
     manifest = SimpleNamespace(run_id=RUN_ID, policy_version=POLICY_VERSION,
                                index_version=INDEX_VERSION)
     s = d.sample
     rec = Recommendation(item_ids=ITEM_IDS[s.slate], scores=np.zeros((B, M), np.float32),
                          candidate_ids=ITEM_IDS[d.candidates], candidate_scores=d.scores,
                          slate_pscore=s.slate_pscore, pscore_item_position=s.pscore_item_position,
-                         epsilon=EPSILON, pscore_cascade=s.pscore_cascade)
+                         epsilon=EPSILON, pscore_cascade=s.pscore_cascade,
+                         item_positions=s.slate, candidate_positions=d.candidates)
     log = _DecisionLog(tmp_path / "served", epsilon=EPSILON, flush_seconds=3600)
     log.add(d.states, rec, [f"req-{b}" for b in range(B)], "user-1", None,
             served=SimpleNamespace(manifest=manifest, recommender=recommender))
