@@ -349,8 +349,10 @@ def test_json_files_are_always_valid_json(tmp_path):
         "ips": None, "ess": None, "curve": [1.0, None]}
 
 
-def _full_disk_command(mount: Path, size: str, args: list[str]) -> list[str]:
-    """``flair-rec ARGS`` in a private mount namespace where ``mount`` is a tiny tmpfs."""
+def _full_disk_command(mount: Path, size: str, args: list[str], *,
+                       read_only: bool = False) -> list[str]:
+    """``flair-rec ARGS`` in a private mount namespace where ``mount`` is a tiny tmpfs
+    (``read_only``: mounted read-only; root ignores permission bits, not a read-only mount)."""
     if shutil.which("unshare") is None:
         pytest.skip("needs unshare(1)")
     if subprocess.run(["unshare", "-Urm", "true"], capture_output=True).returncode != 0:
@@ -358,7 +360,8 @@ def _full_disk_command(mount: Path, size: str, args: list[str]) -> list[str]:
     mount.mkdir(exist_ok=True)
     quoted = " ".join(f"'{a}'" for a in args)
     return ["unshare", "-Urm", "sh", "-c",
-            f"mount -t tmpfs -o size={size} tmpfs '{mount}' && exec '{sys.executable}' -m "
+            f"mount -t tmpfs -o {'ro,' if read_only else ''}size={size} tmpfs '{mount}' && exec "
+            f"'{sys.executable}' -m "
             f"flair_rec.cli.main {quoted}"]
 
 
@@ -670,6 +673,17 @@ def test_full_log_disk_keeps_serving_and_counts_dropped_rows(tmp_path):
         process.kill()
         stderr = process.communicate()[1]
     assert "No space left on device" in stderr and "Traceback" not in stderr
+
+
+def test_read_only_log_folder_is_refused_at_start(tmp_path):
+    path, _ = make_hostile_bundle(tmp_path / "bundle", state_dim=8)
+    log = tmp_path / "ro"
+    for option in ("--log-dir", "--feedback-dir"):
+        done = subprocess.run(_full_disk_command(log, "64k", [
+            "serve", str(path), "--port", "1", option, str(log)], read_only=True),
+            capture_output=True, text=True, timeout=120)
+        one_error_line(done, f"error: {option} {log}: cannot write there (Read-only file "
+                             f"system (EROFS)); every log row would be lost")
 
 
 # ----------------------------------------------------------------------------- 10. configs
