@@ -16,6 +16,7 @@ top functions by cumulative and own time are printed.
 from __future__ import annotations
 
 import cProfile
+import dataclasses
 import io
 import os
 import pstats
@@ -45,9 +46,12 @@ class _Timed:
 
 
 def bench_agent(agent: str, steps: int, threads: int, profile: bool = False,
-                sets: list[str] | None = None) -> dict:
-    """Time ``steps`` learning env steps of ``agent`` on the RecSim preset (``sets``: extra
-    ``--set`` items); the stage clock (``flair_rec.profiling``) splits each vector step."""
+                sets: list[str] | None = None, env: str = "recsim") -> dict:
+    """Time ``steps`` learning env steps of ``agent`` on the ``env`` preset (``sets``: extra
+    ``--set`` items); the stage clock (``flair_rec.profiling``) splits each vector step.
+    Also: the CPU seconds of the set-up (catalog, envs, agent, index, references off) and
+    of one evaluation (``eval_episodes`` 32 greedy episodes with their diagnostics, the
+    best item on the same users and the index's recall)."""
     from flair_rec.config import resolve_config
     from flair_rec.profiling import clock, stage_table
     from flair_rec.training import Trainer
@@ -55,14 +59,15 @@ def bench_agent(agent: str, steps: int, threads: int, profile: bool = False,
     warmup = 4096  # 256 vector steps of random actions: enough for batch 256
     config = resolve_config(
         # one vector step more than timed: the run never reaches its final eval / checkpoint
-        "recsim", agent=agent, steps=warmup + steps + 16,
+        env, agent=agent, steps=warmup + steps + 16,
         sets=[f"warmup_steps={warmup}", "eval_every=0", "checkpoint_every=0",
-              "reference_episodes=0", "eval_episodes=16", f"threads={threads}",
-              *(sets or [])],
+              "reference_episodes=0", f"threads={threads}", *(sets or [])],
     )
     run_dir = Path(tempfile.mkdtemp(prefix=f"bench-train-{agent}-"))
     try:
+        setup_start = time.process_time()
         trainer = Trainer(config, run_dir / "run")
+        setup_cpu = time.process_time() - setup_start
         trainer.run(stop_after_vector_steps=warmup // config.num_envs)
         vector_steps = steps // config.num_envs
         profiler = cProfile.Profile() if profile else None
@@ -74,6 +79,11 @@ def bench_agent(agent: str, steps: int, threads: int, profile: bool = False,
         if profiler is not None:
             profiler.disable()
         seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
+        eval_start = time.process_time()
+        trainer.config = dataclasses.replace(trainer.config, reference_episodes=32)
+        trainer.evaluate()
+        eval_cpu = time.process_time() - eval_start
+        recall = trainer.eval_history[-1].get("retrieval_recall_at_1")
         trainer.close()
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)
@@ -91,6 +101,10 @@ def bench_agent(agent: str, steps: int, threads: int, profile: bool = False,
         # CPU minutes of the whole Table 1 budget at this per-env-step CPU time
         "full_budget_min": cpu_seconds / env_steps * FULL_BUDGET / 60.0,
         "stages": stage_table(stages, per=vector_steps),
+        "setup_cpu_s": setup_cpu,
+        "eval_cpu_s": eval_cpu,
+        "recall_at_1": recall,
+        "index_kind": trainer.agent_config.index_kind,
     }
     if profiler is not None:
         result["profile"] = _profile_text(profiler)

@@ -14,7 +14,7 @@ from typing import Annotated, Any
 import typer
 
 from flair_rec.cli.catalog import EmbeddingCols, IdCol, split_cols
-from flair_rec.config import ENV_PRESETS
+from flair_rec.config import ENV_PRESETS, RECSIM_PRESETS
 from flair_rec.errors import UsageError
 from flair_rec.registry import AGENT_NAMES
 
@@ -117,7 +117,7 @@ def train_command(
                                 seed=seed, out=out, config=config, sets=set_ or [],
                                 resume=resume)
     if catalog is not None:
-        if env is not None and env not in ("recsim", "recsim-5k"):
+        if env is not None and env not in RECSIM_PRESETS:
             raise UsageError(f"--catalog is a RecSim catalog; it cannot be used with --env {env}")
         env = env or "recsim"
         if not catalog.is_file():
@@ -186,9 +186,9 @@ def _train_from_logs(logs: Path, *, env: str | None, agent: str | None, catalog:
     if resume:
         raise UsageError("--resume is not offered with --logs: an offline run is short; "
                          "start it again with another --out")
-    if env is not None and env not in ("recsim", "recsim-5k"):
+    if env is not None and env not in RECSIM_PRESETS:
         raise UsageError(f"--logs trains over a catalog; --env {env} is not a catalog preset "
-                         "(recsim, recsim-5k give the agent settings)")
+                         f"({', '.join(RECSIM_PRESETS)} give the agent settings)")
     if steps is not None and steps <= 0:
         raise UsageError(f"--steps {steps}: must be > 0")
     resolved = resolve_config(env or "recsim", agent=agent, config_file=config, sets=sets,

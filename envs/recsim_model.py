@@ -37,6 +37,7 @@ User (Ie et al. 2019, ``recsim/environments/interest_evolution.py``)
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -194,6 +195,81 @@ class StepResult:
     terminated: np.ndarray       # (B,) bool (time budget spent)
 
 
+@dataclass(eq=False)
+class _Items:
+    """An item set: what a ``RecSimModel`` simulates over (shared: never written)."""
+
+    representations: np.ndarray  # (N, D) float32
+    item_ids: np.ndarray  # (N,) int64
+    features: np.ndarray  # (N, F) float32
+    video_lengths: np.ndarray  # (N,) float64
+    catalog_sha256: str | None
+    features_source: str
+
+
+# Item sets by what defines them: the train, evaluation and reference envs of a run (and any
+# other model of the same items in the process) share one copy instead of generating and
+# holding their own -- at 1 000 000 items that is ~250 MB and ~40 s of start-up each. An
+# entry lives as long as a model that uses it.
+_ITEM_SETS: weakref.WeakValueDictionary[tuple, _Items] = weakref.WeakValueDictionary()
+
+
+def _items(config: RecSimConfig, catalog: Any = None) -> _Items:
+    """The item set of ``config`` over ``catalog`` (None: generated), shared when cached."""
+    derivation = (config.complexity, config.complexity_noise, config.nonlinear_hidden,
+                  config.item_seed, config.video_length_mean, config.video_length_std)
+    sha256 = getattr(catalog, "sha256", None) if catalog is not None else None
+    if catalog is None:
+        key: tuple | None = ("generated", config.num_items, config.dim,
+                             config.num_categories, config.num_subcategories, *derivation)
+    else:  # a catalog is shared by its content (its features / metadata are part of it)
+        key = ("catalog", sha256, *derivation) if sha256 else None
+    cached = _ITEM_SETS.get(key) if key is not None else None
+    if cached is not None:
+        return cached
+    items = _build_items(config, catalog, sha256)
+    if key is not None:
+        _ITEM_SETS[key] = items
+    return items
+
+
+def _build_items(config: RecSimConfig, catalog: Any, sha256: str | None) -> _Items:
+    lengths = None
+    if catalog is not None:
+        representations = np.ascontiguousarray(catalog.representations, dtype=np.float32)
+        item_ids = np.asarray(catalog.item_ids, dtype=np.int64)
+        features = getattr(catalog, "features", None)
+        metadata = getattr(catalog, "metadata", None)
+        if metadata is not None and "video_length" in metadata.column_names:
+            lengths = np.asarray(metadata.column("video_length").to_numpy(
+                zero_copy_only=False), dtype=np.float64)
+    else:
+        representations, _ = generate_representations(
+            config.num_items, config.dim, seed=config.item_seed,
+            num_categories=config.num_categories, num_subcategories=config.num_subcategories)
+        item_ids = np.arange(config.num_items, dtype=np.int64)
+        features = None
+    if features is None:
+        features = derive_features(representations, config.complexity, seed=config.item_seed,
+                                   noise=config.complexity_noise,
+                                   hidden=config.nonlinear_hidden)
+        source = config.complexity
+    else:
+        source = "catalog"
+    features = np.ascontiguousarray(features, dtype=np.float32)  # (N, F)
+    if len(features) != len(representations):
+        raise ConfigError(f"RecSim: catalog has {len(representations)} items but "
+                          f"{len(features)} feature rows")
+    if lengths is None:
+        rng = np.random.default_rng([config.item_seed, 104729])
+        lengths = rng.normal(config.video_length_mean, config.video_length_std,
+                             size=len(features))
+    # RecSim caps at 100 minutes; a floor keeps watch time positive.
+    video_lengths = np.clip(lengths, 0.1, 100.0).astype(np.float64)  # (N,)
+    return _Items(representations, item_ids, features, video_lengths, catalog_sha256=sha256,
+                  features_source=source)
+
+
 class RecSimModel:
     """Items + user model; every method is vectorised over a batch of users.
 
@@ -203,42 +279,14 @@ class RecSimModel:
 
     def __init__(self, config: RecSimConfig, catalog: Any = None) -> None:
         self.config = config
-        lengths = None
-        if catalog is not None:
-            self.representations = np.ascontiguousarray(catalog.representations,
-                                                        dtype=np.float32)
-            self.item_ids = np.asarray(catalog.item_ids, dtype=np.int64)
-            self.catalog_sha256: str | None = getattr(catalog, "sha256", None)
-            features = getattr(catalog, "features", None)
-            metadata = getattr(catalog, "metadata", None)
-            if metadata is not None and "video_length" in metadata.column_names:
-                lengths = np.asarray(metadata.column("video_length").to_numpy(
-                    zero_copy_only=False), dtype=np.float64)
-        else:
-            self.representations, _ = generate_representations(
-                config.num_items, config.dim, seed=config.item_seed,
-                num_categories=config.num_categories,
-                num_subcategories=config.num_subcategories)
-            self.item_ids = np.arange(config.num_items, dtype=np.int64)
-            self.catalog_sha256 = None
-            features = None
-        if features is None:
-            features = derive_features(self.representations, config.complexity,
-                                       seed=config.item_seed, noise=config.complexity_noise,
-                                       hidden=config.nonlinear_hidden)
-            self.features_source = config.complexity
-        else:
-            self.features_source = "catalog"
-        self.features = np.ascontiguousarray(features, dtype=np.float32)  # (N, F)
-        if len(self.features) != len(self.representations):
-            raise ConfigError(f"RecSim: catalog has {len(self.representations)} items but "
-                              f"{len(self.features)} feature rows")
-        if lengths is None:
-            rng = np.random.default_rng([config.item_seed, 104729])
-            lengths = rng.normal(config.video_length_mean, config.video_length_std,
-                                 size=len(self.features))
-        # RecSim caps at 100 minutes; a floor keeps watch time positive.
-        self.video_lengths = np.clip(lengths, 0.1, 100.0).astype(np.float64)  # (N,)
+        items = _items(config, catalog)
+        self._items = items  # keeps the shared arrays alive while this model lives
+        self.representations = items.representations
+        self.item_ids = items.item_ids
+        self.catalog_sha256: str | None = items.catalog_sha256
+        self.features_source = items.features_source
+        self.features = items.features
+        self.video_lengths = items.video_lengths
         if config.min_normalizer is None:
             lowest = np.abs(self.features.astype(np.float64)).sum(axis=1).max()
             self.min_normalizer = -config.score_scale * float(lowest)

@@ -57,7 +57,10 @@ from flair_rec.errors import ConfigError
 from flair_rec.registry import check_agent_name
 from flair_rec.spec import AgentConfig, option_agents
 
-ENV_PRESETS = ("recsim", "recsim-5k", "mine-world", "mine-world-small", "reacher", "reacher-d5")
+ENV_PRESETS = ("recsim", "recsim-5k", "recsim-100k", "recsim-1m", "mine-world",
+               "mine-world-small", "reacher", "reacher-d5")
+RECSIM_PRESETS = tuple(env for env in ENV_PRESETS if env.startswith("recsim"))
+"""The presets a ``--catalog`` (a RecSim catalog) can train with."""
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,10 @@ evaluation decision can be taken apart:
 
 ``RetrievalDiagnostics`` accumulates numpy arrays only; the per-decision cost is one
 ``(B, N)`` value scan of the simulator (and one catalog scoring for the teacher, cheap for
-a two-tower selection Q), paid at evaluation time only.
+a two-tower selection Q), paid at evaluation time only. Over large catalogs only the first
+``max(1, VALUES_PER_CALL // N)`` rows of each call are taken apart (all 16 rows of an
+evaluation step up to 125 000 items, 2 at 1 000 000): a fixed subsample of the evaluation's
+decisions, so the cost per evaluation stays bounded.
 """
 
 from __future__ import annotations
@@ -29,6 +32,9 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+
+VALUES_PER_CALL = 2_000_000
+"""Item values one ``observe`` call computes at most (rows x catalog size)."""
 
 DIAGNOSTIC_KEYS = ("best_candidate_ratio", "best_candidate_rank", "top10_share",
                    "selection_hit_rate", "teacher_ratio", "distinct_per_1000", "query_spread")
@@ -46,8 +52,10 @@ class RetrievalDiagnostics:
 
     def __init__(self, item_values: Callable[[np.ndarray], np.ndarray],
                  query_low: np.ndarray | None = None, query_high: np.ndarray | None = None,
-                 teacher: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+                 teacher: Callable[[np.ndarray], np.ndarray] | None = None,
+                 num_items: int | None = None) -> None:
         self.item_values = item_values
+        self.num_items = num_items  # bounds the rows per call (VALUES_PER_CALL); None: all
         self.teacher = teacher
         self.range = None if query_low is None or query_high is None else (
             np.maximum(np.asarray(query_high) - np.asarray(query_low), 1e-12))
@@ -70,6 +78,9 @@ class RetrievalDiagnostics:
         keep = np.ones(len(states), dtype=bool) if active is None else np.asarray(active, bool)
         if not keep.any():
             return
+        if self.num_items is not None:  # the first rows that fit the value budget
+            budget = max(1, VALUES_PER_CALL // max(self.num_items, 1))
+            keep = keep & (np.cumsum(keep) <= budget)
         states = np.asarray(states)[keep].reshape(int(keep.sum()), -1)
         ids = np.asarray(candidate_ids, dtype=np.int64)[keep]  # (b, k)
         values = np.asarray(self.item_values(states), dtype=np.float64)  # (b, N)

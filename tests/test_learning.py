@@ -132,13 +132,19 @@ FLAIR_RECSIM_CONFIG = dataclasses.replace(
     critic_target="selection", selection_anchor=0.0)
 
 
-def test_recsim_flair_retrieves_top_items_and_closes_half_the_gap():
+@pytest.mark.parametrize("index", [{}, {"index_kind": "ivf", "index_nlist": 32,
+                                        "index_nprobe": 4}], ids=["exact", "ivf"])
+def test_recsim_flair_retrieves_top_items_and_closes_half_the_gap(index):
     """The retrieval itself is checked, not only the return: in at least half of the
     evaluation decisions the k candidates hold one of the catalog's 10 best items for that
-    user (measured with the env's exact item values), and the queries depend on the state."""
+    user (measured with the env's exact item values), and the queries depend on the state.
+    ``ivf``: every search of training and acting goes through an approximate index that
+    probes 4 of its 32 lists (the large-catalog presets' path); its recall@1 on the
+    evaluation's queries is measured against the exact search."""
     start = time.perf_counter()
     random_return, best_return = recsim_references(RECSIM)
-    agent = train("flair", "FlairRec/RecSim-v0", RECSIM, FLAIR_RECSIM_CONFIG, steps=24_000,
+    agent = train("flair", "FlairRec/RecSim-v0", RECSIM,
+                  dataclasses.replace(FLAIR_RECSIM_CONFIG, **index), steps=24_000,
                   updates_per_step=2)
     env = flair_rec.envs.make_vector("FlairRec/RecSim-v0", 1, seed=123, **RECSIM)
     low, high = agent.spec.query_bounds()
@@ -154,9 +160,14 @@ def test_recsim_flair_retrieves_top_items_and_closes_half_the_gap():
     learned, _ = evaluate(observed_policy, "FlairRec/RecSim-v0", RECSIM)
     figures = diagnostics.summary()
     gap = (learned - random_return) / (best_return - random_return)
-    print(f"flair: random {random_return:.2f} best-item {best_return:.2f} learned "
-          f"{learned:.2f} gap closed {gap:.0%} top-10 share {figures['top10_share']:.0%} "
-          f"query spread {figures['query_spread']:.3f} ({time.perf_counter() - start:.0f}s)")
+    recall = agent.core.retriever.recall_at_1(np.concatenate(diagnostics.queries))
+    print(f"flair ({index or 'exact'}): random {random_return:.2f} best-item "
+          f"{best_return:.2f} learned {learned:.2f} gap closed {gap:.0%} top-10 share "
+          f"{figures['top10_share']:.0%} query spread {figures['query_spread']:.3f} index "
+          f"recall@1 {recall} ({time.perf_counter() - start:.0f}s)")
+    assert (recall is None) == (not index)
+    if index:  # approximate, and really so: a share of its answers is not the nearest
+        assert 0.5 <= recall < 1.0
     assert best_return > random_return + 5.0  # the task is not trivial
     assert figures["top10_share"] >= 0.5
     assert figures["query_spread"] > 0.1  # collapsed queries measured ~0.03

@@ -455,7 +455,9 @@ class Trainer:
         retriever = getattr(getattr(self.agent, "core", None), "retriever", None)
         if retriever is None or not queries or not self.spec.discrete:
             return None
-        return retriever.recall_at_1(np.concatenate(queries), seed=self.eval_count)
+        # up to 1 024 queries; fewer over large catalogs (each costs an exact scan of it)
+        limit = min(1024, max(256, 256_000_000 // self.spec.num_items))
+        return retriever.recall_at_1(np.concatenate(queries), limit=limit, seed=self.eval_count)
 
     def _eval_reference(self, seed: int) -> float | None:
         """The reference policy's (RecSim: best item's) mean return on this evaluation's own
@@ -488,7 +490,7 @@ class Trainer:
                     state = torch.as_tensor(states, dtype=torch.float32).reshape(
                         len(states), -1)
                     return scorer(state).argmax(dim=1).numpy()
-        return RetrievalDiagnostics(values, low, high, teacher)
+        return RetrievalDiagnostics(values, low, high, teacher, num_items=self.spec.num_items)
 
     def _episode_row(self, episode: int, ret: float, length: int, is_eval: bool) -> dict:
         return {"run_id": self.run_id, "agent": self.config.agent, "env": self.config.env,
