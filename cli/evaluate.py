@@ -32,15 +32,31 @@ class Executor(StrEnum):
 
 def evaluate(
     logs: Annotated[Path, typer.Option("--logs", help="Decision log directory (part-*.parquet).")],
-    policy: Annotated[Path, typer.Option("--policy", help="Model bundle or training run folder.")],
+    policy: Annotated[Path | None, typer.Option(
+        "--policy", help="Model bundle or training run folder (or --target-probs).")] = None,
+    target_probs: Annotated[Path | None, typer.Option(
+        "--target-probs", help="A stochastic target instead of --policy: Parquet with columns "
+        "'decision' (the decision's row in the log) and 'probs' (per item: N values; per slate "
+        "position: N lists of P values, OBP's action_dist[i]); needs --catalog.")] = None,
+    catalog: Annotated[Path | None, typer.Option(
+        "--catalog", help="items.parquet the --target-probs items are over (row p = item p).")
+    ] = None,
+    embedding_cols: EmbeddingCols = None,
+    id_col: IdCol = None,
+    normalization: Annotated[str, typer.Option(
+        "--normalization", help="Normaliser of --catalog's embeddings (the reward model's item "
+        "features): minmax, zscore, l2, none.")] = "minmax",
     policy_versions: Annotated[list[Path] | None, typer.Option(
         "--policy-versions", help="Other catalog versions of the --policy bundle (flair-rec "
         "bundle update): each decision is evaluated against the version whose index_version "
         "it was logged with. Repeatable.")] = None,
     estimators: Annotated[str, typer.Option(
-        "--estimators", help="Comma-separated: ips, snips, dm, dr, iips, rips, cascade-dr "
-        "(sips = ips, cdr = cascade-dr).")
+        "--estimators", help="Comma-separated: ips, snips, dm, dr, sndr, switch-dr, dros, iips, "
+        "rips, cascade-dr (sips = ips, cdr = cascade-dr).")
     ] = "ips,snips,dm,dr",
+    estimator_param: Annotated[list[str] | None, typer.Option(
+        "--estimator-param", help="A tuning parameter: NAME.PARAM=VALUE, e.g. switch-dr.lambda=10,"
+        " dros.lambda=100 (default inf: DR). Repeatable.")] = None,
     bootstrap: Annotated[int, typer.Option(
         "--bootstrap", min=0, help="Poisson bootstrap replicates for the 95% CIs (0: normal).")
     ] = 0,
@@ -74,23 +90,24 @@ def evaluate(
     """Estimate a target policy's value from a logged decision log (IPS, SNIPS, DM, DR, ...).
 
     POLICY kinds: a model bundle folder (manifest.json + actor.onnx) or a training run folder
-    (config.toml + checkpoint.pt)."""
-    from flair_rec.evaluation.estimators import parse_estimators
+    (config.toml + checkpoint.pt); or a stochastic target: --target-probs FILE --catalog
+    items.parquet."""
+    from flair_rec.evaluation.estimators import parse_estimator_params, parse_estimators
     from flair_rec.evaluation.report import print_report
     from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log
-    from flair_rec.evaluation.targets import load_target
     from flair_rec.threads import configure_threads
     from flair_rec.utils import atomic_write_json
 
     configure_threads(torch_threads=1, faiss_threads=1)
     config = EvaluationConfig(
         estimators=tuple(parse_estimators(estimators)), bootstrap=bootstrap,
+        estimator_params=parse_estimator_params(estimator_param),
         skip_missing_pscore=skip_missing_pscore, batch_size=batch_size,
         reservoir_size=reservoir, seed=seed)
     from flair_rec.progress import ProgressLines
 
-    target = load_target(policy, epsilon=target_epsilon, pool=target_pool.value,
-                         versions=policy_versions)
+    target = _target(policy, target_probs, catalog, embedding_cols, id_col, normalization,
+                     epsilon=target_epsilon, pool=target_pool.value, versions=policy_versions)
     lines: dict[str, ProgressLines] = {}
 
     def progress(name: str, done: int, total: int) -> None:
@@ -109,6 +126,35 @@ def evaluate(
             data["on_policy"] = on_policy if math.isfinite(on_policy) else None
         atomic_write_json(out, data)
         typer.echo(f"wrote {out}")
+
+
+def _target(policy: Path | None, target_probs: Path | None, catalog: Path | None,
+            embedding_cols: str | None, id_col: str | None, normalization: str, *,
+            epsilon: float, pool: str, versions: list[Path] | None):
+    """The target of ``evaluate``: ``--policy`` or ``--target-probs`` with ``--catalog``."""
+    from flair_rec.evaluation.targets import load_target
+
+    if (policy is None) == (target_probs is None):
+        raise UsageError("give one of --policy (a bundle or run folder) and --target-probs "
+                         "(with --catalog)")
+    if policy is not None:
+        if catalog is not None:
+            raise UsageError("--catalog goes with --target-probs (a --policy has its own)")
+        return load_target(policy, epsilon=epsilon, pool=pool, versions=versions)
+    if catalog is None:
+        raise UsageError("--target-probs needs --catalog items.parquet: the items its "
+                         "probabilities are over (row p of the catalog = item p)")
+    if epsilon or versions:
+        raise UsageError("--target-epsilon and --policy-versions go with --policy")
+    if not catalog.is_file():
+        raise UsageError(f"--catalog {catalog}: file not found")
+    from flair_rec.catalog import ItemCatalog
+    from flair_rec.evaluation.stochastic import TargetProbsFile, catalog_target
+
+    items = ItemCatalog.read(catalog, embedding_cols=split_cols(embedding_cols), id_col=id_col,
+                             normalization=normalization)
+    return catalog_target(TargetProbsFile(target_probs), items,
+                          name=f"probs:{target_probs}")
 
 
 def collect(

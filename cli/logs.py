@@ -11,7 +11,8 @@ import typer
 
 from flair_rec.cli.catalog import EmbeddingCols, IdCol, split_cols
 
-logs_app = typer.Typer(help="Decision and feedback logs: join, export.", no_args_is_help=True)
+logs_app = typer.Typer(help="Decision and feedback logs: join, import, export.",
+                       no_args_is_help=True)
 
 
 class Missing(StrEnum):
@@ -65,6 +66,14 @@ def export(
     normalization: Annotated[str, typer.Option(
         "--normalization", help="Normaliser of --catalog's embeddings: minmax, zscore, l2, none."
     )] = "minmax",
+    target: Annotated[Path | None, typer.Option(
+        "--target", help="Also write this target's action_dist: a bundle or run folder over "
+                         "the same catalog.")] = None,
+    target_epsilon: Annotated[float, typer.Option(
+        "--target-epsilon", min=0.0, max=1.0, help="The --target's epsilon-mixing.")] = 0.0,
+    target_probs: Annotated[Path | None, typer.Option(
+        "--target-probs", help="Also write this stochastic target's action_dist (the Parquet "
+                               "of flair-rec evaluate --target-probs).")] = None,
 ) -> None:
     """Write a decision log in Open Bandit Pipeline's formats (docs/logs.md)."""
     from flair_rec.errors import UsageError
@@ -85,10 +94,62 @@ def export(
         items = ItemCatalog.read(catalog, embedding_cols=split_cols(embedding_cols),
                                  id_col=id_col, normalization=normalization)
         ids, reps, keys = items.item_ids, items.representations, items.item_keys
+    if target is not None and target_probs is not None:
+        raise UsageError("give at most one of --target and --target-probs")
+    chosen = None
+    if target is not None:
+        from flair_rec.evaluation.targets import load_target
+
+        chosen = load_target(target, epsilon=target_epsilon)
+    elif target_probs is not None:
+        if reps is None:
+            raise UsageError("--target-probs needs the catalog: give --policy or --catalog")
+        from flair_rec.evaluation.stochastic import ProbabilityTarget, TargetProbsFile
+
+        chosen = ProbabilityTarget(TargetProbsFile(target_probs), representations=reps,
+                                   item_ids=ids)
+    import numpy as np
+
+    if chosen is not None and ids is not None and not np.array_equal(chosen.item_ids, ids):
+        raise UsageError(f"--target {target}: its catalog is not the export's ({len(ids)} "
+                         f"items): action_dist must be over the same actions")
     counts = export_log(logs, out, fmt=fmt.value, item_ids=ids, representations=reps,
-                        item_keys=keys)
+                        item_keys=keys, target=chosen)
     typer.echo(f"wrote {out}: {counts['decisions']} decisions, {counts['rows']} rows "
                f"({fmt.value})")
+
+
+class ImportFormat(StrEnum):
+    obp = "obp"
+
+
+class ActionContext(StrEnum):
+    given = "given"
+    one_hot = "one-hot"
+
+
+@logs_app.command("import")
+def import_(
+    source: Annotated[Path, typer.Argument(
+        help="OBP bandit_feedback saved with numpy.savez (.npz); pickles are refused.")],
+    out: Annotated[Path, typer.Option("--out", help="New decision log directory.")],
+    fmt: Annotated[ImportFormat, typer.Option(
+        "--format", help="obp: OBP's bandit_feedback dict, single-item or slate form "
+                         "(slate_id).")] = ImportFormat.obp,
+    items: Annotated[Path | None, typer.Option(
+        "--items", help="Where the catalog goes (default OUT/_items.parquet).")] = None,
+    action_context: Annotated[ActionContext, typer.Option(
+        "--action-context", help="Item embeddings: given (the dict's action_context; one-hot "
+                                 "without it) or one-hot (one dimension per action).")
+    ] = ActionContext.given,
+) -> None:
+    """Import a bandit log (Open Bandit Pipeline's bandit_feedback) as a decision log plus its
+    catalog (docs/logs.md)."""
+    from flair_rec.obp_import import import_bandit_feedback
+
+    summary = import_bandit_feedback(source, out, items=items,
+                                     action_context=action_context.value)
+    typer.echo(summary.line())
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

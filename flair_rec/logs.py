@@ -59,13 +59,16 @@ DECISION_SCHEMA = pa.schema(
         pa.field("request_id", pa.string()),
         pa.field("user_id", pa.string()),
         pa.field("session_id", pa.string()),
+        # the page slot of the slate's first item (item j is at slot position + j); null = 0
+        pa.field("position", pa.int32()),
     ]
 )
 
 # Columns added after the first logs were written: a part without one reads it as null
 # (e.g. ``pscore_cascade``, so an older log still evaluates with every estimator but RIPS).
 OPTIONAL_COLUMNS: frozenset[str] = frozenset({"pscore_cascade", "slate_keys", "candidate_keys",
-                                              "request_id", "user_id", "session_id"})
+                                              "request_id", "user_id", "session_id",
+                                              "position"})
 
 # The feedback log (``flair-rec serve --feedback-dir``): one row per feedback event on a
 # served slate, joined to the decision log by request_id (``flair_rec.feedback``).
@@ -279,6 +282,7 @@ def decision_rows(
     request_id: Any = None,
     user_id: Any = None,
     session_id: Any = None,
+    position: Any = None,
     rows: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """The decision-log columns of a batch of B decisions (for :meth:`DecisionLogWriter.write`).
@@ -357,6 +361,7 @@ def decision_rows(
         "request_id": take(request_id),
         "user_id": take(user_id),
         "session_id": take(session_id),
+        "position": take(position, np.int32),
     }
     return {name: value for name, value in columns.items() if value is not None}
 
@@ -682,11 +687,18 @@ def _aligned(table: pa.Table, name: str, offsets: np.ndarray, lengths: np.ndarra
     return out
 
 
+def slot_offsets(column: pa.Array | pa.ChunkedArray) -> np.ndarray:
+    """The ``position`` column as int64 slot offsets, null read as 0. (n,)"""
+    return pc.fill_null(column.cast(pa.int64()), 0).to_numpy(zero_copy_only=False).astype(
+        np.int64)
+
+
 def to_obp_long(table: pa.Table) -> pa.Table:
     """Decision rows -> Open Bandit Pipeline long format, one row per (decision, position).
 
     Columns: ``slate_id`` (the decision's row number in ``table``), ``position``
-    (0-based), ``action`` (item id), ``reward`` (the click at that position; for
+    (the page slot, 0-based: the decision's ``position`` plus the place in its slate),
+    ``action`` (item id), ``reward`` (the click at that position; for
     m = 1 decisions without clicks, the decision reward; else null), ``pscore``
     (``slate_pscore``, repeated), ``pscore_item_position`` and ``pscore_cascade``
     (the logged prefix probability P(slate[:j+1]); null where the log has none, as in logs
@@ -702,6 +714,8 @@ def to_obp_long(table: pa.Table) -> pa.Table:
     total = int(offsets[-1])
     slate_id = np.repeat(np.arange(len(lengths), dtype=np.int64), lengths)  # (n,)
     position = np.arange(total, dtype=np.int64) - offsets[slate_id]
+    if table.schema.get_field_index("position") >= 0:
+        position += slot_offsets(table.column("position"))[slate_id]
     action = pc.list_flatten(slates).cast(pa.int64()).to_numpy(zero_copy_only=False)
 
     clicks = _aligned(table, "clicks", offsets, lengths)

@@ -28,26 +28,16 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from flair_rec.errors import LogError, UsageError
-from flair_rec.logs import open_decisions, to_obp_long
+from flair_rec.logs import open_decisions, slot_offsets, to_obp_long
 from flair_rec.utils import atomic_path
 
 FORMATS = ("obp", "obp-slate", "long")
 
 
 def _matrix(table: pa.Table, name: str, dtype, width: int) -> np.ndarray:
-    column = table.column(name).combine_chunks()
-    if column.null_count:
-        row = int(np.flatnonzero(column.is_null().to_numpy(zero_copy_only=False))[0])
-        raise LogError(f"column {name!r} row {row} is null")
-    lengths = pc.list_value_length(column).to_numpy(zero_copy_only=False)
-    if (lengths != width).any():
-        row = int(np.argmax(lengths != width))
-        raise LogError(f"column {name!r} row {row} has {lengths[row]} values, expected {width}")
-    flat = pc.list_flatten(column)
-    if flat.null_count:
-        row = int(np.flatnonzero(flat.is_null().to_numpy(zero_copy_only=False))[0]) // width
-        raise LogError(f"column {name!r} row {row} has a null value")
-    return np.asarray(flat.to_numpy(zero_copy_only=False), dtype=dtype).reshape(-1, width)
+    """A list column of ``width`` values per row as (n, width)."""
+    lengths = np.full(table.num_rows, width, dtype=np.int64)
+    return _flat(table, name, lengths, dtype).reshape(-1, width)
 
 
 def _vector(table: pa.Table, name: str) -> np.ndarray:
@@ -60,21 +50,47 @@ def _vector(table: pa.Table, name: str) -> np.ndarray:
     return np.asarray(column.to_numpy(zero_copy_only=False), dtype=np.float64)
 
 
+def _flat(table: pa.Table, name: str, lengths: np.ndarray, dtype) -> np.ndarray:
+    """A list column of one value per slate item, flattened over (decision, position)."""
+    column = table.column(name).combine_chunks()
+    if column.null_count:
+        row = int(np.flatnonzero(column.is_null().to_numpy(zero_copy_only=False))[0])
+        raise LogError(f"column {name!r} row {row} is null")
+    got = pc.list_value_length(column).to_numpy(zero_copy_only=False)
+    if (got != lengths).any():
+        row = int(np.argmax(got != lengths))
+        raise LogError(f"column {name!r} row {row} has {got[row]} values, expected "
+                       f"{lengths[row]}")
+    flat = pc.list_flatten(column)
+    if flat.null_count:
+        raise LogError(f"column {name!r} has a null value")
+    return np.asarray(flat.to_numpy(zero_copy_only=False), dtype=dtype)
+
+
 def bandit_feedback(table: pa.Table, *, item_ids: np.ndarray, representations: np.ndarray,
-                    item_keys: np.ndarray | None = None, slate: bool = False
-                    ) -> dict[str, np.ndarray]:
-    """The OBP ``bandit_feedback`` arrays of a decision table (see the module docstring)."""
+                    item_keys: np.ndarray | None = None, slate: bool = False,
+                    action_dist: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The OBP ``bandit_feedback`` arrays of a decision table (see the module docstring).
+
+    ``action_dist`` (n_rounds, n_actions, len_list): the target's distributions, from
+    :func:`target_action_dist`, written as the key of that name."""
     if table.num_rows == 0:
         raise LogError("the decision log is empty")
     slates = table.column("slate_ids").combine_chunks()
-    width = int(pc.max(pc.list_value_length(slates)).as_py() or 0)
-    ids = _matrix(table, "slate_ids", np.int64, width)  # (n, m)
+    if slates.null_count:
+        row = int(np.flatnonzero(slates.is_null().to_numpy(zero_copy_only=False))[0])
+        raise LogError(f"column 'slate_ids' row {row} is null")
+    lengths = pc.list_value_length(slates).to_numpy(zero_copy_only=False).astype(np.int64)
+    ids = _flat(table, "slate_ids", lengths, np.int64)  # (rounds,)
+    decision = np.repeat(np.arange(len(lengths)), lengths)  # (rounds,)
+    place = np.arange(len(ids)) - (np.cumsum(lengths) - lengths)[decision]
+    position = slot_offsets(table.column("position"))[decision] + place
     order = np.argsort(item_ids, kind="stable")
     where = np.minimum(np.searchsorted(item_ids[order], ids), len(item_ids) - 1)
     actions = order[where]
     unknown = item_ids[actions] != ids
     if unknown.any():
-        row = int(np.argmax(unknown.any(axis=1)))
+        row = int(decision[np.argmax(unknown)])
         raise LogError(f"column 'slate_ids' row {row}: item id {int(ids[unknown][0])} is not in "
                        f"the catalog")
     states = _matrix(table, "state", np.float32,
@@ -84,54 +100,86 @@ def bandit_feedback(table: pa.Table, *, item_ids: np.ndarray, representations: n
     clicks = table.column("clicks").combine_chunks()
     n = table.num_rows
     if clicks.null_count == 0:
-        position_reward = _matrix(table, "clicks", np.float64, width)
-    elif width == 1:
-        position_reward = reward[:, None]
+        position_reward = _flat(table, "clicks", lengths, np.float64)
+    elif (lengths == 1).all():
+        position_reward = reward
     else:
         raise LogError(f"column 'clicks' has {clicks.null_count} null rows: per-position "
-                       f"rewards of slates (m = {width}) need clicks")
+                       f"rewards of slates (m = {int(lengths.max())}) need clicks")
     out: dict[str, np.ndarray] = {
-        "action": actions.reshape(-1),
-        "position": np.tile(np.arange(width, dtype=np.int64), n),
-        "reward": position_reward.reshape(-1),
+        "action": actions.astype(np.int64),
+        "position": position.astype(np.int64),
+        "reward": position_reward,
         "action_context": np.asarray(representations, dtype=np.float32),
         "item_ids": np.asarray(item_ids, dtype=np.int64),
     }
     if item_keys is not None:
         out["item_keys"] = np.asarray(item_keys, dtype=np.str_)
+    if action_dist is not None:
+        out["action_dist"] = action_dist
     if slate:
         cascade = table.column("pscore_cascade").combine_chunks()
         out.update(
             n_rounds=np.asarray(n), n_unique_action=np.asarray(len(item_ids)),
-            len_list=np.asarray(width),
-            slate_id=np.repeat(np.arange(n, dtype=np.int64), width),
+            len_list=np.asarray(int(lengths.max())),
+            slate_id=decision.astype(np.int64),
             context=states,
-            pscore=np.repeat(slate_pscore, width),
-            pscore_item_position=_matrix(table, "pscore_item_position", np.float64,
-                                         width).reshape(-1))
+            pscore=slate_pscore[decision],
+            pscore_item_position=_flat(table, "pscore_item_position", lengths, np.float64))
         if cascade.null_count == 0:
-            out["pscore_cascade"] = _matrix(table, "pscore_cascade", np.float64,
-                                            width).reshape(-1)
+            out["pscore_cascade"] = _flat(table, "pscore_cascade", lengths, np.float64)
         return out
-    if width == 1:
+    if (lengths == 1).all():
         pscore = slate_pscore
     else:
-        pscore = _matrix(table, "pscore_item_position", np.float64, width).reshape(-1)
-    out.update(n_rounds=np.asarray(n * width), n_actions=np.asarray(len(item_ids)),
-               context=np.repeat(states, width, axis=0), pscore=pscore)
+        pscore = _flat(table, "pscore_item_position", lengths, np.float64)
+    out.update(n_rounds=np.asarray(len(ids)), n_actions=np.asarray(len(item_ids)),
+               context=states[decision], pscore=pscore)
+    return out
+
+
+def target_action_dist(table: pa.Table, target) -> np.ndarray:
+    """OBP's ``action_dist`` (n_rounds, n_actions, len_list) of a target over the rounds of
+    ``table`` (one per decision and slate position): round (i, j)'s column at its own page
+    slot is the target's distribution at position j of decision i; the other slots' columns
+    repeat the nearest position's (OBP reads only ``action_dist[r, :, position[r]]`` and
+    checks every column is a distribution)."""
+    from flair_rec.evaluation.streaming import _by_slate_size, _list_matrix
+
+    batch = table.combine_chunks().to_batches()[0]
+    lengths = pc.list_value_length(batch.column("slate_ids")).to_numpy(zero_copy_only=False)
+    offsets = slot_offsets(batch.column("position"))
+    slots = int((offsets + lengths).max())
+    starts = np.cumsum(lengths) - lengths
+    out = np.zeros((int(lengths.sum()), target.num_items, slots))
+    rows = np.arange(batch.num_rows, dtype=np.int64)
+    for m, index, part in _by_slate_size(batch, lengths):
+        states = _list_matrix(part, "state", np.float32, rows[index])
+        own = offsets[index][:, None] + np.arange(m)
+        cands = target.candidates_for_log(states, m, part, rows=rows[index], slots=own)
+        dist = target.item_distribution(cands, m)  # (B, m, N)
+        nearest = np.clip(np.arange(slots)[None, :] - offsets[index][:, None], 0, m - 1)
+        columns = np.moveaxis(np.take_along_axis(dist, nearest[:, :, None], axis=1), 1, 2)
+        for j in range(m):  # (B, N, slots): column s holds position nearest[b, s]'s
+            out[starts[index] + j] = columns
     return out
 
 
 def export_log(log_dir: str | Path, out: str | Path, *, fmt: str,
                item_ids: np.ndarray | None = None, representations: np.ndarray | None = None,
-               item_keys: np.ndarray | None = None) -> dict[str, int]:
-    """Write the decision log ``log_dir`` in format ``fmt`` to the file ``out``."""
+               item_keys: np.ndarray | None = None, target=None) -> dict[str, int]:
+    """Write the decision log ``log_dir`` in format ``fmt`` to the file ``out``; with
+    ``target`` (a :class:`~flair_rec.evaluation.targets.TargetPolicy` over the same catalog)
+    also its ``action_dist``."""
 
     if fmt not in FORMATS:
         raise UsageError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
     table = open_decisions(log_dir).to_table()
     out = Path(out)
     if fmt == "long":
+        if target is not None:
+            raise UsageError("--format long has no action_dist; a target goes with obp and "
+                             "obp-slate")
 
         long = to_obp_long(table)
         with atomic_path(out) as tmp:
@@ -141,8 +189,10 @@ def export_log(log_dir: str | Path, out: str | Path, *, fmt: str,
         raise UsageError(f"--format {fmt}: needs the catalog's items (action_context): give "
                          f"--policy BUNDLE or --catalog items.parquet")
     try:
+        dist = None if target is None else target_action_dist(table, target)
         feedback = bandit_feedback(table, item_ids=item_ids, representations=representations,
-                                   item_keys=item_keys, slate=fmt == "obp-slate")
+                                   item_keys=item_keys, slate=fmt == "obp-slate",
+                                   action_dist=dist)
     except LogError as exc:
         raise LogError(f"{log_dir}: {exc}") from None
     with atomic_path(out) as tmp:

@@ -1,45 +1,61 @@
 """Off-policy estimators of a target policy's value on a logged decision log (numpy only).
 
-Every estimator here is a *ratio of sums* over logged decisions ``i``::
+One small class per estimator behind one interface (:class:`Estimator`), registered by
+name (:data:`ESTIMATOR_CLASSES`). Every estimator is a smooth function ``g`` of the *means*
+of a few per-decision terms ``x_i`` (k of them)::
 
-    value = sum_i num_i / sum_i den_i
+    value = g(mean_i x_i1, ..., mean_i x_ik)
 
-with ``den_i = 1`` for the plain means (IPS, DM, DR, IIPS, RIPS) and ``den_i = w_i``
-for the self-normalised SNIPS. That one form gives all of them the same streaming
-sufficient statistics (``n, S_num, S_den, S_num^2, S_den^2, S_num*den``), a
-delta-method standard error, and a Poisson bootstrap whose replicate sums are
-accumulated batch by batch -- so a log of any size is evaluated in flat memory.
+``k = 1`` and ``g(x) = x`` for the plain means (IPS, DM, DR, Switch-DR, DRos, IIPS, RIPS,
+Cascade-DR); SNIPS is ``x_1 / x_2`` with ``x = (w r, w)``; SNDR is ``x_1 + x_2 / x_3`` with
+``x = (q_t, w (r - rhat), w)``. That one form gives all of them the same streaming
+sufficient statistics (``n``, the sums of ``x`` and of ``x x^T``), a delta-method standard
+error, and a Poisson bootstrap whose replicate sums are accumulated batch by batch -- so a
+log of any size is evaluated in flat memory, and shards merge.
 
-Per-decision terms (``w_i = pi_t(slate_i | s_i) / pi_0(slate_i | s_i)``, whole-slate
+Per-decision inputs (``w_i = pi_t(slate_i | s_i) / pi_0(slate_i | s_i)``, whole-slate
 propensities; ``w_ij`` the same ratio of position marginals; ``W_ij = pi_t(slate_i[:j+1]) /
-pi_0(slate_i[:j+1])`` the ratio of *prefix* probabilities, ``W_i,-1 = 1``):
+pi_0(slate_i[:j+1])`` the ratio of *prefix* probabilities, ``W_i,-1 = 1``; ``q_t(s_i) =
+E_{a ~ pi_t} rhat(s_i, a)`` and ``rhat_i = rhat(s_i, slate_i)`` the reward model):
 
-==========  ===================================================  ===  ===============
-name        num_i                                                den  ESS weights
-==========  ===================================================  ===  ===============
-ips         w_i r_i (m > 1: standard slate IPS)                  1    w_i
-snips       w_i r_i                                              w_i  w_i
-dm          q_t(s_i) = E_{a ~ pi_t} rhat(s_i, a)                 1    (none: ESS = n)
-dr          q_t(s_i) + w_i (r_i - rhat(s_i, slate_i))            1    w_i
-iips        sum_j w_ij y_ij    (independent IPS)                 1    mean_j w_ij
-rips        sum_j W_ij y_ij    (reward-interaction IPS)          1    mean_j W_ij
-cascade-dr  sum_j W_ij (y_ij - qhat_j(s_i, slate_i[:j+1]))       1    mean_j W_ij
+==========  ====================================================  ===============
+name        value (mean over decisions of, unless said)            ESS weights
+==========  ====================================================  ===============
+ips         w_i r_i (m > 1: standard slate IPS)                    w_i
+snips       sum w_i r_i / sum w_i                                  w_i
+dm          q_t(s_i)                                               (none: ESS = n)
+dr          q_t(s_i) + w_i (r_i - rhat_i)                          w_i
+sndr        mean q_t + sum w_i (r_i - rhat_i) / sum w_i            w_i
+switch-dr   q_t(s_i) + 1[w_i <= lambda] w_i (r_i - rhat_i)         1[w_i <= lambda] w_i
+dros        q_t(s_i) + lambda w_i / (w_i^2 + lambda) (r_i - rhat_i)  the shrunk weights
+iips        sum_j w_ij y_ij    (independent IPS)                   mean_j w_ij
+rips        sum_j W_ij y_ij    (reward-interaction IPS)            mean_j W_ij
+cascade-dr  sum_j W_ij (y_ij - qhat_j(s_i, slate_i[:j+1]))         mean_j W_ij
             + W_i,j-1 E_{a ~ pi_t(. | s_i, slate_i[:j])} qhat_j
-==========  ===================================================  ===  ===============
+==========  ====================================================  ===============
+
+SNDR, Switch-DR and DRos are Open Bandit Pipeline's ``SelfNormalizedDoublyRobust``,
+``SwitchDoublyRobust`` (Wang, Agarwal, Dudik, *Optimal and Adaptive Off-policy Evaluation in
+Contextual Bandits*, ICML 2017) and ``DoublyRobustWithShrinkage`` (Su, Dimakopoulou,
+Krishnamurthy, Dudik, *Doubly Robust Off-policy Evaluation with Shrinkage*, ICML 2020), term
+for term (``tests/test_open_bandit.py`` checks them against OBP 0.5.7 to 1e-6).
 
 ``y_ij`` is the reward credited to position ``j`` (the click at ``j`` times the decision's
 reward per click, :func:`position_rewards`). IIPS is unbiased when each position's reward
 depends only on the item at that position; RIPS when it depends on the items at positions
 ``<= j`` (cascade). RIPS uses the logged prefix propensity ``pscore_cascade`` and the
 target's exact prefix probability -- never a product of marginals. Cascade-DR (Kiyohara et
-al., "Doubly Robust Off-Policy Evaluation for Ranking Policies under the Cascade Behavior
-Model", WSDM 2022) adds a per-position reward model ``qhat_j`` as a control variate: under
-the cascade assumption it is unbiased whatever ``qhat`` is (each position's correction has
-mean zero given the prefix), and its variance falls as ``qhat`` improves. For m = 1 it is DR.
-Standard slate IPS needs no assumption on the reward.
+al., WSDM 2022) adds a per-position reward model ``qhat_j`` as a control variate: under the
+cascade assumption it is unbiased whatever ``qhat`` is. For m = 1 it is DR.
 
-Weights of a decision are also summarised as the share of decisions whose ESS weight is 0
-and the largest ESS weight (:class:`Estimate`).
+**Honest intervals** (:meth:`EstimatorSuite.results`): every estimate reports its ESS; an
+estimate whose ESS is below :data:`MIN_RELIABLE_ESS` (or below 1% of its decisions) is marked
+``reliable=False`` and its interval is widened to at least ``value +- z (r_max - r_min) /
+(2 sqrt(ESS))`` -- the normal interval of a mean of ESS values in the logged reward range
+with the largest variance that range allows (Popoviciu) -- so few effective rows never give
+a zero-width interval. The self-normalised estimators (SNIPS, SNDR) always take their
+interval from the Poisson bootstrap (:data:`SELF_NORMALISED_REPLICATES` replicates when no
+``--bootstrap`` is asked for), whose spread shows what the delta method hides.
 
 These are contextual-bandit estimators: they estimate the target's expected *immediate*
 reward over the logged states (docs/evaluation.md).
@@ -47,24 +63,277 @@ reward over the logged states (docs/evaluation.md).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import math
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 
 from flair_rec.errors import UsageError
 
-# Public estimator names, in report order. "sips" is accepted as an alias of "ips".
-ESTIMATORS: tuple[str, ...] = ("ips", "snips", "dm", "dr", "iips", "rips", "cascade-dr")
-SLATE_ESTIMATORS: frozenset[str] = frozenset({"iips", "rips", "cascade-dr"})  # need clicks
-CASCADE_ESTIMATORS: frozenset[str] = frozenset({"rips", "cascade-dr"})  # need pscore_cascade
-MODEL_ESTIMATORS: frozenset[str] = frozenset({"dm", "dr", "cascade-dr"})
-ALIASES: dict[str, str] = {"sips": "ips", "slate-ips": "ips", "cdr": "cascade-dr",
-                           "cascade_dr": "cascade-dr"}
 BOOTSTRAP_BLOCK = 1024  # decisions per seeded block of Poisson bootstrap weights
 LOGGED = "logged"  # the logging policy's own value: the mean logged reward
+MIN_RELIABLE_ESS = 30.0  # below this effective sample size an interval is not trusted
+FEW_DECISIONS_SHARE = 0.01  # ... nor below this share of the decisions
+SELF_NORMALISED_REPLICATES = 200  # bootstrap replicates of SNIPS / SNDR without --bootstrap
 
 _Z_95 = 1.959963984540054
+
+Inputs = Mapping[str, Any]
+
+
+# --------------------------------------------------------------------------- the interface
+
+
+class Estimator:
+    """One off-policy estimator: its per-decision terms and how their means combine.
+
+    Subclasses set ``name``, ``label`` and ``needs`` (the inputs of :func:`estimator_terms`
+    they read besides ``reward``), implement :meth:`terms`, and -- when the estimate is not
+    the mean of one term -- ``width``, :meth:`combine` and :meth:`gradient`. Tuning
+    parameters are ``params`` (name -> default), given as keyword arguments.
+    """
+
+    name: ClassVar[str]
+    label: ClassVar[str]
+    needs: ClassVar[frozenset[str]] = frozenset()
+    width: ClassVar[int] = 1
+    self_normalised: ClassVar[bool] = False
+    params: ClassVar[dict[str, float]] = {}
+
+    def __init__(self, **params: float):
+        unknown = sorted(set(params) - set(self.params))
+        if unknown:
+            valid = ", ".join(self.params) or "none"
+            raise UsageError(f"estimator {self.name}: unknown parameter {unknown[0]!r} "
+                             f"(its parameters: {valid})")
+        self.values = {**self.params, **{key: float(v) for key, v in params.items()}}
+
+    def terms(self, inputs: Inputs) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(x, ess_weight)``: x (n, width) per-decision terms; ess_weight (n,) or None."""
+        raise NotImplementedError
+
+    def combine(self, means: np.ndarray) -> np.ndarray:
+        """``g`` of the term means ``(..., width)`` -> ``(...)`` (also for bootstrap rows)."""
+        return means[..., 0]
+
+    def gradient(self, means: np.ndarray) -> np.ndarray:
+        """``dg / d means`` at ``means`` (width,): the delta method's direction."""
+        return np.ones(1)
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": self.name, **self.values}
+
+
+ESTIMATOR_CLASSES: dict[str, type[Estimator]] = {}
+ALIASES: dict[str, str] = {"sips": "ips", "slate-ips": "ips", "cdr": "cascade-dr",
+                           "cascade_dr": "cascade-dr", "switch": "switch-dr",
+                           "switch_dr": "switch-dr", "drs": "dros", "snipw": "snips",
+                           "ipw": "ips", "sn-dr": "sndr"}
+
+
+def register(cls: type[Estimator]) -> type[Estimator]:
+    """Class decorator: add an estimator to the registry (report order = this file's)."""
+    ESTIMATOR_CLASSES[cls.name] = cls
+    return cls
+
+
+def _need(inputs: Inputs, name: str, estimator: str) -> np.ndarray:
+    value = inputs.get(name)
+    if value is None:
+        raise ValueError(f"{estimator} needs {name}")
+    return np.asarray(value, dtype=np.float64)
+
+
+def _column(x: np.ndarray) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64).reshape(-1, 1)
+
+
+@register
+class IPS(Estimator):
+    """Inverse propensity scoring (for slates: standard slate IPS)."""
+
+    name, label = "ips", "IPS (slate)"
+    needs = frozenset({"weight"})
+
+    def terms(self, inputs):
+        w = _need(inputs, "weight", self.name)
+        return _column(w * inputs["reward"]), w
+
+
+@register
+class SNIPS(Estimator):
+    """Self-normalised IPS: ``sum w r / sum w``."""
+
+    name, label = "snips", "SNIPS"
+    needs = frozenset({"weight"})
+    width, self_normalised = 2, True
+
+    def terms(self, inputs):
+        w = _need(inputs, "weight", self.name)
+        return np.stack([w * inputs["reward"], w], axis=1), w
+
+    def combine(self, means):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return means[..., 0] / means[..., 1]
+
+    def gradient(self, means):
+        return np.array([1.0 / means[1], -means[0] / means[1] ** 2])
+
+
+@register
+class DM(Estimator):
+    """Direct method: the reward model's expectation under the target."""
+
+    name, label = "dm", "DM (ridge)"
+    needs = frozenset({"model"})
+
+    def terms(self, inputs):
+        return _column(_need(inputs, "reward_hat_target", self.name)), None
+
+
+def _dr_parts(inputs: Inputs, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q_t, w, r - rhat at the logged slate), each (n,)."""
+    q_target = _need(inputs, "reward_hat_target", name)
+    q_logged = _need(inputs, "reward_hat_logged", name)
+    w = _need(inputs, "weight", name)
+    return q_target, w, np.asarray(inputs["reward"], dtype=np.float64) - q_logged
+
+
+@register
+class DR(Estimator):
+    """Doubly robust: DM plus the importance-weighted residual at the logged slate."""
+
+    name, label = "dr", "DR"
+    needs = frozenset({"weight", "model"})
+
+    def terms(self, inputs):
+        q_target, w, residual = _dr_parts(inputs, self.name)
+        return _column(q_target + w * residual), w
+
+
+@register
+class SNDR(Estimator):
+    """Self-normalised DR: ``mean q_t + sum w (r - rhat) / sum w`` (OBP's
+    ``SelfNormalizedDoublyRobust``)."""
+
+    name, label = "sndr", "SNDR"
+    needs = frozenset({"weight", "model"})
+    width, self_normalised = 3, True
+
+    def terms(self, inputs):
+        q_target, w, residual = _dr_parts(inputs, self.name)
+        return np.stack([q_target, w * residual, w], axis=1), w
+
+    def combine(self, means):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return means[..., 0] + means[..., 1] / means[..., 2]
+
+    def gradient(self, means):
+        return np.array([1.0, 1.0 / means[2], -means[1] / means[2] ** 2])
+
+
+@register
+class SwitchDR(Estimator):
+    """Switch-DR: DR's correction only where ``w <= lambda``, DM elsewhere (OBP's
+    ``SwitchDoublyRobust``; ``lambda = inf`` is DR, ``0`` keeps only rows of weight 0)."""
+
+    name, label = "switch-dr", "Switch-DR"
+    needs = frozenset({"weight", "model"})
+    params = {"lambda": math.inf}  # noqa: RUF012 - class-level defaults
+
+    def terms(self, inputs):
+        q_target, w, residual = _dr_parts(inputs, self.name)
+        used = np.where(w <= self.values["lambda"], w, 0.0)
+        return _column(q_target + used * residual), used
+
+
+@register
+class DRos(Estimator):
+    """DR with optimistic shrinkage: weights ``lambda w / (w^2 + lambda)`` (OBP's
+    ``DoublyRobustWithShrinkage``; ``lambda = inf`` is DR, ``0`` is DM)."""
+
+    name, label = "dros", "DRos"
+    needs = frozenset({"weight", "model"})
+    params = {"lambda": math.inf}  # noqa: RUF012 - class-level defaults
+
+    def terms(self, inputs):
+        q_target, w, residual = _dr_parts(inputs, self.name)
+        lam = self.values["lambda"]
+        if lam == math.inf:
+            shrunk = w
+        elif lam == 0.0:
+            shrunk = np.zeros_like(w)
+        else:
+            shrunk = lam * w / (w * w + lam)
+        return _column(q_target + shrunk * residual), shrunk
+
+
+@register
+class IIPS(Estimator):
+    """Independent IPS: per position, its reward times the position's weight."""
+
+    name, label = "iips", "IIPS (independent)"
+    needs = frozenset({"position_weight", "position_reward"})
+
+    def terms(self, inputs):
+        weight = _need(inputs, "position_weight", self.name)
+        reward = _need(inputs, "position_reward", self.name)
+        return _column((weight * reward).sum(axis=1)), weight.mean(axis=1)
+
+
+@register
+class RIPS(Estimator):
+    """Reward-interaction IPS: per position, its reward times the prefix weight."""
+
+    name, label = "rips", "RIPS (cascade)"
+    needs = frozenset({"cascade_weight", "position_reward"})
+
+    def terms(self, inputs):
+        weight = _need(inputs, "cascade_weight", self.name)
+        reward = _need(inputs, "position_reward", self.name)
+        return _column((weight * reward).sum(axis=1)), weight.mean(axis=1)
+
+
+@register
+class CascadeDR(Estimator):
+    """Cascade-DR: RIPS with a per-position reward model as control variate."""
+
+    name, label = "cascade-dr", "Cascade-DR"
+    needs = frozenset({"cascade_weight", "position_reward", "position_model"})
+
+    def terms(self, inputs):
+        weight = _need(inputs, "cascade_weight", self.name)
+        reward = _need(inputs, "position_reward", self.name)
+        q_logged = _need(inputs, "position_reward_hat_logged", self.name)
+        q_target = _need(inputs, "position_reward_hat_target", self.name)
+        before = np.ones_like(weight)  # W_i,j-1, with W_i,-1 = 1
+        before[:, 1:] = weight[:, :-1]
+        num = (weight * (reward - q_logged) + before * q_target).sum(axis=1)
+        return _column(num), weight.mean(axis=1)
+
+
+class LoggedValue(Estimator):
+    """The logging policy's own value: the mean logged reward (not registered)."""
+
+    name, label = LOGGED, "logging policy (mean reward)"
+
+    def terms(self, inputs):
+        return _column(inputs["reward"]), None
+
+
+# Public estimator names, in report order. "sips" is accepted as an alias of "ips".
+ESTIMATORS: tuple[str, ...] = tuple(ESTIMATOR_CLASSES)
+
+
+def _with(need: str) -> frozenset[str]:
+    return frozenset(name for name, cls in ESTIMATOR_CLASSES.items() if need in cls.needs)
+
+
+SLATE_ESTIMATORS: frozenset[str] = _with("position_reward")  # need clicks
+CASCADE_ESTIMATORS: frozenset[str] = _with("cascade_weight")  # need pscore_cascade
+MODEL_ESTIMATORS: frozenset[str] = _with("model") | _with("position_model")
 
 
 @dataclass(frozen=True)
@@ -72,12 +341,12 @@ class Estimate:
     """One estimator's result."""
 
     name: str
-    """Estimator name (``ips``, ``snips``, ``dm``, ``dr``, ``iips``, ``rips``, ``cascade-dr``
-    or ``logged``)."""
+    """Estimator name (``ips``, ``snips``, ``dm``, ... or ``logged``)."""
     value: float
     """Estimated value of the policy (mean immediate reward per decision)."""
     stderr: float
-    """Standard error (delta method for SNIPS; sample standard deviation / sqrt(n) otherwise)."""
+    """Standard error (delta method; bootstrap standard deviation where the interval is
+    bootstrapped; at least the bound below for an unreliable estimate)."""
     ci_low: float
     """Lower end of the 95% confidence interval (bootstrap percentile, else normal)."""
     ci_high: float
@@ -90,8 +359,18 @@ class Estimate:
     """Share of the decisions whose (ESS) importance weight is 0 (None without weights)."""
     max_weight: float | None = None
     """Largest (ESS) importance weight of a decision (None without weights)."""
+    reliable: bool = True
+    """False when the ESS is below :data:`MIN_RELIABLE_ESS` or 1% of ``n``: the interval is
+    then at least the reward range's bound and is not to be trusted."""
+    interval: str = "normal"
+    """How the interval was made: ``normal``, ``bootstrap``, or ``range bound`` (widened,
+    unreliable)."""
+    max_weight_share: float | None = None
+    """Share of the sum of weights that the largest weight carries (None without weights)."""
+    note: str | None = None
+    """What the interval does not cover (DM: the model's own error)."""
 
-    def to_dict(self) -> dict[str, float | int | str]:
+    def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
@@ -105,7 +384,7 @@ def parse_estimators(names: str | Iterable[str]) -> list[str]:
         if not name:
             continue
         name = ALIASES.get(name, name)
-        if name not in ESTIMATORS:
+        if name not in ESTIMATOR_CLASSES:
             raise UsageError(
                 f"--estimators: unknown estimator '{raw.strip()}' "
                 f"(choose from {', '.join(ESTIMATORS)}; 'sips' = ips, 'cdr' = cascade-dr)"
@@ -114,6 +393,39 @@ def parse_estimators(names: str | Iterable[str]) -> list[str]:
     if not chosen:
         raise UsageError("--estimators: no estimator given")
     return [name for name in ESTIMATORS if name in chosen]
+
+
+def parse_estimator_params(items: Iterable[str] | Mapping[str, float] | None
+                           ) -> dict[str, dict[str, float]]:
+    """``["switch-dr.lambda=10", "dros.lambda=inf"]`` -> ``{"switch-dr": {"lambda": 10.0}}``;
+    UsageError naming the item when it is malformed or names no parameter."""
+    out: dict[str, dict[str, float]] = {}
+    if not items:
+        return out
+    pairs = items.items() if isinstance(items, Mapping) else [
+        tuple(item.split("=", 1)) if "=" in item else (item, "") for item in items]
+    for key, raw in pairs:
+        estimator, _, param = str(key).strip().lower().partition(".")
+        estimator = ALIASES.get(estimator, estimator)
+        cls = ESTIMATOR_CLASSES.get(estimator)
+        try:
+            value = float(raw)
+        except (TypeError, ValueError):
+            value = math.nan
+        if cls is None or param not in cls.params or math.isnan(value) or value < 0:
+            tunable = ", ".join(f"{n}.{p}" for n, c in ESTIMATOR_CLASSES.items()
+                                for p in c.params)
+            raise UsageError(f"--estimator-param {key}={raw}: expected NAME.PARAM=VALUE with a "
+                             f"value >= 0 (tunable: {tunable})")
+        out.setdefault(estimator, {})[param] = value
+    return out
+
+
+def make_estimators(names: Sequence[str], params: Mapping[str, Mapping[str, float]] | None = None
+                    ) -> list[Estimator]:
+    """The registered estimators ``names`` with their tuning parameters."""
+    params = params or {}
+    return [ESTIMATOR_CLASSES[name](**dict(params.get(name, {}))) for name in names]
 
 
 def importance_weights(target_prob: np.ndarray, logging_prob: np.ndarray) -> np.ndarray:
@@ -136,62 +448,26 @@ def position_rewards(reward: np.ndarray, clicks: np.ndarray) -> np.ndarray:
     return clicks * per_click[:, None]
 
 
-def estimator_terms(
-    name: str,
-    *,
-    reward: np.ndarray,
-    weight: np.ndarray | None = None,
-    position_weight: np.ndarray | None = None,
-    cascade_weight: np.ndarray | None = None,
-    position_reward: np.ndarray | None = None,
-    reward_hat_logged: np.ndarray | None = None,
-    reward_hat_target: np.ndarray | None = None,
-    position_reward_hat_logged: np.ndarray | None = None,
-    position_reward_hat_target: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Per-decision ``(num, den, ess_weight)`` of one estimator (``den=None`` means 1).
+def estimator_terms(name: str, **inputs: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Per-decision ``(num, den, ess_weight)`` of a ratio estimator (``den=None`` means 1),
+    with the default parameters: the plain means' one term, SNIPS's ``(w r, w)``.
 
-    reward (n,); weight (n,) whole-slate ratio; position_weight (n, m) ratio of position
-    marginals; cascade_weight (n, m) ratio of prefix probabilities ``W_ij``; position_reward
-    (n, m); reward_hat_logged (n,) the reward model at the logged slate; reward_hat_target (n,)
-    its expectation under the target; position_reward_hat_logged (n, m) the per-position model
-    ``qhat_j`` at the logged prefix; position_reward_hat_target (n, m) its expectation over the
-    target's item at ``j`` given the logged prefix ``slate[:j]``.
+    Inputs: reward (n,); weight (n,) whole-slate ratio; position_weight (n, m) ratio of
+    position marginals; cascade_weight (n, m) ratio of prefix probabilities ``W_ij``;
+    position_reward (n, m); reward_hat_logged (n,) the reward model at the logged slate;
+    reward_hat_target (n,) its expectation under the target; position_reward_hat_logged (n, m)
+    the per-position model ``qhat_j`` at the logged prefix; position_reward_hat_target (n, m)
+    its expectation over the target's item at ``j`` given the logged prefix ``slate[:j]``.
     """
-    reward = np.asarray(reward, dtype=np.float64)
-    if name in ("ips", "snips", "dr") and weight is None:
-        raise ValueError(f"{name} needs importance weights")
-    if name == "ips":
-        return weight * reward, None, weight
-    if name == "snips":
-        return weight * reward, weight, weight
-    if name in ("dm", "dr") and reward_hat_target is None:
-        raise ValueError(f"{name} needs a reward model")
-    if name == "dm":
-        return np.asarray(reward_hat_target, dtype=np.float64), None, None
-    if name == "dr":
-        if reward_hat_logged is None:
-            raise ValueError("dr needs the reward model at the logged slates")
-        return reward_hat_target + weight * (reward - reward_hat_logged), None, weight
-    if name in SLATE_ESTIMATORS and position_reward is None:
-        raise ValueError(f"{name} needs per-position rewards")
-    if name == "iips":
-        if position_weight is None:
-            raise ValueError("iips needs per-position weights")
-        return (position_weight * position_reward).sum(axis=1), None, position_weight.mean(axis=1)
-    if name in CASCADE_ESTIMATORS and cascade_weight is None:
-        raise ValueError(f"{name} needs prefix (cascade) weights")
-    if name == "rips":
-        return (cascade_weight * position_reward).sum(axis=1), None, cascade_weight.mean(axis=1)
-    if name == "cascade-dr":
-        if position_reward_hat_logged is None or position_reward_hat_target is None:
-            raise ValueError("cascade-dr needs the per-position reward model")
-        before = np.ones_like(cascade_weight)  # W_i,j-1, with W_i,-1 = 1
-        before[:, 1:] = cascade_weight[:, :-1]
-        num = (cascade_weight * (position_reward - position_reward_hat_logged)
-               + before * position_reward_hat_target).sum(axis=1)
-        return num, None, cascade_weight.mean(axis=1)
-    raise ValueError(f"unknown estimator {name}")
+    estimator = make_estimators([ALIASES.get(name, name)])[0]
+    inputs["reward"] = np.asarray(inputs["reward"], dtype=np.float64)
+    x, weight = estimator.terms(inputs)
+    if estimator.width == 1:
+        return x[:, 0], None, weight
+    if isinstance(estimator, SNIPS):
+        return x[:, 0], x[:, 1], weight
+    raise ValueError(f"{name} is not a ratio of sums; use its Estimator.terms")
 
 
 def bootstrap_weights(seed: int, rows: np.ndarray, replicates: int) -> np.ndarray:
@@ -215,43 +491,33 @@ def bootstrap_weights(seed: int, rows: np.ndarray, replicates: int) -> np.ndarra
     return span if span.shape[0] == rows.size else span[rows - first]
 
 
-class RatioAccumulator:
-    """Streaming sufficient statistics of ``sum num / sum den`` plus bootstrap replicates."""
+class MeanAccumulator:
+    """Streaming sufficient statistics of one estimator's terms plus bootstrap replicates:
+    ``n``, the sums of ``x`` (k,) and ``x x^T`` (k, k), weight diagnostics, and per
+    replicate the Poisson-weighted sums of ``x`` and the replicate's size."""
 
-    def __init__(self, name: str, *, num_bootstrap: int = 0, self_normalised: bool = False):
-        self.name = name
-        self.self_normalised = self_normalised
+    def __init__(self, estimator: Estimator, *, num_bootstrap: int = 0):
+        self.estimator = estimator
+        k = estimator.width
         self.n = 0
-        self.s_num = 0.0
-        self.s_den = 0.0
-        self.s_num2 = 0.0
-        self.s_den2 = 0.0
-        self.s_numden = 0.0
+        self.sums = np.zeros(k)
+        self.cross = np.zeros((k, k))
         self.s_w = 0.0
         self.s_w2 = 0.0
         self.n_zero_weight = 0
         self.max_weight = 0.0
         self.has_weights = False
-        self.boot_num = np.zeros(num_bootstrap)  # (B,)
-        self.boot_den = np.zeros(num_bootstrap)  # (B,)
+        self.boot_sums = np.zeros((num_bootstrap, k))  # (B, k)
+        self.boot_n = np.zeros(num_bootstrap)  # (B,)
 
-    def update(self, num: np.ndarray, den: np.ndarray | None, weight: np.ndarray | None,
-               boot_sums: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        """Add a batch. ``boot_sums`` = (sum_i p_bi num_i, sum_i p_bi den_i), each (B,)."""
-        num = np.asarray(num, dtype=np.float64)
-        size = num.shape[0]
+    def update(self, x: np.ndarray, weight: np.ndarray | None,
+               boot: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Add a batch: x (n, k); ``boot`` = (sum_i p_bi x_i (B, k), sum_i p_bi (B,))."""
+        x = np.asarray(x, dtype=np.float64)
+        size = x.shape[0]
         self.n += size
-        self.s_num += float(num.sum())
-        self.s_num2 += float(np.einsum("i,i->", num, num))
-        if den is None:
-            self.s_den += size
-            self.s_den2 += size
-            self.s_numden += float(num.sum())
-        else:
-            den = np.asarray(den, dtype=np.float64)
-            self.s_den += float(den.sum())
-            self.s_den2 += float(np.einsum("i,i->", den, den))
-            self.s_numden += float(np.einsum("i,i->", num, den))
+        self.sums += x.sum(axis=0)
+        self.cross += x.T @ x
         if weight is not None:
             weight = np.asarray(weight, dtype=np.float64)
             self.has_weights = True
@@ -260,49 +526,63 @@ class RatioAccumulator:
             self.n_zero_weight += int(np.count_nonzero(weight == 0.0))
             if size:
                 self.max_weight = max(self.max_weight, float(weight.max()))
-        if boot_sums is not None and self.boot_num.size:
-            self.boot_num += boot_sums[0]
-            self.boot_den += boot_sums[1]
+        if boot is not None and self.boot_n.size:
+            self.boot_sums += boot[0]
+            self.boot_n += boot[1]
 
-    def merge(self, other: RatioAccumulator) -> None:
+    def merge(self, other: MeanAccumulator) -> None:
         """Fold another accumulator of the same estimator into this one (parallel shards)."""
-        for field in ("n", "s_num", "s_den", "s_num2", "s_den2", "s_numden", "s_w", "s_w2",
-                      "n_zero_weight"):
+        for field in ("n", "sums", "cross", "s_w", "s_w2", "n_zero_weight", "boot_sums",
+                      "boot_n"):
             setattr(self, field, getattr(self, field) + getattr(other, field))
         self.max_weight = max(self.max_weight, other.max_weight)
         self.has_weights = self.has_weights or other.has_weights
-        self.boot_num = self.boot_num + other.boot_num
-        self.boot_den = self.boot_den + other.boot_den
 
-    def result(self) -> Estimate:
-        n = self.n
+    def result(self, reward_range: tuple[float, float] | None = None) -> Estimate:
+        """The estimate; ``reward_range`` (the logged rewards' min and max) bounds the
+        interval of an unreliable estimate from below (see the module docstring)."""
+        n, name = self.n, self.estimator.name
         zero_share = self.n_zero_weight / n if self.has_weights and n else None
         max_weight = self.max_weight if self.has_weights and n else None
-        if n == 0 or self.s_den == 0.0:
-            nan = float("nan")
-            return Estimate(self.name, nan, nan, nan, nan, 0.0, n, zero_share, max_weight)
-        value = self.s_num / self.s_den
-        # Residuals e_i = num_i - value * den_i; Var(value) ~ sum e^2 / (n (n-1)) / mean(den)^2.
-        sum_e2 = self.s_num2 - 2.0 * value * self.s_numden + value * value * self.s_den2
-        sum_e2 = max(sum_e2, 0.0)
-        mean_den = self.s_den / n
-        stderr = float(np.sqrt(sum_e2 / (n * max(n - 1, 1))) / abs(mean_den)) if n > 1 else 0.0
-        if self.boot_num.size:
-            with np.errstate(invalid="ignore", divide="ignore"):
-                replicates = self.boot_num / self.boot_den
-            replicates = replicates[np.isfinite(replicates)]
-            if replicates.size:
-                ci_low, ci_high = (float(x) for x in np.quantile(replicates, [0.025, 0.975]))
-            else:
-                ci_low = ci_high = value
+        max_share = (self.max_weight / self.s_w if self.has_weights and self.s_w > 0 else None)
+        nan = float("nan")
+        means = self.sums / n if n else self.sums
+        value = float(self.estimator.combine(means)) if n else nan
+        if not math.isfinite(value):
+            return Estimate(name, nan, nan, nan, nan, 0.0, n, zero_share, max_weight,
+                            reliable=False, max_weight_share=max_share)
+        if n > 1:
+            cov = (self.cross - n * np.outer(means, means)) / (n - 1)  # (k, k)
+            grad = self.estimator.gradient(means)
+            stderr = float(np.sqrt(max(float(grad @ cov @ grad), 0.0) / n))
         else:
-            ci_low, ci_high = value - _Z_95 * stderr, value + _Z_95 * stderr
+            stderr = 0.0
+        interval = "normal"
+        ci_low, ci_high = value - _Z_95 * stderr, value + _Z_95 * stderr
+        if self.boot_n.size:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                replicates = self.estimator.combine(self.boot_sums / self.boot_n[:, None])
+            replicates = replicates[np.isfinite(replicates)]
+            if replicates.size > 1:
+                ci_low, ci_high = (float(x) for x in np.quantile(replicates, [0.025, 0.975]))
+                stderr = float(np.std(replicates, ddof=1))
+                interval = "bootstrap"
         if self.has_weights:
             ess = self.s_w**2 / self.s_w2 if self.s_w2 > 0 else 0.0
         else:
             ess = float(n)
-        return Estimate(self.name, float(value), stderr, ci_low, ci_high, float(ess), n,
-                        zero_share, max_weight)
+        reliable = ess >= MIN_RELIABLE_ESS and ess >= FEW_DECISIONS_SHARE * n
+        if not reliable and reward_range is not None:
+            # Popoviciu: a mean of ESS values in [lo, hi] has stderr <= (hi - lo) / (2 sqrt ESS)
+            bound = (reward_range[1] - reward_range[0]) / (2.0 * math.sqrt(max(ess, 1.0)))
+            if bound > stderr:
+                stderr = bound
+            ci_low = min(ci_low, value - _Z_95 * bound)
+            ci_high = max(ci_high, value + _Z_95 * bound)
+            interval = "range bound"
+        return Estimate(name, value, stderr, ci_low, ci_high, float(ess), n, zero_share,
+                        max_weight, reliable=reliable, interval=interval,
+                        max_weight_share=max_share)
 
 
 class EstimatorSuite:
@@ -311,59 +591,79 @@ class EstimatorSuite:
     Bootstrap replicates use :func:`bootstrap_weights` -- decision ``r`` of the log gets the
     same Poisson weights in every estimator and however the log is split -- so estimates do
     not depend on the batch size, and suites of disjoint shards :meth:`merge` into the suite
-    of the whole log.
+    of the whole log. With ``num_bootstrap=0`` only the self-normalised estimators are
+    bootstrapped (:data:`SELF_NORMALISED_REPLICATES` replicates).
     """
 
-    def __init__(self, names: Sequence[str], *, num_bootstrap: int = 0, seed: int = 0):
+    def __init__(self, names: Sequence[str], *, num_bootstrap: int = 0, seed: int = 0,
+                 params: Mapping[str, Mapping[str, float]] | None = None):
         self.names = list(names)
-        self.num_bootstrap = int(num_bootstrap)
+        self.estimators = make_estimators(self.names, params)
         self.seed = int(seed)
         self.next_row = 0  # first row of the next batch when update() is not told
+        self.reward_min, self.reward_max = math.inf, -math.inf
+        self.num_bootstrap = int(num_bootstrap)
+        if self.num_bootstrap == 0 and any(e.self_normalised for e in self.estimators):
+            self.replicates = SELF_NORMALISED_REPLICATES
+        else:
+            self.replicates = self.num_bootstrap
         self.accumulators = {
-            name: RatioAccumulator(name, num_bootstrap=self.num_bootstrap,
-                                   self_normalised=(name == "snips"))
-            for name in [*self.names, LOGGED]
+            est.name: MeanAccumulator(est, num_bootstrap=(
+                self.replicates if self.num_bootstrap or est.self_normalised else 0))
+            for est in [*self.estimators, LoggedValue()]
         }
 
     def update(self, *, rows: np.ndarray | None = None, **inputs: np.ndarray | None) -> None:
         """Add one batch; ``rows``: the decisions' increasing row numbers in the log (default:
         the rows after the last batch); other keyword arguments as :func:`estimator_terms`."""
         reward = np.asarray(inputs["reward"], dtype=np.float64)
+        inputs["reward"] = reward
         size = reward.shape[0]
         if rows is None:
             rows = self.next_row + np.arange(size, dtype=np.int64)
         if size == 0:
             return
         self.next_row = int(rows[-1]) + 1
-        terms = {name: estimator_terms(name, **inputs) for name in self.names}
-        terms[LOGGED] = (reward, None, None)
+        self.reward_min = min(self.reward_min, float(reward.min()))
+        self.reward_max = max(self.reward_max, float(reward.max()))
+        terms = {name: acc.estimator.terms(inputs) for name, acc in self.accumulators.items()}
         boot: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        if self.num_bootstrap:
+        booted = [name for name, acc in self.accumulators.items() if acc.boot_n.size]
+        if booted:
             # (n, B) Poisson(1) weights: row i multiplies decision i in every replicate.
-            poisson = bootstrap_weights(self.seed, rows, self.num_bootstrap)
-            stacked = np.empty((size, 2 * len(terms)))
-            for column, (num, den, _) in enumerate(terms.values()):
-                stacked[:, 2 * column] = num
-                stacked[:, 2 * column + 1] = 1.0 if den is None else den
-            sums = poisson.T @ stacked  # (B, 2E)
-            for column, name in enumerate(terms):
-                boot[name] = (sums[:, 2 * column], sums[:, 2 * column + 1])
-        for name, (num, den, weight) in terms.items():
-            self.accumulators[name].update(num, den, weight, boot.get(name))
+            poisson = bootstrap_weights(self.seed, rows, self.replicates)
+            stacked = np.concatenate([np.ones((size, 1))] + [terms[name][0] for name in booted],
+                                     axis=1)
+            sums = poisson.T @ stacked  # (B, 1 + sum of widths)
+            column = 1
+            for name in booted:
+                width = terms[name][0].shape[1]
+                boot[name] = (sums[:, column:column + width], sums[:, 0])
+                column += width
+        for name, (x, weight) in terms.items():
+            self.accumulators[name].update(x, weight, boot.get(name))
 
     def merge(self, other: EstimatorSuite) -> None:
         """Fold the suite of another shard of the same log into this one."""
+        self.reward_min = min(self.reward_min, other.reward_min)
+        self.reward_max = max(self.reward_max, other.reward_max)
         for name, accumulator in self.accumulators.items():
             accumulator.merge(other.accumulators[name])
 
+    @property
+    def reward_range(self) -> tuple[float, float] | None:
+        return ((self.reward_min, self.reward_max) if self.reward_min <= self.reward_max
+                else None)
+
     def results(self) -> dict[str, Estimate]:
         """Estimates by name, the logging policy's value last under ``"logged"``."""
-        return {name: acc.result() for name, acc in self.accumulators.items()}
+        return {name: acc.result(self.reward_range) for name, acc in self.accumulators.items()}
 
 
 def evaluate_arrays(names: Sequence[str], *, num_bootstrap: int = 0, seed: int = 0,
+                    params: Mapping[str, Mapping[str, float]] | None = None,
                     **inputs: np.ndarray | None) -> dict[str, Estimate]:
     """In-memory convenience: all estimators on one set of arrays."""
-    suite = EstimatorSuite(names, num_bootstrap=num_bootstrap, seed=seed)
+    suite = EstimatorSuite(names, num_bootstrap=num_bootstrap, seed=seed, params=params)
     suite.update(**inputs)
     return suite.results()

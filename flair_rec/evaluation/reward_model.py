@@ -6,7 +6,8 @@ representations. It predicts the reward credited to one slate position::
 
     rhat(s, c, j) = s^T Theta c + a^T s + b^T c + e_j          # e_j: per-position offset
 
-i.e. a linear model on the features ``[vec(P_s s (P_c c)^T), s, c, onehot(j)]`` where
+i.e. a linear model on the features ``[vec(P_s s (P_c c)^T), s, c, onehot(j)]`` where ``j`` is
+the page slot (the decision's logged ``position`` plus the item's place in its slate), and
 ``P_s, P_c`` are fixed random projections used only when ``S * D`` exceeds
 ``max_bilinear`` (so the normal equations stay small). It is fitted by the normal
 equations, accumulated batch by batch (:meth:`RidgeRewardModel.partial_fit`), and its
@@ -53,23 +54,33 @@ class RidgeRewardModel:
         self.count = 0
         self.coef: np.ndarray | None = None  # (F,)
 
-    def _features(self, states: np.ndarray, items: np.ndarray) -> np.ndarray:
-        """states (B, S), items (B, m, D) -> features (B * m, F) float64."""
+    def _slots(self, slots: np.ndarray | None, batch: int, m: int) -> np.ndarray:
+        """Page slot of every item: ``slots`` (B, m), or 0..m-1 when not given."""
+        if slots is None:
+            return np.broadcast_to(np.arange(m), (batch, m))
+        return np.asarray(slots, dtype=np.int64)
+
+    def _features(self, states: np.ndarray, items: np.ndarray,
+                  slots: np.ndarray | None = None) -> np.ndarray:
+        """states (B, S), items (B, m, D), slots (B, m) -> features (B * m, F) float64."""
         batch, m, _ = items.shape
         s = states.astype(np.float64)
         c = items.astype(np.float64)
         ps = s if self.state_proj is None else s @ self.state_proj          # (B, S')
         pc = c if self.item_proj is None else c @ self.item_proj            # (B, m, D')
         bilinear = (ps[:, None, :, None] * pc[:, :, None, :]).reshape(batch, m, -1)
-        onehot = np.broadcast_to(np.eye(self.slate_size)[:m], (batch, m, self.slate_size))
+        onehot = np.eye(self.slate_size)[self._slots(slots, batch, m)]  # (B, m, slots)
         parts = [bilinear, np.broadcast_to(s[:, None, :], (batch, m, s.shape[1])), c, onehot]
         return np.concatenate(parts, axis=2).reshape(batch * m, -1)
 
-    def partial_fit(self, states: np.ndarray, items: np.ndarray, targets: np.ndarray) -> None:
-        """Accumulate normal equations. states (B, S), items (B, m, D), targets (B, m)."""
+    def partial_fit(self, states: np.ndarray, items: np.ndarray, targets: np.ndarray,
+                    slots: np.ndarray | None = None) -> None:
+        """Accumulate normal equations. states (B, S), items (B, m, D), targets (B, m),
+        slots (B, m) the items' page slots (default 0..m-1)."""
         for start in range(0, states.shape[0], _FIT_CHUNK):
             stop = start + _FIT_CHUNK
-            x = self._features(states[start:stop], items[start:stop])       # (b*m, F)
+            x = self._features(states[start:stop], items[start:stop],
+                               None if slots is None else slots[start:stop])  # (b*m, F)
             y = np.asarray(targets[start:stop], dtype=np.float64).reshape(-1)
             self.xtx += x.T @ x
             self.xty += x.T @ y
@@ -82,11 +93,13 @@ class RidgeRewardModel:
         self.coef = np.linalg.solve(self.xtx + ridge * np.eye(self.num_features), self.xty)
         return self
 
-    def fit(self, states: np.ndarray, items: np.ndarray, targets: np.ndarray) -> RidgeRewardModel:
-        self.partial_fit(states, items, targets)
+    def fit(self, states: np.ndarray, items: np.ndarray, targets: np.ndarray,
+            slots: np.ndarray | None = None) -> RidgeRewardModel:
+        self.partial_fit(states, items, targets, slots)
         return self.solve()
 
-    def predict(self, states: np.ndarray, items: np.ndarray) -> np.ndarray:
+    def predict(self, states: np.ndarray, items: np.ndarray,
+                slots: np.ndarray | None = None) -> np.ndarray:
         """Per-position predictions: states (B, S), items (B, m, D) -> (B, m) float64."""
         assert self.coef is not None, "solve() first"
         coef = self.coef
@@ -102,11 +115,12 @@ class RidgeRewardModel:
         pc = c if self.item_proj is None else c @ self.item_proj
         m = items.shape[1]
         bilinear = np.einsum("bd,bmd->bm", ps @ theta, pc)                   # (B, m)
-        return bilinear + (s @ a)[:, None] + c @ b + e[None, :m]
+        return bilinear + (s @ a)[:, None] + c @ b + e[self._slots(slots, len(s), m)]
 
-    def predict_slate(self, states: np.ndarray, items: np.ndarray) -> np.ndarray:
+    def predict_slate(self, states: np.ndarray, items: np.ndarray,
+                      slots: np.ndarray | None = None) -> np.ndarray:
         """Predicted decision reward: the sum over positions. -> (B,)."""
-        return self.predict(states, items).sum(axis=1)
+        return self.predict(states, items, slots).sum(axis=1)
 
     def item_table(self, representations: np.ndarray) -> ItemTable:
         """Per-item terms of the model over a catalog, for :meth:`predict_positions`.
@@ -132,7 +146,7 @@ class RidgeRewardModel:
         return ItemTable(u=np.ascontiguousarray(reps @ theta.T), v=reps @ b, a=a, e=e)
 
     def predict_positions(self, states: np.ndarray, positions: np.ndarray,
-                          table: ItemTable) -> np.ndarray:
+                          table: ItemTable, slots: np.ndarray | None = None) -> np.ndarray:
         """Decision reward of the catalog items at ``positions`` (B, m): (B,) float64.
 
         Equal to ``predict_slate(states, reps[positions])`` (``table`` from
@@ -143,7 +157,17 @@ class RidgeRewardModel:
         # sum_j (s . u_{c_j} + a . s): gather-summed item terms, one S-length dot per row.
         u = table.u[positions[:, 0]] if m == 1 else table.u[positions].sum(axis=1)  # (B, S)
         out = np.einsum("bs,bs->b", s, u + m * table.a[None, :])
-        out += table.v[positions].sum(axis=1) + float(table.e[:m].sum())
+        out += table.v[positions].sum(axis=1)
+        out += float(table.e[:m].sum()) if slots is None else table.e[slots].sum(axis=1)
+        return out
+
+    def predict_items(self, states: np.ndarray, table: ItemTable,
+                      slot: np.ndarray) -> np.ndarray:
+        """Every catalog item's prediction at page slot ``slot`` (B,): (B, N) float64."""
+        s = np.asarray(states, dtype=np.float64)                             # (B, S)
+        out = s @ table.u.T                                                  # (B, N)
+        out += table.v[None, :]
+        out += (s @ table.a + table.e[np.asarray(slot, dtype=np.int64)])[:, None]
         return out
 
 
@@ -180,11 +204,14 @@ class CascadeRewardModel:
         return np.concatenate([np.asarray(states, dtype=np.float64),
                                prefix_items[:, :j].astype(np.float64).mean(axis=1)], axis=1)
 
-    def fit(self, states: np.ndarray, items: np.ndarray,
-            targets: np.ndarray) -> CascadeRewardModel:
-        """states (n, S); items (n, m, D) the logged slates' representations; targets (n, m)."""
+    def fit(self, states: np.ndarray, items: np.ndarray, targets: np.ndarray,
+            lengths: np.ndarray | None = None) -> CascadeRewardModel:
+        """states (n, S); items (n, m, D) the logged slates' representations; targets (n, m);
+        lengths (n,) each slate's own size when they differ (items beyond it are padding)."""
         for j, model in enumerate(self.models):
-            model.fit(self._context(states, items, j), items[:, j:j + 1], targets[:, j:j + 1])
+            rows = slice(None) if lengths is None else np.flatnonzero(lengths > j)
+            model.fit(self._context(states[rows], items[rows], j), items[rows, j:j + 1],
+                      targets[rows, j:j + 1])
         return self
 
     def predict(self, states: np.ndarray, prefix_items: np.ndarray,

@@ -30,6 +30,7 @@ and the row inside it. Time spent in each stage is reported (``timings``).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import queue
 import threading
@@ -46,18 +47,22 @@ import pyarrow.compute as pc
 from flair_rec.errors import LogError, UsageError
 from flair_rec.evaluation.estimators import (
     CASCADE_ESTIMATORS,
+    ESTIMATOR_CLASSES,
+    FEW_DECISIONS_SHARE,
     LOGGED,
+    MIN_RELIABLE_ESS,
     SLATE_ESTIMATORS,
     Estimate,
     EstimatorSuite,
     importance_weights,
+    make_estimators,
     parse_estimators,
     position_rewards,
 )
 from flair_rec.evaluation.metrics import RankingMetrics
 from flair_rec.evaluation.reward_model import CascadeRewardModel, RidgeRewardModel
 from flair_rec.evaluation.targets import TargetPolicy
-from flair_rec.logs import conform, open_decisions, read_row_groups
+from flair_rec.logs import conform, open_decisions, read_row_groups, slot_offsets
 
 BatchSource = Callable[[Sequence[str]], Iterator[pa.RecordBatch]]
 Stream = Callable[[Sequence[str]], Iterator[tuple[int, pa.RecordBatch]]]
@@ -65,7 +70,6 @@ READ_AHEAD_BATCHES = 2  # record batches decoded ahead of the evaluator (one rea
 PROBABILITY_SLACK = 1e-9  # relative rounding allowed on "a probability is at most 1"
 KEY_BLOCK = 1024  # decisions per seeded block of reservoir keys
 RESERVOIR_STREAM = 7  # reservoir keys come from generators seeded [seed, 7, block]
-FEW_DECISIONS_SHARE = 0.01  # warn when an estimate's ESS is below this share of n
 EXECUTORS = ("local", "ray")
 
 
@@ -74,7 +78,10 @@ class EvaluationConfig:
     """Settings of one offline evaluation."""
 
     estimators: tuple[str, ...] = ("ips", "snips", "dm", "dr")
-    """Estimators to compute (``ips, snips, dm, dr, iips, rips, cascade-dr``; ``sips`` = ips)."""
+    """Estimators to compute (``ips, snips, dm, dr, sndr, switch-dr, dros, iips, rips,
+    cascade-dr``; ``sips`` = ips)."""
+    estimator_params: dict[str, dict[str, float]] = field(default_factory=dict)
+    """Tuning parameters by estimator, e.g. ``{"switch-dr": {"lambda": 10.0}}``."""
     bootstrap: int = 0
     """Poisson bootstrap replicates for the confidence intervals (0: normal intervals)."""
     skip_missing_pscore: bool = False
@@ -98,6 +105,7 @@ class EvaluationReport:
     num_decisions: int
     num_skipped: int
     slate_size: int
+    """The largest slate size of the log (``slate_sizes``: every size in it)."""
     policy: dict[str, Any]
     logs: str
     config: dict[str, Any]
@@ -105,6 +113,10 @@ class EvaluationReport:
     warnings: list[str] = field(default_factory=list)
     """One line each: e.g. an estimate that rests on few decisions (ESS < 1% of n)."""
     executor: dict[str, Any] = field(default_factory=lambda: {"kind": "local"})
+    slate_sizes: list[int] = field(default_factory=list)
+    reward_model: dict[str, Any] = field(default_factory=dict)
+    """How DM / DR predictions were made: ``clip`` (the range they were clipped to, or None)
+    and ``clipped_share`` (the share of predictions that were outside it)."""
 
     @property
     def logged_value(self) -> float:
@@ -118,6 +130,8 @@ class EvaluationReport:
             "num_decisions": self.num_decisions,
             "num_skipped": self.num_skipped,
             "slate_size": self.slate_size,
+            "slate_sizes": list(self.slate_sizes),
+            "reward_model": self.reward_model,
             "logged_value": self.estimates[LOGGED].to_dict(),
             "estimates": {name: est.to_dict() for name, est in self.estimates.items()
                           if name != LOGGED},
@@ -304,29 +318,35 @@ def _block_uniforms(key: Sequence[int], first_row: int, size: int) -> np.ndarray
 
 @dataclass(frozen=True)
 class Needs:
-    """Which columns and models the chosen estimators need."""
+    """Which columns and models the chosen estimators need (their classes' ``needs``)."""
 
     names: tuple[str, ...]
 
+    def _any(self, need: str) -> bool:
+        return any(need in ESTIMATOR_CLASSES[name].needs for name in self.names)
+
+    def using(self, need: str) -> list[str]:
+        return [name for name in self.names if need in ESTIMATOR_CLASSES[name].needs]
+
     @property
     def marginals(self) -> bool:  # pscore_item_position
-        return "iips" in self.names
+        return self._any("position_weight")
 
     @property
     def cascade(self) -> bool:  # pscore_cascade
-        return any(name in CASCADE_ESTIMATORS for name in self.names)
+        return self._any("cascade_weight")
 
     @property
     def clicks(self) -> bool:
-        return any(name in SLATE_ESTIMATORS for name in self.names)
+        return self._any("position_reward")
 
     @property
     def model(self) -> bool:  # the shared whole-slate ridge model
-        return "dm" in self.names or "dr" in self.names
+        return self._any("model")
 
     @property
     def cascade_model(self) -> bool:
-        return "cascade-dr" in self.names
+        return self._any("position_model")
 
     @property
     def reservoir(self) -> bool:
@@ -342,55 +362,79 @@ class Needs:
 
 class Reservoir:
     """A uniform sample of at most ``size`` decisions: those with the smallest keys, a key
-    being a seeded uniform of the row number -- the same sample however the log is split."""
+    being a seeded uniform of the row number -- the same sample however the log is split.
+
+    Slates of different sizes are held padded to the widest (item -1, target NaN) with each
+    decision's own size in ``lengths``."""
+
+    FIELDS = ("keys", "rows", "states", "slates", "targets", "slots", "lengths")
 
     def __init__(self, size: int, seed: int):
         self.size, self.seed = int(size), int(seed)
         self.keys = np.empty(0)
         self.rows = np.empty(0, dtype=np.int64)
         self.states: np.ndarray | None = None  # (n, S) float32
-        self.slates: np.ndarray | None = None  # (n, m) int64 item ids
-        self.targets: np.ndarray | None = None  # (n, m) float64
+        self.slates: np.ndarray | None = None  # (n, M) int64 item ids, -1 padded
+        self.targets: np.ndarray | None = None  # (n, M) float64, NaN padded
+        self.slots: np.ndarray | None = None  # (n, M) int64 page slots
+        self.lengths: np.ndarray | None = None  # (n,) int64 slate sizes
 
     def add(self, first_row: int, states: np.ndarray, slates: np.ndarray,
-            targets: np.ndarray) -> None:
-        keys = _block_uniforms([self.seed, RESERVOIR_STREAM], first_row, len(states))
-        rows = first_row + np.arange(len(states), dtype=np.int64)
+            targets: np.ndarray, slots: np.ndarray, rows: np.ndarray | None = None) -> None:
+        """Add decisions (slates (B, m) of one size m); ``rows`` their row numbers (default
+        ``first_row ..``, consecutive)."""
+        if rows is None:
+            rows = first_row + np.arange(len(states), dtype=np.int64)
+        keys = _block_uniforms([self.seed, RESERVOIR_STREAM], first_row,
+                               int(rows[-1]) - first_row + 1)[rows - first_row]
+        lengths = np.full(len(states), slates.shape[1], dtype=np.int64)
+        values = [keys, rows, states, slates, targets, slots, lengths]
         if len(self.keys) >= self.size:
             take = keys < self.keys.max()
-            keys, rows, states, slates, targets = (x[take] for x in (keys, rows, states, slates,
-                                                                     targets))
-        self._extend(keys, rows, states, slates, targets)
+            values = [x[take] for x in values]
+        self._extend(*values)
 
     def merge(self, other: Reservoir) -> None:
         if other.states is not None:
-            self._extend(other.keys, other.rows, other.states, other.slates, other.targets)
+            self._extend(*(getattr(other, name) for name in self.FIELDS))
 
-    def _extend(self, keys, rows, states, slates, targets) -> None:
+    @staticmethod
+    def _pad(x: np.ndarray, width: int, fill: float) -> np.ndarray:
+        if x.shape[1] >= width:
+            return x
+        return np.concatenate([x, np.full((len(x), width - x.shape[1]), fill, dtype=x.dtype)],
+                              axis=1)
+
+    def _extend(self, keys, rows, states, slates, targets, slots, lengths) -> None:
         if len(keys) == 0:
             return
         if self.states is None:
-            self.states, self.slates, self.targets = states, slates, targets
-            self.keys, self.rows = keys, rows
+            for name, value in zip(self.FIELDS, (keys, rows, states, slates, targets, slots,
+                                                  lengths), strict=True):
+                setattr(self, name, value)
         else:
-            if states.shape[1] != self.states.shape[1] or slates.shape[1] != self.slates.shape[1]:
-                raise RowProblem(int(rows[0]), f"row {{row}} has {states.shape[1]} state and "
-                                 f"{slates.shape[1]} slate values; earlier rows "
-                                 f"{self.states.shape[1]} and {self.slates.shape[1]}")
+            if states.shape[1] != self.states.shape[1]:
+                raise RowProblem(int(rows[0]), f"row {{row}} has {states.shape[1]} state values; "
+                                 f"earlier rows {self.states.shape[1]}")
+            width = max(slates.shape[1], self.slates.shape[1])
             self.keys = np.concatenate([self.keys, keys])
             self.rows = np.concatenate([self.rows, rows])
             self.states = np.concatenate([self.states, states])
-            self.slates = np.concatenate([self.slates, slates])
-            self.targets = np.concatenate([self.targets, targets])
+            for name, value, fill in (("slates", slates, -1), ("targets", targets, np.nan),
+                                      ("slots", slots, 0)):
+                setattr(self, name, np.concatenate([self._pad(getattr(self, name), width, fill),
+                                                    self._pad(value, width, fill)]))
+            self.lengths = np.concatenate([self.lengths, lengths])
         if len(self.keys) > self.size:
             keep = np.argpartition(self.keys, self.size - 1)[:self.size]
-            self.keys, self.rows, self.states, self.slates, self.targets = (
-                x[keep] for x in (self.keys, self.rows, self.states, self.slates, self.targets))
+            for name in self.FIELDS:
+                setattr(self, name, getattr(self, name)[keep])
 
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(states, slate item ids, position targets) in log order."""
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """(states, slate item ids, position targets, slots, lengths) in log order."""
         order = np.argsort(self.rows, kind="stable")
-        return self.states[order], self.slates[order], self.targets[order]
+        return (self.states[order], self.slates[order], self.targets[order], self.slots[order],
+                self.lengths[order])
 
 
 @dataclass
@@ -400,11 +444,19 @@ class ScanState:
     total: int = 0
     missing: int = 0
     cascade_rows: int = 0  # rows with a logged pscore_cascade
-    slate_size: int | None = None
+    slate_sizes: set[int] = field(default_factory=set)  # every slate size of the log
+    slots: int = 0  # page slots used: max over decisions of position + m
+    reward_min: float = math.inf
+    reward_max: float = -math.inf
     first_row: int | None = None  # first row of the shard (for cross-shard messages)
     problem: tuple[int, str] | None = None
     reservoir: Reservoir | None = None
     seconds: float = 0.0
+
+    @property
+    def slate_size(self) -> int | None:
+        """The largest slate size (None before any decision)."""
+        return max(self.slate_sizes) if self.slate_sizes else None
 
     def merge(self, other: ScanState) -> None:
         self.total += other.total
@@ -412,12 +464,10 @@ class ScanState:
         self.cascade_rows += other.cascade_rows
         self.seconds += other.seconds
         self.problem = _earlier(self.problem, other.problem)
-        if other.slate_size is not None:
-            if self.slate_size is not None and other.slate_size != self.slate_size:
-                self.problem = _earlier(self.problem, (
-                    other.first_row, f"column 'slate_ids' has {other.slate_size} values at "
-                    f"row {{row}}, expected {self.slate_size}"))
-            self.slate_size = self.slate_size or other.slate_size
+        self.slate_sizes |= other.slate_sizes
+        self.slots = max(self.slots, other.slots)
+        self.reward_min = min(self.reward_min, other.reward_min)
+        self.reward_max = max(self.reward_max, other.reward_max)
         if other.first_row is not None:
             self.first_row = (other.first_row if self.first_row is None
                               else min(self.first_row, other.first_row))
@@ -444,7 +494,7 @@ class ScanPlan:
     config: EvaluationConfig
 
     def columns(self) -> list[str]:
-        columns = ["slate_ids", "reward", *self.needs.propensity_columns()]
+        columns = ["slate_ids", "reward", "position", *self.needs.propensity_columns()]
         if self.needs.reservoir:
             columns += ["state", "clicks"]
         return columns
@@ -476,16 +526,16 @@ def _scan_batch(state: ScanState, first_row: int, batch: pa.RecordBatch, plan: S
     needs = plan.needs
     slates = batch.column("slate_ids")
     lengths = pc.fill_null(pc.list_value_length(slates), -1).to_numpy(zero_copy_only=False)
-    width = state.slate_size if state.slate_size is not None else int(lengths[0])
+    offsets = slot_offsets(batch.column("position"))
     reward = _nullable(batch, "reward")
     reward_valid = batch.column("reward").is_valid().to_numpy(zero_copy_only=False)
     pscore = _nullable(batch, "slate_pscore")
     present = batch.column("slate_pscore").is_valid().to_numpy(zero_copy_only=False)
     checks: list[tuple[np.ndarray, Callable[[int], str]]] = [
         (lengths < 0, lambda r: "column 'slate_ids' row {row} is null"),
-        ((lengths >= 0) & (lengths != width),
-         lambda r: f"column 'slate_ids' has {int(lengths[r])} values at row {{row}}, "
-                   f"expected {width}"),
+        (lengths == 0, lambda r: "column 'slate_ids' row {row} is empty"),
+        (offsets < 0, lambda r: f"column 'position' row {{row}} is {int(offsets[r])}; page "
+                                "slots count from 0"),
         (~reward_valid, lambda r: "column 'reward' row {row} is null"),
         (reward_valid & ~np.isfinite(reward),
          lambda r: f"column 'reward' row {{row}} is {float(reward[r])}; rewards must be finite"),
@@ -523,16 +573,35 @@ def _scan_batch(state: ScanState, first_row: int, batch: pa.RecordBatch, plan: S
             checks.extend(_cascade_checks(values, parents, has, list_lengths, pscore, present,
                                           batch.num_rows))
     _first_problem(*checks, first_row=first_row)
-    state.slate_size = width
+    state.slate_sizes |= {int(x) for x in np.unique(lengths)}
+    state.slots = max(state.slots, int((offsets + lengths).max()))
+    state.reward_min = min(state.reward_min, float(reward.min()))
+    state.reward_max = max(state.reward_max, float(reward.max()))
     state.total += batch.num_rows
     state.missing += int((~ok).sum())
     if state.reservoir is not None:
-        rows = first_row + np.arange(batch.num_rows, dtype=np.int64)
-        states = _list_matrix(batch, "state", np.float32, rows)
-        slate_ids = _list_matrix(batch, "slate_ids", np.int64, rows, width)
-        clicks = _optional_clicks(batch, width)
-        state.reservoir.add(first_row, states, slate_ids,
-                            _position_targets(reward, clicks, width))
+        all_rows = first_row + np.arange(batch.num_rows, dtype=np.int64)
+        all_states = _list_matrix(batch, "state", np.float32, all_rows)
+        for m, index, part in _by_slate_size(batch, lengths):
+            rows = all_rows[index]
+            slate_ids = _list_matrix(part, "slate_ids", np.int64, rows, m)
+            clicks = _optional_clicks(part, m)
+            state.reservoir.add(first_row, all_states[index], slate_ids,
+                                _position_targets(reward[index], clicks, m),
+                                offsets[index][:, None] + np.arange(m), rows)
+
+
+def _by_slate_size(batch: pa.RecordBatch, lengths: np.ndarray
+                   ) -> Iterator[tuple[int, np.ndarray, pa.RecordBatch]]:
+    """``(m, row indices, sub-batch)`` for each slate size of ``batch`` (a log may mix them:
+    a server answers each request with its own m); the whole batch when there is one."""
+    sizes = np.unique(lengths)
+    if len(sizes) == 1:
+        yield int(sizes[0]), np.arange(batch.num_rows), batch
+        return
+    for m in sizes:
+        index = np.flatnonzero(lengths == m)
+        yield int(m), index, batch.take(pa.array(index))
 
 
 def _cascade_checks(values, parents, has, list_lengths, pscore, present, rows):
@@ -570,11 +639,17 @@ class EstimateState:
     used: int = 0
     problem: tuple[int, str] | None = None
     timings: dict[str, float] = field(default_factory=dict)
+    predictions: int = 0  # reward model predictions at logged slates checked against the clip
+    clipped: int = 0  # ... and those outside it
+    unclipped: int = 0  # decisions whose predictions are not clipped (expectation not exact)
 
     def merge(self, other: EstimateState) -> None:
         self.suite.merge(other.suite)
         self.metrics.merge(other.metrics)
         self.used += other.used
+        self.predictions += other.predictions
+        self.clipped += other.clipped
+        self.unclipped += other.unclipped
         self.problem = _earlier(self.problem, other.problem)
         for key, value in other.timings.items():
             self.timings[key] = self.timings.get(key, 0.0) + value
@@ -590,17 +665,20 @@ class EstimatePlan:
     skip_missing: bool
     model: RidgeRewardModel | None = None
     cascade_model: CascadeRewardModel | None = None
+    clip: tuple[float, float] | None = None
+    """The range DM / DR predictions are clipped to (rewards in [0, 1]), or None."""
 
     def columns(self) -> list[str]:
         return ["state", "slate_ids", "slate_keys", "reward", "clicks", "index_version",
-                *self.needs.propensity_columns()]
+                "position", *self.needs.propensity_columns()]
 
 
 def estimate_shard(stream: Stream, target: TargetPolicy, plan: EstimatePlan) -> EstimateState:
     """The estimation pass over one stream of batches (see the module docstring)."""
     config, needs = plan.config, plan.needs
     state = EstimateState(
-        suite=EstimatorSuite(needs.names, num_bootstrap=config.bootstrap, seed=config.seed + 1),
+        suite=EstimatorSuite(needs.names, num_bootstrap=config.bootstrap, seed=config.seed + 1,
+                             params=config.estimator_params),
         metrics=RankingMetrics(target.num_items, target.representations),
         timings=dict.fromkeys(("read", "inference", "probabilities", "reward_model",
                                "estimators", "metrics"), 0.0))
@@ -621,15 +699,72 @@ def estimate_shard(stream: Stream, target: TargetPolicy, plan: EstimatePlan) -> 
 
 def _estimate_batch(state: EstimateState, first_row: int, batch: pa.RecordBatch,
                     target: TargetPolicy, plan: EstimatePlan, table, start: float) -> float:
-    """One batch of the estimation pass; returns the time it ended (the next read starts)."""
-    needs, timings, m = plan.needs, state.timings, plan.slate_size
+    """One batch of the estimation pass; returns the time it ended (the next read starts).
+    A batch mixing slate sizes is estimated one size at a time (each decision its own m)."""
     rows = first_row + np.arange(batch.num_rows, dtype=np.int64)
     if plan.skip_missing:
-        ok = _pscore_ok(batch, needs)
+        ok = _pscore_ok(batch, plan.needs)
         if not ok.all():
             batch, rows = batch.filter(pa.array(ok)), rows[ok]
     if batch.num_rows == 0:
         return start
+    lengths = pc.list_value_length(batch.column("slate_ids")).to_numpy(zero_copy_only=False)
+    for m, index, part in _by_slate_size(batch, lengths):
+        start = _estimate_group(state, rows[index], part, m, target, plan, table, start)
+    return start
+
+
+def _clipped(state: EstimateState, values: np.ndarray, clip: tuple[float, float] | None
+             ) -> np.ndarray:
+    """Predictions clipped to the reward range (counted for the report)."""
+    if clip is None:
+        return values
+    state.predictions += values.size
+    state.clipped += int(np.count_nonzero((values < clip[0]) | (values > clip[1])))
+    return np.clip(values, *clip)
+
+
+def _clip_range(state: EstimateState, plan: EstimatePlan, target: TargetPolicy, cands,
+                m: int, size: int) -> tuple[float, float] | None:
+    """The clip range for these decisions, where the target's expectation of the clipped
+    predictions is exact (DR stays unbiased only then): a deterministic target, or one given
+    by probabilities over single items. Other decisions are counted as left unclipped."""
+    if plan.clip is None:
+        return None
+    exact = (m == 1) if cands.distribution is not None else target.epsilon == 0.0
+    if not exact:
+        state.unclipped += size
+        return None
+    return plan.clip
+
+
+def _target_reward_hat(plan: EstimatePlan, target: TargetPolicy, states: np.ndarray, cands,
+                       slots: np.ndarray, table, clip) -> np.ndarray:
+    """The reward model's expected decision reward under the target. (B,)
+
+    A target given by probabilities averages every item's prediction over its distribution
+    (each clipped first); a deterministic one predicts its slate; an epsilon-mixing one its
+    expected representations (the model is linear in them)."""
+    model, m = plan.model, slots.shape[1]
+    if cands.distribution is not None:
+        total = np.zeros(len(states))
+        for j in range(m):
+            items = model.predict_items(states, table, slots[:, j])  # (B, N)
+            if clip is not None:
+                items = np.clip(items, *clip)
+            total += np.einsum("bn,bn->b", cands.distribution[:, j, :], items)
+        return total
+    if target.epsilon == 0.0:  # the target's slate is catalog items: E[c] = c
+        value = model.predict_positions(states, cands.greedy, table, slots)
+    else:
+        value = model.predict_slate(states, target.expected_representations(cands, m), slots)
+    return value if clip is None else np.clip(value, *clip)
+
+
+def _estimate_group(state: EstimateState, rows: np.ndarray, batch: pa.RecordBatch, m: int,
+                    target: TargetPolicy, plan: EstimatePlan, table, start: float) -> float:
+    """The decisions of one slate size ``m`` of a batch."""
+    needs, timings = plan.needs, state.timings
     states = _list_matrix(batch, "state", np.float32, rows)
     row0 = int(rows[0])
     if target.state_dim and states.shape[1] != target.state_dim:
@@ -641,6 +776,7 @@ def _estimate_batch(state: EstimateState, first_row: int, batch: pa.RecordBatch,
         raise RowProblem(int(rows[np.argmax(bad_state)]),
                          "column 'state' row {row} has NaN or infinite values")
     slate_ids = _list_matrix(batch, "slate_ids", np.int64, rows, m)
+    slots = slot_offsets(batch.column("position"))[:, None] + np.arange(m)  # (B, m)
     reward = _nullable(batch, "reward")
     logging_pscore = _nullable(batch, "slate_pscore")
     clicks = _optional_clicks(batch, m)
@@ -661,10 +797,11 @@ def _estimate_batch(state: EstimateState, first_row: int, batch: pa.RecordBatch,
     timings["read"] += now - start
 
     # each decision against the catalog version it was served with (VersionedBundleTarget)
-    cands = target.candidates_for_log(states, m, batch)
+    cands = target.candidates_for_log(states, m, batch, rows=rows, slots=slots)
     after_inference = time.perf_counter()
     timings["inference"] += after_inference - now
     probabilities = target.probabilities(cands, logged, positions=needs.marginals)
+    _check_known(needs, probabilities, rows, m)
     inputs: dict[str, np.ndarray | None] = {
         "reward": reward,
         "weight": importance_weights(probabilities.slate, logging_pscore),
@@ -680,20 +817,20 @@ def _estimate_batch(state: EstimateState, first_row: int, batch: pa.RecordBatch,
         inputs["position_reward"] = position_rewards(reward, clicks)
     after_probabilities = time.perf_counter()
     timings["probabilities"] += after_probabilities - after_inference
+    clip = _clip_range(state, plan, target, cands, m, len(reward))
     if plan.model is not None:
-        inputs["reward_hat_logged"] = plan.model.predict_positions(states, logged, table)
-        if target.epsilon == 0.0:  # the target's slate is catalog items: E[c] = c
-            inputs["reward_hat_target"] = plan.model.predict_positions(states, cands.greedy,
-                                                                       table)
-        else:
-            inputs["reward_hat_target"] = plan.model.predict_slate(
-                states, target.expected_representations(cands, m))
+        inputs["reward_hat_logged"] = _clipped(
+            state, plan.model.predict_positions(states, logged, table, slots), clip)
+        inputs["reward_hat_target"] = _target_reward_hat(plan, target, states, cands, slots,
+                                                         table, clip)
     if plan.cascade_model is not None:
         logged_items = target.representations[logged]  # (B, m, D)
-        inputs["position_reward_hat_logged"] = plan.cascade_model.predict(
-            states, logged_items, logged_items)
-        inputs["position_reward_hat_target"] = plan.cascade_model.predict(
+        inputs["position_reward_hat_logged"] = _clipped(state, plan.cascade_model.predict(
+            states, logged_items, logged_items), clip)
+        expected = plan.cascade_model.predict(
             states, logged_items, target.conditional_representations(cands, logged))
+        inputs["position_reward_hat_target"] = (expected if clip is None
+                                                else np.clip(expected, *clip))
     after_model = time.perf_counter()
     timings["reward_model"] += after_model - after_probabilities
     state.suite.update(rows=rows, **inputs)
@@ -705,6 +842,20 @@ def _estimate_batch(state: EstimateState, first_row: int, batch: pa.RecordBatch,
     end = time.perf_counter()
     timings["metrics"] += end - after_estimators
     return end
+
+
+def _check_known(needs: Needs, probabilities, rows: np.ndarray, m: int) -> None:
+    """A target given by position marginals alone does not know the probability of a whole
+    slate (m > 1): the estimators that need it refuse, naming the first such decision."""
+    for need, values, what in (("weight", probabilities.slate, "'slate_prob'"),
+                               ("cascade_weight", probabilities.prefix, "'prefix_probs'")):
+        names = needs.using(need)
+        if names and np.isnan(values).any():
+            row = int(rows[np.argmax(np.isnan(values).reshape(len(rows), -1).any(axis=1))])
+            raise RowProblem(row, f"{', '.join(names)} need the target's probability of the "
+                                  f"logged slate{'s prefixes' if need != 'weight' else ''} "
+                                  f"(decision {{row}} has m = {m}): give the target "
+                                  f"probabilities a {what} column, or use iips and dm")
 
 
 def _check_keys(batch: pa.RecordBatch, rows: np.ndarray, logged: np.ndarray,
@@ -788,6 +939,11 @@ def run_evaluation(executor, target: TargetPolicy, config: EvaluationConfig, *,
     if config.bootstrap < 0:
         raise UsageError(f"--bootstrap must be >= 0, got {config.bootstrap}")
     names = tuple(parse_estimators(config.estimators))
+    make_estimators(names, config.estimator_params)  # a bad parameter fails before the scan
+    unused = sorted(set(config.estimator_params) - set(names))
+    if unused:
+        raise UsageError(f"--estimator-param: {unused[0]} is not among the chosen estimators "
+                         f"({', '.join(names)})")
     needs = Needs(names)
     start = time.perf_counter()
 
@@ -811,34 +967,20 @@ def run_evaluation(executor, target: TargetPolicy, config: EvaluationConfig, *,
     if missing == total:
         raise LogError(f"{where}: all {total} decisions lack propensities; nothing to evaluate")
     slate_size = int(scan.slate_size)
+    # DM on rewards in [0, 1]: a prediction outside can only be further from any truth
+    clip = (0.0, 1.0) if 0.0 <= scan.reward_min and scan.reward_max <= 1.0 else None
 
     model = cascade_model = None
     fit_seconds = 0.0
     if scan.reservoir is not None and scan.reservoir.states is not None:
         fit_start = time.perf_counter()
-        states, slate_ids, targets = scan.reservoir.arrays()
-        if target.state_dim and states.shape[1] != target.state_dim:
-            raise LogError(f"{where}: column 'state' has {states.shape[1]} values per decision "
-                           f"but the policy ({target.name}) expects {target.state_dim}")
-        positions, known = target.positions(slate_ids)
-        if not known.all():
-            unknown = slate_ids[~known]
-            raise LogError(f"{where}: {unknown.size} logged slate items are not in the "
-                           f"policy's catalog (first: item id {int(unknown[0])})")
-        items = target.representations[positions]  # (n, m, D)
-        if needs.model:
-            model = RidgeRewardModel(state_dim=states.shape[1], item_dim=items.shape[2],
-                                     slate_size=slate_size, l2=config.ridge_l2, seed=config.seed)
-            model.fit(states, items, targets)
-        if needs.cascade_model:
-            cascade_model = CascadeRewardModel(state_dim=states.shape[1], item_dim=items.shape[2],
-                                               slate_size=slate_size, l2=config.ridge_l2,
-                                               seed=config.seed).fit(states, items, targets)
+        model, cascade_model = _fit_models(scan, target, needs, config, where)
         fit_seconds = time.perf_counter() - fit_start
 
     # ---- pass 2: estimation
     plan = EstimatePlan(needs, config, slate_size, skip_missing=bool(missing), model=model,
-                        cascade_model=cascade_model)
+                        cascade_model=cascade_model,
+                        clip=clip if model is not None or cascade_model is not None else None)
     estimated = executor.estimate(plan, target)
     _raise_problem(estimated.problem, where, locate)
     timings = {"scan": scan.seconds, **estimated.timings}
@@ -846,6 +988,20 @@ def run_evaluation(executor, target: TargetPolicy, config: EvaluationConfig, *,
     timings["total"] = sum(timings.values())
     timings["wall"] = time.perf_counter() - start
     estimates = estimated.suite.results()
+    reward_model = {}
+    if model is not None or cascade_model is not None:
+        share = estimated.clipped / estimated.predictions if estimated.predictions else 0.0
+        clipped_all = clip is not None and estimated.unclipped < estimated.used
+        reward_model = {"clip": list(clip) if clipped_all else None, "clipped_share": share,
+                        "unclipped_decisions": estimated.unclipped if clip else 0}
+        note = "the spread of the model's predictions over the logged states, not its error"
+        if clipped_all:
+            note += f"; predictions clipped to [{clip[0]:g}, {clip[1]:g}]"
+            if estimated.unclipped:
+                note += (f" except for {estimated.unclipped:,} decisions of an epsilon-mixing "
+                         "target")
+        if "dm" in estimates:
+            estimates["dm"] = dataclasses.replace(estimates["dm"], note=note)
     return EvaluationReport(
         estimates=estimates,
         metrics=estimated.metrics.result(),
@@ -859,20 +1015,54 @@ def run_evaluation(executor, target: TargetPolicy, config: EvaluationConfig, *,
         timings=timings,
         warnings=_warnings(estimates, estimated.used),
         executor=executor.describe(),
+        slate_sizes=sorted(scan.slate_sizes),
+        reward_model=reward_model,
     )
 
 
+def _fit_models(scan: ScanState, target: TargetPolicy, needs: Needs, config: EvaluationConfig,
+                where: str) -> tuple[RidgeRewardModel | None, CascadeRewardModel | None]:
+    """The reward models, fitted on the scan's reservoir (one group per slate size)."""
+    states, slate_ids, targets, slots, lengths = scan.reservoir.arrays()
+    if target.state_dim and states.shape[1] != target.state_dim:
+        raise LogError(f"{where}: column 'state' has {states.shape[1]} values per decision "
+                       f"but the policy ({target.name}) expects {target.state_dim}")
+    padded = slate_ids < 0
+    positions, known = target.positions(np.where(padded, target.item_ids[0], slate_ids))
+    if not (known | padded).all():
+        unknown = slate_ids[~(known | padded)]
+        raise LogError(f"{where}: {unknown.size} logged slate items are not in the "
+                       f"policy's catalog (first: item id {int(unknown[0])})")
+    items = target.representations[positions]  # (n, M, D), padding rows unused
+    model = cascade_model = None
+    dims = dict(state_dim=states.shape[1], item_dim=items.shape[2], l2=config.ridge_l2,
+                seed=config.seed)
+    if needs.model:
+        model = RidgeRewardModel(slate_size=max(scan.slots, 1), **dims)
+        for m in np.unique(lengths):
+            rows = np.flatnonzero(lengths == m)
+            model.partial_fit(states[rows], items[rows, :m], targets[rows, :m],
+                              slots[rows, :m])
+        model.solve()
+    if needs.cascade_model:
+        cascade_model = CascadeRewardModel(slate_size=int(lengths.max()), **dims).fit(
+            states, items, targets, lengths if lengths.min() != lengths.max() else None)
+    return model, cascade_model
+
+
 def _warnings(estimates: dict[str, Estimate], used: int) -> list[str]:
-    """One line when weighted estimates rest on few decisions (ESS < 1% of n)."""
+    """One line when estimates are unreliable: ESS below MIN_RELIABLE_ESS or 1% of n."""
     few = [(name, est) for name, est in estimates.items()
-           if name != LOGGED and est.max_weight is not None and used
-           and est.ess < FEW_DECISIONS_SHARE * used]
+           if name != LOGGED and not est.reliable and math.isfinite(est.ess)]
     if not few:
         return []
     worst = min(est.ess for _, est in few)
+    share = max((est.max_weight_share or 0.0) for _, est in few)
+    carried = f"; the largest weight carries {share:.0%} of the total" if share >= 0.1 else ""
     return [f"{', '.join(name for name, _ in few)} rest on few decisions: effective sample "
-            f"size {worst:,.1f} of {used:,} decisions (< {FEW_DECISIONS_SHARE:.0%}); their "
-            "intervals are not to be trusted"]
+            f"size {worst:,.1f} of {used:,} decisions (reliable needs >= "
+            f"{MIN_RELIABLE_ESS:g} and >= {FEW_DECISIONS_SHARE:.0%}){carried}; their "
+            "intervals are unreliable, widened to the reward range's bound"]
 
 
 def _read_ahead(items: Iterator[Any], depth: int) -> Iterator[Any]:

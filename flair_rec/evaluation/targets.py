@@ -42,6 +42,10 @@ class TargetCandidates:
     candidate_pos: np.ndarray  # (B, K) int64 catalog positions, -1 padded
     candidate_scores: np.ndarray  # (B, K) float64 scores, -inf where padded
     greedy: np.ndarray  # (B, m) int64 positions: the epsilon = 0 slate
+    # a target given by probabilities (flair_rec.evaluation.stochastic): its distribution
+    distribution: np.ndarray | None = None  # (B, m, N) P(item at each slate position)
+    slate_probs: np.ndarray | None = None  # (B,) P(the logged slate), when given
+    prefix_probs: np.ndarray | None = None  # (B, m) P(the logged slate[:j+1]), when given
 
 
 @dataclass
@@ -76,9 +80,12 @@ class TargetPolicy:
     def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
         raise NotImplementedError
 
-    def candidates_for_log(self, states: np.ndarray, m: int, batch: Any) -> TargetCandidates:
+    def candidates_for_log(self, states: np.ndarray, m: int, batch: Any, *,
+                           rows: np.ndarray | None = None,
+                           slots: np.ndarray | None = None) -> TargetCandidates:
         """:meth:`candidates` for the logged decisions of ``batch`` (a decision log record
-        batch, one row per state); a target of one catalog version needs only the states."""
+        batch, one row per state; ``rows`` their row numbers in the log, ``slots`` (B, m) the
+        page slot of each position); a target of one catalog version needs only the states."""
         return self.candidates(states, m)
 
     # ------------------------------------------------------------ id mapping
@@ -134,6 +141,35 @@ class TargetPolicy:
     def factory(self) -> Callable[[], TargetPolicy]:
         """A picklable callable that rebuilds this target (in another process)."""
         raise NotImplementedError(f"{type(self).__name__} cannot be rebuilt elsewhere")
+
+    def item_distribution(self, cands: TargetCandidates, m: int) -> np.ndarray:
+        """P(item p at position j) under the target: (B, m, N) float64 (OBP's action_dist,
+        position-major). Deterministic: the greedy slate's indicators; epsilon > 0: every
+        candidate's exact marginal, the rest of the mass spread evenly over the pool."""
+        batch = len(cands.greedy)
+        out = np.zeros((batch, m, self.num_items))
+        if self.epsilon == 0.0:
+            np.put_along_axis(out, cands.greedy[:, :m, None], 1.0, axis=2)
+            return out
+        kwargs = dict(epsilon=self.epsilon, pool=self.pool, num_items=self.num_items)
+        valid = cands.candidate_pos >= 0
+        mass = np.zeros((batch, m))
+        rows = np.arange(batch)
+        for column in range(cands.candidate_pos.shape[1]):
+            slate = np.repeat(cands.candidate_pos[:, column:column + 1], m, axis=1)
+            marginal = position_marginals(slate, cands.candidate_pos, cands.candidate_scores,
+                                          **kwargs) * valid[:, column:column + 1]  # (B, m)
+            item = np.where(valid[:, column], cands.candidate_pos[:, column], 0)
+            first = ~np.any(cands.candidate_pos[:, :column] == item[:, None], axis=1)
+            add = marginal * (valid[:, column] & first)[:, None]  # each item once
+            out[rows, :, item] += add
+            mass += add
+        if self.pool == "catalog":
+            others = np.ones((batch, self.num_items), dtype=bool)
+            others[rows[:, None], np.where(valid, cands.candidate_pos, 0)] &= ~valid
+            share = np.clip(1.0 - mass, 0.0, 1.0) / np.maximum(others.sum(axis=1), 1)[:, None]
+            out += others[:, None, :] * share[:, :, None]
+        return out
 
     def expected_representations(self, cands: TargetCandidates, m: int) -> np.ndarray:
         """E[c_{a_j}] under the target at each position j: (B, m, D) float64.
@@ -384,7 +420,9 @@ class VersionedBundleTarget(TargetPolicy):
         raise UsageError("a target of several catalog versions needs each decision's "
                          "index_version (evaluate a decision log)")
 
-    def candidates_for_log(self, states: np.ndarray, m: int, batch: Any) -> TargetCandidates:
+    def candidates_for_log(self, states: np.ndarray, m: int, batch: Any, *,
+                           rows: np.ndarray | None = None,
+                           slots: np.ndarray | None = None) -> TargetCandidates:
         if batch.schema.get_field_index("index_version") < 0:
             raise UsageError("the decision log has no index_version column")
         versions = np.asarray(["" if v is None else v for v in
