@@ -104,6 +104,10 @@ def train_command(
     logs: Annotated[Path | None, typer.Option(
         "--logs", help="Decision log folder: train from its logged decisions, no simulator "
                        "(needs --catalog; --steps counts gradient updates).")] = None,
+    holdout: Annotated[float, typer.Option(
+        "--holdout", help="With --logs: leave this share of the log's episodes out of "
+                          "training and estimate the learnt policy on them at the end "
+                          "(IPS, SNIPS, DR next to the logging policy's value).")] = 0.0,
 ) -> None:
     """Train an agent: replay, warm-up, evaluation, checkpoints, Parquet logs."""
     from flair_rec.config import resolve_config
@@ -112,7 +116,10 @@ def train_command(
         return _train_from_logs(logs, env=env, agent=agent, catalog=catalog,
                                 embedding_cols=embedding_cols, id_col=id_col, steps=steps,
                                 seed=seed, out=out, config=config, sets=set_ or [],
-                                resume=resume)
+                                resume=resume, holdout=holdout, progress=not no_progress)
+    if holdout:
+        raise UsageError("--holdout goes with --logs (a simulator run is measured by its "
+                         "evaluation episodes)")
     if catalog is not None:
         if env is not None and env not in ("recsim", "recsim-5k"):
             raise UsageError(f"--catalog is a RecSim catalog; it cannot be used with --env {env}")
@@ -171,7 +178,7 @@ OFFLINE_UPDATES = 5_000
 def _train_from_logs(logs: Path, *, env: str | None, agent: str | None, catalog: Path | None,
                      embedding_cols: str | None, id_col: str | None, steps: int | None,
                      seed: int | None, out: Path | None, config: Path | None, sets: list[str],
-                     resume: bool) -> None:
+                     resume: bool, holdout: float = 0.0, progress: bool = True) -> None:
     """``train --logs DIR --catalog items.parquet``: ``flair_rec.offline``."""
     from flair_rec.config import resolve_config
 
@@ -197,34 +204,65 @@ def _train_from_logs(logs: Path, *, env: str | None, agent: str | None, catalog:
         out = Path("runs") / f"offline-{resolved.agent}-seed{resolved.seed}"
     from flair_rec.offline import OfflineTrainer
 
-    trainer = OfflineTrainer(resolved, out, logs)
+    trainer = OfflineTrainer(resolved, out, logs, holdout=holdout)
     stats = trainer.transitions.stats
+    if stats["held_out"]:
+        typer.echo(f"holding out {stats['held_out']} of {stats['decisions']} decisions "
+                   f"({holdout:.0%} of the episodes, seed {resolved.seed}) for the "
+                   "estimate at the end")
     typer.echo(f"training {resolved.agent} from {logs}: {stats['decisions']} decisions -> "
                f"{stats['transitions']} transitions ({stats['sequential']} with a next state, "
                f"{stats['terminal']} terminal, {stats['bandit']} single-decision), "
                f"{stats['dropped']} without a logged next state dropped; "
                f"{resolved.steps} updates, safeguard "
                f"{trainer.agent_config.offline_safeguard}")
-    summary = trainer.run()
+    with _progress_lines(trainer, enabled=progress, label=f"train {resolved.agent} from logs",
+                         unit="updates"):
+        summary = trainer.run()
     losses = summary.get("losses") or {}
     shown = ", ".join(f"{key.split('/')[-1]} {value:.4f}" for key, value in losses.items()
                       if key.startswith("losses/") and not key[-1].isdigit())
     typer.echo(f"run {summary['run_id']}: {summary['updates']} updates in "
                f"{summary['wall_time_s']:.1f} s ({summary['steps_per_second']:.0f} updates/s); "
                f"final {shown}")
-    typer.echo("measure it with flair-rec evaluate --logs HELD_OUT --policy RUN (off-policy) "
-               "or flair-rec collect RUN --epsilon 0 (in the simulator)")
+    report = trainer.evaluate_held_out()
+    if report is None:
+        typer.echo("measure it with flair-rec evaluate --logs HELD_OUT --policy RUN "
+                   "(off-policy; or train with --holdout 0.2) or flair-rec collect RUN "
+                   "--epsilon 0 (in the simulator)")
+    else:
+        typer.echo(_held_out_line(report, out))
+        for line in report.warnings:
+            typer.echo(f"warning: {line}")
     typer.echo(f"run folder: {out}")
+
+
+def _held_out_line(report: Any, out: Path) -> str:
+    """``held-out OPE on N decisions: IPS v [lo, hi] ESS e; ...; logging policy v [lo, hi]``."""
+    from flair_rec.evaluation.estimators import LOGGED
+
+    def show(est: Any) -> str:
+        mark = "" if est.reliable else " unreliable"
+        return f"{est.value:.4f} [{est.ci_low:.4f}, {est.ci_high:.4f}]{mark}"
+
+    parts = [f"{name.upper()} {show(est)} ESS {est.ess:,.0f}"
+             for name, est in report.estimates.items() if name != LOGGED]
+    skipped = f", {report.num_skipped} without propensities skipped" if report.num_skipped \
+        else ""
+    return (f"held-out OPE on {report.num_decisions} decisions ({out}/holdout{skipped}): "
+            f"{'; '.join(parts)}; logging policy {show(report.estimates[LOGGED])}")
 
 
 class _progress_lines:
     """While a run trains: a line on stderr every ``FLAIR_REC_PROGRESS_SECONDS`` (env steps,
     recent return, last evaluation, steps/s, ETA), read from the trainer by a thread."""
 
-    def __init__(self, trainer: Any, *, enabled: bool) -> None:
+    def __init__(self, trainer: Any, *, enabled: bool, label: str | None = None,
+                 unit: str = "env steps") -> None:
         import threading
 
         self.trainer, self.enabled = trainer, enabled
+        self.label, self.unit = label, unit
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="train-progress", daemon=True)
 
@@ -232,9 +270,9 @@ class _progress_lines:
         if self.enabled:
             from flair_rec.progress import ProgressLines
 
-            self.lines = ProgressLines(f"train {self.trainer.config.agent} on "
-                                       f"{self.trainer.config.env}", self.trainer.config.steps,
-                                       "env steps")
+            label = self.label or (f"train {self.trainer.config.agent} on "
+                                   f"{self.trainer.config.env}")
+            self.lines = ProgressLines(label, self.trainer.config.steps, self.unit)
             self.first_step = self.trainer.global_step
             self.thread.start()
         return self
@@ -247,7 +285,13 @@ class _progress_lines:
         except RuntimeError:  # mutated while copied: next time
             recent, history = [], []
         elapsed = max(time.monotonic() - self.lines.start, 1e-9)
-        parts = [f"{(t.global_step - self.first_step) / elapsed:.0f} steps/s"]
+        unit = "steps" if self.unit == "env steps" else self.unit
+        parts = [f"{(t.global_step - self.first_step) / elapsed:.0f} {unit}/s"]
+        if self.unit == "updates":  # offline: no returns, the critics' loss says it learns
+            losses = [v for k, v in dict(getattr(t, "last_metrics", None) or {}).items()
+                      if k.startswith("losses/critic")]
+            if losses:
+                parts.append(f"critic loss {sum(losses) / len(losses):.4f}")
         if recent:
             parts.append(f"return {sum(recent) / len(recent):.2f}")
         if history:

@@ -26,11 +26,12 @@ raised before the run folder is touched.
 
 from __future__ import annotations
 
+import json
 import random
 import time
 import uuid
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +52,8 @@ from flair_rec.training import Trainer, build_agent_config, recorded_catalog_con
 from flair_rec.utils import atomic_write_json
 
 OFFLINE_FILE = "offline.json"
+HOLDOUT_DIR = "holdout"  # the held-out decisions, a decision log inside the run folder
+HOLDOUT_ESTIMATORS = ("ips", "snips", "dr")
 COLUMNS = ("run_id", "episode_id", "step", "timestamp", "state", "slate_ids", "slate_keys",
            "reward", "terminated", "truncated", "session_id")
 
@@ -70,11 +73,16 @@ class LoggedTransitions:
     terminated: np.ndarray
     """``(n,)`` float32, 1.0 where no value follows (episode end, bandit decision)."""
     stats: dict[str, int]
-    """decisions, episodes, transitions, sequential, terminal, bandit, dropped."""
+    """decisions, held_out, episodes, transitions, sequential, terminal, bandit, dropped."""
+    held_out_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """Row numbers (in the log) of the decisions held out of training (``holdout``)."""
 
 
-def read_transitions(log_dir: str | Path, catalog: Any) -> LoggedTransitions:
-    """The decision log in ``log_dir`` as transitions over ``catalog`` (an ``ItemCatalog``)."""
+def read_transitions(log_dir: str | Path, catalog: Any, *,
+                     holdout: float = 0.0, seed: int = 0) -> LoggedTransitions:
+    """The decision log in ``log_dir`` as transitions over ``catalog`` (an ``ItemCatalog``);
+    with ``holdout`` > 0 the decisions of that share of episodes are left out
+    (:func:`holdout_rows`, in ``stats['held_out_rows']``)."""
 
     log_dir = Path(log_dir)
     dataset = open_decisions(log_dir)  # refuses a missing folder, no parts, missing columns
@@ -83,6 +91,52 @@ def read_transitions(log_dir: str | Path, catalog: Any) -> LoggedTransitions:
     if n == 0:
         raise LogError(f"{log_dir}: decision log has no decisions")
     batch = table.to_batches()[0]
+    held = np.zeros(0, dtype=np.int64)
+    if holdout > 0:
+        held = holdout_rows(batch, holdout, seed)
+        if len(held) == 0 or len(held) == n:
+            raise LogError(f"{log_dir}: --holdout {holdout} leaves "
+                           f"{'no' if len(held) == 0 else 'every'} decision out "
+                           f"({len(np.unique(_episode_keys(batch)))} episodes); give a "
+                           f"share that splits them")
+        train = np.ones(n, dtype=bool)
+        train[held] = False
+        batch = batch.filter(pa.array(train))
+    transitions = _transitions(log_dir, catalog, batch)
+    transitions.stats.update(decisions=n, held_out=int(len(held)))
+    transitions.held_out_rows = held
+    return transitions
+
+
+def _episode_keys(batch: pa.RecordBatch) -> np.ndarray:
+    """Each decision's episode as one int64 code: its ``session_id`` where the log has one,
+    else its ``(run_id, episode_id)``. (n,)"""
+    session = _codes(batch.column("session_id"))
+    run = _codes(batch.column("run_id"))
+    episode = pc.fill_null(batch.column("episode_id"), -1).to_numpy(zero_copy_only=False)
+    in_session = session >= 0
+    keys = np.stack([in_session.astype(np.int64), np.where(in_session, session, run),
+                     np.where(in_session, -1, episode)], axis=1)
+    return np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
+
+
+def holdout_rows(batch: pa.RecordBatch, share: float, seed: int) -> np.ndarray:
+    """The rows of ``share`` of the log's episodes, drawn with ``seed`` (whole episodes, so no
+    transition crosses the split): sorted row numbers. Episode ``e`` (in order of its key) is
+    held out when a seeded uniform for it is below ``share``; at least one episode is, when
+    the log has two or more."""
+    codes = _episode_keys(batch)
+    count = int(codes.max()) + 1
+    uniforms = np.random.default_rng([int(seed), 29]).random(count)
+    held = uniforms < share
+    if not held.any() and count > 1:
+        held[np.argmin(uniforms)] = True
+    return np.flatnonzero(held[codes]).astype(np.int64)
+
+
+def _transitions(log_dir: Path, catalog: Any, batch: pa.RecordBatch) -> LoggedTransitions:
+    """Transitions of the decisions of ``batch`` (rows in messages: rows of ``batch``)."""
+    n = batch.num_rows
     rows = np.arange(n)
     try:
         states = _list_matrix(batch, "state", np.float32, rows)
@@ -210,7 +264,8 @@ class OfflineTrainer(Trainer):
     ``checkpoint.pt``, ``summary.json``); there is no env, so no evaluation episodes and
     no reference returns (``flair-rec evaluate`` and ``collect`` measure the result)."""
 
-    def __init__(self, config: TrainConfig, run_dir: str | Path, logs: str | Path) -> None:
+    def __init__(self, config: TrainConfig, run_dir: str | Path, logs: str | Path, *,
+                 holdout: float = 0.0) -> None:
         if config.agent not in OFFLINE_AGENTS:
             raise ConfigError(f"agent {config.agent!r}: training from logs supports "
                               f"{', '.join(OFFLINE_AGENTS)}")
@@ -227,8 +282,13 @@ class OfflineTrainer(Trainer):
             raise ConfigError(f"agent.td3 'twin' with agent.offline_safeguard "
                               f"{self.agent_config.offline_safeguard!r}: the twin has no "
                               f"conservative penalty; use offline_safeguard 'bc' or drop 'twin'")
+        if not 0.0 <= holdout < 1.0:
+            raise ConfigError(f"--holdout {holdout}: the held-out share is in [0, 1)")
+        self.holdout = float(holdout)
         self.catalog = self._read_catalog()
-        self.transitions = read_transitions(self.logs, self.catalog)  # before any file is written
+        # before any file is written
+        self.transitions = read_transitions(self.logs, self.catalog, holdout=self.holdout,
+                                            seed=config.seed)
         obs, actions = self.transitions.obs, self.transitions.actions
         self.spec = EnvSpec(obs_shape=(obs.shape[1],), discrete=True,
                             representations=self.catalog.representations,
@@ -250,7 +310,7 @@ class OfflineTrainer(Trainer):
                         self.transitions.terminated, queries=self._logged_queries(actions))
         self.item_ids, self.index_version = self._write_catalog_files()
         atomic_write_json(self.run_dir / OFFLINE_FILE, {
-            "logs": str(self.logs.resolve()), **self.transitions.stats,
+            "logs": str(self.logs.resolve()), **self.transitions.stats, "holdout": self.holdout,
             "safeguard": self.agent_config.offline_safeguard,
             "cql_alpha": self.agent_config.cql_alpha, "bc_alpha": self.agent_config.bc_alpha})
 
@@ -305,13 +365,45 @@ class OfflineTrainer(Trainer):
         atomic_write_json(self.run_dir / "summary.json", summary)
         return summary
 
+    def evaluate_held_out(self, estimators: tuple[str, ...] = HOLDOUT_ESTIMATORS):
+        """Off-policy estimates of the trained policy on the held-out decisions, which are
+        written to ``RUN/holdout/`` first (so ``flair-rec evaluate --logs RUN/holdout --policy
+        RUN`` gives the same numbers); None without a holdout. Stored in ``summary.json``
+        (``holdout``)."""
+        from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log
+        from flair_rec.evaluation.targets import RunTarget
+        from flair_rec.logs import DecisionLogWriter
+
+        rows = self.transitions.held_out_rows
+        if not len(rows):
+            return None
+        held = open_decisions(self.logs).to_table().take(pa.array(rows))
+        with DecisionLogWriter(self.run_dir / HOLDOUT_DIR, start_part=0) as writer:
+            writer.write(held)
+        config = EvaluationConfig(estimators=estimators, skip_missing_pscore=True,
+                                  seed=self.config.seed)
+        report = evaluate_log(self.run_dir / HOLDOUT_DIR, RunTarget(self.run_dir), config)
+        summary = json.loads((self.run_dir / "summary.json").read_text())
+        summary["holdout"] = {"share": self.holdout, "decisions": report.num_decisions,
+                              "skipped": report.num_skipped, **{
+                                  name: est.to_dict() for name, est in report.estimates.items()}}
+        atomic_write_json(self.run_dir / "summary.json", summary)
+        return report
+
     def close(self) -> None:
         """Nothing to close: no envs, no decision log."""
 
 
-def train_offline(config: TrainConfig, run_dir: str | Path, logs: str | Path) -> dict[str, Any]:
-    """Train ``config``'s agent from the decision log ``logs``; returns the summary."""
-    return OfflineTrainer(config, run_dir, logs).run()
+def train_offline(config: TrainConfig, run_dir: str | Path, logs: str | Path, *,
+                  holdout: float = 0.0) -> dict[str, Any]:
+    """Train ``config``'s agent from the decision log ``logs`` (leaving ``holdout`` of its
+    episodes out, then estimating the policy on them); returns the summary."""
+    trainer = OfflineTrainer(config, run_dir, logs, holdout=holdout)
+    summary = trainer.run()
+    if trainer.evaluate_held_out() is not None:
+        summary = json.loads((trainer.run_dir / "summary.json").read_text())
+    return summary
 
 
-__all__ = ["LoggedTransitions", "OfflineTrainer", "read_transitions", "train_offline"]
+__all__ = ["LoggedTransitions", "OfflineTrainer", "holdout_rows", "read_transitions",
+           "train_offline"]

@@ -8,6 +8,7 @@ from uniformly random RecSim decisions beats the random policy in the simulator.
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -21,7 +22,7 @@ from test_cli import _run_main  # noqa: E402
 from flair_rec.agents import AgentConfig, EnvSpec, make_agent
 from flair_rec.agents.selection import conservative_penalty
 from flair_rec.catalog import ItemCatalog
-from flair_rec.logs import DecisionLogWriter
+from flair_rec.logs import DecisionLogWriter, open_decisions
 from flair_rec.offline import read_transitions
 from flair_rec.replay import Batch
 
@@ -60,8 +61,8 @@ def test_log_to_transitions(tmp_path, catalog):
     _hand_log(tmp_path / "log")
     got = read_transitions(tmp_path / "log", catalog[1])
     # every row but the truncated last step of episode 0 (row 1: no logged next state)
-    assert got.stats == {"decisions": 6, "transitions": 5, "episodes": 3, "sequential": 3,
-                         "terminal": 1, "bandit": 1, "dropped": 1}
+    assert got.stats == {"decisions": 6, "held_out": 0, "transitions": 5, "episodes": 3,
+                         "sequential": 3, "terminal": 1, "bandit": 1, "dropped": 1}
     np.testing.assert_array_equal(got.obs[:, 0], [0, 2, 3, 4, 5])  # log order
     np.testing.assert_array_equal(got.rewards, [1, 3, 4, 5, 6])
     np.testing.assert_array_equal(got.actions[:, 0], [4, 2, 1, 0, 2])  # catalog positions
@@ -189,6 +190,40 @@ def test_train_from_logs_makes_a_run_folder(tmp_path, catalog, capsys):
                                str(tmp_path / "bundle"), "--estimators", "ips,snips")
     assert code == 0, err
     assert "SNIPS" in out
+
+
+def test_holdout_leaves_whole_episodes_out_and_estimates_on_them(tmp_path, catalog, capsys,
+                                                                monkeypatch):
+    path, _ = catalog
+    _random_log(tmp_path / "log", IDS)
+    monkeypatch.setenv("FLAIR_REC_PROGRESS_SECONDS", "0")  # every update prints a line
+    code, out, err = _run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
+                               str(path), "--steps", "20", "--holdout", "0.3", "--seed", "4",
+                               "--out", str(tmp_path / "run"), *TINY)
+    assert code == 0, err
+    assert "train flair from logs: 20/20 updates (100%)" in err and "critic loss" in err
+    held = open_decisions(tmp_path / "run" / "holdout").to_table()
+    episodes = set(held.column("episode_id").to_pylist())
+    assert held.num_rows == 10 * len(episodes) > 0  # whole episodes of 10 decisions
+    assert f"holding out {held.num_rows} of 200 decisions" in out
+    # the transitions were made from the other episodes only
+    offline = json.loads((tmp_path / "run" / "offline.json").read_text())
+    assert offline["held_out"] == held.num_rows
+    assert offline["transitions"] == (200 - held.num_rows) // 10 * 9
+    line = next(x for x in out.splitlines() if x.startswith("held-out OPE"))
+    assert f"held-out OPE on {held.num_rows} decisions" in line
+    assert "IPS " in line and "SNIPS " in line and "DR " in line and "logging policy" in line
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    logged = np.mean(held.column("reward").to_numpy())
+    assert summary["holdout"]["logged"]["value"] == pytest.approx(logged)
+    assert f"logging policy {logged:.4f}" in line
+    # the printed numbers are flair-rec evaluate's on the held-out folder
+    code, out, err = _run_main(capsys, "evaluate", "--logs", str(tmp_path / "run" / "holdout"),
+                               "--policy", str(tmp_path / "run"), "--estimators", "ips",
+                               "--out", str(tmp_path / "report.json"))
+    assert code == 0, err
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["estimates"]["ips"]["value"] == pytest.approx(summary["holdout"]["ips"]["value"])
 
 
 def _one_line_error(capsys, log: Path, catalog: Path, tmp_path: Path) -> str:

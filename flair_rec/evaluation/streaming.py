@@ -117,6 +117,9 @@ class EvaluationReport:
     reward_model: dict[str, Any] = field(default_factory=dict)
     """How DM / DR predictions were made: ``clip`` (the range they were clipped to, or None)
     and ``clipped_share`` (the share of predictions that were outside it)."""
+    models: dict[str, Any] = field(default_factory=dict, repr=False)
+    """The fitted reward models (``reward``: the ridge model of DM / DR, ``cascade``); not in
+    the JSON report."""
 
     @property
     def logged_value(self) -> float:
@@ -1017,6 +1020,7 @@ def run_evaluation(executor, target: TargetPolicy, config: EvaluationConfig, *,
         executor=executor.describe(),
         slate_sizes=sorted(scan.slate_sizes),
         reward_model=reward_model,
+        models={"reward": model, "cascade": cascade_model},
     )
 
 
