@@ -217,3 +217,67 @@ def test_reward_model_catalog_fast_path_equals_features(state_dim, item_dim, m, 
     assert (model.state_proj is not None) == (max_bilinear < state_dim * item_dim)
     fast = model.predict_positions(states, positions, model.item_table(reps))
     np.testing.assert_allclose(fast, model.predict_slate(states, reps[positions]), atol=1e-9)
+
+
+def test_few_effective_rows_never_give_a_zero_width_interval():
+    """The issue's case: five decisions carry all the weight and all were clicked. SNIPS is
+    1.0 and its residuals are all 0, so the delta method and any resampling of those rows
+    say stderr 0; the estimate is marked unreliable and its interval is Agresti-Coull's
+    for 5 observations instead."""
+    n = 500
+    reward = np.zeros(n)
+    weight = np.zeros(n)
+    reward[:5], weight[:5] = 1.0, 100.0  # ESS 5
+    reward[5:60] = 1.0  # clicks elsewhere: the reward range is [0, 1]
+    results = evaluate_arrays(["ips", "snips"], reward=reward, weight=weight)
+    snips = results["snips"]
+    assert snips.value == pytest.approx(1.0) and snips.ess == pytest.approx(5.0)
+    assert not snips.reliable and snips.interval == "range bound"
+    assert snips.stderr > 0.1 and snips.ci_low < 0.75 and snips.ci_high > 1.0
+    assert not results["ips"].reliable and results["ips"].ci_high > results["ips"].ci_low
+    # zero clicks among 62 effective rows: the interval is not [0, 0] either
+    weight = np.zeros(n)
+    weight[100:162] = 80.0  # rows with reward 0
+    ips = evaluate_arrays(["ips"], reward=reward, weight=weight)["ips"]
+    assert ips.value == 0.0 and ips.reliable and ips.interval == "range bound"
+    assert ips.ci_high == pytest.approx(0.0406, abs=1e-3)
+    # many effective rows: the ordinary intervals, SNIPS's from the bootstrap
+    rng = np.random.default_rng(0)
+    big = evaluate_arrays(["ips", "snips"], reward=rng.random(5_000),
+                          weight=rng.exponential(size=5_000))
+    assert big["ips"].reliable and big["ips"].interval == "normal"
+    assert big["snips"].reliable and big["snips"].interval == "bootstrap"
+
+
+def test_sndr_switch_dr_and_dros_against_their_definitions():
+    rng = np.random.default_rng(7)
+    n = 2_000
+    reward = (rng.random(n) < 0.3).astype(float)
+    weight = rng.exponential(size=n) * (rng.random(n) < 0.5)
+    q_logged, q_target = rng.random(n), rng.random(n)
+    inputs = dict(reward=reward, weight=weight, reward_hat_logged=q_logged,
+                  reward_hat_target=q_target)
+    lam = 1.5
+    results = evaluate_arrays(["dr", "sndr", "switch-dr", "dros"], params={
+        "switch-dr": {"lambda": lam}, "dros": {"lambda": lam}}, **inputs)
+    residual = reward - q_logged
+    expected = {
+        "dr": np.mean(q_target + weight * residual),
+        "sndr": np.mean(q_target) + np.mean(weight * residual) / np.mean(weight),
+        "switch-dr": np.mean(q_target + (weight <= lam) * weight * residual),
+        "dros": np.mean(q_target + lam * weight / (weight**2 + lam) * residual)}
+    for name, value in expected.items():
+        assert results[name].value == pytest.approx(value, rel=1e-12), name
+    # lambda = inf is DR for both; Switch-DR's lambda = 0 and DRos's lambda = 0 are DM
+    extremes = evaluate_arrays(["switch-dr", "dros"], **inputs)
+    for name in ("switch-dr", "dros"):
+        assert extremes[name].value == pytest.approx(expected["dr"], rel=1e-12)
+    zero = evaluate_arrays(["dm", "dros"], params={"dros": {"lambda": 0.0}}, **inputs)
+    assert zero["dros"].value == pytest.approx(zero["dm"].value, rel=1e-12)
+    # the tuning parameters as --estimator-param gives them
+    from flair_rec.evaluation.estimators import parse_estimator_params
+
+    assert parse_estimator_params(["switch-dr.lambda=10", "DROS.lambda=inf"]) == {
+        "switch-dr": {"lambda": 10.0}, "dros": {"lambda": float("inf")}}
+    with pytest.raises(UsageError, match="expected NAME.PARAM=VALUE"):
+        parse_estimator_params(["ips.lambda=3"])

@@ -412,6 +412,12 @@ def test_the_report_is_valid_json_and_warns_when_few_decisions_carry_it(tmp_path
         assert est["ess"] == pytest.approx(2.0), name
         assert est["zero_weight_share"] == pytest.approx(298 / 300), name
         assert est["max_weight"] == pytest.approx(2.0), name
+        # marked, and never an interval of zero width from 2 effective rows
+        assert est["reliable"] is False and est["interval"] == "range bound", name
+        assert est["ci_high"] - est["ci_low"] > 0.5, name
+    table_rows = [line for line in printed.splitlines() if "unreliable" in line
+                  and not line.startswith("warning:")]
+    assert len(table_rows) == 6, printed
     # a log the bundle never agrees with: SNIPS is 0 / 0 -> null; the JSON stays valid
     log2 = _write(tmp_path / "log2", {**columns, **probabilities, "slate_ids": other})
     out2 = tmp_path / "report2.json"

@@ -50,12 +50,12 @@ cascade assumption it is unbiased whatever ``qhat`` is. For m = 1 it is DR.
 
 **Honest intervals** (:meth:`EstimatorSuite.results`): every estimate reports its ESS; an
 estimate whose ESS is below :data:`MIN_RELIABLE_ESS` (or below 1% of its decisions) is marked
-``reliable=False`` and its interval is widened to at least ``value +- z (r_max - r_min) /
-(2 sqrt(ESS))`` -- the normal interval of a mean of ESS values in the logged reward range
-with the largest variance that range allows (Popoviciu) -- so few effective rows never give
-a zero-width interval. The self-normalised estimators (SNIPS, SNDR) always take their
-interval from the Poisson bootstrap (:data:`SELF_NORMALISED_REPLICATES` replicates when no
-``--bootstrap`` is asked for), whose spread shows what the delta method hides.
+``reliable=False``, and its interval -- and any interval of zero width -- is widened to at
+least :func:`range_half_width` (Agresti-Coull's interval for a share of the logged reward
+range from ESS observations), so few effective rows never give a zero-width interval. The
+self-normalised estimators (SNIPS, SNDR) always take their interval from the Poisson
+bootstrap (:data:`SELF_NORMALISED_REPLICATES` replicates when no ``--bootstrap`` is asked
+for), whose spread shows what the delta method hides.
 
 These are contextual-bandit estimators: they estimate the target's expected *immediate*
 reward over the logged states (docs/evaluation.md).
@@ -491,6 +491,21 @@ def bootstrap_weights(seed: int, rows: np.ndarray, replicates: int) -> np.ndarra
     return span if span.shape[0] == rows.size else span[rows - first]
 
 
+def range_half_width(value: float, ess: float, reward_range: tuple[float, float]) -> float:
+    """The smallest half-width an interval from ``ess`` effective decisions of rewards in
+    ``reward_range`` may have: Agresti & Coull's (``(n p + z^2/2) / (n + z^2)`` for the share
+    ``p`` of the range, ``n`` = ESS), scaled to the range. Never 0 for a finite ESS: 5 rows of
+    reward 1 give [0.73, 1.27] (value 1), 62 rows of reward 0 give +-0.041."""
+    lo, hi = reward_range
+    span = hi - lo
+    if span <= 0:
+        span = max(abs(hi), 1.0)  # one reward value logged: its scale
+    n = max(float(ess), 0.0)
+    share = min(max((value - lo) / span, 0.0), 1.0) if hi > lo else 0.5
+    adjusted = (n * share + _Z_95**2 / 2) / (n + _Z_95**2)
+    return _Z_95 * span * math.sqrt(adjusted * (1 - adjusted) / (n + _Z_95**2))
+
+
 class MeanAccumulator:
     """Streaming sufficient statistics of one estimator's terms plus bootstrap replicates:
     ``n``, the sums of ``x`` (k,) and ``x x^T`` (k, k), weight diagnostics, and per
@@ -572,13 +587,11 @@ class MeanAccumulator:
         else:
             ess = float(n)
         reliable = ess >= MIN_RELIABLE_ESS and ess >= FEW_DECISIONS_SHARE * n
-        if not reliable and reward_range is not None:
-            # Popoviciu: a mean of ESS values in [lo, hi] has stderr <= (hi - lo) / (2 sqrt ESS)
-            bound = (reward_range[1] - reward_range[0]) / (2.0 * math.sqrt(max(ess, 1.0)))
-            if bound > stderr:
-                stderr = bound
-            ci_low = min(ci_low, value - _Z_95 * bound)
-            ci_high = max(ci_high, value + _Z_95 * bound)
+        flat = ci_high - ci_low <= 1e-12 * max(1.0, abs(value))
+        if (not reliable or flat) and reward_range is not None:
+            half = range_half_width(value, ess, reward_range)
+            stderr = max(stderr, half / _Z_95)
+            ci_low, ci_high = min(ci_low, value - half), max(ci_high, value + half)
             interval = "range bound"
         return Estimate(name, value, stderr, ci_low, ci_high, float(ess), n, zero_share,
                         max_weight, reliable=reliable, interval=interval,

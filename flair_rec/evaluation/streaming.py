@@ -1004,7 +1004,11 @@ def run_evaluation(executor, target: TargetPolicy, config: EvaluationConfig, *,
                 note += (f" except for {estimated.unclipped:,} decisions of an epsilon-mixing "
                          "target")
         if "dm" in estimates:
-            estimates["dm"] = dataclasses.replace(estimates["dm"], note=note)
+            dm = estimates["dm"]
+            if clipped_all:  # a value known to lie in the range: so does its interval
+                dm = dataclasses.replace(dm, ci_low=max(dm.ci_low, clip[0]),
+                                         ci_high=min(dm.ci_high, clip[1]))
+            estimates["dm"] = dataclasses.replace(dm, note=note)
     return EvaluationReport(
         estimates=estimates,
         metrics=estimated.metrics.result(),
