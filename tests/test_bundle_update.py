@@ -290,3 +290,38 @@ def test_ope_evaluates_each_decision_against_its_index_version(tmp_path):
         evaluate_log(tmp_path / "old-log",
                      load_target(tmp_path / "v2", versions=[tmp_path / "v2"]),
                      EvaluationConfig(estimators=("ips",)))
+
+
+def test_ope_across_versions_of_a_string_id_bundle(tmp_path):
+    """--policy-versions with string ids: each row's slate_keys are checked against the union
+    of the versions' keys, and IPS with each row's own version equals the hand computation."""
+    from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log
+    from flair_rec.evaluation.targets import load_target
+    from flair_rec.logs import DecisionLogWriter
+
+    keys = np.asarray([f"sku-{i}" for i in range(NUM_ITEMS)], dtype=object)
+    v1, _, _, _, reps = make_tiny_bundle(tmp_path / "v1", num_items=NUM_ITEMS, item_keys=keys)
+    update_bundle(v1, add=write_items(tmp_path / "n.parquet", [f"new-{i}" for i in range(30)],
+                                      reps[30:60] + np.float32(1e-3)),
+                  retire=write_ids(tmp_path / "r.txt", keys[:30].tolist()), out=tmp_path / "v2")
+    rng = np.random.default_rng(1)
+    expected = []
+    with DecisionLogWriter(tmp_path / "log") as writer:
+        for step, bundle in enumerate((v1, tmp_path / "v2")):
+            rec = Recommender(bundle)
+            states = random_states(200, seed=20 + step)
+            logged = rec.recommend(states, m=1, epsilon=0.5, rng=rng)
+            greedy = rec.recommend(states, m=1)
+            reward = (logged.item_ids[:, 0] % 2 == 0).astype(np.float64)
+            writer.write({"state": states, "slate_ids": logged.item_ids,
+                          "slate_keys": rec.public_ids(logged.item_ids),
+                          "slate_pscore": logged.slate_pscore, "reward": reward,
+                          "index_version": [rec.manifest.index_version] * len(states)})
+            expected.append(reward * (logged.item_ids[:, 0] == greedy.item_ids[:, 0])
+                            / logged.slate_pscore)
+    target = load_target(tmp_path / "v2", versions=[v1])
+    assert target.item_keys is not None and len(target.item_keys) == NUM_ITEMS + 30
+    report = evaluate_log(tmp_path / "log", target, EvaluationConfig(estimators=("ips",)))
+    assert report.num_decisions == 400
+    np.testing.assert_allclose(report.estimates["ips"].value, np.concatenate(expected).mean(),
+                               rtol=1e-9)

@@ -470,3 +470,26 @@ def test_read_ahead_keeps_order_raises_and_stops_early():
     reader.close()  # joins the reader thread
     assert not any(t.name == "decision-log-reader" for t in threading.enumerate())
     assert len(produced) <= 3 + 2 + 1  # consumed + buffered + the one being put
+
+
+def test_a_log_of_mixed_slate_sizes_evaluates_each_decision_with_its_own_m(tmp_path):
+    """A served log holds requests of several m: every estimate over the mixed log is the
+    decision-weighted mean of the estimates over its one-size parts (same rows, same
+    target); the reward model is fitted on all of them."""
+    rng, reps = _world(5)
+    parts = {m: _log_columns(rng, reps, n, m) for m, n in ((1, 600), (3, 400), (2, 500))}
+    with DecisionLogWriter(tmp_path / "mixed", rows_per_part=700, row_group_size=250) as writer:
+        for columns in parts.values():
+            writer.write(columns)
+    target = ScoringTarget(_dot, representations=reps, state_dim=DIM, k=10, epsilon=0.2)
+    names = ("ips", "snips", "iips", "rips")
+    mixed = evaluate_log(tmp_path / "mixed", target, EvaluationConfig(estimators=(*names, "dr"),
+                                                                      batch_size=512))
+    assert mixed.num_decisions == 1500 and mixed.slate_sizes == [1, 2, 3]
+    alone = {m: evaluate_log(_write(tmp_path / f"m{m}", columns), target,
+                             EvaluationConfig(estimators=names)) for m, columns in parts.items()}
+    for name in ("ips", "iips", "rips"):
+        expected = sum(len(parts[m]["reward"]) * alone[m].estimates[name].value
+                       for m in parts) / 1500
+        assert mixed.estimates[name].value == pytest.approx(expected, rel=1e-10), name
+    assert np.isfinite(mixed.estimates["dr"].value)

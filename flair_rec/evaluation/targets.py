@@ -399,10 +399,7 @@ class VersionedBundleTarget(TargetPolicy):
                 raise UsageError(f"--policy-versions: item {int(target.item_ids[changed][0])} "
                                  f"has another representation in {target.name}; evaluate the "
                                  f"versions separately")
-        self.item_keys = first.item_keys if len(self.versions) == 1 else None
-        if first.item_keys is not None and len(self.versions) > 1:
-            raise UsageError("--policy-versions: string-id bundles are evaluated one version "
-                             "at a time")
+        self.item_keys = self._union_keys()
         self.state_dim, self.k = first.state_dim, first.k
         self.epsilon, self.pool = float(epsilon), pool
         self.name = "bundles:" + ",".join(t.name.removeprefix("bundle:") for t in self.versions)
@@ -412,6 +409,28 @@ class VersionedBundleTarget(TargetPolicy):
                                           [str(t.name.removeprefix("bundle:"))
                                            for t in self.versions],
                                           epsilon=float(epsilon), pool=pool)
+
+    def _union_keys(self):
+        """A string-id policy's keys over the union catalog: ``bundle update`` keeps an item's
+        dense id for as long as it is served (new items get new ids), so an id names one key
+        in every version; a pair of versions that disagree is refused."""
+        if self.versions[0].item_keys is None:
+            return None
+        from flair_rec.item_keys import KeyMap
+
+        keys = np.empty(self.num_items, dtype=object)
+        for target in self.versions:
+            positions, _ = self.positions(target.item_ids)
+            own = target.item_keys.keys
+            seen = keys[positions]
+            clash = np.flatnonzero((seen != None) & (seen != own))  # noqa: E711 - object array
+            if clash.size:
+                p = int(clash[0])
+                raise UsageError(f"--policy-versions: item id {int(target.item_ids[p])} is "
+                                 f"{own[p]!r} in {target.name} but {seen[p]!r} in another "
+                                 "version; evaluate the versions separately")
+            keys[positions] = own
+        return KeyMap(keys)
 
     def factory(self) -> Callable[[], TargetPolicy]:
         return self._rebuild
