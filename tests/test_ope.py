@@ -11,7 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from flair_rec.errors import LogError
+from flair_rec.errors import LogError, UsageError
 from flair_rec.evaluation.estimators import estimator_terms, evaluate_arrays
 from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log, evaluate_table
 from flair_rec.evaluation.targets import ScoringTarget
@@ -99,6 +99,62 @@ def test_rips_and_cascade_dr_equal_the_exact_expectation(target_epsilon):
             context * N_SMALL + all_slates[:, j]] for j in range(M_SMALL)], axis=1)
     inputs["position_weight"] = marginal_weights / logging_marginals
     assert abs(expectation("iips") - truth) > 1e-3
+
+
+def test_a_stochastic_target_given_by_probabilities_is_estimated_exactly(tmp_path):
+    """OBP's form: one item per decision at a page slot, a target given as action_dist
+    (per decision, item and slot). Enumerate every (context, slot, item): IPS, DR, Switch-DR
+    and DRos (lambda = inf) with an arbitrary model have the target's value as expectation;
+    SNIPS's weights have mean 1; the Parquet file form reads the same probabilities."""
+    import pyarrow.parquet as pq
+
+    from flair_rec.evaluation.estimators import make_estimators
+    from flair_rec.evaluation.stochastic import ProbabilityTarget
+
+    rng = np.random.default_rng(2)
+    contexts, items, slots = 3, 5, 3
+    reps = rng.normal(size=(items, 2)).astype(np.float32)
+    click = rng.uniform(0.05, 0.9, size=(contexts, items, slots))  # E[r | s, a, slot]
+    logging = rng.dirichlet(np.ones(items), size=(contexts, slots))  # (C, P, N)
+    target = rng.dirichlet(np.ones(items), size=(contexts, slots)).transpose(0, 2, 1)  # (C,N,P)
+    grid = np.array(list(itertools.product(range(contexts), range(slots), range(items))))
+    context, slot, item = grid.T
+    prob_row = logging[context, slot, item] / (contexts * slots)  # P(row) under logging
+    states = np.eye(contexts, dtype=np.float32)[context]
+    dist = target[context]  # (n, N, P): each row's own context's action_dist
+    truth = np.mean([(target[c, :, p] * click[c, :, p]).sum() for c in range(contexts)
+                     for p in range(slots)])
+    batch = decision_batch({"state": states, "slate_ids": item[:, None],
+                            "position": slot.astype(np.int32)})
+    rows = np.arange(len(grid))
+    forms = {"array": ProbabilityTarget(dist, representations=reps),
+             "callable": ProbabilityTarget(lambda r, s: dist[r], representations=reps)}
+    pq.write_table(pa.table({"decision": rows[::-1], "probs": dist[::-1].tolist()}),
+                   tmp_path / "probs.parquet")
+    forms["file"] = ProbabilityTarget(tmp_path / "probs.parquet", representations=reps)
+    model = rng.uniform(0, 1, size=(contexts, items, slots))  # an arbitrary reward model
+    for form, policy in forms.items():
+        cands = policy.candidates_for_log(states, 1, batch, rows=rows, slots=slot[:, None])
+        probabilities = policy.probabilities(cands, item[:, None])
+        np.testing.assert_allclose(probabilities.slate, dist[rows, item, slot], rtol=0,
+                                   atol=1e-15, err_msg=form)
+        weight = probabilities.slate / logging[context, slot, item]
+        expected_model = np.einsum("bn,bn->b", cands.distribution[:, 0, :],
+                                   model[context, :, slot])
+        inputs = {"reward": click[context, item, slot], "weight": weight,
+                  "reward_hat_logged": model[context, item, slot],
+                  "reward_hat_target": expected_model}
+        for estimator in make_estimators(["ips", "dr", "switch-dr", "dros"]):
+            num = estimator.terms(inputs)[0][:, 0]
+            assert (prob_row * num).sum() == pytest.approx(truth, rel=1e-12), (form, estimator)
+        assert (prob_row * weight).sum() == pytest.approx(1.0, rel=1e-12), form
+        assert cands.greedy[:, 0].tolist() == dist[rows, :, slot].argmax(axis=1).tolist()
+    # a distribution that does not sum to 1 is refused, naming the decision and slot
+    bad = dist.copy()
+    bad[4, :, 1] *= 0.9
+    with pytest.raises(UsageError, match=r"decision 4 slot 1 sums to 0\.9, expected 1"):
+        ProbabilityTarget(bad, representations=reps).candidates_for_log(
+            states, 1, batch, rows=rows, slots=np.ones((len(rows), 1), dtype=np.int64))
 
 
 def test_rips_refuses_a_log_without_prefix_propensities(tmp_path):

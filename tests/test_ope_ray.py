@@ -15,6 +15,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 pytest.importorskip("ray")
@@ -30,7 +32,7 @@ from flair_rec.logs import DecisionLogWriter  # noqa: E402
 # starts Ray runs on one of them, so two Ray clusters never share the 2 cores
 pytestmark = pytest.mark.xdist_group("ray")
 
-ESTIMATORS = "ips,snips,dm,dr,iips,rips,cascade-dr"
+ESTIMATORS = "ips,snips,dm,dr,sndr,switch-dr,dros,iips,rips,cascade-dr"
 
 
 def _free_port() -> int:
@@ -111,7 +113,8 @@ def test_ray_executor_gives_the_local_numbers(tmp_path, ray_cluster):
         writer.write(columns)
     common = ["evaluate", "--logs", str(tmp_path / "log"), "--policy", str(bundle),
               "--estimators", ESTIMATORS, "--bootstrap", "40", "--seed", "5",
-              "--batch-size", "500", "--target-epsilon", "0.2", "--reservoir", "800"]
+              "--batch-size", "500", "--target-epsilon", "0.2", "--reservoir", "800",
+              "--estimator-param", "switch-dr.lambda=3", "--estimator-param", "dros.lambda=2"]
     local = _cli(*common, "--out", str(tmp_path / "local.json"))
     assert local.returncode == 0, local.stderr
     remote = _cli(*common, "--executor", "ray", "--ray-address", ray_cluster, "--ray-tasks", "3",
@@ -126,6 +129,25 @@ def test_ray_executor_gives_the_local_numbers(tmp_path, ray_cluster):
     _close(local_report, ray_report)
     boot = ray_report["estimates"]["rips"]
     assert boot["ci_low"] < boot["value"] < boot["ci_high"]
+
+    # a stochastic target given by its probabilities (per item, a Parquet file) too
+    from flair_rec.catalog import ItemCatalog
+
+    ItemCatalog.from_arrays(reps).write(tmp_path / "items.parquet")
+    probs = np.random.default_rng(3).dirichlet(np.ones(len(reps)), size=3_000)
+    pq.write_table(pa.table({"decision": np.arange(3_000), "probs": list(probs)}),
+                   tmp_path / "probs.parquet")
+    common = ["evaluate", "--logs", str(tmp_path / "log"), "--target-probs",
+              str(tmp_path / "probs.parquet"), "--catalog", str(tmp_path / "items.parquet"),
+              "--estimators", "iips,dm", "--batch-size", "500", "--bootstrap", "20"]
+    local = _cli(*common, "--out", str(tmp_path / "local-probs.json"))
+    assert local.returncode == 0, local.stderr
+    remote = _cli(*common, "--executor", "ray", "--ray-address", ray_cluster, "--ray-tasks", "3",
+                  "--out", str(tmp_path / "ray-probs.json"))
+    assert remote.returncode == 0, remote.stderr
+    local_report = json.loads((tmp_path / "local-probs.json").read_text())
+    ray_report = json.loads((tmp_path / "ray-probs.json").read_text())
+    _close(local_report, ray_report)
 
     # the first impossible value of the log is reported, whichever task found it
     pscore = columns["slate_pscore"].copy()

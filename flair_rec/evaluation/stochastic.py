@@ -219,7 +219,7 @@ class ProbabilityTarget(TargetPolicy):
                                  f"{width} slate positions")
         distribution = np.take_along_axis(probs, index[:, None, :], axis=2)  # (B, N, m)
         distribution = np.moveaxis(distribution, 2, 1)  # (B, m, N)
-        _check_distribution(distribution, rows)
+        _check_distribution(distribution, rows, slots)
         k = min(max(METRIC_CANDIDATES, m), self.num_items)
         first = distribution[:, 0, :]
         top = np.argsort(-first, axis=1, kind="stable")[:, :k]
@@ -268,19 +268,22 @@ class ProbabilityTarget(TargetPolicy):
         return cands.distribution
 
 
-def _check_distribution(distribution: np.ndarray, rows: np.ndarray) -> None:
-    """Probabilities in [0, 1] that sum to 1 per decision and slot; UsageError naming one."""
+def _check_distribution(distribution: np.ndarray, rows: np.ndarray, slots: np.ndarray) -> None:
+    """Probabilities in [0, 1] that sum to 1 per decision and slot; UsageError naming one
+    (its page slot). distribution (B, m, N), slots (B, m)."""
     bad = ~np.isfinite(distribution) | (distribution < 0) | (distribution > 1 + 1e-9)
     if bad.any():
         b, j, a = np.argwhere(bad)[0]
-        raise UsageError(f"target probabilities: decision {int(rows[b])} slot {int(j)} item "
+        raise UsageError(f"target probabilities: decision {int(rows[b])} slot "
+                         f"{int(slots[b, j])} item "
                          f"{int(a)} is {float(distribution[b, j, a])!r}; a probability is "
                          "between 0 and 1")
     sums = distribution.sum(axis=2)
     off = np.abs(sums - 1.0) > SUM_TOLERANCE
     if off.any():
         b, j = np.argwhere(off)[0]
-        raise UsageError(f"target probabilities: decision {int(rows[b])} slot {int(j)} sums "
+        raise UsageError(f"target probabilities: decision {int(rows[b])} slot "
+                         f"{int(slots[b, j])} sums "
                          f"to {float(sums[b, j]):.6g}, expected 1")
 
 
