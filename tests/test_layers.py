@@ -17,7 +17,7 @@ LAYERS = {
         "item_keys", "envs", "diagnostics"],
     2: ["agents", "networks", "replay", "checkpoints"],
     3: ["training", "offline", "export", "bundle_update", "evaluation", "serving", "feedback",
-        "obp_export", "picture"],
+        "obp_export", "obp_import", "picture"],
     4: ["cli", "pipelines"],
 }
 LAYER_OF = {name: layer for layer, names in LAYERS.items() for name in names}
