@@ -263,7 +263,8 @@ def _estimators_alone(num_decisions: int, batch_size: int, seed: int = 0) -> dic
     pscore = np.full(size, 1.0 / num_items)
     reward_hat_logged = rng.random(size)
     reward_hat_target = rng.random(size)
-    suite = EstimatorSuite(["ips", "snips", "dr"])
+    suite = EstimatorSuite(["ips", "snips", "dr"], self_normalised_replicates=0)  # as a log
+    # of 10 million decisions is evaluated (no default bootstrap above 200 000 decisions)
     done = 0
     start = time.perf_counter()
     while done < num_decisions:

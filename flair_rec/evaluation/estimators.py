@@ -53,9 +53,10 @@ estimate whose ESS is below :data:`MIN_RELIABLE_ESS` (or below 1% of its decisio
 ``reliable=False``, and its interval -- and any interval of zero width -- is widened to at
 least :func:`range_half_width` (Agresti-Coull's interval for a share of the logged reward
 range from ESS observations), so few effective rows never give a zero-width interval. The
-self-normalised estimators (SNIPS, SNDR) always take their interval from the Poisson
-bootstrap (:data:`SELF_NORMALISED_REPLICATES` replicates when no ``--bootstrap`` is asked
-for), whose spread shows what the delta method hides.
+self-normalised estimators (SNIPS, SNDR) take their interval from the Poisson bootstrap
+(:data:`SELF_NORMALISED_REPLICATES` replicates when no ``--bootstrap`` is asked for, on logs
+of up to :data:`SELF_NORMALISED_MAX_ROWS` decisions; the draws cost ~40x the estimators
+themselves), whose spread shows what the delta method hides.
 
 These are contextual-bandit estimators: they estimate the target's expected *immediate*
 reward over the logged states (docs/evaluation.md).
@@ -77,6 +78,7 @@ LOGGED = "logged"  # the logging policy's own value: the mean logged reward
 MIN_RELIABLE_ESS = 30.0  # below this effective sample size an interval is not trusted
 FEW_DECISIONS_SHARE = 0.01  # ... nor below this share of the decisions
 SELF_NORMALISED_REPLICATES = 200  # bootstrap replicates of SNIPS / SNDR without --bootstrap
+SELF_NORMALISED_MAX_ROWS = 200_000  # ... on logs up to this many decisions (Poisson draws cost)
 
 _Z_95 = 1.959963984540054
 
@@ -605,11 +607,12 @@ class EstimatorSuite:
     same Poisson weights in every estimator and however the log is split -- so estimates do
     not depend on the batch size, and suites of disjoint shards :meth:`merge` into the suite
     of the whole log. With ``num_bootstrap=0`` only the self-normalised estimators are
-    bootstrapped (:data:`SELF_NORMALISED_REPLICATES` replicates).
+    bootstrapped, with ``self_normalised_replicates`` replicates.
     """
 
     def __init__(self, names: Sequence[str], *, num_bootstrap: int = 0, seed: int = 0,
-                 params: Mapping[str, Mapping[str, float]] | None = None):
+                 params: Mapping[str, Mapping[str, float]] | None = None,
+                 self_normalised_replicates: int = SELF_NORMALISED_REPLICATES):
         self.names = list(names)
         self.estimators = make_estimators(self.names, params)
         self.seed = int(seed)
@@ -617,7 +620,7 @@ class EstimatorSuite:
         self.reward_min, self.reward_max = math.inf, -math.inf
         self.num_bootstrap = int(num_bootstrap)
         if self.num_bootstrap == 0 and any(e.self_normalised for e in self.estimators):
-            self.replicates = SELF_NORMALISED_REPLICATES
+            self.replicates = int(self_normalised_replicates)
         else:
             self.replicates = self.num_bootstrap
         self.accumulators = {

@@ -51,6 +51,8 @@ from flair_rec.evaluation.estimators import (
     FEW_DECISIONS_SHARE,
     LOGGED,
     MIN_RELIABLE_ESS,
+    SELF_NORMALISED_MAX_ROWS,
+    SELF_NORMALISED_REPLICATES,
     SLATE_ESTIMATORS,
     Estimate,
     EstimatorSuite,
@@ -670,6 +672,8 @@ class EstimatePlan:
     cascade_model: CascadeRewardModel | None = None
     clip: tuple[float, float] | None = None
     """The range DM / DR predictions are clipped to (rewards in [0, 1]), or None."""
+    self_normalised_replicates: int = SELF_NORMALISED_REPLICATES
+    """Bootstrap replicates of SNIPS / SNDR when ``config.bootstrap`` is 0."""
 
     def columns(self) -> list[str]:
         return ["state", "slate_ids", "slate_keys", "reward", "clicks", "index_version",
@@ -681,7 +685,8 @@ def estimate_shard(stream: Stream, target: TargetPolicy, plan: EstimatePlan) -> 
     config, needs = plan.config, plan.needs
     state = EstimateState(
         suite=EstimatorSuite(needs.names, num_bootstrap=config.bootstrap, seed=config.seed + 1,
-                             params=config.estimator_params),
+                             params=config.estimator_params,
+                             self_normalised_replicates=plan.self_normalised_replicates),
         metrics=RankingMetrics(target.num_items, target.representations),
         timings=dict.fromkeys(("read", "inference", "probabilities", "reward_model",
                                "estimators", "metrics"), 0.0))
@@ -981,8 +986,11 @@ def run_evaluation(executor, target: TargetPolicy, config: EvaluationConfig, *,
         fit_seconds = time.perf_counter() - fit_start
 
     # ---- pass 2: estimation
+    used = total - missing
     plan = EstimatePlan(needs, config, slate_size, skip_missing=bool(missing), model=model,
-                        cascade_model=cascade_model,
+                        cascade_model=cascade_model, self_normalised_replicates=(
+                            SELF_NORMALISED_REPLICATES if used <= SELF_NORMALISED_MAX_ROWS
+                            else 0),
                         clip=clip if model is not None or cascade_model is not None else None)
     estimated = executor.estimate(plan, target)
     _raise_problem(estimated.problem, where, locate)
