@@ -99,6 +99,8 @@ def read_transitions(log_dir: str | Path, catalog: Any, *,
                            f"{'no' if len(held) == 0 else 'every'} decision out "
                            f"({len(np.unique(_episode_keys(batch)))} episodes); give a "
                            f"share that splits them")
+        # the checks first, on the whole log, so that a message names the row of the log
+        _transitions(log_dir, catalog, batch)
         train = np.ones(n, dtype=bool)
         train[held] = False
         batch = batch.filter(pa.array(train))

@@ -93,6 +93,15 @@ def test_obp_bandit_feedback_matches_flair_rec_ips(logged):
                         EvaluationConfig(estimators=(name,))).estimates[name].value
     assert ips == pytest.approx(ours, rel=1e-9)
 
+    # with the bundle as target: its action_dist is 1 on its own item at each round's slot
+    done = cli("logs", "export", "--logs", root / "log", "--format", "obp", "--policy", bundle,
+               "--target", bundle, "--out", root / "bf-target.npz")
+    assert done.returncode == 0, done.stderr
+    dist = np.load(root / "bf-target.npz")["action_dist"]
+    assert dist.shape == (n * m, 150, m)
+    np.testing.assert_array_equal(dist[np.arange(n * m), greedy.reshape(-1), bf["position"]], 1.0)
+    np.testing.assert_allclose(dist.sum(axis=1), 1.0)
+
 
 def test_obp_slate_and_long_formats(logged):
     root, bundle, m = logged["root"], logged["bundle"], logged["m"]
