@@ -22,8 +22,9 @@ evaluation decision can be taken apart:
 ``(B, N)`` value scan of the simulator (and one catalog scoring for the teacher, cheap for
 a two-tower selection Q), paid at evaluation time only. Over large catalogs only the first
 ``max(1, VALUES_PER_CALL // N)`` rows of each call are taken apart (all 16 rows of an
-evaluation step up to 125 000 items, 2 at 1 000 000): a fixed subsample of the evaluation's
-decisions, so the cost per evaluation stays bounded.
+evaluation step up to 25 000 items, 4 at 100 000, 1 at 1 000 000): a fixed subsample of the
+evaluation's decisions (the first sub-envs'), so the cost of an evaluation stays bounded --
+at 100 000 items the whole scan was 9 CPU-s an evaluation, 13% of the training between two.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-VALUES_PER_CALL = 2_000_000
+VALUES_PER_CALL = 400_000
 """Item values one ``observe`` call computes at most (rows x catalog size)."""
 
 DIAGNOSTIC_KEYS = ("best_candidate_ratio", "best_candidate_rank", "top10_share",

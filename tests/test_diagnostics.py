@@ -60,3 +60,24 @@ def test_item_value_function_finds_recsim_values() -> None:
     best = env.best_item(obs)
     np.testing.assert_array_equal(table.argmax(axis=1), best)
     env.close()
+
+
+def test_large_catalogs_take_apart_a_bounded_number_of_rows_per_call():
+    """Over N items one call values at most VALUES_PER_CALL // N rows (the first active
+    ones): the cost of an evaluation's diagnostics stays bounded as the catalog grows."""
+    from flair_rec.diagnostics import VALUES_PER_CALL, RetrievalDiagnostics
+
+    n = VALUES_PER_CALL // 3  # three rows a call
+    seen: list[int] = []
+
+    def values(states: np.ndarray) -> np.ndarray:
+        seen.append(len(states))
+        return np.tile(np.arange(n, dtype=np.float32), (len(states), 1))
+
+    diagnostics = RetrievalDiagnostics(values, num_items=n)
+    ids = np.tile(np.array([[n - 1, 0]]), (8, 1))
+    active = np.array([False, True, True, True, True, True, True, True])
+    diagnostics.observe(np.zeros((8, 2)), ids, np.ones((8, 2)), None, active)
+    assert seen == [3] and len(diagnostics.ratios[0]) == 3
+    RetrievalDiagnostics(values).observe(np.zeros((8, 2)), ids, np.ones((8, 2)), None)
+    assert seen == [3, 8]  # no catalog size given: every row
