@@ -467,23 +467,28 @@ class RecSimModel:
         lengths differ per item, nor proportional, flat at 0 below its normaliser)."""
         return self.config.reward == "click" and self.config.choice_model in ("mnl", "cascade")
 
-    def _best_by_score(self, s: np.ndarray, pool: int = 64) -> np.ndarray:
+    def _best_by_score(self, s: np.ndarray) -> np.ndarray:
         """``item_values(...).argmax(axis=1)`` from the scores ``s (b, N)``, exactly (the
-        first index of the largest float32 value), valuing only each row's ``pool``
-        highest-scored items: the value rises with the score, so an item outside them can
-        tie the best value only if the pool's lowest does too -- then the row is valued
-        whole."""
-        b, n = s.shape
-        if n <= pool:
-            return self._values_of_scores(s).argmax(axis=1)
-        rows = np.arange(b)[:, None]
-        top = np.argpartition(-s, pool - 1, axis=1)[:, :pool]  # (b, pool) highest scores
-        values = self._values_of_scores(s[rows, top], top)  # (b, pool)
-        best = values.max(axis=1)
-        lowest = values[rows[:, 0], s[rows, top].argmin(axis=1)]
-        out = np.where(values == best[:, None], top, n).min(axis=1)  # first index of the best
-        for row in np.flatnonzero(lowest >= best):  # saturated: the pool may not hold them all
-            out[row] = self._values_of_scores(s[row:row + 1]).argmax(axis=1)[0]
+        first index of the largest float32 value), valuing only the items scored near each
+        row's best: the value rises with the score, so no item scored below a score whose
+        value is under the best value can tie it. The margin below the best score starts at
+        a thousandth of it and doubles while its value still ties (a saturated row)."""
+        out = s.argmax(axis=1)  # (b,) the best score's first index
+        rows = np.arange(len(s))
+        top = s[rows, out]  # (b,)
+        best_value = self._values_of_scores(top[:, None], out[:, None])[:, 0]  # (b,)
+        for row in range(len(s)):
+            margin = np.float32(max(1e-3 * abs(float(top[row])), 1e-6))
+            while True:
+                low = np.float32(top[row] - margin)
+                floor = self._values_of_scores(np.array([[low]], dtype=np.float32),
+                                               np.array([[out[row]]]))[0, 0]
+                if floor < best_value[row] or low <= s[row].min():
+                    break
+                margin = np.float32(2 * margin)
+            near = np.flatnonzero(s[row] >= low)  # (n,) ascending: first index first
+            values = self._values_of_scores(s[row, near][None], near[None])[0]
+            out[row] = near[np.flatnonzero(values == best_value[row])[0]]
         return out
 
     def nearest_items(self, states: np.ndarray, m: int = 1) -> np.ndarray:
