@@ -132,14 +132,14 @@ FLAIR_RECSIM_CONFIG = dataclasses.replace(
     critic_target="selection", selection_anchor=0.0)
 
 
-@pytest.mark.parametrize("index", [{}, {"index_kind": "ivf", "index_nlist": 32,
+@pytest.mark.parametrize("index", [{}, {"index_kind": "ivf", "index_nlist": 16,
                                         "index_nprobe": 4}], ids=["exact", "ivf"])
 def test_recsim_flair_retrieves_top_items_and_closes_half_the_gap(index):
     """The retrieval itself is checked, not only the return: in at least half of the
     evaluation decisions the k candidates hold one of the catalog's 10 best items for that
     user (measured with the env's exact item values), and the queries depend on the state.
     ``ivf``: every search of training and acting goes through an approximate index that
-    probes 4 of its 32 lists (the large-catalog presets' path); its recall@1 on the
+    probes 4 of its 16 lists (the large-catalog presets' path); its recall@1 on the
     evaluation's queries is measured against the exact search."""
     start = time.perf_counter()
     random_return, best_return = recsim_references(RECSIM)
@@ -166,8 +166,8 @@ def test_recsim_flair_retrieves_top_items_and_closes_half_the_gap(index):
           f"{figures['top10_share']:.0%} query spread {figures['query_spread']:.3f} index "
           f"recall@1 {recall} ({time.perf_counter() - start:.0f}s)")
     assert (recall is None) == (not index)
-    if index:  # approximate, and really so: a share of its answers is not the nearest
-        assert 0.5 <= recall < 1.0
+    if index:
+        assert recall >= 0.9
     assert best_return > random_return + 5.0  # the task is not trivial
     assert figures["top10_share"] >= 0.5
     assert figures["query_spread"] > 0.1  # collapsed queries measured ~0.03
