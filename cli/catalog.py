@@ -100,10 +100,13 @@ def synth(
     feature_dim: Annotated[
         int | None, typer.Option("--feature-dim", min=1, help="Dimension of 'features' (D).")
     ] = None,
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="Replace an existing Parquet file at --out.")] = False,
 ) -> None:
     """Generate a catalog: a category / sub-category mixture of embeddings plus features."""
-    from flair_rec.catalog import synthesize_catalog, write_table
+    from flair_rec.catalog import check_parquet_target, synthesize_catalog, write_table
 
+    check_parquet_target(out, overwrite=overwrite)
     start = time.perf_counter()
     table = synthesize_catalog(items, dim, seed=seed, num_categories=categories,
                                num_subcategories=subcategories, feature_dim=feature_dim)
@@ -144,18 +147,22 @@ def index(
     recall_queries: Annotated[
         int, typer.Option("--recall-queries", min=1, help="Sample size for the recall check.")
     ] = 1000,
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="Replace an existing index folder at --out (never another folder, "
+                            "such as a model bundle).")] = False,
 ) -> None:
     """Build a faiss index over the catalog's normalised representations."""
-    from flair_rec.catalog import ItemCatalog, recall_at, sample_queries
+    from flair_rec.catalog import ItemCatalog, check_index_target, recall_at, sample_queries
     from flair_rec.progress import ProgressLines
 
+    check_index_target(out, overwrite=overwrite)  # before the build, not after it
     progress = ProgressLines("catalog index")
     catalog = ItemCatalog.read(path, embedding_cols=_split_cols(embedding_cols),
                                normalization=normalization.value, id_col=id_col)
     progress.stage(f"read {catalog.num_items} items; building the {kind.value} index")
     built = catalog.build_index(kind.value, metric=metric.value)
     progress.stage(f"{built.kind} index built in {built.build_seconds:.1f} s")
-    built.save(out)
+    built.save(out, overwrite=overwrite)
     line = (f"indexed {catalog.num_items} items x {catalog.dim} dims: kind={built.kind} "
             f"metric={built.metric} params={json.dumps(built.params)} "
             f"build {built.build_seconds:.2f} s -> {out}")

@@ -18,8 +18,11 @@ How the index changes, per kind (``manifest.index.kind``):
   the lists of the existing coarse centroids (not retrained; ``rebuild=True`` retrains).
 * any other index: rebuilt with :func:`flair_rec.export.build_index` of the manifest's kind.
 
-Everything is written to a temporary folder beside the target and renamed into place
-(the export's helpers), so a failed or killed update leaves the old bundle as it was.
+Everything is written to a temporary folder beside the target and swapped in
+(:mod:`flair_rec.folder_swap`), so a failed or killed update leaves the old bundle as it
+was, and a second update of the same bundle waits for the first (the bundle's writer lock)
+and then reads what the first wrote: concurrent updates all land. Updating through a
+symbolic link updates the folder the link points to.
 numpy, pyarrow and faiss only (no torch).
 """
 
@@ -38,13 +41,12 @@ from flair_rec.catalog import ItemCatalog, Normalizer
 from flair_rec.errors import BundleError, CatalogError
 from flair_rec.export import (
     _check_index,
-    _replace_dir,
     build_index,
-    bundle_temp_dir,
     check_bundle_target,
     part_hashes,
     write_item_parts,
 )
+from flair_rec.folder_swap import publish, recover, temp_folder, writer_lock
 from flair_rec.serving.bundle import (
     ACTOR_FILE,
     MANIFEST_FILE,
@@ -91,9 +93,23 @@ def update_bundle(bundle_dir: str | Path, *, add: str | Path | None = None,
     if add is None and retire is None:
         raise BundleError("nothing to do: give --add items.parquet and/or --retire ids.txt")
     in_place = out is None or Path(out).resolve() == bundle_dir.resolve()
-    target = bundle_dir if in_place else Path(out)
-    if not in_place:
-        check_bundle_target(target, overwrite=overwrite)
+    # in place through a symlink: the folder it points to is replaced, the link stays
+    target = bundle_dir.resolve() if in_place else Path(out)
+    with writer_lock(target, what="bundle"):
+        recover(target)  # a killed update of this bundle: its previous version goes back
+        if not in_place:
+            check_bundle_target(target, overwrite=overwrite)
+        # read under the lock: a concurrent update of the same bundle has finished by now
+        summary = _update_locked(bundle_dir, target, add=add, retire=retire, rebuild=rebuild,
+                                 embedding_cols=embedding_cols, id_col=id_col)
+    return replace(summary, bundle=bundle_dir if in_place else target,
+                   seconds=time.perf_counter() - start)
+
+
+def _update_locked(bundle_dir: Path, target: Path, *, add: str | Path | None,
+                   retire: str | Path | None, rebuild: bool, embedding_cols: list[str] | None,
+                   id_col: str | None) -> UpdateSummary:
+    """:func:`update_bundle`'s work, holding the lock of ``target``."""
     bundle = load_bundle(bundle_dir)
     manifest = bundle.manifest
     string_ids = manifest.id_type == "string"
@@ -131,7 +147,7 @@ def update_bundle(bundle_dir: str | Path, *, add: str | Path | None = None,
     _check_index(index, item_ids, representations)
     item_keys = None if keys is None else np.concatenate([keys[keep], new_keys])
 
-    tmp = bundle_temp_dir(target)
+    tmp = temp_folder(target)
     try:
         for name in (ACTOR_FILE, SELECTION_FILE):  # the policy is unchanged
             shutil.copyfile(bundle_dir / name, tmp / name)
@@ -158,14 +174,14 @@ def update_bundle(bundle_dir: str | Path, *, add: str | Path | None = None,
         )
         atomic_write_json(tmp / MANIFEST_FILE, new_manifest.to_dict())
         load_bundle(tmp)  # what serving will open: refuse to publish anything it would not
-        _replace_dir(tmp, target)
+        publish(tmp, target)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return UpdateSummary(bundle=target, added=int(len(new_ids)), retired=int(len(retired)),
                          num_items=int(len(item_ids)), index_kind=str(info.get("kind")),
                          index_method=method, previous_index_version=manifest.index_version,
-                         index_version=index_version, seconds=time.perf_counter() - start,
+                         index_version=index_version, seconds=0.0,
                          index_seconds=index_seconds)
 
 

@@ -13,9 +13,11 @@ atomically (a temporary directory renamed into place),
 The manifest records the sha256 of every other file of the bundle (``files``);
 serving verifies them at load. ``--overwrite`` replaces only a folder that is a
 bundle (its ``manifest.json`` reads as one), never the run folder or a folder that
-contains it. The temporary folder is named ``.<BUNDLE>.pid<PID>-*.tmp`` beside the
-bundle; one left by a killed export (its process gone) is removed by the next export
-to the same place. The bundle's files and folder get the modes a plain ``open()`` /
+contains it. The bundle is written into a temporary folder beside it and swapped in
+under the bundle's writer lock (:mod:`flair_rec.folder_swap`), so a kill leaves the
+previous bundle or the new one, and what a killed writer left is put back or removed by
+the next export or ``bundle update`` of the same bundle. A policy whose weights hold NaN
+or infinity is refused. The bundle's files and folder get the modes a plain ``open()`` /
 ``mkdir()`` would give them (the umask applies).
 
 Both graphs are checked with ``onnx.checker`` and onnxruntime is compared with
@@ -33,10 +35,7 @@ from __future__ import annotations
 import copy
 import datetime as _dt
 import json
-import os
-import re
 import shutil
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -46,6 +45,7 @@ import numpy as np
 from flair_rec import __version__
 from flair_rec.catalog import ItemCatalog, ItemIndex, Normalizer, resolve_index_kind
 from flair_rec.errors import BundleError, CheckpointError, FlairError, UsageError
+from flair_rec.folder_swap import publish, recover, temp_folder, writer_lock
 from flair_rec.item_keys import ITEM_KEYS_FILE, write_item_keys
 from flair_rec.serving.bundle import (
     ACTOR_FILE,
@@ -62,7 +62,6 @@ from flair_rec.serving.bundle import (
 from flair_rec.threads import onnx_session_options
 from flair_rec.utils import (
     atomic_write_json,
-    current_umask,
     sha256_arrays,
     sha256_file,
     sha256_files,
@@ -288,72 +287,65 @@ def write_bundle(
     if not 1 <= m <= k:
         raise BundleError(f"m={m}: slate size must be in 1..k={k}")
 
-    tmp = bundle_temp_dir(out_dir)
-    try:
-        _export_onnx(retrieval, selection, tmp, state_dim=state_dim, k=k, dim=dim, opset=opset)
-        exported_at = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-        _add_metadata(tmp, {
-            "agent": agent, "run_id": run_id, "run": run, "exported_at": exported_at,
-            "state_dim": state_dim, "dim": dim, "k": k, "num_queries": num_queries,
-            "neighbours_per_query": neighbours_per_query, "m": m, "num_items": num_items,
-            "normalization": normalization or {}, "catalog_sha256": catalog_sha256,
-            "id_type": "int64" if item_keys is None else "string"})
-        stage = progress.stage if progress is not None else (lambda _message: None)
-        stage("ONNX graphs written and checked")
-        parity = _check_parity(retrieval, selection, tmp, state_dim=state_dim, k=k,
-                               representations=representations, seed=parity_seed)
-        stage(f"onnxruntime vs torch parity checked (max |diff| {parity:.2g})")
-        if index is None:
-            index, index_info = build_index(representations, item_ids, kind=index_kind,
-                                            **(index_params or {}))
-        else:
-            index_info = describe_index(index)
-        _check_index(index, item_ids, representations)
-        stage(f"{index_info.get('kind')} index over {num_items} items built")
-        index_version = write_item_parts(tmp, index, item_ids, representations, item_keys)
-        manifest = BundleManifest(
-            format_version=BUNDLE_FORMAT_VERSION,
-            agent=agent,
-            state_dim=int(state_dim),
-            dim=int(dim),
-            k=int(k),
-            num_queries=num_queries,
-            m=int(m),
-            num_items=int(num_items),
-            neighbours_per_query=neighbours_per_query,
-            normalization=dict(normalization or {}),
-            opset=int(opset),
-            catalog_sha256=catalog_sha256,
-            run=run,
-            exported_at=exported_at,
-            policy_version=_files_digest(tmp / ACTOR_FILE, tmp / SELECTION_FILE),
-            index_version=index_version,
-            representations_sha256=sha256_arrays(item_ids, representations),
-            files=part_hashes(tmp),
-            index=index_info,
-            run_id=run_id,
-            parity_max_abs_diff=parity,
-            flair_rec_version=__version__,
-            id_type="int64" if item_keys is None else "string",
-            catalog_options=dict(catalog_options or {}),
-        )
-        atomic_write_json(tmp / MANIFEST_FILE, manifest.to_dict())
-        _replace_dir(tmp, out_dir)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+    _check_finite_weights(run, retrieval=retrieval, selection=selection)
+    with writer_lock(out_dir, what="bundle"):
+        recover(out_dir)
+        check_bundle_target(out_dir, overwrite=overwrite, protected=protected)
+        tmp = temp_folder(out_dir)
+        try:
+            _export_onnx(retrieval, selection, tmp, state_dim=state_dim, k=k, dim=dim, opset=opset)
+            exported_at = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+            _add_metadata(tmp, {
+                "agent": agent, "run_id": run_id, "run": run, "exported_at": exported_at,
+                "state_dim": state_dim, "dim": dim, "k": k, "num_queries": num_queries,
+                "neighbours_per_query": neighbours_per_query, "m": m, "num_items": num_items,
+                "normalization": normalization or {}, "catalog_sha256": catalog_sha256,
+                "id_type": "int64" if item_keys is None else "string"})
+            stage = progress.stage if progress is not None else (lambda _message: None)
+            stage("ONNX graphs written and checked")
+            parity = _check_parity(retrieval, selection, tmp, state_dim=state_dim, k=k,
+                                   representations=representations, seed=parity_seed)
+            stage(f"onnxruntime vs torch parity checked (max |diff| {parity:.2g})")
+            if index is None:
+                index, index_info = build_index(representations, item_ids, kind=index_kind,
+                                                **(index_params or {}))
+            else:
+                index_info = describe_index(index)
+            _check_index(index, item_ids, representations)
+            stage(f"{index_info.get('kind')} index over {num_items} items built")
+            index_version = write_item_parts(tmp, index, item_ids, representations, item_keys)
+            manifest = BundleManifest(
+                format_version=BUNDLE_FORMAT_VERSION,
+                agent=agent,
+                state_dim=int(state_dim),
+                dim=int(dim),
+                k=int(k),
+                num_queries=num_queries,
+                m=int(m),
+                num_items=int(num_items),
+                neighbours_per_query=neighbours_per_query,
+                normalization=dict(normalization or {}),
+                opset=int(opset),
+                catalog_sha256=catalog_sha256,
+                run=run,
+                exported_at=exported_at,
+                policy_version=_files_digest(tmp / ACTOR_FILE, tmp / SELECTION_FILE),
+                index_version=index_version,
+                representations_sha256=sha256_arrays(item_ids, representations),
+                files=part_hashes(tmp),
+                index=index_info,
+                run_id=run_id,
+                parity_max_abs_diff=parity,
+                flair_rec_version=__version__,
+                id_type="int64" if item_keys is None else "string",
+                catalog_options=dict(catalog_options or {}),
+            )
+            atomic_write_json(tmp / MANIFEST_FILE, manifest.to_dict())
+            publish(tmp, out_dir)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
     return out_dir
-
-
-def bundle_temp_dir(out_dir: Path) -> Path:
-    """A new ``.<BUNDLE>.pid<PID>-*.tmp`` folder beside ``out_dir`` (with the mode the umask
-    gives) to write a bundle into before it is renamed; stale ones of killed writers go."""
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_temporaries(out_dir)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.pid{os.getpid()}-", suffix=".tmp",
-                                dir=out_dir.parent))
-    os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes it 0700
-    return tmp
 
 
 def write_item_parts(directory: Path, index: Any, item_ids: np.ndarray,
@@ -573,42 +565,21 @@ def _check_index(index: Any, item_ids: np.ndarray, representations: np.ndarray) 
         raise BundleError(f"index returns id {int(found[~known][0, 0])}, which is not an item id")
 
 
-def _remove_stale_temporaries(out_dir: Path) -> None:
-    """Delete ``.<name>.pid<PID>-*.tmp`` / ``.<name>.old-<PID>`` folders beside ``out_dir``
-    that a killed export left (their process is gone; other live exports are kept)."""
-    pattern = re.compile(rf"^\.{re.escape(out_dir.name)}\.(?:pid(\d+)-.*\.tmp|old-(\d+)|"
-                         rf"[^.]+\.tmp)$")
-    for entry in out_dir.parent.iterdir():
-        found = pattern.match(entry.name)
-        if not found or not entry.is_dir() or entry.is_symlink():
-            continue
-        pid = found.group(1) or found.group(2)
-        if pid is not None and int(pid) != os.getpid() and _alive(int(pid)):
-            continue
-        shutil.rmtree(entry, ignore_errors=True)
+def _check_finite_weights(run: str, **modules: Any) -> None:
+    """Refuse a policy whose weights (parameters or buffers) hold NaN or infinity: its
+    graphs would pass the parity check (NaN everywhere on both sides) and serve null
+    scores."""
+    import torch
 
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+    for what, module in modules.items():
+        for name, tensor in module.state_dict().items():
+            if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+                bad = int((~torch.isfinite(tensor)).sum())
+                raise BundleError(f"{run or 'the policy'}: the {what} network's weight {name!r} "
+                                  f"holds {bad} non-finite value(s) (NaN or infinity: the "
+                                  f"training diverged); refusing to export it")
 
 
 def _files_digest(*paths: Path) -> str:
     """Short content version of a bundle's files: 16 hex digits of their SHA-256."""
     return sha256_files(*paths)[:16]
-
-
-def _replace_dir(tmp: Path, target: Path) -> None:
-    """Rename the finished temporary bundle onto ``target`` (old bundle removed after)."""
-    old = None
-    if target.exists():
-        old = target.with_name(f".{target.name}.old-{os.getpid()}")
-        os.replace(target, old)
-    os.replace(tmp, target)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)

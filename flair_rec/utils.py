@@ -17,6 +17,7 @@ import os
 import random
 import re
 import shutil
+import sys
 import tempfile
 import threading
 from collections.abc import Iterator
@@ -123,6 +124,62 @@ def replace_synced(tmp_path: str | os.PathLike, path: str | os.PathLike) -> None
     with open(tmp_path, "rb+") as handle:
         os.fsync(handle.fileno())
     os.replace(tmp_path, path)
+
+
+def exchange_paths(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Swap the names of ``a`` and ``b`` (both must exist) in one atomic step: Linux's
+    ``renameat2(RENAME_EXCHANGE)``. False, with nothing changed, where the system or the file
+    system cannot (then the caller falls back to two renames)."""
+    rename = _renameat2()
+    if rename is None:
+        return False
+    import ctypes
+
+    if rename(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV):
+        return False
+    raise OSError(code, os.strerror(code), os.fspath(b))
+
+
+_AT_FDCWD = -100
+_RENAME_EXCHANGE = 2
+
+
+def _renameat2():
+    """glibc's ``renameat2`` (None elsewhere)."""
+    global _RENAMEAT2
+    if _RENAMEAT2 is None:
+        _RENAMEAT2 = False
+        if sys.platform.startswith("linux"):
+            import ctypes
+
+            try:
+                libc = ctypes.CDLL(None, use_errno=True)
+                function = libc.renameat2
+            except (OSError, AttributeError):
+                pass
+            else:
+                function.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int,
+                                     ctypes.c_char_p, ctypes.c_uint]
+                function.restype = ctypes.c_int
+                _RENAMEAT2 = function
+    return _RENAMEAT2 or None
+
+
+_RENAMEAT2 = None
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this machine (another user's counts)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # EPERM: it exists, another user's
+        return True
+    return True
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:

@@ -290,3 +290,38 @@ def test_ope_evaluates_each_decision_against_its_index_version(tmp_path):
         evaluate_log(tmp_path / "old-log",
                      load_target(tmp_path / "v2", versions=[tmp_path / "v2"]),
                      EvaluationConfig(estimators=("ips",)))
+
+
+def test_concurrent_in_place_updates_both_land(tmp_path):
+    """Two updates of one bundle at once: the second waits for the first (the bundle's writer
+    lock) and then adds to what the first wrote; before, one of the additions was lost."""
+    from flair_rec.folder_swap import writer_lock
+
+    bundle, *_ = make_tiny_bundle(tmp_path / "b", num_items=NUM_ITEMS)
+    rng = np.random.default_rng(7)
+    adds = [write_items(tmp_path / f"add{i}.parquet", np.arange(1000 * i, 1000 * i + 5),
+                        rng.random((5, DIM), dtype=np.float32)) for i in (1, 2)]
+    with writer_lock(bundle):  # both start while another writer holds the bundle
+        updates = [subprocess.Popen([sys.executable, "-m", "flair_rec.cli.main", "bundle",
+                                     "update", str(bundle), "--add", str(add)],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                   for add in adds]
+        for update in updates:
+            assert "waiting for process" in update.stderr.readline()
+    for update in updates:
+        _, err = update.communicate(timeout=120)
+        assert update.returncode == 0, err
+    updated = load_bundle(bundle)
+    assert updated.manifest.num_items == NUM_ITEMS + 10
+    assert {1004, 2004} <= set(updated.item_ids.tolist())
+    assert len(updated.manifest.updates) == 2
+
+
+def test_update_through_a_symlink_keeps_the_link(tmp_path):
+    bundle, *_ = make_tiny_bundle(tmp_path / "real", num_items=NUM_ITEMS)
+    link = tmp_path / "current"
+    link.symlink_to(bundle, target_is_directory=True)
+    add = write_items(tmp_path / "new.parquet", [5000], np.full((1, DIM), 0.5, np.float32))
+    summary = update_bundle(link, add=add)
+    assert summary.bundle == link and link.is_symlink()
+    assert 5000 in load_bundle(bundle).item_ids  # the folder the link points to is updated

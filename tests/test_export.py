@@ -126,7 +126,8 @@ def test_export_cli_and_errors(runs, tmp_path):
     with pytest.raises(BundleError, match="already exists"):
         export_bundle(runs["flair"], tmp_path / "b")
     export_bundle(runs["flair"], tmp_path / "b", overwrite=True)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["b"]  # no temp dirs left
+    # no temp dirs left; the writer lock file of the bundle stays beside it
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".b.lock", "b"]
 
     done = _cli("export", str(runs["dqn-oracle"]), "--out", str(tmp_path / "oracle"))
     assert done.returncode == 1

@@ -30,6 +30,7 @@ from flair_rec.catalog.constants import (
 )
 from flair_rec.catalog.index import (
     ItemIndex,
+    check_index_target,
     default_ivf_nlist,
     default_ivf_nprobe,
     recall_at,
@@ -39,6 +40,7 @@ from flair_rec.catalog.index import (
 )
 from flair_rec.catalog.items import (
     ItemCatalog,
+    check_parquet_target,
     expand_embedding_cols,
     parse_embedding_cols,
     write_table,
@@ -50,7 +52,8 @@ from flair_rec.threads import faiss_threads
 __all__ = [
     "AUTO_FLAT_MAX_ITEMS", "HNSW_DEFAULTS", "INDEX_FORMAT_VERSION", "INDEX_KINDS",
     "IVF_TRAIN_POINTS_PER_LIST", "METRICS", "NORMALIZATIONS", "ItemCatalog", "ItemIndex",
-    "Normalizer", "default_ivf_nlist", "default_ivf_nprobe", "expand_embedding_cols",
+    "Normalizer", "check_index_target", "check_parquet_target", "default_ivf_nlist",
+    "default_ivf_nprobe", "expand_embedding_cols",
     "faiss_threads", "nonlinear_item_features", "parse_embedding_cols", "recall_at",
     "recall_of_results", "resolve_index_kind", "sample_queries", "synthesize_catalog",
     "trained_ivf_flat", "write_table",

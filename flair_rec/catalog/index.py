@@ -24,7 +24,7 @@ from flair_rec.catalog.constants import (
 from flair_rec.catalog.normalize import Normalizer
 from flair_rec.errors import CatalogError, UsageError
 from flair_rec.threads import faiss_threads
-from flair_rec.utils import atomic_path, atomic_write_json
+from flair_rec.utils import atomic_write_json, write_error
 
 if TYPE_CHECKING:  # annotations only: items imports this module
     from flair_rec.catalog.items import ItemCatalog
@@ -245,15 +245,36 @@ class ItemIndex:
             "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
 
-    def save(self, directory: str | os.PathLike) -> None:
-        """Write ``index.faiss`` and ``manifest.json`` (each atomically) into ``directory``."""
+    def save(self, directory: str | os.PathLike, *, overwrite: bool = False) -> None:
+        """Write the index folder ``directory`` (``index.faiss`` and ``manifest.json``): a
+        new or empty folder, or with ``overwrite`` an index folder (:func:`check_index_target`).
+        Both files are written into a temporary folder that is swapped in whole
+        (:mod:`flair_rec.folder_swap`), so a kill leaves the old index or the new one."""
+        import shutil
+
         import faiss
 
+        from flair_rec.folder_swap import publish, recover, temp_folder, writer_lock
+
         directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        with atomic_path(directory / "index.faiss") as tmp:
-            faiss.write_index(self.index, str(tmp))
-        atomic_write_json(directory / "manifest.json", self.manifest())
+        check_index_target(directory, overwrite=overwrite)
+        with writer_lock(directory, what="index folder"):
+            recover(directory)
+            check_index_target(directory, overwrite=overwrite)
+            tmp = temp_folder(directory)
+            try:
+                try:
+                    faiss.write_index(self.index, str(tmp / INDEX_FILE))
+                except RuntimeError as exc:
+                    raise (write_error(exc, directory / INDEX_FILE, tmp / INDEX_FILE)
+                           or exc) from None
+                atomic_write_json(tmp / MANIFEST_FILE, self.manifest())
+                if directory.is_dir() and not any(directory.iterdir()):
+                    directory.rmdir()  # an empty folder: the new one takes its place
+                publish(tmp, directory)
+            finally:
+                if tmp.exists():
+                    shutil.rmtree(tmp, ignore_errors=True)
 
     @classmethod
     def load(cls, directory: str | os.PathLike, catalog: ItemCatalog | None = None) -> ItemIndex:
@@ -311,6 +332,52 @@ class ItemIndex:
                 f"{where}: index was built with normalization {built_with!r}, "
                 f"catalog read with {catalog.normalizer.kind!r}"
             )
+
+
+INDEX_FILE = "index.faiss"
+MANIFEST_FILE = "manifest.json"
+_INDEX_FIELDS = ("dimension", "count", "metric", "kind", "catalog_sha256")
+
+
+def check_index_target(out: str | os.PathLike, *, overwrite: bool) -> None:
+    """Refuse an index ``--out`` that must not be written (as ``export --out`` is checked):
+    an existing folder that is not empty, without ``overwrite``; with it, anything but an
+    index folder ``catalog index`` wrote (``manifest.json`` an index manifest, nothing but
+    ``index.faiss`` and ``manifest.json`` in it): a model bundle, ``/``, a file."""
+    out = Path(out)
+    if not out.exists() and not out.is_symlink():
+        return
+    if not out.is_dir() or out.is_symlink():
+        raise CatalogError(f"--out {out}: is not a folder; an index is written as a folder "
+                           f"(index.faiss, manifest.json)")
+    try:
+        names = sorted(entry.name for entry in out.iterdir())
+    except OSError as exc:
+        raise CatalogError(f"--out {out}: cannot be listed ({exc.strerror})") from None
+    if not names:
+        return
+    if not overwrite:
+        raise CatalogError(f"--out {out}: already exists and is not empty (pass --overwrite "
+                           f"to replace an index folder written by flair-rec catalog index)")
+    why = _not_an_index_folder(out, names)
+    if why:
+        raise CatalogError(f"--out {out}: {why}; --overwrite replaces only an index folder "
+                           f"written by flair-rec catalog index")
+
+
+def _not_an_index_folder(out: Path, names: list[str]) -> str:
+    """Why ``out`` (holding ``names``) is not an index folder ("" when it is one)."""
+    other = [name for name in names if name not in (INDEX_FILE, MANIFEST_FILE)]
+    if other:
+        return f"holds {other[0]!r}, which an index folder does not"
+    try:
+        manifest = json.loads((out / MANIFEST_FILE).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return f"its {MANIFEST_FILE} is not an index manifest"
+    if not isinstance(manifest, dict) or any(name not in manifest for name in _INDEX_FIELDS) \
+            or "policy_version" in manifest:
+        return f"its {MANIFEST_FILE} is not an index manifest (a model bundle's?)"
+    return ""
 
 
 def recall_at(index: ItemIndex, exact: ItemIndex, queries: np.ndarray, n: int = 1) -> float:

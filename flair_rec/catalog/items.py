@@ -315,6 +315,26 @@ def write_table(table: pa.Table, path: str | os.PathLike) -> None:
         pq.write_table(table, tmp)
 
 
+def check_parquet_target(out: str | os.PathLike, *, overwrite: bool) -> None:
+    """Refuse a Parquet ``--out`` that must not be written (as ``export --out`` is checked):
+    an existing file without ``overwrite``; with it, anything but a Parquet file (a
+    manifest, a bundle part). A folder is left to the writer (``is a directory``)."""
+    out = Path(out)
+    if not out.exists() or out.is_dir():
+        return
+    if not overwrite:
+        raise CatalogError(f"--out {out}: already exists (pass --overwrite to replace a "
+                           f"Parquet file)")
+    try:
+        with open(out, "rb") as handle:
+            magic = handle.read(4)
+    except OSError as exc:
+        raise CatalogError(f"--out {out}: cannot be read ({exc.strerror})") from None
+    if magic != b"PAR1" or not out.is_file():
+        raise CatalogError(f"--out {out}: is not a Parquet file; --overwrite replaces only a "
+                           f"Parquet file")
+
+
 def fixed_size_list(x: np.ndarray) -> pa.FixedSizeListArray:
     # From one flat float32 buffer: no per-row Python objects.
     x = np.ascontiguousarray(x, dtype=np.float32)

@@ -1,0 +1,134 @@
+"""Replacing a folder (a model bundle, a faiss index folder) so that a kill at any instant
+leaves the old version or the new one whole at its path, and two writers never interleave.
+
+A writer of ``TARGET``
+
+1. takes the lock of ``TARGET`` (:func:`writer_lock`: ``flock`` on ``.TARGET.lock`` beside
+   it), so a second writer waits for the first to finish and then reads what it wrote;
+2. puts back what a killed writer left (:func:`recover`);
+3. writes the new version into a temporary folder beside it (:func:`temp_folder`,
+   ``.TARGET.pid<PID>-*.tmp``);
+4. publishes it (:func:`publish`): with ``renameat2(RENAME_EXCHANGE)`` (Linux: ext4, xfs,
+   btrfs, tmpfs) the two folders trade names in one atomic step, so ``TARGET`` is always a
+   whole version; the previous one, now at the temporary name, is deleted after. Where the
+   file system cannot exchange, ``TARGET`` is renamed to ``.TARGET.old-<PID>`` and the new
+   folder onto ``TARGET``: a kill between the two renames leaves no ``TARGET`` but the
+   previous version whole at ``.TARGET.old-<PID>``, which the next writer's
+   :func:`recover` renames back.
+
+:func:`recover` never deletes the only copy of a version: a ``.TARGET.old-<PID>`` of a
+process that is gone is renamed back onto a missing ``TARGET``, and deleted only when
+``TARGET`` is there (the swap it belonged to finished). Temporary folders of gone
+processes hold either an unpublished new version or an already replaced old one; they
+are deleted. Folders of live processes are left alone.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import re
+import shutil
+import sys
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+from flair_rec.utils import current_umask, exchange_paths, process_alive
+
+
+def lock_path(target: Path) -> Path:
+    """``.TARGET.lock`` beside ``target``: the file :func:`writer_lock` locks."""
+    return target.parent / f".{target.name}.lock"
+
+
+@contextlib.contextmanager
+def writer_lock(target: str | os.PathLike, *, what: str = "folder") -> Iterator[None]:
+    """Hold the exclusive lock of ``target`` (waiting for another writer, with one line on
+    stderr naming its process id) until the block ends; the lock goes with the process, so a
+    killed writer never leaves it held."""
+    target = Path(target)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(lock_path(target), os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as exc:
+        raise OSError(exc.errno, f"cannot create the lock of {what} {target} "
+                                 f"({exc.strerror})", str(lock_path(target))) from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "?"
+            print(f"{target}: waiting for process {holder}, another writer of this {what}, "
+                  f"to finish", file=sys.stderr, flush=True)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def temp_folder(target: Path) -> Path:
+    """A new ``.TARGET.pid<PID>-*.tmp`` folder beside ``target`` (with the mode the umask
+    gives) to write the new version into."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.pid{os.getpid()}-", suffix=".tmp",
+                                dir=target.parent))
+    os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp makes it 0700
+    return tmp
+
+
+def publish(tmp: Path, target: Path) -> None:
+    """Put the finished folder ``tmp`` at ``target`` (module docstring: how); the previous
+    version is deleted once ``target`` holds the new one."""
+    if not target.exists():
+        os.replace(tmp, target)
+        return
+    if exchange_paths(tmp, target):
+        shutil.rmtree(tmp, ignore_errors=True)  # now the previous version
+        return
+    old = target.with_name(f".{target.name}.old-{os.getpid()}")
+    os.replace(target, old)
+    os.replace(tmp, target)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def recover(target: Path) -> list[str]:
+    """Clean up after writers of ``target`` that were killed (module docstring: the rules);
+    returns one line per folder put back (also printed on stderr) or deleted. Call it
+    holding :func:`writer_lock`."""
+    pattern = re.compile(rf"^\.{re.escape(target.name)}\.(?:pid(\d+)-.*\.tmp|old-(\d+)|"
+                         rf"[^.]+\.tmp)$")
+    if not target.parent.is_dir():
+        return []
+    done: list[str] = []
+    leftovers = []
+    for entry in target.parent.iterdir():
+        found = pattern.match(entry.name)
+        if not found or not entry.is_dir() or entry.is_symlink():
+            continue
+        pid = found.group(1) or found.group(2)
+        if pid is not None and int(pid) != os.getpid() and process_alive(int(pid)):
+            continue
+        leftovers.append((found.group(2) is not None, entry))
+    # a previous version first, the newest if several writers were killed in a row
+    olds = sorted((entry for is_old, entry in leftovers if is_old),
+                  key=lambda entry: entry.stat().st_mtime, reverse=True)
+    for entry in olds:
+        if not target.exists() and not target.is_symlink():
+            os.replace(entry, target)
+            line = (f"{target}: put back the previous version that a killed writer left at "
+                    f"{entry.name}")
+            print(line, file=sys.stderr, flush=True)
+            done.append(line)
+        else:
+            shutil.rmtree(entry, ignore_errors=True)
+            done.append(f"{target}: deleted {entry.name}, replaced by the version at {target}")
+    for is_old, entry in leftovers:
+        if not is_old:
+            shutil.rmtree(entry, ignore_errors=True)
+            done.append(f"{target}: deleted {entry.name}, a killed writer's temporary folder")
+    return done
+
