@@ -104,6 +104,50 @@ def test_index_ip_metric_and_normalization(items, tmp_path):
     assert index.metric == "ip" and index.normalizer.kind == "l2"
 
 
+def test_index_and_synth_outputs_are_checked_like_export_out(capsys, items, tmp_path):
+    """No overwriting a bundle's files, no ``--out /``: an existing --out needs --overwrite,
+    and --overwrite replaces only what the command itself writes."""
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    parts = {"manifest.json": b'{"format_version": 1, "policy_version": "abc"}',
+             "index.faiss": b"the bundle's index", "actor.onnx": b"graph"}
+    for name, data in parts.items():
+        (bundle / name).write_bytes(data)
+    for out, overwrite, fragment in [
+            (bundle, False, "already exists and is not empty (pass --overwrite"),
+            (bundle, True, "holds 'actor.onnx', which an index folder does not"),
+            (Path("/"), False, "already exists and is not empty"),
+            (Path("/"), True, "--overwrite replaces only an index folder"),
+            (items, True, "is not a folder")]:
+        code, _, err = _run_main(capsys, "catalog", "index", str(items), "--out", str(out),
+                                 *(["--overwrite"] if overwrite else []))
+        assert code == 1 and fragment in err and len(err.strip().splitlines()) == 1, err
+    (bundle / "actor.onnx").unlink()  # a manifest of a bundle is no index manifest either
+    code, _, err = _run_main(capsys, "catalog", "index", str(items), "--out", str(bundle),
+                             "--overwrite")
+    assert code == 1 and "not an index manifest (a model bundle's?)" in err
+    for out, overwrite, fragment in [
+            (bundle / "manifest.json", False, "already exists (pass --overwrite"),
+            (bundle / "manifest.json", True, "is not a Parquet file")]:
+        code, _, err = _run_main(capsys, "catalog", "synth", "--items", "5", "--dim", "2",
+                                 "--out", str(out), *(["--overwrite"] if overwrite else []))
+        assert code == 1 and fragment in err, err
+    assert {p.name: p.read_bytes() for p in bundle.iterdir()} == {
+        name: data for name, data in parts.items() if name != "actor.onnx"}
+    # what the commands wrote themselves they replace with --overwrite
+    index = tmp_path / "index"
+    for overwrite in (False, True):
+        result = runner.invoke(app, ["catalog", "index", str(items), "--out", str(index),
+                                     *(["--overwrite"] if overwrite else [])])
+        assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in index.iterdir()) == ["index.faiss", "manifest.json"]
+    again = tmp_path / "again.parquet"
+    for overwrite in (False, True):
+        result = runner.invoke(app, ["catalog", "synth", "--items", "5", "--dim", "2",
+                                     "--out", str(again), *(["--overwrite"] if overwrite else [])])
+        assert result.exit_code == 0, result.output
+
+
 def test_version(capsys):
     code, out, _ = _run_main(capsys, "--version")
     assert code == 0 and out.strip() == f"flair-rec {__version__}"

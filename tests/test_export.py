@@ -160,3 +160,30 @@ def test_export_refuses_mismatched_representations(runs, tmp_path):
     with pytest.raises(BundleError, match="sha256"):
         export_bundle(run, tmp_path / "b")
     assert not (tmp_path / "b").exists()
+
+
+def test_export_refuses_a_checkpoint_with_non_finite_weights(runs, tmp_path):
+    """A diverged run (all-NaN weights) passed the parity check (NaN on both sides) and
+    served null scores; now export refuses it in one line."""
+    import shutil
+
+    from flair_rec.checkpoints import save_checkpoint
+    from flair_rec.training.run_folder import read_run_checkpoint
+
+    run = tmp_path / "run"
+    shutil.copytree(runs["flair"], run)
+    state = read_run_checkpoint(run / "checkpoint.pt")
+
+    def poison(value):
+        if isinstance(value, torch.Tensor) and value.is_floating_point():
+            return torch.full_like(value, float("nan"))
+        if isinstance(value, dict):
+            return {key: poison(item) for key, item in value.items()}
+        return value
+
+    state["agent"] = poison(state["agent"])
+    save_checkpoint(run / "checkpoint.pt", state)
+    done = _cli("export", str(run), "--out", str(tmp_path / "b"))
+    assert done.returncode == 1 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert "non-finite value(s)" in done.stderr and "refusing to export it" in done.stderr
+    assert not (tmp_path / "b").exists()
