@@ -19,7 +19,13 @@ The rules, in order:
   feedback means no click -- reward 0 and clicks all 0) or ``"drop"`` (left out);
 * feedback whose request id is in no decision (*orphans*) is counted and ignored.
 
-The feedback log is read into memory (one row per event); the decision log streams.
+Refused before anything is written: a decision without a request id, a request id logged
+twice (a copied part: the join would double those decisions) and decisions of different
+slate sizes (one size per log for now; ``_check_slate_size``).
+
+The feedback log is read into memory (one row per event); the decision log streams, after
+one pass over its ``request_id``, ``slate_ids`` and ``timestamp`` columns for the checks
+(the request ids are held in memory for it).
 """
 
 from __future__ import annotations
@@ -136,27 +142,24 @@ def join_feedback(decisions: str | Path, feedback: str | Path, out: str | Path, 
         raise UsageError(f"--out {out}: already holds a log; choose a new folder")
     start = time.perf_counter()
     dataset = open_decisions(decisions)
+    newest = _check_decisions(dataset, decisions)  # before anything is written
     fb = _read_feedback(feedback)
-    newest = None
-    if wait_seconds > 0:
-        stamps = dataset.to_table(columns=["timestamp"]).column("timestamp").cast(pa.int64())
-        newest = pc.max(stamps).as_py()
-    pending_after = None if newest is None else newest - int(round(wait_seconds * 1e6))
+    pending_after = None
+    if wait_seconds > 0 and newest is not None:
+        pending_after = newest - int(round(wait_seconds * 1e6))
 
     used = np.zeros(len(fb.ids), dtype=bool)
     counts = dict(decisions=0, written=0, with_feedback=0, without_feedback=0, pending=0,
                   invalid=0)
-    row = 0
     with DecisionLogWriter(out, rows_per_part=rows_per_part) as writer:
         for batch in dataset.to_batches(batch_size=batch_size):
             if batch.num_rows == 0:
                 continue
             table = pa.Table.from_batches([batch])
-            joined, stats = _join_batch(table, fb, used, row, decisions, missing, pending_after)
+            joined, stats = _join_batch(table, fb, used, missing, pending_after)
             for key, value in stats.items():
                 counts[key] += value
             counts["decisions"] += table.num_rows
-            row += table.num_rows
             if joined.num_rows:
                 writer.write(joined)
                 counts["written"] += joined.num_rows
@@ -178,16 +181,70 @@ def join_feedback(decisions: str | Path, feedback: str | Path, out: str | Path, 
     return summary
 
 
-def _join_batch(table: pa.Table, fb: _Feedback, used: np.ndarray, first_row: int,
-                where: Path, missing: str, pending_after: int | None
+def _check_decisions(dataset, where: Path, batch_size: int = 262_144) -> int | None:
+    """One pass over the served log's ``request_id``, ``slate_ids`` and ``timestamp``: refuse
+    a row without a request id, a request id logged twice (a part copied, two logs merged:
+    joining would double those decisions) and :func:`_check_slate_size`. Returns the newest
+    timestamp (microseconds; None if none)."""
+    from flair_rec.logs import list_parts
+
+    ids: list[pa.Array] = []
+    newest = None
+    first_size: tuple[int, int] | None = None  # (row, slate size) of the first decision
+    row = 0
+    for batch in dataset.to_batches(columns=["request_id", "slate_ids", "timestamp"],
+                                    batch_size=batch_size):
+        request = batch.column("request_id")
+        if request.null_count:
+            bad = row + int(np.flatnonzero(request.is_null().to_numpy(zero_copy_only=False))[0])
+            raise LogError(f"{where}: decision row {bad} has no request_id; logs join joins "
+                           f"served decisions (flair-rec serve --log-dir)")
+        ids.append(request)
+        sizes = pc.fill_null(pc.list_value_length(batch.column("slate_ids")), 0)
+        sizes = np.asarray(sizes.to_numpy(zero_copy_only=False), dtype=np.int64)
+        if len(sizes):
+            first_size = first_size or (row, int(sizes[0]))
+            _check_slate_size(where, sizes, row, first_size)
+        stamp = pc.max(batch.column("timestamp").cast(pa.int64())).as_py()
+        if stamp is not None:
+            newest = stamp if newest is None else max(newest, stamp)
+        row += batch.num_rows
+    if not ids:
+        return newest
+    codes = pa.chunked_array(ids, type=pa.string()).combine_chunks().dictionary_encode()
+    indices = codes.indices.to_numpy(zero_copy_only=False)
+    counts = np.bincount(indices, minlength=len(codes.dictionary))
+    if counts.max(initial=0) > 1:
+        again = np.flatnonzero(counts[indices] > 1)
+        first, second = int(again[0]), int(again[indices[again] == indices[again[0]]][1])
+        parts = list_parts(where)
+        raise LogError(f"{where}: request_id {codes.dictionary[indices[first]].as_py()!r} is "
+                       f"logged at decision rows {first} and {second} ({int(counts.max())} "
+                       f"times at most; {int((counts > 1).sum())} request ids repeat): a served "
+                       f"slate is logged once, so the log holds a copy (parts: "
+                       f"{', '.join(parts[:4])}{' ...' if len(parts) > 4 else ''}); remove "
+                       f"it before joining"[:400])
+    return newest
+
+
+def _check_slate_size(where: Path, sizes: np.ndarray, first_row: int,
+                      first: tuple[int, int]) -> None:
+    """Every decision of the log shows as many items as the first one: the estimators and
+    ``train --logs`` take one slate size per log (mixed sizes: a later extension; this
+    check is the one place that refuses them)."""
+    other = np.flatnonzero(sizes != first[1])
+    if len(other):
+        row = first_row + int(other[0])
+        raise LogError(f"{where}: decision row {row} has a slate of {int(sizes[other[0]])} "
+                       f"items, row {first[0]} one of {first[1]}: logs join takes a log of one "
+                       f"slate size (serve each size to its own --log-dir)")
+
+
+def _join_batch(table: pa.Table, fb: _Feedback, used: np.ndarray, missing: str,
+                pending_after: int | None
                 ) -> tuple[pa.Table, dict[str, int]]:
     """One batch of decisions with their rewards and clicks; the rows kept."""
-    request = table.column("request_id").combine_chunks()
-    if request.null_count:
-        bad = first_row + int(np.flatnonzero(request.is_null().to_numpy(
-            zero_copy_only=False))[0])
-        raise LogError(f"{where}: decision row {bad} has no request_id; logs join joins "
-                       f"served decisions (flair-rec serve --log-dir)")
+    request = table.column("request_id").combine_chunks()  # no nulls: _check_decisions
     n = table.num_rows
     match = pc.index_in(request, value_set=fb.ids)
     index = np.asarray(pc.fill_null(match, -1).to_numpy(zero_copy_only=False), np.int64)

@@ -6,6 +6,13 @@ written as ``.part-NNNNN.parquet.tmp`` and renamed when it is closed, so a
 crashed writer leaves only complete, readable visible parts (plus a hidden
 temp file that readers ignore and :func:`prune_parts` removes).
 
+Whether the folder is whole is recorded in ``_log.json`` (:data:`LOG_STATE_FILE`): a
+writer marks it ``writing`` before its first part and ``complete`` (with every part and its
+row count) when it closes after success; the shared writers of a server mark it ``open``
+(an append-only log: each visible part is whole, more may come). Readers
+(:func:`open_decisions`) refuse a log marked ``writing`` (its writer was killed or is still
+at work) and a ``complete`` log whose parts are not the listed ones.
+
 The episode log ``episodes.parquet`` holds one row per finished episode
 (:data:`EPISODE_SCHEMA`) and is rewritten atomically on every flush.
 
@@ -15,8 +22,11 @@ Importing this module does not import torch (serving writes decision logs).
 from __future__ import annotations
 
 import datetime as _dt
+import json
 import os
 import re
+import stat
+import sys
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,7 +38,13 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from flair_rec.errors import LogError
-from flair_rec.utils import atomic_path, replace_synced, write_error
+from flair_rec.utils import (
+    atomic_path,
+    atomic_write_json,
+    process_alive,
+    replace_synced,
+    write_error,
+)
 
 DECISION_SCHEMA = pa.schema(
     [
@@ -95,6 +111,11 @@ EPISODE_SCHEMA = pa.schema(
 
 PART_PATTERN = re.compile(r"^part-(\d{5,})\.parquet$")
 TEMP_PATTERN = re.compile(r"^\.part-(\d{5,})\.parquet\.tmp$")
+
+LOG_STATE_FILE = "_log.json"
+"""The state of a log folder (module docstring): ``{"state": "writing" | "complete" | "open",
+"command", "pid", "host", "started_at", "finished_at", "parts": {name: rows}}``."""
+LOG_STATES = ("writing", "complete", "open")
 
 OBP_SCHEMA = pa.schema(
     [
@@ -421,6 +442,9 @@ class DecisionLogWriter:
         self._written = 0  # rows already in the open part's file
         self._writer: pq.ParquetWriter | None = None
         self._closed = False
+        self._marked = False  # this writer has written its _log.json state
+        self._started_at: str | None = None
+        self._rows: dict[str, int] = {}  # rows of each part this writer closed
 
     # -- public -----------------------------------------------------------------------------
     @property
@@ -485,6 +509,7 @@ class DecisionLogWriter:
             replace_synced(temp, self.directory / part_name(index))
         except OSError as exc:
             raise (write_error(exc, self.directory / part_name(index), temp) or exc) from None
+        self._rows[part_name(index)] = self._written
         self._parts.append(part_name(index))
         self._next_index += 1
         self._written = 0
@@ -507,21 +532,32 @@ class DecisionLogWriter:
         self._buffer, self._buffered, self._written = [], 0, 0
         return dropped
 
-    def close(self) -> None:
-        """Close the open part (if any); further writes are refused."""
-        if not self._closed:
-            self.close_part()
-            self._closed = True
+    def close(self, *, complete: bool = True) -> None:
+        """Close the open part (if any); further writes are refused. ``complete``: the log
+        is whole, mark it ``complete`` in ``_log.json`` (a writer that wrote nothing into a
+        folder not marked ``writing`` leaves the folder's state as it is; a shared writer
+        never marks a log complete: other writers may still append)."""
+        if self._closed:
+            return
+        self.close_part()
+        self._closed = True
+        if complete and not self.shared and (
+                self._marked or (read_log_state(self.directory) or {}).get("state")
+                == "writing"):
+            self._mark("complete")
 
     def __enter__(self) -> DecisionLogWriter:
         return self
 
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: type | None, *exc_info: object) -> None:
+        # an exception: the rows so far become visible, but the log is not complete
+        self.close(complete=exc_type is None)
 
     # -- internal ---------------------------------------------------------------------------
     def _flush(self, rows: int) -> None:
         table = pa.Table.from_batches(self._buffer, schema=self.schema)
+        if not self._marked:  # before any part of this writer can become visible
+            self._mark("open" if self.shared else "writing")
         if self._writer is None:
             if self.shared:
                 self._claim_index()
@@ -545,6 +581,24 @@ class DecisionLogWriter:
         self._written += rows
 
 
+    def _mark(self, state: str) -> None:
+        """Write the folder's ``_log.json`` (atomically) in ``state``."""
+        now = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+        record: dict[str, Any] = {"state": state, "command": _command_line(),
+                                  "pid": os.getpid(), "host": os.uname().nodename,
+                                  "started_at": self._started_at or now,
+                                  "finished_at": now if state == "complete" else None}
+        self._started_at = record["started_at"]
+        if state == "complete":
+            parts = {}
+            for name in self.parts:
+                parts[name] = self._rows.get(name)
+                if parts[name] is None:  # a part of an earlier writer (a resumed run)
+                    parts[name] = pq.read_metadata(self.directory / name).num_rows
+            record["parts"] = parts
+        atomic_write_json(self.directory / LOG_STATE_FILE, record)
+        self._marked = True
+
     def _claim_index(self) -> None:
         """Shared mode: make ``_next_index`` an index no other writer holds or has closed."""
         while True:
@@ -560,6 +614,59 @@ class DecisionLogWriter:
                 self._next_index += 1
                 continue
             return
+
+
+def _command_line() -> str:
+    """The command that writes the log, as a user typed it (``flair-rec logs join ...``)."""
+    program = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "python"
+    if program in ("flair-rec", "main.py", "__main__.py"):
+        program = "flair-rec"
+    return " ".join([program, *sys.argv[1:]])[:300]
+
+
+def read_log_state(directory: str | os.PathLike) -> dict[str, Any] | None:
+    """The folder's ``_log.json`` (None when it has none: a log written before the file
+    existed, or by another tool); LogError when it cannot be read."""
+    path = Path(directory) / LOG_STATE_FILE
+    if not path.exists():
+        return None
+    try:
+        state = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise LogError(f"{path}: cannot be read as the log's state "
+                       f"({type(exc).__name__})") from None
+    if not isinstance(state, dict) or state.get("state") not in LOG_STATES or (
+            state["state"] == "complete" and not isinstance(state.get("parts"), dict)):
+        raise LogError(f"{path}: not a log state record (field 'state' must be one of "
+                       f"{', '.join(LOG_STATES)}; a complete log lists its 'parts')")
+    return state
+
+
+def _check_state(directory: Path, kind: str, parts: list[str],
+                 allow_incomplete: bool) -> dict[str, Any] | None:
+    """Refuse a log its writer did not finish, or a finished one whose parts changed."""
+    state = read_log_state(directory)
+    if state is None or state["state"] == "open" or allow_incomplete:
+        return state
+    if state["state"] == "writing":
+        pid = state.get("pid")
+        alive = (state.get("host") == os.uname().nodename and isinstance(pid, int)
+                 and process_alive(pid))
+        what = "is still writing it" if alive else "did not finish it (killed?)"
+        raise LogError(f"{directory}: incomplete {kind} log: its writer "
+                       f"({str(state.get('command') or '?')[:120]}, process {pid}, started "
+                       f"{state.get('started_at')}) {what}; {LOG_STATE_FILE} says 'writing'. "
+                       f"Re-run the command into a new folder (a training run's log: "
+                       f"flair-rec train --resume finishes it)")
+    listed = state["parts"]
+    missing = [name for name in listed if name not in parts]
+    extra = [name for name in parts if name not in listed]
+    if missing or extra:
+        name, why = ((missing[0], "is listed in it but missing") if missing
+                     else (extra[0], "is not listed in it (added after the log was finished?)"))
+        raise LogError(f"{directory}: {kind} log does not match its {LOG_STATE_FILE}: part "
+                       f"{name} {why}")
+    return state
 
 
 def prune_parts(directory: str | os.PathLike, keep: Iterable[str]) -> None:
@@ -606,9 +713,11 @@ def read_row_groups(path: str | os.PathLike, row_groups: Sequence[int],
     return conform(table, columns)
 
 
-def open_decisions(directory: str | os.PathLike, schema: pa.Schema | None = None
-                   ) -> ds.Dataset:
-    """A pyarrow dataset over the visible parts; LogError if missing, empty or mismatched.
+def open_decisions(directory: str | os.PathLike, schema: pa.Schema | None = None, *,
+                   allow_incomplete: bool = False) -> ds.Dataset:
+    """A pyarrow dataset over the visible parts; LogError if missing, empty, mismatched, not
+    finished by its writer (``_log.json`` says ``writing``; ``allow_incomplete`` reads the
+    parts visible now) or not the parts its writer finished with.
 
     ``schema``: :data:`FEEDBACK_SCHEMA` opens a feedback log the same way."""
     schema = DECISION_SCHEMA if schema is None else schema
@@ -621,12 +730,24 @@ def open_decisions(directory: str | os.PathLike, schema: pa.Schema | None = None
     parts = list_parts(directory)
     if not parts:
         raise LogError(f"{directory}: {kind} log has no part files (part-*.parquet)")
+    state = _check_state(directory, kind, parts, allow_incomplete)
+    listed = (state or {}).get("parts") if (state or {}).get("state") == "complete" else None
     for name in parts:
         path = directory / name
         try:
-            found = pq.read_schema(path)
+            mode = os.stat(path).st_mode
+        except OSError as exc:
+            raise LogError(f"{path}: cannot be read ({exc.strerror})") from None
+        if not stat.S_ISREG(mode):  # a FIFO would block the reader forever
+            raise LogError(f"{path}: not a regular file (a log part is a Parquet file)")
+        try:
+            metadata = pq.read_metadata(path)
+            found = metadata.schema.to_arrow_schema()
         except (pa.ArrowInvalid, OSError) as exc:
             raise LogError(f"{path}: not a readable Parquet file: {exc}".splitlines()[0]) from None
+        if listed is not None and listed.get(name) != metadata.num_rows:
+            raise LogError(f"{path}: holds {metadata.num_rows} rows, its log's "
+                           f"{LOG_STATE_FILE} says {listed.get(name)}")
         for field in schema:
             index = found.get_field_index(field.name)
             if index < 0 and field.name in OPTIONAL_COLUMNS and schema is DECISION_SCHEMA:

@@ -201,11 +201,14 @@ def test_killed_writer_leaves_only_readable_visible_parts(tmp_path: Path) -> Non
     assert result.stdout.strip() == "['part-00000.parquet', 'part-00001.parquet'] 4"
     assert list_parts(log) == ["part-00000.parquet", "part-00001.parquet"]
     assert (log / ".part-00002.parquet.tmp").exists()  # the abandoned part, hidden
-    table = open_decisions(log).to_table()
+    # the writer never finished: readers refuse the folder (its parts are whole, though)
+    with pytest.raises(LogError, match="incomplete decision log: .* did not finish it"):
+        open_decisions(log)
+    table = open_decisions(log, allow_incomplete=True).to_table()
     assert table.column("episode_id").to_pylist() == list(range(16))
     # resume from a checkpoint that knew only part 0: later parts and temps go
     prune_parts(log, keep=["part-00000.parquet"])
-    assert sorted(os.listdir(log)) == ["part-00000.parquet"]
+    assert sorted(os.listdir(log)) == ["_log.json", "part-00000.parquet"]
     with DecisionLogWriter(log) as writer:
         writer.write({"episode_id": np.array([99])})
     assert writer.written_parts == ["part-00001.parquet"]
