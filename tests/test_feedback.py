@@ -198,3 +198,32 @@ def test_join_rules(tmp_path):
                "--out", tmp_path / "x")
     assert done.returncode == 1 and done.stderr.count("\n") == 1
     assert "decision row 0 has no request_id" in done.stderr
+
+
+def test_join_refuses_repeated_request_ids_and_mixed_slate_sizes(tmp_path):
+    """Before anything is written: a served log holding a copied part (each decision twice)
+    was joined into doubled decisions; a log of two slate sizes broke every later reader."""
+    import shutil
+
+    now = 1.7e9
+    served, feedback = tmp_path / "served", tmp_path / "fb"
+    rows = [{"request_id": f"r{i}", "slate_ids": [i, i + 1], "slate_pscore": 0.5,
+             "state": [0.0], "timestamp": now + i} for i in range(4)]
+    write_log(served, rows)
+    write_log(feedback, [{"request_id": "r0", "reward": 1.0, "timestamp": now}],
+              schema=FEEDBACK_SCHEMA)
+    (served / "_log.json").unlink()  # as a log of an older server: no state file
+    shutil.copy(served / "part-00000.parquet", served / "part-00001.parquet")
+    done = cli("logs", "join", "--decisions", served, "--feedback", feedback, "--out",
+               tmp_path / "out")
+    assert done.returncode == 1 and done.stderr.count("\n") == 1, done.stderr
+    assert "request_id 'r0' is logged at decision rows 0 and 4" in done.stderr
+    assert not (tmp_path / "out").exists()
+
+    mixed = tmp_path / "mixed"
+    write_log(mixed, [*rows[:2], {**rows[2], "slate_ids": [7, 8, 9]}])
+    done = cli("logs", "join", "--decisions", mixed, "--feedback", feedback, "--out",
+               tmp_path / "out")
+    assert done.returncode == 1 and done.stderr.count("\n") == 1, done.stderr
+    assert "decision row 2 has a slate of 3 items, row 0 one of 2" in done.stderr
+    assert not (tmp_path / "out").exists()

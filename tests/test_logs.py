@@ -221,6 +221,70 @@ def test_killed_writer_leaves_only_readable_visible_parts(tmp_path: Path) -> Non
     assert again.parts == ["part-00000.parquet", "part-00001.parquet"]
 
 
+def test_a_finished_log_lists_its_parts_and_readers_hold_it_to_them(tmp_path: Path) -> None:
+    import json
+    import shutil
+
+    log = tmp_path / "log"
+    with DecisionLogWriter(log, rows_per_part=6) as writer:
+        writer.write(_columns(4))
+        assert not (log / "_log.json").exists()  # nothing on disk yet: rows are buffered
+        writer.write(_columns(10, start=4))  # the first part is written and closed
+        assert json.loads((log / "_log.json").read_text())["state"] == "writing"
+    state = json.loads((log / "_log.json").read_text())
+    assert state["state"] == "complete" and state["finished_at"]
+    assert state["parts"] == {"part-00000.parquet": 6, "part-00001.parquet": 6,
+                              "part-00002.parquet": 2}
+    assert open_decisions(log).count_rows() == 14
+    shutil.copy(log / "part-00002.parquet", log / "part-00003.parquet")  # a copied part
+    with pytest.raises(LogError, match="part part-00003.parquet is not listed in it"):
+        open_decisions(log)
+    (log / "part-00003.parquet").unlink()
+    (log / "part-00001.parquet").unlink()
+    with pytest.raises(LogError, match="part part-00001.parquet is listed in it but missing"):
+        open_decisions(log)
+    shutil.copy(log / "part-00000.parquet", log / "part-00001.parquet")
+    shutil.copy(log / "part-00002.parquet", log / "part-00000.parquet")
+    with pytest.raises(LogError, match="holds 2 rows, its log's _log.json says 6"):
+        open_decisions(log)
+    # an exception inside the writer's block: the rows are visible, the log is not complete
+    with pytest.raises(RuntimeError), DecisionLogWriter(tmp_path / "failed") as failed:
+        failed.write(_columns(3))
+        raise RuntimeError("the command failed half-way")
+    with pytest.raises(LogError, match="incomplete decision log: .*'writing'"):
+        open_decisions(tmp_path / "failed")
+
+
+def test_a_served_log_is_open_and_read_as_its_closed_parts(tmp_path: Path) -> None:
+    """The server's log is never complete (its workers keep appending): a reader takes the
+    parts closed so far, each of them whole; a later part is simply read next time."""
+    import json
+
+    writer = DecisionLogWriter(tmp_path, shared=True, rows_per_part=5)
+    writer.write(_columns(7))  # part 0 closed, 2 rows in the open part
+    assert json.loads((tmp_path / "_log.json").read_text())["state"] == "open"
+    assert open_decisions(tmp_path).count_rows() == 5
+    writer.close()
+    assert json.loads((tmp_path / "_log.json").read_text())["state"] == "open"
+    assert open_decisions(tmp_path).count_rows() == 7
+    # a server restarted on the folder checks it with a plain writer: the state stays
+    DecisionLogWriter(tmp_path).close()
+    assert json.loads((tmp_path / "_log.json").read_text())["state"] == "open"
+
+
+def test_a_part_that_is_not_a_regular_file_is_refused_not_read(tmp_path: Path) -> None:
+    with DecisionLogWriter(tmp_path) as writer:
+        writer.write(_columns(3))
+    (tmp_path / "_log.json").unlink()  # a log of an older flair-rec: no state file
+    os.mkfifo(tmp_path / "part-00001.parquet")  # reading it would block forever
+    with pytest.raises(LogError, match="part-00001.parquet: not a regular file"):
+        open_decisions(tmp_path)
+    done = subprocess.run([sys.executable, "-m", "flair_rec.cli.main", "logs", "export",
+                           "--logs", str(tmp_path), "--out", str(tmp_path.parent / "x.parquet"),
+                           "--format", "long"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1 and "not a regular file" in done.stderr
+
+
 def test_iter_decision_batches_streams_selected_columns(tmp_path: Path) -> None:
     with DecisionLogWriter(tmp_path, rows_per_part=40, row_group_size=10) as writer:
         writer.write(_columns(100))
