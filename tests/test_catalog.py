@@ -469,3 +469,27 @@ def test_errors_in_later_row_groups_report_the_file_row(tmp_path):
                    row_group_size=10)
     with pytest.raises(CatalogError, match="row 77 has 3 values, expected 4"):
         ItemCatalog.read(path)
+
+
+def test_finite_values_that_overflow_float32_are_refused_not_indexed_as_nan(tmp_path):
+    """Values near +-3e38 are finite, but a min-max span over them is not: the catalog
+    indexed NaN representations and validate said ok."""
+    x = np.random.default_rng(0).random((50, 4), dtype=np.float32)
+    x[3, 1], x[7, 1] = 3.0e38, -3.0e38
+    path = tmp_path / "huge.parquet"
+    pq.write_table(pa.table({"item_id": np.arange(50), "embedding": list(x)}), path)
+    with pytest.raises(CatalogError, match=r"huge.parquet: embedding row 3 becomes nan at "
+                                           r"position 1 under minmax normalisation"):
+        ItemCatalog.read(path)
+    with pytest.raises(CatalogError, match="squared norm overflows float32"):
+        ItemCatalog.read(path, normalization="none")
+    for kind in ("zscore", "l2"):  # these normalise such values to finite, small numbers
+        assert np.abs(ItemCatalog.read(path, normalization=kind).representations).max() < 10
+    from flair_rec.cli.main import main
+
+    for command in (["catalog", "validate", str(path)],
+                    ["catalog", "index", str(path), "--out", str(tmp_path / "index")]):
+        with pytest.raises(SystemExit) as exit_info:
+            main(command)
+        assert exit_info.value.code == 1
+    assert not (tmp_path / "index").exists()

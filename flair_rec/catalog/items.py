@@ -36,7 +36,10 @@ class ItemCatalog:
         self.embeddings = np.ascontiguousarray(embeddings, dtype=np.float32)  # (N, D)
         assert self.embeddings.ndim == 2 and len(self.item_ids) == len(self.embeddings)
         self.normalizer = normalizer
-        self.representations = np.ascontiguousarray(normalizer.transform(self.embeddings))
+        with np.errstate(over="ignore", invalid="ignore"):  # reported below, naming the row
+            self.representations = np.ascontiguousarray(normalizer.transform(self.embeddings))
+        _check_representations(self.representations, self.embeddings, normalizer.kind,
+                               "<table>" if source is None else str(source))
         self.features = None if features is None else np.ascontiguousarray(features, np.float32)
         self.string_ids = string_ids
         self.metadata = metadata
@@ -305,6 +308,31 @@ class ItemCatalog:
             normalization=self.normalizer.to_dict(),
             **params,
         )
+
+
+def _check_representations(representations: np.ndarray, embeddings: np.ndarray, kind: str,
+                           name: str) -> None:
+    """Finite embeddings can still overflow float32 once normalised (a min-max span of
+    values near +-3e38 is infinite) or in faiss's squared distances: refuse them, naming the
+    row, rather than index NaN."""
+    finite = np.isfinite(representations)
+    if not finite.all():
+        row = _first(~finite.all(axis=1))
+        pos = _first(~finite[row])
+        raise CatalogError(
+            f"{name}: embedding row {row} becomes {representations[row, pos].item()} at "
+            f"position {pos} under {kind} normalisation (raw value "
+            f"{embeddings[row, pos].item():.4g}: values this large overflow float32); "
+            "rescale the embeddings")
+    with np.errstate(over="ignore"):
+        squared = np.einsum("ij,ij->i", representations, representations)  # (N,) float32
+    if not np.isfinite(squared).all():
+        row = _first(~np.isfinite(squared))
+        raise CatalogError(
+            f"{name}: embedding row {row} has values up to "
+            f"{np.abs(representations[row]).max().item():.4g} after {kind} normalisation: its "
+            "squared norm overflows float32, so faiss distances to it would be infinite; "
+            "rescale the embeddings or normalise them (--normalization minmax)")
 
 
 def write_table(table: pa.Table, path: str | os.PathLike) -> None:
