@@ -47,7 +47,23 @@ def _matrix(table: pa.Table, name: str, dtype, width: int) -> np.ndarray:
     if flat.null_count:
         row = int(np.flatnonzero(flat.is_null().to_numpy(zero_copy_only=False))[0]) // width
         raise LogError(f"column {name!r} row {row} has a null value")
-    return np.asarray(flat.to_numpy(zero_copy_only=False), dtype=dtype).reshape(-1, width)
+    values = np.asarray(flat.to_numpy(zero_copy_only=False), dtype=dtype).reshape(-1, width)
+    _check_finite(name, values)
+    return values
+
+
+def _check_finite(name: str, values: np.ndarray) -> None:
+    """OBP and ``flair-rec evaluate`` refuse NaN and infinite rewards, propensities and
+    states: never write one."""
+    if not np.issubdtype(values.dtype, np.floating) or values.size == 0:
+        return
+    rows_of = values.reshape(len(values), -1)  # (rows, values per row)
+    bad = ~np.isfinite(rows_of)
+    rows = np.flatnonzero(bad.any(axis=1))
+    if len(rows):
+        row = int(rows[0])
+        raise LogError(f"column {name!r} row {row} is {rows_of[row][bad[row]][0]} ({len(rows)} "
+                       f"rows hold NaN or infinity, which OBP and flair-rec evaluate refuse)")
 
 
 def _vector(table: pa.Table, name: str) -> np.ndarray:
@@ -57,7 +73,37 @@ def _vector(table: pa.Table, name: str) -> np.ndarray:
                        f"{len(column)}); "
                        + ("join the served log with its feedback first (flair-rec logs join)"
                           if name == "reward" else "these decisions have no propensity"))
-    return np.asarray(column.to_numpy(zero_copy_only=False), dtype=np.float64)
+    values = np.asarray(column.to_numpy(zero_copy_only=False), dtype=np.float64)
+    _check_finite(name, values)
+    return values
+
+
+def _slate_width(table: pa.Table) -> int:
+    slates = table.column("slate_ids").combine_chunks()
+    return int(pc.max(pc.list_value_length(slates)).as_py() or 0)
+
+
+def _position_rewards(table: pa.Table, width: int) -> np.ndarray:
+    """``(n, width)`` the reward of each slate position: its click, or for one-item slates
+    without clicks the decision's reward; LogError for a null or non-finite reward and for
+    slates without clicks."""
+    reward = _vector(table, "reward")
+    clicks = table.column("clicks").combine_chunks()
+    if clicks.null_count == 0:
+        return _matrix(table, "clicks", np.float64, width)
+    if width == 1:
+        return reward[:, None]
+    raise LogError(f"column 'clicks' has {clicks.null_count} null rows: per-position "
+                   f"rewards of slates (m = {width}) need clicks")
+
+
+def _finite_or_null(table: pa.Table, name: str) -> None:
+    """A propensity column of the long table may be null (never approximated), never NaN."""
+    column = table.column(name).combine_chunks()
+    if pa.types.is_list(column.type):
+        column = pc.list_flatten(column)
+    _check_finite(name, np.asarray(pc.fill_null(column, 0.0).to_numpy(zero_copy_only=False),
+                                   dtype=np.float64))
 
 
 def bandit_feedback(table: pa.Table, *, item_ids: np.ndarray, representations: np.ndarray,
@@ -66,8 +112,7 @@ def bandit_feedback(table: pa.Table, *, item_ids: np.ndarray, representations: n
     """The OBP ``bandit_feedback`` arrays of a decision table (see the module docstring)."""
     if table.num_rows == 0:
         raise LogError("the decision log is empty")
-    slates = table.column("slate_ids").combine_chunks()
-    width = int(pc.max(pc.list_value_length(slates)).as_py() or 0)
+    width = _slate_width(table)
     ids = _matrix(table, "slate_ids", np.int64, width)  # (n, m)
     order = np.argsort(item_ids, kind="stable")
     where = np.minimum(np.searchsorted(item_ids[order], ids), len(item_ids) - 1)
@@ -79,17 +124,9 @@ def bandit_feedback(table: pa.Table, *, item_ids: np.ndarray, representations: n
                        f"the catalog")
     states = _matrix(table, "state", np.float32,
                      int(pc.list_value_length(table.column("state").combine_chunks())[0].as_py()))
-    reward = _vector(table, "reward")
+    position_reward = _position_rewards(table, width)
     slate_pscore = _vector(table, "slate_pscore")
-    clicks = table.column("clicks").combine_chunks()
     n = table.num_rows
-    if clicks.null_count == 0:
-        position_reward = _matrix(table, "clicks", np.float64, width)
-    elif width == 1:
-        position_reward = reward[:, None]
-    else:
-        raise LogError(f"column 'clicks' has {clicks.null_count} null rows: per-position "
-                       f"rewards of slates (m = {width}) need clicks")
     out: dict[str, np.ndarray] = {
         "action": actions.reshape(-1),
         "position": np.tile(np.arange(width, dtype=np.int64), n),
@@ -129,10 +166,18 @@ def export_log(log_dir: str | Path, out: str | Path, *, fmt: str,
 
     if fmt not in FORMATS:
         raise UsageError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
+    log_dir, out = Path(log_dir), Path(out)
+    if log_dir.resolve() in out.resolve().parents or out.resolve() == log_dir.resolve():
+        raise UsageError(f"--out {out}: is inside the log folder {log_dir}; write the export "
+                         f"elsewhere (it would become or replace a part of its own input)")
     table = open_decisions(log_dir).to_table()
-    out = Path(out)
     if fmt == "long":
-
+        try:  # null propensities stay null (never approximated); rewards must be there
+            _position_rewards(table, _slate_width(table))
+            for name in ("slate_pscore", "pscore_item_position", "pscore_cascade"):
+                _finite_or_null(table, name)
+        except LogError as exc:
+            raise LogError(f"{log_dir}: {exc}") from None
         long = to_obp_long(table)
         with atomic_path(out) as tmp:
             pq.write_table(long, tmp)

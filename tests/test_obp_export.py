@@ -116,3 +116,45 @@ def test_obp_slate_and_long_formats(logged):
     # without the catalog there is no action_context: one line
     done = cli("logs", "export", "--logs", root / "log", "--out", root / "x.npz")
     assert done.returncode == 2 and "needs the catalog's items" in done.stderr
+
+
+def test_non_finite_rewards_and_propensities_are_refused_not_exported(tmp_path):
+    """obp / obp-slate wrote NaN slate_pscore and reward that evaluate refuses; long wrote
+    null-reward rows and could overwrite its own input."""
+    from flair_rec.catalog import synthesize_catalog, write_table
+    from flair_rec.logs import DecisionLogWriter
+
+    write_table(synthesize_catalog(20, 3, seed=0), tmp_path / "items.parquet")
+
+    def log(name: str, **change) -> object:
+        columns = {"slate_ids": np.array([[1], [2], [3]]), "slate_pscore": [0.5, 0.5, 0.5],
+                   "pscore_item_position": np.full((3, 1), 0.5), "reward": [1.0, 0.0, 1.0],
+                   "state": np.zeros((3, 2), np.float32), **change}
+        with DecisionLogWriter(tmp_path / name) as writer:
+            writer.write(columns)
+        return tmp_path / name
+
+    cases = [(log("nan-pscore", slate_pscore=[0.5, np.nan, 0.5]), "obp",
+              "column 'slate_pscore' row 1 is nan"),
+             (log("nan-reward", reward=[1.0, 0.0, np.nan]), "obp-slate",
+              "column 'reward' row 2 is nan"),
+             (log("inf-marginal", pscore_item_position=np.array([[0.5], [np.inf], [0.5]])),
+              "long", "column 'pscore_item_position' row 1 is inf"),
+             (log("null-reward", reward=[1.0, None, 1.0]), "long",
+              "column 'reward' has 1 null rows")]
+    for folder, fmt, fragment in cases:
+        out = tmp_path / f"{folder.name}.{fmt}"
+        done = cli("logs", "export", "--logs", folder, "--format", fmt, "--out", out,
+                   "--catalog", tmp_path / "items.parquet", "--normalization", "none")
+        assert done.returncode == 1 and done.stderr.count("\n") == 1, done.stderr
+        assert fragment in done.stderr and str(folder) in done.stderr, done.stderr
+        assert not out.exists()
+    good = log("good")
+    part = good / "part-00000.parquet"
+    before = part.read_bytes()
+    done = cli("logs", "export", "--logs", good, "--format", "long", "--out", part)
+    assert done.returncode == 2 and "is inside the log folder" in done.stderr, done.stderr
+    assert part.read_bytes() == before
+    done = cli("logs", "export", "--logs", good, "--format", "long", "--out",
+               tmp_path / "long.parquet")
+    assert done.returncode == 0, done.stderr
