@@ -14,6 +14,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
+from flair_rec.config import MAX_SEED
 from flair_rec.errors import UsageError
 
 catalog_app = typer.Typer(help="Item catalogs: synthesise, validate, index, search.",
@@ -53,6 +54,11 @@ IdCol = Annotated[
 ]
 
 
+MAX_COUNT = 2**31 - 1
+"""Largest count an option takes (items, dimensions, episodes, ...): numpy and faiss index
+with 32-bit ints in places; a 23-digit ``--items`` is refused by Typer, naming the option."""
+
+
 def split_cols(value: str | None) -> list[str] | None:
     """``--embedding-cols`` as a list of names and globs (None when not given)."""
     if value is None:
@@ -87,18 +93,22 @@ def _parse_ints(option: str, value: str | None) -> list[int] | None:
 
 @catalog_app.command("synth")
 def synth(
-    items: Annotated[int, typer.Option("--items", min=1, help="Number of items N.")],
-    dim: Annotated[int, typer.Option("--dim", min=1, help="Embedding dimension D.")],
+    items: Annotated[int, typer.Option("--items", min=1, max=MAX_COUNT, help="Number of items N.")],
+    dim: Annotated[int, typer.Option("--dim", min=1, max=MAX_COUNT, help="Embedding dimension D.")],
     out: Annotated[Path, typer.Option("--out", help="Output items.parquet.")],
-    seed: Annotated[int, typer.Option("--seed", help="Random seed (same seed, same file).")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED,
+        help="Random seed (same seed, same file).")] = 0,
     categories: Annotated[
-        int, typer.Option("--categories", min=1, help="Number of top-level categories.")
+        int, typer.Option("--categories", min=1, max=MAX_COUNT,
+            help="Number of top-level categories.")
     ] = 20,
     subcategories: Annotated[
-        int, typer.Option("--subcategories", min=1, help="Sub-categories per category.")
+        int, typer.Option("--subcategories", min=1, max=MAX_COUNT,
+            help="Sub-categories per category.")
     ] = 5,
     feature_dim: Annotated[
-        int | None, typer.Option("--feature-dim", min=1, help="Dimension of 'features' (D).")
+        int | None, typer.Option("--feature-dim", min=1, max=MAX_COUNT,
+            help="Dimension of 'features' (D).")
     ] = None,
     overwrite: Annotated[bool, typer.Option(
         "--overwrite", help="Replace an existing Parquet file at --out.")] = False,
@@ -145,7 +155,8 @@ def index(
     embedding_cols: EmbeddingCols = None,
     id_col: IdCol = None,
     recall_queries: Annotated[
-        int, typer.Option("--recall-queries", min=1, help="Sample size for the recall check.")
+        int, typer.Option("--recall-queries", min=1, max=MAX_COUNT,
+            help="Sample size for the recall check.")
     ] = 1000,
     overwrite: Annotated[bool, typer.Option(
         "--overwrite", help="Replace an existing index folder at --out (never another folder, "
@@ -184,10 +195,12 @@ def search(
     ] = None,
     random_queries: Annotated[
         int | None,
-        typer.Option("--random-queries", min=1, help="Search N perturbed catalog items instead."),
+        typer.Option("--random-queries", min=1, max=MAX_COUNT,
+            help="Search N perturbed catalog items instead."),
     ] = None,
-    n: Annotated[int, typer.Option("--n", min=1, help="Neighbours per query.")] = 5,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of --random-queries.")] = 0,
+    n: Annotated[int, typer.Option("--n", min=1, max=MAX_COUNT, help="Neighbours per query.")] = 5,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED,
+        help="Seed of --random-queries.")] = 0,
     embedding_cols: EmbeddingCols = None,
     id_col: IdCol = None,
 ) -> None:
@@ -220,14 +233,17 @@ def search(
 
 
 def bench_retrieval(
-    items: Annotated[int, typer.Option("--items", min=100, help="Catalog size N.")] = 1_000_000,
-    dim: Annotated[int, typer.Option("--dim", min=1, help="Dimension D.")] = 32,
+    items: Annotated[int, typer.Option("--items", min=100, max=MAX_COUNT,
+        help="Catalog size N.")] = 1_000_000,
+    dim: Annotated[int, typer.Option("--dim", min=1, max=MAX_COUNT, help="Dimension D.")] = 32,
     queries: Annotated[
-        int, typer.Option("--queries", min=4, help="Queries (requests of 4 for latency).")
+        int, typer.Option("--queries", min=4, max=MAX_COUNT,
+            help="Queries (requests of 4 for latency).")
     ] = 2000,
     kinds: Annotated[str, typer.Option("--kinds", help="Comma-separated index kinds.")
                      ] = "flat,hnsw,ivf",
-    seed: Annotated[int, typer.Option("--seed", help="Catalog / query seed.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED,
+        help="Catalog / query seed.")] = 0,
     noise: Annotated[
         float, typer.Option("--noise", min=0.0, help="Query noise, x per-dimension std.")
     ] = 0.1,

@@ -12,7 +12,8 @@ from typing import Annotated
 
 import typer
 
-from flair_rec.cli.catalog import EmbeddingCols, IdCol, split_cols
+from flair_rec.cli.catalog import MAX_COUNT, EmbeddingCols, IdCol, split_cols
+from flair_rec.config import MAX_SEED
 from flair_rec.errors import UsageError
 
 
@@ -42,7 +43,8 @@ def evaluate(
         "(sips = ips, cdr = cascade-dr).")
     ] = "ips,snips,dm,dr",
     bootstrap: Annotated[int, typer.Option(
-        "--bootstrap", min=0, help="Poisson bootstrap replicates for the 95% CIs (0: normal).")
+        "--bootstrap", min=0, max=MAX_COUNT,
+            help="Poisson bootstrap replicates for the 95% CIs (0: normal).")
     ] = 0,
     target_epsilon: Annotated[float, typer.Option(
         "--target-epsilon", min=0.0, max=1.0, help="Evaluate the epsilon-greedy target.")
@@ -54,10 +56,12 @@ def evaluate(
         "--skip-missing-pscore", help="Skip rows without propensities instead of refusing.")
     ] = False,
     batch_size: Annotated[int, typer.Option(
-        "--batch-size", min=1, help="Decisions per record batch.")] = 65_536,
+        "--batch-size", min=1, max=MAX_COUNT, help="Decisions per record batch.")] = 65_536,
     reservoir: Annotated[int, typer.Option(
-        "--reservoir", min=1, help="Decisions sampled to fit the DM reward model.")] = 50_000,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of bootstrap / reservoir.")] = 0,
+        "--reservoir", min=1, max=MAX_COUNT,
+            help="Decisions sampled to fit the DM reward model.")] = 50_000,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED,
+        help="Seed of bootstrap / reservoir.")] = 0,
     on_policy: Annotated[float | None, typer.Option(
         "--on-policy", help="The target's on-policy value, printed next to the estimates.")
     ] = None,
@@ -120,18 +124,21 @@ def collect(
         "folder's own by default).")] = None,
     embedding_cols: EmbeddingCols = None,
     id_col: IdCol = None,
-    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes to roll out.")
+    episodes: Annotated[int, typer.Option("--episodes", min=1, max=MAX_COUNT,
+        help="Episodes to roll out.")
                         ] = 100,
     epsilon: Annotated[float, typer.Option(
         "--epsilon", min=0.0, max=1.0, help="epsilon-mixing exploration per slate position.")
     ] = 0.1,
     pool: Annotated[Pool, typer.Option("--pool", help="Where exploration draws items from.")
                     ] = Pool.catalog,
-    m: Annotated[int, typer.Option("--m", min=1, help="Slate size.")] = 1,
+    m: Annotated[int, typer.Option("--m", min=1, max=MAX_COUNT, help="Slate size.")] = 1,
     freeze_interests: Annotated[bool, typer.Option(
         "--freeze-interests", help="Freeze user interests (contextual bandit).")] = False,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of users and exploration.")] = 0,
-    num_envs: Annotated[int, typer.Option("--num-envs", min=1, help="Users stepped together.")
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED,
+        help="Seed of users and exploration.")] = 0,
+    num_envs: Annotated[int, typer.Option("--num-envs", min=1, max=MAX_COUNT,
+        help="Users stepped together.")
                         ] = 64,
 ) -> None:
     """Roll a policy out in a simulator with epsilon-mixing and log exact propensities.
@@ -222,9 +229,11 @@ def _updated_bundle_matches(policy: Path, simulated, catalog: Path) -> bool:
 
 
 def bench_evaluate(
-    decisions: Annotated[int, typer.Option("--decisions", min=1000, help="Logged decisions.")
+    decisions: Annotated[int, typer.Option("--decisions", min=1000, max=MAX_COUNT,
+        help="Logged decisions.")
                          ] = 10_000_000,
-    items: Annotated[int, typer.Option("--items", min=10, help="Catalog size.")] = 10_000,
+    items: Annotated[int, typer.Option("--items", min=10, max=MAX_COUNT,
+        help="Catalog size.")] = 10_000,
     workdir: Annotated[Path, typer.Option(
         "--workdir", help="Where the generated log and bundle go (reused if present).")
     ] = Path("bench-output/evaluate"),

@@ -102,12 +102,14 @@ def pipeline_configs(
 def experiment_run(
     config: ConfigPath,
     seeds: Annotated[
-        int | None, typer.Option(help="Seeds per (env, agent); default from config.")
+        int | None, typer.Option(min=1, max=10_000,
+                                 help="Seeds per (env, agent); default from config.")
     ] = None,
     executor: Annotated[str, typer.Option(help=f"One of {', '.join(EXECUTORS)}.")] = "local",
     address: Annotated[str | None, typer.Option(help="Ray cluster address (ray executor).")] = None,
     budget: Annotated[float, typer.Option(help="Scale factor on every run's step budget.")] = 1.0,
-    workers: Annotated[int | None, typer.Option(help="Parallel runs (local executor).")] = None,
+    workers: Annotated[int | None, typer.Option(
+        min=1, max=4096, help="Parallel runs (local executor; default: one per core).")] = None,
     out: Annotated[
         Path | None, typer.Option(help="Experiment folder (default runs/<name>).")
     ] = None,

@@ -148,6 +148,8 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         return tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+    except ValueError as exc:  # an integer of more than 4300 digits
+        raise ConfigError(f"{path}: invalid TOML: {str(exc).split(':')[0]}") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: invalid TOML: not UTF-8 text") from None
 
@@ -208,6 +210,9 @@ def parse_set(item: str) -> tuple[str, Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw  # a bare word such as nonlinear or a path
+    except ValueError:  # an integer of more than 4300 digits
+        raise ConfigError(f"--set {key}: a number of {len(raw)} characters is out of range"
+                          ) from None
     return key, value
 
 
@@ -310,7 +315,24 @@ def _check_type(where: str, value: Any, expected: Any) -> Any:
                           f"got {type(value).__name__}")
     if isinstance(value, float) and math.isnan(value):
         raise ConfigError(f"{where} = nan: expected a number")
+    _check_int64(where, value)
     return value
+
+
+INT64_MAX = 2**63 - 1
+
+
+def _check_int64(where: str, value: Any) -> None:
+    """Counts, sizes and seeds end up in int64 columns, numpy arrays and C++ (faiss, torch):
+    an integer beyond int64 (``--steps 10**30``, ``agent.k = 10**20``) is refused here, in one
+    line, not by a C++ backtrace or a run that never ends."""
+    values = value if isinstance(value, list | tuple) else [value]
+    for item in values:
+        if isinstance(item, int) and not isinstance(item, bool) and not (
+                -INT64_MAX - 1 <= item <= INT64_MAX):
+            digits = int(item.bit_length() * math.log10(2)) + 1
+            raise ConfigError(f"{where}: an integer of {digits} digits is out of range "
+                              f"(at most 2**63 - 1 = {INT64_MAX})")
 
 
 def env_fields(env_id: str) -> dict[str, Any] | None:
@@ -482,7 +504,57 @@ def validate_config(config: TrainConfig) -> None:
         raise ConfigError("id_col = '': expected a column name")
     if not 0 <= config.seed <= MAX_SEED:
         raise ConfigError(f"seed = {config.seed}: must be in 0..{MAX_SEED}")
+    _check_env_id(config.env_id)
     _validate_agent(config)
+    _check_catalog_limits(config)
+
+
+def _check_env_id(env_id: str) -> None:
+    """``run.env_id`` must name a registered environment (else gymnasium's NameNotFound,
+    naming neither the key nor the valid ids, came at env creation)."""
+    import gymnasium as gym
+
+    import flair_rec.envs  # noqa: F401 - registers the ids
+
+    try:
+        gym.spec(env_id)
+    except gym.error.Error:
+        ours = sorted(name for name in gym.registry if name.startswith("FlairRec/"))
+        close = difflib.get_close_matches(env_id, ours, n=1, cutoff=0.6)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ConfigError(f"env_id = {_show(env_id)}: not a registered environment{hint} "
+                          f"(flair-rec registers: {', '.join(ours)}; see flair-rec envs list)"
+                          ) from None
+
+
+def catalog_size(config: TrainConfig) -> tuple[int, str] | None:
+    """``(N, where N comes from)`` of the run's item catalog: the catalog file's rows (its
+    Parquet footer only) or the env's ``num_items``; None for envs without one."""
+    if config.catalog:
+        import pyarrow.parquet as pq
+
+        try:
+            return pq.read_metadata(config.catalog).num_rows, f"catalog {config.catalog}"
+        except Exception:  # noqa: BLE001 - an unreadable file is reported when it is read
+            return None
+    if "num_items" in config.env_kwargs:
+        return int(config.env_kwargs["num_items"]), "env.num_items"
+    default = (env_fields(config.env_id) or {}).get("num_items")
+    return (int(default), f"{config.env_id}'s default num_items") if isinstance(
+        default, int) else None
+
+
+def _check_catalog_limits(config: TrainConfig) -> None:
+    """Limits that depend on the catalog, checked before anything starts: ``agent.k`` at most
+    the number of items (more candidates than items was a 60 GiB allocation or a run that
+    never printed a line)."""
+    k = config.agent_config.get("k", _agent_fields()["k"])
+    if not isinstance(k, int):
+        return
+    size = catalog_size(config)
+    if size is not None and k > size[0]:
+        raise ConfigError(f"agent.k = {k}: more candidates per decision than the {size[0]} "
+                          f"items of {size[1]}; agent.k must be at most {size[0]}")
 
 
 MAX_SEED = 2**32 - 1  # numpy's legacy seeding and gymnasium's take at most 32 bits here

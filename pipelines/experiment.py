@@ -32,6 +32,7 @@ re-run picks up where it stopped.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 from collections.abc import Callable, Iterable
@@ -42,6 +43,7 @@ from typing import Any
 
 from flair_rec.config import (
     ENV_PRESETS,
+    INT64_MAX,
     check_table,
     read_toml,
     resolve_config,
@@ -228,8 +230,8 @@ def expand_grid(
     config: dict[str, Any], *, seeds: int | None = None, budget: float = 1.0
 ) -> list[RunSpec]:
     """All runs of the grid, in a stable order (env, agents then variants, seed)."""
-    if budget <= 0:
-        raise ConfigError(f"--budget {budget}: must be > 0")
+    if not (math.isfinite(budget) and budget > 0):
+        raise ConfigError(f"--budget {budget}: must be a finite number > 0")
     check_experiment_config(config)
     experiment = config["experiment"]
     num_seeds = int(seeds if seeds is not None else experiment.get("seeds", 3))
@@ -240,6 +242,9 @@ def expand_grid(
     for env in experiment["envs"]:
         env_table = config.get("env", {}).get(env, {})
         steps = max(1, int(round(int(env_table.get("steps", experiment["steps"])) * budget)))
+        if steps > INT64_MAX:
+            raise ConfigError(f"--budget {budget}: gives {env} runs of {steps:.3g} steps, more "
+                              f"than 2**63 - 1")
         cells = [(agent, None, {}) for agent in experiment.get("agents", [])]
         cells += [(table["agent"], name, table)
                   for name, table in config.get("variant", {}).items()]

@@ -192,11 +192,23 @@ def test_debug_shows_the_exception(capsys, tmp_path):
         (["catalog", "nosuch"], "No such command"),
         (["catalog", "search", "OUT", "--catalog", "ITEMS"], "exactly one of --query"),
         (["catalog", "validate", "ITEMS", "--embedding-cols", ","], "--embedding-cols"),
+        # numbers numpy cannot take: refused naming the option, not by an OverflowError
+        (["catalog", "synth", "--items", "1" * 23, "--dim", "3", "--out", "OUT"], "'--items'"),
+        (["catalog", "synth", "--items", "5", "--dim", "3", "--seed", "-1", "--out", "OUT"],
+         "'--seed'"),
+        (["collect", "OUT", "--out", "OUT", "--seed", "-2"], "'--seed'"),
+        (["evaluate", "--logs", "OUT", "--policy", "OUT", "--seed", "-2"], "'--seed'"),
+        (["experiment", "run", "CONFIG", "--workers", "0", "--dry-run"], "'--workers'"),
+        (["experiment", "run", "CONFIG", "--budget", "nan", "--dry-run"],
+         "--budget nan: must be a finite number > 0"),
     ],
 )
 def test_usage_errors_exit_2(capsys, items, tmp_path, argv, fragment):
-    argv = [str(items) if a == "ITEMS" else str(tmp_path / "o") if a == "OUT" else a
-            for a in argv]
+    from flair_rec.cli.pipeline import shipped_configs
+
+    named = {"ITEMS": str(items), "OUT": str(tmp_path / "o"),
+             "CONFIG": str(shipped_configs()["recsim"])}
+    argv = [named.get(a, a) for a in argv]
     code, out, err = _run_main(capsys, *argv)
     assert code == 2, (out, err)
     assert err.startswith("error: ") and fragment in err

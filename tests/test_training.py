@@ -83,6 +83,17 @@ def test_overrides_file_then_set_then_options(tmp_path: Path) -> None:
         (["env.num_items=\"many\""], "env.num_items = 'many': expected int"),
         (["steps"], "expected key=value"),
         (["steps=0"], "steps = 0: must be > 0"),
+        # beyond int64: refused at start, not by a C++ backtrace or a run that never ends
+        (["steps=1000000000000000000000000000000"],
+         "run.steps: an integer of 31 digits is out of range (at most 2**63 - 1"),
+        (["agent.k=100000000000000000000"], "agent.k: an integer of 21 digits is out of range"),
+        ([f"steps={'9' * 5000}"], "--set steps: a number of 5000 characters is out of range"),
+        # limits that depend on the catalog: checked before anything starts
+        (["agent.k=2000", "env.num_items=1000"],
+         "agent.k = 2000: more candidates per decision than the 1000 items of env.num_items"),
+        (["run.env_id=Bogus-v9"], "env_id = 'Bogus-v9': not a registered environment"),
+        (["run.env_id=FlairRec/RecSim-v1"], "did you mean 'FlairRec/RecSim-v0'?"),
+        (["seed=-1"], "seed = -1: must be in 0..4294967295"),
     ],
 )
 def test_bad_overrides_are_config_errors(sets: list[str], fragment: str) -> None:
@@ -90,6 +101,17 @@ def test_bad_overrides_are_config_errors(sets: list[str], fragment: str) -> None
         resolve_config("recsim", sets=sets)
     assert fragment in str(info.value)
     assert "\n" not in str(info.value)
+
+
+def test_agent_k_is_checked_against_the_catalog_file(tmp_path: Path) -> None:
+    from flair_rec.catalog import synthesize_catalog, write_table
+
+    write_table(synthesize_catalog(50, 3, seed=0), tmp_path / "items.parquet")
+    catalog = str(tmp_path / "items.parquet")
+    with pytest.raises(ConfigError, match=r"agent.k = 51: .* the 50 items of catalog .*"
+                                          r"items.parquet; agent.k must be at most 50"):
+        resolve_config("recsim", sets=["agent.k=51"], catalog=catalog)
+    assert resolve_config("recsim", sets=["agent.k=50"], catalog=catalog).agent_config["k"] == 50
 
 
 def test_bad_files_and_names(tmp_path: Path) -> None:
