@@ -123,8 +123,14 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(130)
     except exits as exc:
         sys.exit(exc.exit_code)
-    except aborts:
-        typer.echo("aborted", err=True)
+    except aborts as exc:
+        # click turns an EOFError into Abort: a file that ended early, not the user's ^D
+        ended = exc.__context__ if isinstance(exc.__context__, EOFError) else None
+        if ended is not None and debug:
+            raise ended from None
+        typer.echo("aborted" if ended is None else
+                   f"error: EOFError: {ended or 'a file ended early'} (run with --debug for "
+                   f"the traceback)", err=True)
         sys.exit(1)
     except usage_errors as exc:
         if type(exc).__name__ == "NoArgsIsHelpError":

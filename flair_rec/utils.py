@@ -100,19 +100,36 @@ def write_error(exc: BaseException, path: str | os.PathLike,
     if code is None:
         found = re.search(r"\[errno (\d+)\]", str(exc), flags=re.IGNORECASE)
         code = int(found.group(1)) if found else None
+    limit = _file_size_limit()
     if code is None:
-        # numpy and torch report a short write without its errno: a full disk shows
-        # as (almost) no free space left where the file was being written
+        # numpy, torch and faiss report a short write without its errno: a full disk shows
+        # as (almost) no free space left where the file was being written, the file size
+        # limit (ulimit -f) as a file that reached it
         try:
             if shutil.disk_usage(path.parent).free < _LOW_SPACE:
                 code = errno.ENOSPC
+            elif limit is not None and os.path.getsize(tmp_path or path) + _LOW_SPACE > limit:
+                code = errno.EFBIG
         except OSError:
             pass
     if code is None:
         if isinstance(exc, OSError):
             return OSError(None, f"cannot be written ({exc})".splitlines()[0], str(path))
         return None
-    return OSError(code, f"{os.strerror(code)} ({errno.errorcode.get(code, code)})", str(path))
+    reason = f"{os.strerror(code)} ({errno.errorcode.get(code, code)})"
+    if code == errno.EFBIG and limit is not None:
+        reason += f"; the file size limit of this process (ulimit -f) is {limit} bytes"
+    return OSError(code, reason, str(path))
+
+
+def _file_size_limit() -> int | None:
+    """The process's file size limit in bytes (``ulimit -f``; None when unlimited)."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not on Windows
+        return None
+    soft, _ = resource.getrlimit(resource.RLIMIT_FSIZE)
+    return None if soft == resource.RLIM_INFINITY else int(soft)
 
 
 def replace_synced(tmp_path: str | os.PathLike, path: str | os.PathLike) -> None:

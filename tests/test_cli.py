@@ -148,6 +148,20 @@ def test_index_and_synth_outputs_are_checked_like_export_out(capsys, items, tmp_
         assert result.exit_code == 0, result.output
 
 
+def test_an_eof_error_is_an_error_line_not_aborted(capsys, monkeypatch, items):
+    """click turns an EOFError (a file that ended early) into Abort, which printed only
+    "aborted"; --debug shows the EOFError itself."""
+    def ended(*args, **kwargs):
+        raise EOFError("No data left in file")
+
+    monkeypatch.setattr(ItemCatalog, "read", ended)
+    code, _, err = _run_main(capsys, "catalog", "validate", str(items))
+    assert code == 1 and err.strip() == (
+        "error: EOFError: No data left in file (run with --debug for the traceback)")
+    with pytest.raises(EOFError):
+        main(["--debug", "catalog", "validate", str(items)])
+
+
 def test_version(capsys):
     code, out, _ = _run_main(capsys, "--version")
     assert code == 0 and out.strip() == f"flair-rec {__version__}"

@@ -187,3 +187,16 @@ def test_export_refuses_a_checkpoint_with_non_finite_weights(runs, tmp_path):
     assert done.returncode == 1 and len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert "non-finite value(s)" in done.stderr and "refusing to export it" in done.stderr
     assert not (tmp_path / "b").exists()
+
+
+def test_an_empty_npy_part_of_the_run_is_named(runs, tmp_path):
+    """An empty item_ids.npy printed only "aborted" (click turns numpy's EOFError into an
+    Abort), even with --debug."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(runs["flair"], run)
+    (run / "item_ids.npy").write_bytes(b"")
+    done = _cli("export", str(run), "--out", str(tmp_path / "b"))
+    assert done.returncode == 1 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert f"{run / 'item_ids.npy'}: cannot be read as a .npy array" in done.stderr

@@ -71,3 +71,36 @@ def test_atomic_path_errors_name_the_target_not_the_temporary(tmp_path):
     with pytest.raises(OSError, match="cannot create its folder") as caught:
         atomic_write_json(blocker / "x.json", {})
     assert caught.value.filename == str(blocker / "x.json")
+
+
+def test_a_write_past_the_file_size_limit_names_the_file_and_efbig(tmp_path):
+    """``ulimit -f 64; flair-rec train``: torch's writer reports a short write as an internal
+    error ("unexpected pos ..."), naming neither the file nor EFBIG."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("torch")
+    code = f"""
+import resource, sys
+import torch
+from flair_rec.checkpoints import save_checkpoint
+from flair_rec.utils import atomic_path
+resource.setrlimit(resource.RLIMIT_FSIZE, (65536, resource.RLIM_INFINITY))
+target = {str(tmp_path / "checkpoint.pt")!r}
+open(target, "wb").write(b"the previous checkpoint")
+try:
+    with atomic_path(target) as tmp:
+        save_checkpoint(tmp, {{"weights": torch.zeros(100_000)}})
+except OSError as exc:
+    print(exc.errno, exc.filename, exc.strerror)
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    import errno
+
+    number, filename, reason = done.stdout.strip().split(" ", 2)
+    assert int(number) == errno.EFBIG and filename == str(tmp_path / "checkpoint.pt"), done
+    assert reason.startswith("File too large (EFBIG); the file size limit of this process "
+                             "(ulimit -f) is 65536 bytes")
+    assert (tmp_path / "checkpoint.pt").read_bytes() == b"the previous checkpoint"
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]  # no temporary left

@@ -117,7 +117,7 @@ def load_into(path: Path, entry: str, target: Any, state: Any) -> None:
 def load_npy(path: Path) -> np.ndarray:
     try:
         return np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, EOFError) as exc:  # an empty file is an EOFError
         raise CheckpointError(f"{path}: cannot be read as a .npy array "
                               f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
                               ) from None
