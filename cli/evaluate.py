@@ -186,7 +186,7 @@ def _check_catalog_matches(catalog: Path, policy: Path, options: dict) -> None:
         if (policy / name).is_file():
             try:
                 recorded = str(json.loads((policy / name).read_text()).get(field) or "")
-            except (OSError, ValueError, AttributeError):
+            except (OSError, ValueError, AttributeError, RecursionError):
                 recorded = ""
             where = f"{policy / name} field '{field}'"
             break

@@ -456,6 +456,12 @@ def test_load_errors(tmp_path):
     (tmp_path / "idx" / "manifest.json").write_text("{")
     with pytest.raises(CatalogError, match="not a valid index manifest"):
         ItemIndex.load(tmp_path / "idx")
+    (tmp_path / "idx" / "manifest.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(CatalogError, match=r"not a valid index manifest \(nested too deeply"):
+        ItemIndex.load(tmp_path / "idx")
+    (tmp_path / "idx" / "manifest.json").write_text('{"count": ' + "7" * 5000 + "}")
+    with pytest.raises(CatalogError, match="not a valid index manifest .*Exceeds the limit"):
+        ItemIndex.load(tmp_path / "idx")
     (tmp_path / "idx" / "manifest.json").unlink()
     with pytest.raises(CatalogError, match="missing manifest.json"):
         ItemIndex.load(tmp_path / "idx")

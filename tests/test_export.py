@@ -200,3 +200,20 @@ def test_an_empty_npy_part_of_the_run_is_named(runs, tmp_path):
     done = _cli("export", str(run), "--out", str(tmp_path / "b"))
     assert done.returncode == 1 and len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert f"{run / 'item_ids.npy'}: cannot be read as a .npy array" in done.stderr
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("[" * 100_000 + "]" * 100_000, "cannot be read as JSON (nested too deeply)"),
+    ('{"num_items": ' + "9" * 5000 + "}", "cannot be read as JSON (Exceeds the limit"),
+    ('{"sha256": "x", "num_items": ' + "9" * 4000 + ', "dim": 8, "normalizer": {}}',
+     "field 'num_items' must be a positive integer up to 1099511627776"),
+])
+def test_a_hostile_catalog_json_is_one_line(runs, tmp_path, text, fragment):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(runs["flair"], run)
+    (run / "catalog.json").write_text(text)
+    done = _cli("export", str(run), "--out", str(tmp_path / "b"))
+    assert done.returncode == 1 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert f"{run / 'catalog.json'}: " in done.stderr and fragment in done.stderr

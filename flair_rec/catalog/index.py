@@ -290,11 +290,12 @@ class ItemIndex:
             if not required.exists():
                 raise CatalogError(f"{directory}: missing {required.name}")
         try:
-            manifest = json.loads(manifest_path.read_text())
-            fields = {k: manifest[k] for k in ("dimension", "count", "metric", "kind",
-                                               "catalog_sha256")}
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
-            raise CatalogError(f"{manifest_path}: not a valid index manifest ({exc})") from None
+            manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+            fields = {k: manifest[k] for k in _INDEX_FIELDS}
+        except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
+            reason = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)[:200]
+            raise CatalogError(f"{manifest_path}: not a valid index manifest ({reason})"
+                               ) from None
         try:
             index = faiss.read_index(str(index_path))
         except RuntimeError as exc:

@@ -124,14 +124,16 @@ def load_npy(path: Path) -> np.ndarray:
 
 
 CATALOG_INFO_FIELDS = {"sha256": str, "num_items": int, "dim": int, "normalizer": dict}
+MAX_CATALOG_INT = 2**40  # sizes beyond this are not a real catalog
 
 
 def read_catalog_info(path: Path) -> dict[str, Any]:
     """``RUN_DIR/catalog.json``, with its fields type-checked (CheckpointError naming one)."""
     try:
         info = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"{path}: cannot be read as JSON ({exc})".splitlines()[0]
+    except (OSError, ValueError, RecursionError) as exc:  # ValueError: bad JSON, 5000 digits
+        reason = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)[:200]
+        raise CheckpointError(f"{path}: cannot be read as JSON ({reason})".splitlines()[0]
                               ) from None
     if not isinstance(info, dict):
         raise CheckpointError(f"{path}: expected a JSON object, got {type(info).__name__}")
@@ -140,10 +142,12 @@ def read_catalog_info(path: Path) -> dict[str, Any]:
             raise CheckpointError(f"{path}: missing field {name!r}")
         value = info[name]
         if not isinstance(value, kind) or isinstance(value, bool) or (
-                kind is int and value < 1):
+                kind is int and not 1 <= value <= MAX_CATALOG_INT):
+            shown = repr(value) if len(repr(value)) <= 60 else repr(value)[:57] + "..."
             raise CheckpointError(f"{path}: field {name!r} must be "
-                                  f"{'a positive integer' if kind is int else kind.__name__}, "
-                                  f"got {value!r}")
+                                  f"{'a positive integer' if kind is int else kind.__name__}"
+                                  f"{f' up to {MAX_CATALOG_INT}' if kind is int else ''}, "
+                                  f"got {shown}")
     source = info.get("source")
     if source is not None and not isinstance(source, str):
         raise CheckpointError(f"{path}: field 'source' must be a path or null, got {source!r}")
