@@ -46,7 +46,7 @@ from flair_rec.export import (
     part_hashes,
     write_item_parts,
 )
-from flair_rec.folder_swap import publish, recover, temp_folder, writer_lock
+from flair_rec.folder_swap import new_version, writer_lock
 from flair_rec.serving.bundle import (
     ACTOR_FILE,
     MANIFEST_FILE,
@@ -96,7 +96,6 @@ def update_bundle(bundle_dir: str | Path, *, add: str | Path | None = None,
     # in place through a symlink: the folder it points to is replaced, the link stays
     target = bundle_dir.resolve() if in_place else Path(out)
     with writer_lock(target, what="bundle"):
-        recover(target)  # a killed update of this bundle: its previous version goes back
         if not in_place:
             check_bundle_target(target, overwrite=overwrite)
         # read under the lock: a concurrent update of the same bundle has finished by now
@@ -147,8 +146,7 @@ def _update_locked(bundle_dir: Path, target: Path, *, add: str | Path | None,
     _check_index(index, item_ids, representations)
     item_keys = None if keys is None else np.concatenate([keys[keep], new_keys])
 
-    tmp = temp_folder(target)
-    try:
+    with new_version(target) as tmp:
         for name in (ACTOR_FILE, SELECTION_FILE):  # the policy is unchanged
             shutil.copyfile(bundle_dir / name, tmp / name)
         index_version = write_item_parts(tmp, index, item_ids, representations, item_keys)
@@ -174,10 +172,6 @@ def _update_locked(bundle_dir: Path, target: Path, *, add: str | Path | None,
         )
         atomic_write_json(tmp / MANIFEST_FILE, new_manifest.to_dict())
         load_bundle(tmp)  # what serving will open: refuse to publish anything it would not
-        publish(tmp, target)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return UpdateSummary(bundle=target, added=int(len(new_ids)), retired=int(len(retired)),
                          num_items=int(len(item_ids)), index_kind=str(info.get("kind")),
                          index_method=method, previous_index_version=manifest.index_version,

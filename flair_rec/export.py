@@ -35,7 +35,6 @@ from __future__ import annotations
 import copy
 import datetime as _dt
 import json
-import shutil
 import warnings
 from pathlib import Path
 from typing import Any
@@ -45,7 +44,7 @@ import numpy as np
 from flair_rec import __version__
 from flair_rec.catalog import ItemCatalog, ItemIndex, Normalizer, resolve_index_kind
 from flair_rec.errors import BundleError, CheckpointError, FlairError, UsageError
-from flair_rec.folder_swap import publish, recover, temp_folder, writer_lock
+from flair_rec.folder_swap import new_version, writer_lock
 from flair_rec.item_keys import ITEM_KEYS_FILE, write_item_keys
 from flair_rec.serving.bundle import (
     ACTOR_FILE,
@@ -289,10 +288,8 @@ def write_bundle(
 
     _check_finite_weights(run, retrieval=retrieval, selection=selection)
     with writer_lock(out_dir, what="bundle"):
-        recover(out_dir)
         check_bundle_target(out_dir, overwrite=overwrite, protected=protected)
-        tmp = temp_folder(out_dir)
-        try:
+        with new_version(out_dir) as tmp:
             _export_onnx(retrieval, selection, tmp, state_dim=state_dim, k=k, dim=dim, opset=opset)
             exported_at = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
             _add_metadata(tmp, {
@@ -341,10 +338,6 @@ def write_bundle(
                 catalog_options=dict(catalog_options or {}),
             )
             atomic_write_json(tmp / MANIFEST_FILE, manifest.to_dict())
-            publish(tmp, out_dir)
-        finally:
-            if tmp.exists():
-                shutil.rmtree(tmp, ignore_errors=True)
     return out_dir
 
 
@@ -394,6 +387,8 @@ def _export_onnx(retrieval, selection, directory: Path, *, state_dim: int, k: in
                 dynamic_axes={"state": {0: "batch"}, "items": {0: "batch", 1: "n"},
                               "scores": {0: "batch", 1: "n"}},
             )
+        except OSError:
+            raise  # a write that failed (a full disk): write_bundle names the file
         except Exception as exc:  # torch raises many types; report in one line
             raise BundleError(f"ONNX export failed: {type(exc).__name__}: "
                               f"{str(exc).splitlines()[0] if str(exc) else ''}") from exc

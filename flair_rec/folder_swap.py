@@ -5,16 +5,16 @@ A writer of ``TARGET``
 
 1. takes the lock of ``TARGET`` (:func:`writer_lock`: ``flock`` on ``.TARGET.lock`` beside
    it), so a second writer waits for the first to finish and then reads what it wrote;
-2. puts back what a killed writer left (:func:`recover`);
-3. writes the new version into a temporary folder beside it (:func:`temp_folder`,
+2. puts back what a killed writer left (:func:`recover`, done by :func:`writer_lock`);
+3. writes the new version into a temporary folder beside it (:func:`new_version`,
    ``.TARGET.pid<PID>-*.tmp``);
-4. publishes it (:func:`publish`): with ``renameat2(RENAME_EXCHANGE)`` (Linux: ext4, xfs,
-   btrfs, tmpfs) the two folders trade names in one atomic step, so ``TARGET`` is always a
-   whole version; the previous one, now at the temporary name, is deleted after. Where the
-   file system cannot exchange, ``TARGET`` is renamed to ``.TARGET.old-<PID>`` and the new
-   folder onto ``TARGET``: a kill between the two renames leaves no ``TARGET`` but the
-   previous version whole at ``.TARGET.old-<PID>``, which the next writer's
-   :func:`recover` renames back.
+4. publishes it (:func:`publish`, at the end of :func:`new_version`'s block): with
+   ``renameat2(RENAME_EXCHANGE)`` (Linux: ext4, xfs, btrfs, tmpfs) the two folders trade
+   names in one atomic step, so ``TARGET`` is always a whole version; the previous one, now
+   at the temporary name, is deleted after. Where the file system cannot exchange,
+   ``TARGET`` is renamed to ``.TARGET.old-<PID>`` and the new folder onto ``TARGET``: a kill
+   between the two renames leaves no ``TARGET`` but the previous version whole at
+   ``.TARGET.old-<PID>``, which the next writer's :func:`recover` renames back.
 
 :func:`recover` never deletes the only copy of a version: a ``.TARGET.old-<PID>`` of a
 process that is gone is renamed back onto a missing ``TARGET``, and deleted only when
@@ -35,7 +35,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from flair_rec.utils import current_umask, exchange_paths, process_alive
+from flair_rec.utils import current_umask, exchange_paths, process_alive, write_error
 
 
 def lock_path(target: Path) -> Path:
@@ -46,8 +46,9 @@ def lock_path(target: Path) -> Path:
 @contextlib.contextmanager
 def writer_lock(target: str | os.PathLike, *, what: str = "folder") -> Iterator[None]:
     """Hold the exclusive lock of ``target`` (waiting for another writer, with one line on
-    stderr naming its process id) until the block ends; the lock goes with the process, so a
-    killed writer never leaves it held."""
+    stderr naming its process id) until the block ends, and first :func:`recover` what a
+    killed writer left. The lock goes with the process, so a killed writer never leaves it
+    held."""
     target = Path(target)
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
@@ -65,6 +66,7 @@ def writer_lock(target: str | os.PathLike, *, what: str = "folder") -> Iterator[
             fcntl.flock(fd, fcntl.LOCK_EX)
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        recover(target)
         yield
     finally:
         os.close(fd)  # releases the lock
@@ -80,9 +82,45 @@ def temp_folder(target: Path) -> Path:
     return tmp
 
 
+def write_error_in(exc: BaseException, tmp: Path, target: Path) -> OSError | None:
+    """``exc`` of a write into the temporary folder ``tmp`` as an OSError naming the file of
+    ``target`` it was for and the errno (``No space left on device (ENOSPC)``, also where
+    torch, numpy or faiss report only a short write); None when it is no write error."""
+    filename = getattr(exc, "filename", None)
+    inner = Path(filename) if isinstance(filename, str | os.PathLike) else tmp
+    named = write_error(exc, inner, inner)
+    if named is None:
+        return None
+    where = target / inner.relative_to(tmp) if tmp in inner.parents else target
+    return OSError(named.errno, named.strerror, str(where))
+
+
+@contextlib.contextmanager
+def new_version(target: Path) -> Iterator[Path]:
+    """Steps 3 and 4 (holding :func:`writer_lock`): yield a :func:`temp_folder` to write the new
+    version into; :func:`publish` it when the block ends without an exception. A write that
+    failed (a full disk) is raised naming ``target``'s file; the temporary folder never
+    stays behind."""
+    tmp = temp_folder(target)
+    try:
+        yield tmp
+        publish(tmp, target)
+    except (OSError, RuntimeError) as exc:
+        named = write_error_in(exc, tmp, target)
+        if named is None:
+            raise
+        raise named from None
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
 def publish(tmp: Path, target: Path) -> None:
     """Put the finished folder ``tmp`` at ``target`` (module docstring: how); the previous
-    version is deleted once ``target`` holds the new one."""
+    version is deleted once ``target`` holds the new one. An empty folder at ``target``
+    just makes way."""
+    if target.is_dir() and not target.is_symlink() and not any(target.iterdir()):
+        target.rmdir()
     if not target.exists():
         os.replace(tmp, target)
         return
@@ -98,7 +136,7 @@ def publish(tmp: Path, target: Path) -> None:
 def recover(target: Path) -> list[str]:
     """Clean up after writers of ``target`` that were killed (module docstring: the rules);
     returns one line per folder put back (also printed on stderr) or deleted. Call it
-    holding :func:`writer_lock`."""
+    holding the lock (:func:`writer_lock` does)."""
     pattern = re.compile(rf"^\.{re.escape(target.name)}\.(?:pid(\d+)-.*\.tmp|old-(\d+)|"
                          rf"[^.]+\.tmp)$")
     if not target.parent.is_dir():

@@ -110,7 +110,7 @@ def _index_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
         "index",
         str(_catalog_file(dirs)),
         "--out",
-        str(dirs["index"]),
+        str(dirs["index"] / "index"),  # the step folder also holds the step's records
         "--kind",
         str(settings.get("kind", "auto")),
         *_catalog_options(settings),
@@ -181,7 +181,7 @@ def _evaluate_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]
 PIPELINE: tuple[Step, ...] = (
     Step("catalog", (), (CATALOG_FILE,), _catalog_args),
     Step("validate", ("catalog",), (), _validate_args),
-    Step("index", ("catalog",), ("index.faiss", "manifest.json"), _index_args),
+    Step("index", ("catalog",), ("index/index.faiss", "index/manifest.json"), _index_args),
     Step("train", ("catalog",), ("summary.json",), _train_args),
     Step("export", ("train",), ("bundle/manifest.json",), _export_args),
     Step("collect", ("export", "catalog"), ("log",), _collect_args),

@@ -110,8 +110,8 @@ def test_in_place_update_killed_at_each_write_keeps_a_whole_bundle(pristine, tmp
         if not bundle.exists() or _whole_bundle_at(bundle, before) == "old":
             update_bundle(bundle, add=pristine / "new.parquet")
         else:
-            with writer_lock(bundle):
-                recover(bundle)
+            with writer_lock(bundle):  # recovers what the killed writer left
+                pass
         assert _whole_bundle_at(bundle, before) == "new"
         assert sorted(p.name for p in tmp_path.iterdir()) == [".b.lock", "b"]
 

@@ -375,6 +375,12 @@ def test_disk_full_names_the_file_and_enospc(trained, tmp_path):
         capture_output=True, text=True, timeout=180)
     line = one_error_line(done, f"error: {full}/run/", "No space left on device (ENOSPC)")
     assert ".tmp" not in line
+    # export: the bundle is named, not the temporary folder it was written into
+    done = subprocess.run(_full_disk_command(full, "64k", [
+        "export", str(trained[0]), "--out", f"{full}/bundle"]),
+        capture_output=True, text=True, timeout=180)
+    line = one_error_line(done, f"error: {full}/bundle", "No space left on device (ENOSPC)")
+    assert ".tmp" not in line and "ONNX export failed" not in line
 
 
 def test_killed_export_leaves_a_temporary_folder_the_next_export_removes(trained, tmp_path):
@@ -397,7 +403,7 @@ def test_killed_export_leaves_a_temporary_folder_the_next_export_removes(trained
     live.mkdir()
     done = cli("export", run, "--out", out)
     assert done.returncode == 0, done.stderr
-    assert [p.name for p in tmp_path.glob(".bundle.*")] == [live.name]
+    assert sorted(p.name for p in tmp_path.glob(".bundle.*")) == [".bundle.lock", live.name]
 
 
 # ----------------------------------------------------------------------------- HTTP: 5, 6, 7, 11

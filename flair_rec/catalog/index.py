@@ -24,7 +24,7 @@ from flair_rec.catalog.constants import (
 from flair_rec.catalog.normalize import Normalizer
 from flair_rec.errors import CatalogError, UsageError
 from flair_rec.threads import faiss_threads
-from flair_rec.utils import atomic_write_json, write_error
+from flair_rec.utils import atomic_write_json
 
 if TYPE_CHECKING:  # annotations only: items imports this module
     from flair_rec.catalog.items import ItemCatalog
@@ -250,31 +250,17 @@ class ItemIndex:
         new or empty folder, or with ``overwrite`` an index folder (:func:`check_index_target`).
         Both files are written into a temporary folder that is swapped in whole
         (:mod:`flair_rec.folder_swap`), so a kill leaves the old index or the new one."""
-        import shutil
-
         import faiss
 
-        from flair_rec.folder_swap import publish, recover, temp_folder, writer_lock
+        from flair_rec.folder_swap import new_version, writer_lock
 
         directory = Path(directory)
         check_index_target(directory, overwrite=overwrite)
         with writer_lock(directory, what="index folder"):
-            recover(directory)
             check_index_target(directory, overwrite=overwrite)
-            tmp = temp_folder(directory)
-            try:
-                try:
-                    faiss.write_index(self.index, str(tmp / INDEX_FILE))
-                except RuntimeError as exc:
-                    raise (write_error(exc, directory / INDEX_FILE, tmp / INDEX_FILE)
-                           or exc) from None
+            with new_version(directory) as tmp:
+                faiss.write_index(self.index, str(tmp / INDEX_FILE))
                 atomic_write_json(tmp / MANIFEST_FILE, self.manifest())
-                if directory.is_dir() and not any(directory.iterdir()):
-                    directory.rmdir()  # an empty folder: the new one takes its place
-                publish(tmp, directory)
-            finally:
-                if tmp.exists():
-                    shutil.rmtree(tmp, ignore_errors=True)
 
     @classmethod
     def load(cls, directory: str | os.PathLike, catalog: ItemCatalog | None = None) -> ItemIndex:
