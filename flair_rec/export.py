@@ -2,7 +2,7 @@
 
 ``export_bundle(run_dir, out_dir)`` loads the run (``flair_rec.training.load_run``),
 takes the agent's ``retrieval_module()`` and ``selection_module()`` and writes,
-atomically (a temporary directory renamed into place),
+atomically (a temporary directory swapped into place),
 
 * ``actor.onnx``      ``state (B,S) -> queries (B,q,D)``, dynamic batch axis;
 * ``selection.onnx``  ``state (B,S), items (B,n,D) -> scores (B,n)``, dynamic B and n;
