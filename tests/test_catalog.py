@@ -499,3 +499,17 @@ def test_finite_values_that_overflow_float32_are_refused_not_indexed_as_nan(tmp_
             main(command)
         assert exit_info.value.code == 1
     assert not (tmp_path / "index").exists()
+
+
+def test_dictionary_encoded_ids_read_as_their_values(tmp_path):
+    """pandas categories and Spark write string ids dictionary-encoded: same catalog, same
+    content hash as the plain column (they were refused)."""
+    emb = pa.FixedSizeListArray.from_arrays(
+        pa.array(np.random.default_rng(0).random(8, dtype=np.float32)), 2)
+    for name, ids in (("dict", pa.array(["a", "b", "c", "a2"]).dictionary_encode()),
+                      ("plain", pa.array(["a", "b", "c", "a2"])),
+                      ("dict-int", pa.array([5, 7, 9, 11]).dictionary_encode())):
+        pq.write_table(pa.table({"item_id": ids, "embedding": emb}), tmp_path / f"{name}.parquet")
+    encoded, plain = (ItemCatalog.read(tmp_path / f"{n}.parquet") for n in ("dict", "plain"))
+    assert encoded.string_ids == ["a", "b", "c", "a2"] and encoded.sha256 == plain.sha256
+    assert ItemCatalog.read(tmp_path / "dict-int.parquet").item_ids.tolist() == [5, 7, 9, 11]

@@ -413,6 +413,8 @@ def parse_embedding_cols(spec: list[str] | tuple[str, ...] | str) -> list[str]:
 def _read_ids(name: str, column: pa.ChunkedArray,
               id_col: str = "item_id") -> tuple[np.ndarray, list[str] | None]:
     array = column.combine_chunks()
+    if pa.types.is_dictionary(array.type):  # pandas categories, Spark: the values it encodes
+        array = array.dictionary_decode()
     kind = array.type
     label = f"{name}: column {id_col!r}"
     if array.null_count:
