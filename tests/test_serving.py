@@ -248,7 +248,8 @@ def test_bundle_validation(tmp_path):
     (path / "index.faiss").unlink()
     with pytest.raises(BundleError, match="missing index.faiss"):
         Recommender(path)
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp dirs left
+    # no temp dirs left (the writer lock of the bundle stays beside it)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".") and p.suffix != ".lock"]
 
 
 def test_serving_never_imports_torch(tiny, tmp_path):
