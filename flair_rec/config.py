@@ -512,10 +512,12 @@ def validate_config(config: TrainConfig) -> None:
 def _check_env_id(env_id: str) -> None:
     """``run.env_id`` must name a registered environment (else gymnasium's NameNotFound,
     naming neither the key nor the valid ids, came at env creation)."""
-    import gymnasium as gym
+    try:
+        import gymnasium as gym
 
-    import flair_rec.envs  # noqa: F401 - registers the ids
-
+        import flair_rec.envs  # noqa: F401 - registers the ids
+    except ImportError:  # an install without the train extra: training says so itself
+        return
     try:
         gym.spec(env_id)
     except gym.error.Error:

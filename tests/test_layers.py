@@ -12,12 +12,12 @@ PACKAGES = {"flair_rec": ROOT / "flair_rec", "flair_rec.cli": ROOT / "cli",
             "flair_rec.envs": ROOT / "envs", "flair_rec.pipelines": ROOT / "pipelines",
             "flair_rec.serving": ROOT / "serving"}
 LAYERS = {
-    0: ["errors", "utils", "threads", "progress", "folder_swap"],
+    0: ["errors", "utils", "threads", "progress", "profiling", "folder_swap"],
     1: ["spec", "registry", "config", "candidates", "propensity", "catalog", "logs",
         "item_keys", "envs", "diagnostics"],
     2: ["agents", "networks", "replay", "checkpoints"],
     3: ["training", "offline", "export", "bundle_update", "evaluation", "serving", "feedback",
-        "obp_export", "picture"],
+        "obp_export", "obp_import", "picture"],
     4: ["cli", "pipelines"],
 }
 LAYER_OF = {name: layer for layer, names in LAYERS.items() for name in names}
