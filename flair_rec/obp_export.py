@@ -55,7 +55,7 @@ def _vector(table: pa.Table, name: str) -> np.ndarray:
 def _check_finite(name: str, values: np.ndarray, rows: np.ndarray) -> None:
     """OBP and ``flair-rec evaluate`` refuse NaN and infinite rewards, propensities and
     states: never write one. ``rows``: the decision of each value."""
-    if not np.issubdtype(values.dtype, np.floating):
+    if not np.issubdtype(values.dtype, np.floating) or values.size == 0:
         return
     bad = np.flatnonzero(~np.isfinite(values.reshape(len(rows), -1)).all(axis=1))
     if len(bad):
