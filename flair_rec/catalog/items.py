@@ -315,10 +315,9 @@ def _check_representations(representations: np.ndarray, embeddings: np.ndarray, 
     """Finite embeddings can still overflow float32 once normalised (a min-max span of
     values near +-3e38 is infinite) or in faiss's squared distances: refuse them, naming the
     row, rather than index NaN."""
-    finite = np.isfinite(representations)
-    if not finite.all():
-        row = _first(~finite.all(axis=1))
-        pos = _first(~finite[row])
+    found = _first_non_finite(representations)
+    if found is not None:
+        row, pos = found
         raise CatalogError(
             f"{name}: embedding row {row} becomes {representations[row, pos].item()} at "
             f"position {pos} under {kind} normalisation (raw value "
@@ -371,6 +370,15 @@ def fixed_size_list(x: np.ndarray) -> pa.FixedSizeListArray:
 
 def _first(mask: np.ndarray) -> int:
     return int(np.flatnonzero(mask)[0])
+
+
+def _first_non_finite(x: np.ndarray) -> tuple[int, int] | None:
+    """``(row, position)`` of the first NaN or infinity of ``x`` (N, D); None if none."""
+    finite = np.isfinite(x)
+    if finite.all():
+        return None
+    row = _first(~finite.all(axis=1))
+    return row, _first(~finite[row])
 
 
 def expand_embedding_cols(name: str, columns: list[str],
@@ -509,10 +517,9 @@ def _read_list_column(
     x = np.asarray(flat.to_numpy(zero_copy_only=False)).reshape(len(array), dim)
     with np.errstate(over="ignore"):  # float64 beyond float32 range becomes inf: reported below
         x = x.astype(np.float32)
-    finite = np.isfinite(x)
-    if not finite.all():
-        row = _first(~finite.all(axis=1))
-        pos = _first(~finite[row])
+    found = _first_non_finite(x)
+    if found is not None:
+        row, pos = found
         raise CatalogError(
             f"{name}: column {col!r} row {row} has a non-finite value ({x[row, pos].item()}) at "
             f"position {pos}"
