@@ -14,6 +14,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
+from flair_rec.config import MAX_SEED
 from flair_rec.errors import UsageError
 
 catalog_app = typer.Typer(help="Item catalogs: synthesise, validate, index, search.",
@@ -53,6 +54,11 @@ IdCol = Annotated[
 ]
 
 
+MAX_COUNT = 2**31 - 1
+"""Largest count an option takes (items, dimensions, episodes, ...): numpy and faiss index
+with 32-bit ints in places; a 23-digit ``--items`` is refused by Typer, naming the option."""
+
+
 def split_cols(value: str | None) -> list[str] | None:
     """``--embedding-cols`` as a list of names and globs (None when not given)."""
     if value is None:
@@ -87,23 +93,30 @@ def _parse_ints(option: str, value: str | None) -> list[int] | None:
 
 @catalog_app.command("synth")
 def synth(
-    items: Annotated[int, typer.Option("--items", min=1, help="Number of items N.")],
-    dim: Annotated[int, typer.Option("--dim", min=1, help="Embedding dimension D.")],
+    items: Annotated[int, typer.Option("--items", min=1, max=MAX_COUNT, help="Number of items N.")],
+    dim: Annotated[int, typer.Option("--dim", min=1, max=MAX_COUNT, help="Embedding dimension D.")],
     out: Annotated[Path, typer.Option("--out", help="Output items.parquet.")],
-    seed: Annotated[int, typer.Option("--seed", help="Random seed (same seed, same file).")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED,
+        help="Random seed (same seed, same file).")] = 0,
     categories: Annotated[
-        int, typer.Option("--categories", min=1, help="Number of top-level categories.")
+        int, typer.Option("--categories", min=1, max=MAX_COUNT,
+            help="Number of top-level categories.")
     ] = 20,
     subcategories: Annotated[
-        int, typer.Option("--subcategories", min=1, help="Sub-categories per category.")
+        int, typer.Option("--subcategories", min=1, max=MAX_COUNT,
+            help="Sub-categories per category.")
     ] = 5,
     feature_dim: Annotated[
-        int | None, typer.Option("--feature-dim", min=1, help="Dimension of 'features' (D).")
+        int | None, typer.Option("--feature-dim", min=1, max=MAX_COUNT,
+            help="Dimension of 'features' (D).")
     ] = None,
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="Replace an existing Parquet file at --out.")] = False,
 ) -> None:
     """Generate a catalog: a category / sub-category mixture of embeddings plus features."""
-    from flair_rec.catalog import synthesize_catalog, write_table
+    from flair_rec.catalog import check_parquet_target, synthesize_catalog, write_table
 
+    check_parquet_target(out, overwrite=overwrite)
     start = time.perf_counter()
     table = synthesize_catalog(items, dim, seed=seed, num_categories=categories,
                                num_subcategories=subcategories, feature_dim=feature_dim)
@@ -142,20 +155,25 @@ def index(
     embedding_cols: EmbeddingCols = None,
     id_col: IdCol = None,
     recall_queries: Annotated[
-        int, typer.Option("--recall-queries", min=1, help="Sample size for the recall check.")
+        int, typer.Option("--recall-queries", min=1, max=MAX_COUNT,
+            help="Sample size for the recall check.")
     ] = 1000,
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="Replace an existing index folder at --out (never another folder, "
+                            "such as a model bundle).")] = False,
 ) -> None:
     """Build a faiss index over the catalog's normalised representations."""
-    from flair_rec.catalog import ItemCatalog, recall_at, sample_queries
+    from flair_rec.catalog import ItemCatalog, check_index_target, recall_at, sample_queries
     from flair_rec.progress import ProgressLines
 
+    check_index_target(out, overwrite=overwrite)  # before the build, not after it
     progress = ProgressLines("catalog index")
     catalog = ItemCatalog.read(path, embedding_cols=_split_cols(embedding_cols),
                                normalization=normalization.value, id_col=id_col)
     progress.stage(f"read {catalog.num_items} items; building the {kind.value} index")
     built = catalog.build_index(kind.value, metric=metric.value)
     progress.stage(f"{built.kind} index built in {built.build_seconds:.1f} s")
-    built.save(out)
+    built.save(out, overwrite=overwrite)
     line = (f"indexed {catalog.num_items} items x {catalog.dim} dims: kind={built.kind} "
             f"metric={built.metric} params={json.dumps(built.params)} "
             f"build {built.build_seconds:.2f} s -> {out}")
@@ -177,10 +195,12 @@ def search(
     ] = None,
     random_queries: Annotated[
         int | None,
-        typer.Option("--random-queries", min=1, help="Search N perturbed catalog items instead."),
+        typer.Option("--random-queries", min=1, max=MAX_COUNT,
+            help="Search N perturbed catalog items instead."),
     ] = None,
-    n: Annotated[int, typer.Option("--n", min=1, help="Neighbours per query.")] = 5,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of --random-queries.")] = 0,
+    n: Annotated[int, typer.Option("--n", min=1, max=MAX_COUNT, help="Neighbours per query.")] = 5,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED,
+        help="Seed of --random-queries.")] = 0,
     embedding_cols: EmbeddingCols = None,
     id_col: IdCol = None,
 ) -> None:
@@ -213,14 +233,17 @@ def search(
 
 
 def bench_retrieval(
-    items: Annotated[int, typer.Option("--items", min=100, help="Catalog size N.")] = 1_000_000,
-    dim: Annotated[int, typer.Option("--dim", min=1, help="Dimension D.")] = 32,
+    items: Annotated[int, typer.Option("--items", min=100, max=MAX_COUNT,
+        help="Catalog size N.")] = 1_000_000,
+    dim: Annotated[int, typer.Option("--dim", min=1, max=MAX_COUNT, help="Dimension D.")] = 32,
     queries: Annotated[
-        int, typer.Option("--queries", min=4, help="Queries (requests of 4 for latency).")
+        int, typer.Option("--queries", min=4, max=MAX_COUNT,
+            help="Queries (requests of 4 for latency).")
     ] = 2000,
     kinds: Annotated[str, typer.Option("--kinds", help="Comma-separated index kinds.")
                      ] = "flat,hnsw,ivf",
-    seed: Annotated[int, typer.Option("--seed", help="Catalog / query seed.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED,
+        help="Catalog / query seed.")] = 0,
     noise: Annotated[
         float, typer.Option("--noise", min=0.0, help="Query noise, x per-dimension std.")
     ] = 0.1,

@@ -47,7 +47,47 @@ def _vector(table: pa.Table, name: str) -> np.ndarray:
                        f"{len(column)}); "
                        + ("join the served log with its feedback first (flair-rec logs join)"
                           if name == "reward" else "these decisions have no propensity"))
-    return np.asarray(column.to_numpy(zero_copy_only=False), dtype=np.float64)
+    values = np.asarray(column.to_numpy(zero_copy_only=False), dtype=np.float64)
+    _check_finite(name, values, np.arange(len(values)))
+    return values
+
+
+def _check_finite(name: str, values: np.ndarray, rows: np.ndarray) -> None:
+    """OBP and ``flair-rec evaluate`` refuse NaN and infinite rewards, propensities and
+    states: never write one. ``rows``: the decision of each value."""
+    if not np.issubdtype(values.dtype, np.floating) or values.size == 0:
+        return
+    bad = np.flatnonzero(~np.isfinite(values.reshape(len(rows), -1)).all(axis=1))
+    if len(bad):
+        first = values.reshape(len(rows), -1)[bad[0]]
+        raise LogError(f"column {name!r} row {int(rows[bad[0]])} is "
+                       f"{first[~np.isfinite(first)][0]} ({len(bad)} values or rows hold NaN "
+                       f"or infinity, which OBP and flair-rec evaluate refuse)")
+
+
+def _position_rewards(table: pa.Table, lengths: np.ndarray) -> np.ndarray:
+    """``(rounds,)`` the reward of each slate position: its click, or for one-item slates
+    without clicks the decision's reward; LogError for a null or non-finite reward and for
+    slates without clicks."""
+    reward = _vector(table, "reward")
+    clicks = table.column("clicks").combine_chunks()
+    if clicks.null_count == 0:
+        return _flat(table, "clicks", lengths, np.float64)
+    if (lengths == 1).all():
+        return reward
+    raise LogError(f"column 'clicks' has {clicks.null_count} null rows: per-position "
+                   f"rewards of slates (m = {int(lengths.max())}) need clicks")
+
+
+def _finite_or_null(table: pa.Table, name: str) -> None:
+    """A propensity column of the long table may be null (never approximated), never NaN."""
+    column = table.column(name).combine_chunks()
+    rows = np.arange(len(column))
+    if pa.types.is_list(column.type):
+        rows = np.asarray(pc.list_parent_indices(column).to_numpy(zero_copy_only=False))
+        column = pc.list_flatten(column)
+    values = pc.fill_null(column, 0.0).to_numpy(zero_copy_only=False)
+    _check_finite(name, np.asarray(values, dtype=np.float64), rows)
 
 
 def _flat(table: pa.Table, name: str, lengths: np.ndarray, dtype) -> np.ndarray:
@@ -64,7 +104,9 @@ def _flat(table: pa.Table, name: str, lengths: np.ndarray, dtype) -> np.ndarray:
     flat = pc.list_flatten(column)
     if flat.null_count:
         raise LogError(f"column {name!r} has a null value")
-    return np.asarray(flat.to_numpy(zero_copy_only=False), dtype=dtype)
+    values = np.asarray(flat.to_numpy(zero_copy_only=False), dtype=dtype)
+    _check_finite(name, values, np.repeat(np.arange(len(lengths)), lengths))
+    return values
 
 
 def bandit_feedback(table: pa.Table, *, item_ids: np.ndarray, representations: np.ndarray,
@@ -95,17 +137,9 @@ def bandit_feedback(table: pa.Table, *, item_ids: np.ndarray, representations: n
                        f"the catalog")
     states = _matrix(table, "state", np.float32,
                      int(pc.list_value_length(table.column("state").combine_chunks())[0].as_py()))
-    reward = _vector(table, "reward")
+    position_reward = _position_rewards(table, lengths)
     slate_pscore = _vector(table, "slate_pscore")
-    clicks = table.column("clicks").combine_chunks()
     n = table.num_rows
-    if clicks.null_count == 0:
-        position_reward = _flat(table, "clicks", lengths, np.float64)
-    elif (lengths == 1).all():
-        position_reward = reward
-    else:
-        raise LogError(f"column 'clicks' has {clicks.null_count} null rows: per-position "
-                       f"rewards of slates (m = {int(lengths.max())}) need clicks")
     out: dict[str, np.ndarray] = {
         "action": actions.astype(np.int64),
         "position": position.astype(np.int64),
@@ -174,13 +208,23 @@ def export_log(log_dir: str | Path, out: str | Path, *, fmt: str,
 
     if fmt not in FORMATS:
         raise UsageError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
+    log_dir, out = Path(log_dir), Path(out)
+    if log_dir.resolve() in out.resolve().parents or out.resolve() == log_dir.resolve():
+        raise UsageError(f"--out {out}: is inside the log folder {log_dir}; write the export "
+                         f"elsewhere (it would become or replace a part of its own input)")
     table = open_decisions(log_dir).to_table()
-    out = Path(out)
     if fmt == "long":
         if target is not None:
             raise UsageError("--format long has no action_dist; a target goes with obp and "
                              "obp-slate")
-
+        try:  # null propensities stay null (never approximated); rewards must be there
+            lengths = pc.fill_null(pc.list_value_length(table.column("slate_ids")), 0)
+            _position_rewards(table, np.asarray(lengths.to_numpy(zero_copy_only=False),
+                                                dtype=np.int64))
+            for name in ("slate_pscore", "pscore_item_position", "pscore_cascade"):
+                _finite_or_null(table, name)
+        except LogError as exc:
+            raise LogError(f"{log_dir}: {exc}") from None
         long = to_obp_long(table)
         with atomic_path(out) as tmp:
             pq.write_table(long, tmp)

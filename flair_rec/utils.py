@@ -17,6 +17,7 @@ import os
 import random
 import re
 import shutil
+import sys
 import tempfile
 import threading
 from collections.abc import Iterator
@@ -99,19 +100,36 @@ def write_error(exc: BaseException, path: str | os.PathLike,
     if code is None:
         found = re.search(r"\[errno (\d+)\]", str(exc), flags=re.IGNORECASE)
         code = int(found.group(1)) if found else None
+    limit = _file_size_limit()
     if code is None:
-        # numpy and torch report a short write without its errno: a full disk shows
-        # as (almost) no free space left where the file was being written
+        # numpy, torch and faiss report a short write without its errno: a full disk shows
+        # as (almost) no free space left where the file was being written, the file size
+        # limit (ulimit -f) as a file that reached it
         try:
             if shutil.disk_usage(path.parent).free < _LOW_SPACE:
                 code = errno.ENOSPC
+            elif limit is not None and os.path.getsize(tmp_path or path) + _LOW_SPACE > limit:
+                code = errno.EFBIG
         except OSError:
             pass
     if code is None:
         if isinstance(exc, OSError):
             return OSError(None, f"cannot be written ({exc})".splitlines()[0], str(path))
         return None
-    return OSError(code, f"{os.strerror(code)} ({errno.errorcode.get(code, code)})", str(path))
+    reason = f"{os.strerror(code)} ({errno.errorcode.get(code, code)})"
+    if code == errno.EFBIG and limit is not None:
+        reason += f"; the file size limit of this process (ulimit -f) is {limit} bytes"
+    return OSError(code, reason, str(path))
+
+
+def _file_size_limit() -> int | None:
+    """The process's file size limit in bytes (``ulimit -f``; None when unlimited)."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not on Windows
+        return None
+    soft, _ = resource.getrlimit(resource.RLIMIT_FSIZE)
+    return None if soft == resource.RLIM_INFINITY else int(soft)
 
 
 def replace_synced(tmp_path: str | os.PathLike, path: str | os.PathLike) -> None:
@@ -123,6 +141,62 @@ def replace_synced(tmp_path: str | os.PathLike, path: str | os.PathLike) -> None
     with open(tmp_path, "rb+") as handle:
         os.fsync(handle.fileno())
     os.replace(tmp_path, path)
+
+
+def exchange_paths(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Swap the names of ``a`` and ``b`` (both must exist) in one atomic step: Linux's
+    ``renameat2(RENAME_EXCHANGE)``. False, with nothing changed, where the system or the file
+    system cannot (then the caller falls back to two renames)."""
+    rename = _renameat2()
+    if rename is None:
+        return False
+    import ctypes
+
+    if rename(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV):
+        return False
+    raise OSError(code, os.strerror(code), os.fspath(b))
+
+
+_AT_FDCWD = -100
+_RENAME_EXCHANGE = 2
+
+
+def _renameat2():
+    """glibc's ``renameat2`` (None elsewhere)."""
+    global _RENAMEAT2
+    if _RENAMEAT2 is None:
+        _RENAMEAT2 = False
+        if sys.platform.startswith("linux"):
+            import ctypes
+
+            try:
+                libc = ctypes.CDLL(None, use_errno=True)
+                function = libc.renameat2
+            except (OSError, AttributeError):
+                pass
+            else:
+                function.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int,
+                                     ctypes.c_char_p, ctypes.c_uint]
+                function.restype = ctypes.c_int
+                _RENAMEAT2 = function
+    return _RENAMEAT2 or None
+
+
+_RENAMEAT2 = None
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this machine (another user's counts)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # EPERM: it exists, another user's
+        return True
+    return True
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:

@@ -104,6 +104,64 @@ def test_index_ip_metric_and_normalization(items, tmp_path):
     assert index.metric == "ip" and index.normalizer.kind == "l2"
 
 
+def test_index_and_synth_outputs_are_checked_like_export_out(capsys, items, tmp_path):
+    """No overwriting a bundle's files, no ``--out /``: an existing --out needs --overwrite,
+    and --overwrite replaces only what the command itself writes."""
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    parts = {"manifest.json": b'{"format_version": 1, "policy_version": "abc"}',
+             "index.faiss": b"the bundle's index", "actor.onnx": b"graph"}
+    for name, data in parts.items():
+        (bundle / name).write_bytes(data)
+    for out, overwrite, fragment in [
+            (bundle, False, "already exists and is not empty (pass --overwrite"),
+            (bundle, True, "holds 'actor.onnx', which an index folder does not"),
+            (Path("/"), False, "already exists and is not empty"),
+            (Path("/"), True, "--overwrite replaces only an index folder"),
+            (items, True, "is not a folder")]:
+        code, _, err = _run_main(capsys, "catalog", "index", str(items), "--out", str(out),
+                                 *(["--overwrite"] if overwrite else []))
+        assert code == 1 and fragment in err and len(err.strip().splitlines()) == 1, err
+    (bundle / "actor.onnx").unlink()  # a manifest of a bundle is no index manifest either
+    code, _, err = _run_main(capsys, "catalog", "index", str(items), "--out", str(bundle),
+                             "--overwrite")
+    assert code == 1 and "not an index manifest (a model bundle's?)" in err
+    for out, overwrite, fragment in [
+            (bundle / "manifest.json", False, "already exists (pass --overwrite"),
+            (bundle / "manifest.json", True, "is not a Parquet file")]:
+        code, _, err = _run_main(capsys, "catalog", "synth", "--items", "5", "--dim", "2",
+                                 "--out", str(out), *(["--overwrite"] if overwrite else []))
+        assert code == 1 and fragment in err, err
+    assert {p.name: p.read_bytes() for p in bundle.iterdir()} == {
+        name: data for name, data in parts.items() if name != "actor.onnx"}
+    # what the commands wrote themselves they replace with --overwrite
+    index = tmp_path / "index"
+    for overwrite in (False, True):
+        result = runner.invoke(app, ["catalog", "index", str(items), "--out", str(index),
+                                     *(["--overwrite"] if overwrite else [])])
+        assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in index.iterdir()) == ["index.faiss", "manifest.json"]
+    again = tmp_path / "again.parquet"
+    for overwrite in (False, True):
+        result = runner.invoke(app, ["catalog", "synth", "--items", "5", "--dim", "2",
+                                     "--out", str(again), *(["--overwrite"] if overwrite else [])])
+        assert result.exit_code == 0, result.output
+
+
+def test_an_eof_error_is_an_error_line_not_aborted(capsys, monkeypatch, items):
+    """click turns an EOFError (a file that ended early) into Abort, which printed only
+    "aborted"; --debug shows the EOFError itself."""
+    def ended(*args, **kwargs):
+        raise EOFError("No data left in file")
+
+    monkeypatch.setattr(ItemCatalog, "read", ended)
+    code, _, err = _run_main(capsys, "catalog", "validate", str(items))
+    assert code == 1 and err.strip() == (
+        "error: EOFError: No data left in file (run with --debug for the traceback)")
+    with pytest.raises(EOFError):
+        main(["--debug", "catalog", "validate", str(items)])
+
+
 def test_version(capsys):
     code, out, _ = _run_main(capsys, "--version")
     assert code == 0 and out.strip() == f"flair-rec {__version__}"
@@ -148,11 +206,23 @@ def test_debug_shows_the_exception(capsys, tmp_path):
         (["catalog", "nosuch"], "No such command"),
         (["catalog", "search", "OUT", "--catalog", "ITEMS"], "exactly one of --query"),
         (["catalog", "validate", "ITEMS", "--embedding-cols", ","], "--embedding-cols"),
+        # numbers numpy cannot take: refused naming the option, not by an OverflowError
+        (["catalog", "synth", "--items", "1" * 23, "--dim", "3", "--out", "OUT"], "'--items'"),
+        (["catalog", "synth", "--items", "5", "--dim", "3", "--seed", "-1", "--out", "OUT"],
+         "'--seed'"),
+        (["collect", "OUT", "--out", "OUT", "--seed", "-2"], "'--seed'"),
+        (["evaluate", "--logs", "OUT", "--policy", "OUT", "--seed", "-2"], "'--seed'"),
+        (["experiment", "run", "CONFIG", "--workers", "0", "--dry-run"], "'--workers'"),
+        (["experiment", "run", "CONFIG", "--budget", "nan", "--dry-run"],
+         "--budget nan: must be a finite number > 0"),
     ],
 )
 def test_usage_errors_exit_2(capsys, items, tmp_path, argv, fragment):
-    argv = [str(items) if a == "ITEMS" else str(tmp_path / "o") if a == "OUT" else a
-            for a in argv]
+    from flair_rec.cli.pipeline import shipped_configs
+
+    named = {"ITEMS": str(items), "OUT": str(tmp_path / "o"),
+             "CONFIG": str(shipped_configs()["recsim"])}
+    argv = [named.get(a, a) for a in argv]
     code, out, err = _run_main(capsys, *argv)
     assert code == 2, (out, err)
     assert err.startswith("error: ") and fragment in err

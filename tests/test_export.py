@@ -126,7 +126,8 @@ def test_export_cli_and_errors(runs, tmp_path):
     with pytest.raises(BundleError, match="already exists"):
         export_bundle(runs["flair"], tmp_path / "b")
     export_bundle(runs["flair"], tmp_path / "b", overwrite=True)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["b"]  # no temp dirs left
+    # no temp dirs left; the writer lock file of the bundle stays beside it
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".b.lock", "b"]
 
     done = _cli("export", str(runs["dqn-oracle"]), "--out", str(tmp_path / "oracle"))
     assert done.returncode == 1
@@ -159,3 +160,60 @@ def test_export_refuses_mismatched_representations(runs, tmp_path):
     with pytest.raises(BundleError, match="sha256"):
         export_bundle(run, tmp_path / "b")
     assert not (tmp_path / "b").exists()
+
+
+def test_export_refuses_a_checkpoint_with_non_finite_weights(runs, tmp_path):
+    """A diverged run (all-NaN weights) passed the parity check (NaN on both sides) and
+    served null scores; now export refuses it in one line."""
+    import shutil
+
+    from flair_rec.checkpoints import save_checkpoint
+    from flair_rec.training.run_folder import read_run_checkpoint
+
+    run = tmp_path / "run"
+    shutil.copytree(runs["flair"], run)
+    state = read_run_checkpoint(run / "checkpoint.pt")
+
+    def poison(value):
+        if isinstance(value, torch.Tensor) and value.is_floating_point():
+            return torch.full_like(value, float("nan"))
+        if isinstance(value, dict):
+            return {key: poison(item) for key, item in value.items()}
+        return value
+
+    state["agent"] = poison(state["agent"])
+    save_checkpoint(run / "checkpoint.pt", state)
+    done = _cli("export", str(run), "--out", str(tmp_path / "b"))
+    assert done.returncode == 1 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert "non-finite value(s)" in done.stderr and "refusing to export it" in done.stderr
+    assert not (tmp_path / "b").exists()
+
+
+def test_an_empty_npy_part_of_the_run_is_named(runs, tmp_path):
+    """An empty item_ids.npy printed only "aborted" (click turns numpy's EOFError into an
+    Abort), even with --debug."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(runs["flair"], run)
+    (run / "item_ids.npy").write_bytes(b"")
+    done = _cli("export", str(run), "--out", str(tmp_path / "b"))
+    assert done.returncode == 1 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert f"{run / 'item_ids.npy'}: cannot be read as a .npy array" in done.stderr
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("[" * 100_000 + "]" * 100_000, "cannot be read as JSON (nested too deeply)"),
+    ('{"num_items": ' + "9" * 5000 + "}", "cannot be read as JSON (Exceeds the limit"),
+    ('{"sha256": "x", "num_items": ' + "9" * 4000 + ', "dim": 8, "normalizer": {}}',
+     "field 'num_items' must be a positive integer up to 1099511627776"),
+])
+def test_a_hostile_catalog_json_is_one_line(runs, tmp_path, text, fragment):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(runs["flair"], run)
+    (run / "catalog.json").write_text(text)
+    done = _cli("export", str(run), "--out", str(tmp_path / "b"))
+    assert done.returncode == 1 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert f"{run / 'catalog.json'}: " in done.stderr and fragment in done.stderr

@@ -36,7 +36,10 @@ class ItemCatalog:
         self.embeddings = np.ascontiguousarray(embeddings, dtype=np.float32)  # (N, D)
         assert self.embeddings.ndim == 2 and len(self.item_ids) == len(self.embeddings)
         self.normalizer = normalizer
-        self.representations = np.ascontiguousarray(normalizer.transform(self.embeddings))
+        with np.errstate(over="ignore", invalid="ignore"):  # reported below, naming the row
+            self.representations = np.ascontiguousarray(normalizer.transform(self.embeddings))
+        _check_representations(self.representations, self.embeddings, normalizer.kind,
+                               "<table>" if source is None else str(source))
         self.features = None if features is None else np.ascontiguousarray(features, np.float32)
         self.string_ids = string_ids
         self.metadata = metadata
@@ -307,12 +310,56 @@ class ItemCatalog:
         )
 
 
+def _check_representations(representations: np.ndarray, embeddings: np.ndarray, kind: str,
+                           name: str) -> None:
+    """Finite embeddings can still overflow float32 once normalised (a min-max span of
+    values near +-3e38 is infinite) or in faiss's squared distances: refuse them, naming the
+    row, rather than index NaN."""
+    found = _first_non_finite(representations)
+    if found is not None:
+        row, pos = found
+        raise CatalogError(
+            f"{name}: embedding row {row} becomes {representations[row, pos].item()} at "
+            f"position {pos} under {kind} normalisation (raw value "
+            f"{embeddings[row, pos].item():.4g}: values this large overflow float32); "
+            "rescale the embeddings")
+    with np.errstate(over="ignore"):
+        squared = np.einsum("ij,ij->i", representations, representations)  # (N,) float32
+    if not np.isfinite(squared).all():
+        row = _first(~np.isfinite(squared))
+        raise CatalogError(
+            f"{name}: embedding row {row} has values up to "
+            f"{np.abs(representations[row]).max().item():.4g} after {kind} normalisation: its "
+            "squared norm overflows float32, so faiss distances to it would be infinite; "
+            "rescale the embeddings or normalise them (--normalization minmax)")
+
+
 def write_table(table: pa.Table, path: str | os.PathLike) -> None:
     """Atomic Parquet write (temporary file beside ``path``, then rename)."""
     import pyarrow.parquet as pq
 
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
+
+
+def check_parquet_target(out: str | os.PathLike, *, overwrite: bool) -> None:
+    """Refuse a Parquet ``--out`` that must not be written (as ``export --out`` is checked):
+    an existing file without ``overwrite``; with it, anything but a Parquet file (a
+    manifest, a bundle part). A folder is left to the writer (``is a directory``)."""
+    out = Path(out)
+    if not out.exists() or out.is_dir():
+        return
+    if not overwrite:
+        raise CatalogError(f"--out {out}: already exists (pass --overwrite to replace a "
+                           f"Parquet file)")
+    try:
+        with open(out, "rb") as handle:
+            magic = handle.read(4)
+    except OSError as exc:
+        raise CatalogError(f"--out {out}: cannot be read ({exc.strerror})") from None
+    if magic != b"PAR1" or not out.is_file():
+        raise CatalogError(f"--out {out}: is not a Parquet file; --overwrite replaces only a "
+                           f"Parquet file")
 
 
 def fixed_size_list(x: np.ndarray) -> pa.FixedSizeListArray:
@@ -323,6 +370,15 @@ def fixed_size_list(x: np.ndarray) -> pa.FixedSizeListArray:
 
 def _first(mask: np.ndarray) -> int:
     return int(np.flatnonzero(mask)[0])
+
+
+def _first_non_finite(x: np.ndarray) -> tuple[int, int] | None:
+    """``(row, position)`` of the first NaN or infinity of ``x`` (N, D); None if none."""
+    finite = np.isfinite(x)
+    if finite.all():
+        return None
+    row = _first(~finite.all(axis=1))
+    return row, _first(~finite[row])
 
 
 def expand_embedding_cols(name: str, columns: list[str],
@@ -365,6 +421,8 @@ def parse_embedding_cols(spec: list[str] | tuple[str, ...] | str) -> list[str]:
 def _read_ids(name: str, column: pa.ChunkedArray,
               id_col: str = "item_id") -> tuple[np.ndarray, list[str] | None]:
     array = column.combine_chunks()
+    if pa.types.is_dictionary(array.type):  # pandas categories, Spark: the values it encodes
+        array = array.dictionary_decode()
     kind = array.type
     label = f"{name}: column {id_col!r}"
     if array.null_count:
@@ -459,10 +517,9 @@ def _read_list_column(
     x = np.asarray(flat.to_numpy(zero_copy_only=False)).reshape(len(array), dim)
     with np.errstate(over="ignore"):  # float64 beyond float32 range becomes inf: reported below
         x = x.astype(np.float32)
-    finite = np.isfinite(x)
-    if not finite.all():
-        row = _first(~finite.all(axis=1))
-        pos = _first(~finite[row])
+    found = _first_non_finite(x)
+    if found is not None:
+        row, pos = found
         raise CatalogError(
             f"{name}: column {col!r} row {row} has a non-finite value ({x[row, pos].item()}) at "
             f"position {pos}"
