@@ -312,12 +312,13 @@ def test_ope_across_versions_of_a_string_id_bundle(tmp_path):
             states = random_states(200, seed=20 + step)
             logged = rec.recommend(states, m=1, epsilon=0.5, rng=rng)
             greedy = rec.recommend(states, m=1)
-            reward = (logged.item_ids[:, 0] % 2 == 0).astype(np.float64)
-            writer.write({"state": states, "slate_ids": logged.item_ids,
-                          "slate_keys": rec.public_ids(logged.item_ids),
+            ids = rec.item_ids[logged.item_positions]  # (B, 1) the bundle's int64 ids
+            reward = (ids[:, 0] % 2 == 0).astype(np.float64)
+            writer.write({"state": states, "slate_ids": ids, "slate_keys": rec.public_ids(ids),
                           "slate_pscore": logged.slate_pscore, "reward": reward,
                           "index_version": [rec.manifest.index_version] * len(states)})
-            expected.append(reward * (logged.item_ids[:, 0] == greedy.item_ids[:, 0])
+            assert logged.item_ids[:, 0].tolist() == [row[0] for row in rec.public_ids(ids)]
+            expected.append(reward * (logged.item_positions[:, 0] == greedy.item_positions[:, 0])
                             / logged.slate_pscore)
     target = load_target(tmp_path / "v2", versions=[v1])
     assert target.item_keys is not None and len(target.item_keys) == NUM_ITEMS + 30
