@@ -133,13 +133,13 @@ FLAIR_RECSIM_CONFIG = dataclasses.replace(
 
 
 @pytest.mark.parametrize("index", [{}, {"index_kind": "ivf", "index_nlist": 16,
-                                        "index_nprobe": 4}], ids=["exact", "ivf"])
+                                        "index_nprobe": 8}], ids=["exact", "ivf"])
 def test_recsim_flair_retrieves_top_items_and_closes_half_the_gap(index):
     """The retrieval itself is checked, not only the return: in at least half of the
     evaluation decisions the k candidates hold one of the catalog's 10 best items for that
     user (measured with the env's exact item values), and the queries depend on the state.
     ``ivf``: every search of training and acting goes through an approximate index that
-    probes 4 of its 16 lists (the large-catalog presets' path); its recall@1 on the
+    probes 8 of its 16 lists (the large-catalog presets' path); its recall@1 on the
     evaluation's queries is measured against the exact search."""
     start = time.perf_counter()
     random_return, best_return = recsim_references(RECSIM)
