@@ -23,7 +23,7 @@ demo: $(STAMP)
 	bash scripts/demo.sh $(DEMO)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow" --timeout=600 -n 2 --dist loadgroup
+	$(BIN)/python -m pytest -q -m "not slow" --timeout=600 -n 2 --dist loadgroup --durations=25
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
