@@ -1,6 +1,6 @@
-"""``flair-rec agents list`` and ``flair-rec agents show NAME``: the registered agents and
-the options (AgentConfig fields) each one reads, torch-free (``flair_rec.registry``,
-``flair_rec.spec.AGENT_OPTIONS``)."""
+"""``flair-rec agents list`` and ``flair-rec agents show NAME``: the registered agents, what
+each declares (its env kinds, whether it exports) and the options (AgentConfig fields) it
+reads, torch-free (``flair_rec.registry``)."""
 
 from __future__ import annotations
 
@@ -22,10 +22,10 @@ def _value(value: Any) -> str:
 @agents_app.command("list")
 def list_agents() -> None:
     """Print every registered agent and what it is (its class docstring's first sentence)."""
-    from flair_rec.registry import AGENT_NAMES, agent_description
+    from flair_rec.registry import agent_description, agent_names
 
-    width = max(map(len, AGENT_NAMES))
-    for name in AGENT_NAMES:
+    width = max(map(len, agent_names()))
+    for name in agent_names():
         typer.echo(f"{name:{width}s}  {agent_description(name)}")
 
 
@@ -38,16 +38,19 @@ def show_agent(
     or a config file's [agent] table; options of other agents are a ConfigError there."""
     import dataclasses
 
-    from flair_rec.registry import agent_description, check_agent_name, first_sentence
-    from flair_rec.spec import OFFLINE_OPTIONS, AgentConfig, field_docs, option_agents
+    from flair_rec.registry import agent_info, agent_options, check_agent_name, first_sentence
+    from flair_rec.spec import SHARED_OPTIONS, AgentConfig, field_docs
 
     check_agent_name(name)
+    info = agent_info(name)
     docs = field_docs()
     defaults = AgentConfig()
-    fields = [f.name for f in dataclasses.fields(AgentConfig)]
-    own = [f for f in fields if (option_agents(f) or ()) and name in option_agents(f)]
-    shared = [f for f in fields if option_agents(f) is None]
-    typer.echo(f"{name}: {agent_description(name)}")
+    own = [f for f in agent_options(name) if f not in SHARED_OPTIONS]
+    shared = [f.name for f in dataclasses.fields(AgentConfig) if f.name in SHARED_OPTIONS]
+    typer.echo(f"{name}: {info.description}")
+    typer.echo(f"runs on: {', '.join(info.envs)} envs; exports a bundle: "
+               f"{'yes' if info.exports else 'no'}; trains from logs: "
+               f"{'yes' if info.trains_from_logs else 'no'}")
     width = max(len(f) for f in own + shared)
     value_width = min(max(len(_value(getattr(defaults, f))) for f in own + shared), 16)
     for title, group in ((f"options of {name}", own), ("options of every agent", shared)):
@@ -55,7 +58,7 @@ def show_agent(
             continue
         typer.echo(f"{title} (--set agent.NAME=VALUE):")
         for field_name in group:
-            where = " [training from logs]" if field_name in OFFLINE_OPTIONS else ""
+            where = " [training from logs]" if field_name in info.offline_options else ""
             default = _value(getattr(defaults, field_name))
             about = first_sentence(docs.get(field_name, ""))
             typer.echo(f"  {field_name:{width}s} = {default:{value_width}s}  {about}{where}")

@@ -1,7 +1,7 @@
 """The candidate rule: how the index's answers to an actor's queries become a candidate list.
 
 One rule, numpy in and numpy out, used wherever candidates are made: training and the
-run-folder OPE target (``flair_rec.agents.selection.CandidateRetriever``) and serving and
+run-folder OPE target (``flair_rec.agents.retriever.CandidateRetriever``) and serving and
 the bundle OPE target (``flair_rec.serving.recommender.Recommender``). So a decision logged
 in training and the same decision served from the exported bundle list the same candidates.
 

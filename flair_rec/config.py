@@ -25,13 +25,13 @@ known key; then :func:`validate_config` checks the ranges (e.g. ``seed >= 0``,
 finite learning rates > 0, ``buffer_size >= agent.batch_size``).
 
 An [agent] option the user sets (``--set agent.x=V``, a ``--config`` file) must apply to
-the run's agent (``flair_rec.spec.AGENT_OPTIONS``; :func:`check_agent_option`): else a
-one-line ConfigError "--set agent.cem_samples=8: agent flair has no option cem_samples
-(it applies to: cem); see flair-rec agents show flair". The env presets set options for
-every agent of an env (recsim.toml: FLAIR's critic_target) and are not checked; a config
-file's value equal to its preset's is a record of the preset (a run's ``config.toml``),
-not checked either. The agents ignore options that are not theirs.
-:func:`check_table` does the same for the tables of pipeline and experiment
+the run's agent (its declared options, ``flair_rec.registry.option_agents``;
+:func:`check_agent_option`): else a one-line ConfigError "--set agent.cem_samples=8: agent
+flair has no option cem_samples (it applies to: cem); see flair-rec agents show flair".
+The env presets set options for every agent of an env (recsim.toml: FLAIR's critic_target)
+and are not checked; a config file's value equal to its preset's is a record of the
+preset (a run's ``config.toml``), not checked either. The agents ignore options that are
+not theirs. :func:`check_table` does the same for the tables of pipeline and experiment
 configs.
 """
 
@@ -54,8 +54,8 @@ except ImportError:  # pragma: no cover - Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
 from flair_rec.errors import ConfigError
-from flair_rec.registry import check_agent_name
-from flair_rec.spec import AgentConfig, option_agents
+from flair_rec.registry import check_agent_name, option_agents
+from flair_rec.spec import AgentConfig
 
 ENV_PRESETS = ("recsim", "recsim-5k", "recsim-100k", "recsim-1m", "mine-world",
                "mine-world-small", "reacher", "reacher-d5")

@@ -46,7 +46,8 @@ from flair_rec.errors import ConfigError, LogError
 from flair_rec.evaluation.streaming import RowProblem, _list_matrix
 from flair_rec.logs import EpisodeLog, open_decisions
 from flair_rec.replay import ReplayBuffer
-from flair_rec.spec import OFFLINE_AGENTS, AgentConfig, EnvSpec
+from flair_rec.registry import offline_agents
+from flair_rec.spec import AgentConfig, EnvSpec
 from flair_rec.threads import configure_threads
 from flair_rec.training import Trainer, build_agent_config, recorded_catalog_config
 from flair_rec.utils import atomic_write_json
@@ -268,9 +269,9 @@ class OfflineTrainer(Trainer):
 
     def __init__(self, config: TrainConfig, run_dir: str | Path, logs: str | Path, *,
                  holdout: float = 0.0) -> None:
-        if config.agent not in OFFLINE_AGENTS:
+        if config.agent not in offline_agents():
             raise ConfigError(f"agent {config.agent!r}: training from logs supports "
-                              f"{', '.join(OFFLINE_AGENTS)}")
+                              f"{', '.join(offline_agents())}")
         if not config.catalog:
             raise ConfigError("training from logs needs the catalog the logged item ids "
                               "come from (--catalog items.parquet)")

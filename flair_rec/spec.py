@@ -55,6 +55,10 @@ class Decision:
     when query noise was used (no computable marginal) and in continuous envs."""
     pscore_item_position: np.ndarray | None
     """``(B, m)`` float64 marginal probability of each slate item at its position."""
+    pscore_cascade: np.ndarray | None = None
+    """``(B, m)`` float64 probability of each prefix ``slate[:j+1]`` (its last column is
+    ``slate_pscore``; the decision log's ``pscore_cascade``); ``None`` where
+    ``slate_pscore`` is."""
     epsilon: float = 0.0
     """ε of the ε-mixing used for this decision (0 when greedy)."""
     query_noise: float = 0.0
@@ -461,83 +465,34 @@ actor updates."""
 
 # ----------------------------------------------------------------------------- options
 
-# Which agents each agent-specific AgentConfig field applies to: the agents that read it.
-# A field not listed is shared (every agent reads it). The one source of truth for the
-# check of what a user sets (``--set agent.x``, a ``--config`` file's [agent] table:
-# flair_rec.config), for ``flair-rec agents show`` and for the grids' filtering of
-# grid-wide sets (flair_rec.pipelines.experiment). tests/test_agent_options.py records the
-# fields every agent reads while it is built, acts and updates, and keeps this table true.
-_FLAIRS = ("flair", "flair-no-cascade", "flair-diversity")
-_KNN = ("ddpg-knn", "ddpg2-knn", "sac-knn")
-_RETRIEVAL = (*_FLAIRS, *_KNN, "savo", "joint", "cem")  # retrieve k candidates, ε-mix them
-_CATALOG = (*_RETRIEVAL, "dqn-oracle")  # every agent but the continuous-only ddpg and td3
-_ACTORS = (*_FLAIRS, *_KNN, "savo", "joint", "ddpg", "td3")  # a trained actor
-_CRITICS = (*_FLAIRS, "ddpg2-knn", "sac-knn", "savo", "joint")  # a retrieval critic
-_TD3_OPTION = (*_FLAIRS, "ddpg-knn", "ddpg2-knn", "ddpg")  # agent.td3: TD3's tricks as options
-_QUERY_NOISE = (*_FLAIRS, "ddpg-knn", "ddpg2-knn", "savo", "joint", "cem", "ddpg", "td3")
-OFFLINE_AGENTS: tuple[str, ...] = ("flair",)
-"""Agents ``flair-rec train --logs`` trains (flair_rec.offline)."""
-OFFLINE_OPTIONS: tuple[str, ...] = ("offline_safeguard", "cql_alpha", "cql_samples", "bc_alpha")
-"""Options read only when training from a decision log (``flair-rec train --logs``)."""
-
-AGENT_OPTIONS: dict[str, tuple[str, ...]] = {
-    "k": _CATALOG,
-    "actor_lr": _ACTORS,
-    "critic_lr": _CRITICS,
-    "actor_hidden": _ACTORS,
-    "critic_hidden": _CRITICS,
-    "critic_form": _CRITICS,
-    "critic_target": (*_FLAIRS, "joint"),
-    "list_encoder": (*_FLAIRS, "savo"),
-    "encoder_dim": (*_FLAIRS, "savo"),
-    "cascade_init": _FLAIRS,
-    "query_noise_start": _QUERY_NOISE,
-    "query_noise_end": _QUERY_NOISE,
-    "query_noise_decay": _QUERY_NOISE,
-    "epsilon_start": _CATALOG,
-    "epsilon_end": _CATALOG,
-    "epsilon_decay": _CATALOG,
-    "exploration_pool": _RETRIEVAL,
-    "index_kind": _RETRIEVAL,
-    "index_nlist": _RETRIEVAL,
-    "index_nprobe": _RETRIEVAL,
-    "index_ef_search": _RETRIEVAL,
-    "obs_embed_dim": _CATALOG,
-    "obs_hidden": _CATALOG,
-    "oracle_chunk": ("dqn-oracle",),
-    "selection_anchor": _FLAIRS,
-    "selection_ascent": _FLAIRS,
-    "anchor_neighbours": _FLAIRS,
-    "anchor_rows": _FLAIRS,
-    **dict.fromkeys(OFFLINE_OPTIONS, OFFLINE_AGENTS),
-    "td3": _TD3_OPTION,
-    # savo and td3 always; the agents of the td3 option when it holds "delay" / "smoothing"
-    # (tests/test_agent_options.py's td3 variant opens those branches)
-    **dict.fromkeys(("policy_delay", "target_noise", "target_noise_clip"),
-                    (*_FLAIRS, "ddpg-knn", "ddpg2-knn", "savo", "ddpg", "td3")),
-    "diversity_weight": ("flair-diversity",),
-    "sac_alpha_init": ("sac-knn",),
-    "sac_target_entropy": ("sac-knn",),
-    "cem_samples": ("cem",),
-    "cem_elites": ("cem",),
-    "cem_iterations": ("cem",),
-}
-
-
-def option_agents(name: str) -> tuple[str, ...] | None:
-    """The agents the AgentConfig field ``name`` applies to; None: shared by every agent."""
-    return AGENT_OPTIONS.get(name)
-
-
-def option_applies(name: str, agent: str) -> bool:
-    """Whether the AgentConfig field ``name`` is an option of ``agent``."""
-    agents = AGENT_OPTIONS.get(name)
-    return agents is None or agent in agents
-
-
-def agent_options(agent: str) -> tuple[str, ...]:
-    """The AgentConfig fields that apply to ``agent`` (shared and its own), in field order."""
-    return tuple(f.name for f in dataclasses.fields(AgentConfig) if option_applies(f.name, agent))
+# Which agent reads which AgentConfig field is declared by each agent class (its OPTIONS and
+# OFFLINE_OPTIONS, flair_rec/agents/base.py; read torch-free by flair_rec.registry). The
+# fields every agent reads are SHARED_OPTIONS; the groups below name fields that several
+# agents read together, for their declarations. tests/test_agent_options.py records the
+# fields every agent reads while it is built, acts and updates, and keeps both true.
+SHARED_OPTIONS: tuple[str, ...] = (
+    "gamma", "tau", "batch_size", "lr", "selection_hidden", "selection_form", "selection_link",
+    "tower_dim", "tower_skip", "tower_state_hidden", "init", "init_std", "grad_clip")
+"""Fields every agent reads (the selection Q-network, its TD update, the initialisation)."""
+ACTOR_OPTIONS = ("actor_lr", "actor_hidden")
+"""A trained actor."""
+CRITIC_OPTIONS = ("critic_lr", "critic_hidden", "critic_form")
+"""A retrieval critic (FLAIR's cascaded critics, SAVO's surrogates, DDPG2's Q_ret, ...)."""
+QUERY_NOISE_OPTIONS = ("query_noise_start", "query_noise_end", "query_noise_decay")
+"""Gaussian exploration noise on queries / actions."""
+EPSILON_OPTIONS = ("epsilon_start", "epsilon_end", "epsilon_decay")
+"""ε-mixing over the candidates (or the catalog)."""
+RETRIEVAL_OPTIONS = ("exploration_pool", "index_kind", "index_nlist", "index_nprobe",
+                     "index_ef_search")
+"""Retrieving candidates from the catalog (the training index) and mixing over them."""
+OBS_ENCODER_OPTIONS = ("obs_embed_dim", "obs_hidden")
+"""MineWorld's observation encoder (any agent of a discrete env)."""
+TD3_SCHEDULE_OPTIONS = ("policy_delay", "target_noise", "target_noise_clip")
+"""TD3's delayed updates and target smoothing (savo and td3 always run them)."""
+TD3_OPTIONS = ("td3", *TD3_SCHEDULE_OPTIONS)
+"""The option ``agent.td3`` and what its tricks read."""
+OFFLINE_SAFEGUARD_OPTIONS = ("offline_safeguard", "cql_alpha", "cql_samples", "bc_alpha")
+"""Read only when training from a decision log (``flair-rec train --logs``)."""
 
 
 def field_docs(cls: type = AgentConfig) -> dict[str, str]:
@@ -592,6 +547,7 @@ class Agent(Protocol):
         ...
 
 
-__all__ = ["AGENT_OPTIONS", "OFFLINE_AGENTS", "OFFLINE_OPTIONS", "TD3_TRICKS", "Agent",
-           "AgentConfig", "Decision", "EnvSpec", "INITS", "LIST_ENCODERS", "agent_options",
-           "field_docs", "option_agents", "option_applies"]
+__all__ = ["ACTOR_OPTIONS", "CRITIC_OPTIONS", "EPSILON_OPTIONS", "INITS", "LIST_ENCODERS",
+           "OBS_ENCODER_OPTIONS", "OFFLINE_SAFEGUARD_OPTIONS", "QUERY_NOISE_OPTIONS",
+           "RETRIEVAL_OPTIONS", "SHARED_OPTIONS", "TD3_OPTIONS", "TD3_SCHEDULE_OPTIONS",
+           "TD3_TRICKS", "Agent", "AgentConfig", "Decision", "EnvSpec", "field_docs"]

@@ -51,8 +51,7 @@ from flair_rec.config import (
 )
 from flair_rec.errors import ConfigError, FlairError
 from flair_rec.pipelines.commands import CommandResult, run_flair_rec, set_args
-from flair_rec.registry import AGENT_NAMES
-from flair_rec.spec import option_applies
+from flair_rec.registry import AGENT_NAMES, option_applies
 from flair_rec.utils import atomic_write_json
 
 EXECUTORS = ("local", "ray")
@@ -276,10 +275,11 @@ def expand_grid(
 
 def grid_sets_for(agent: str, sets: dict[str, Any]) -> dict[str, Any]:
     """The grid-wide ``sets`` (``[set]``, ``[env.<env>.set]``: every agent's runs) a run of
-    ``agent`` gets: an ``"agent.x"`` option that applies to other agents only
-    (``flair_rec.spec.AGENT_OPTIONS``) is left out, as the env presets set options of some
-    agents for all. ``[agent.<name>.set]`` and ``[variant.<name>.set]`` are one agent's and
-    pass whole: there such an option is an error of ``flair-rec train``."""
+    ``agent`` gets: an ``"agent.x"`` option that applies to other agents only (the agents'
+    declared options, ``flair_rec.registry.option_applies``) is left out, as the env presets
+    set options of some agents for all. ``[agent.<name>.set]`` and ``[variant.<name>.set]``
+    are one agent's and pass whole: there such an option is an error of ``flair-rec
+    train``."""
     out = {}
     for key, value in sets.items():
         table, _, name = str(key).partition(".")

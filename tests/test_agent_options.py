@@ -1,6 +1,7 @@
-"""Which AgentConfig options apply to which agent (``flair_rec.spec.AGENT_OPTIONS``): the
-table is checked against what every agent really reads, and what a user sets is checked
-against the table (``--set agent.x``, a ``--config`` file, experiment grids)."""
+"""Which AgentConfig options apply to which agent (each agent's declared ``OPTIONS`` and
+``OFFLINE_OPTIONS``, read by ``flair_rec.registry``): the declarations are checked against
+what every agent really reads, and what a user sets is checked against them (``--set
+agent.x``, a ``--config`` file, experiment grids)."""
 
 from __future__ import annotations
 
@@ -10,28 +11,26 @@ import numpy as np
 import pytest
 
 from flair_rec.errors import ConfigError
-from flair_rec.registry import AGENT_NAMES
-from flair_rec.spec import (
-    AGENT_OPTIONS,
-    OFFLINE_AGENTS,
-    OFFLINE_OPTIONS,
-    AgentConfig,
-    agent_options,
-    field_docs,
-)
+from flair_rec.registry import AGENT_NAMES, agent_info, agent_options, offline_agents
+from flair_rec.spec import OFFLINE_SAFEGUARD_OPTIONS, SHARED_OPTIONS, AgentConfig, field_docs
 
 FIELDS = tuple(f.name for f in dataclasses.fields(AgentConfig))
 # Read by the training loop for every agent (the batch it samples), not by the agents.
 TRAINER_READS = {"batch_size"}
 
 
-def test_the_table_names_fields_and_registered_agents():
-    assert set(AGENT_OPTIONS) <= set(FIELDS)
-    for name, agents in AGENT_OPTIONS.items():
-        assert agents and set(agents) <= set(AGENT_NAMES), name
-        assert len(set(agents)) == len(agents), name
-        assert set(agents) != set(AGENT_NAMES), f"{name} applies to every agent: leave it out"
-    assert set(OFFLINE_OPTIONS) <= set(AGENT_OPTIONS)
+def test_the_declarations_name_fields_once():
+    assert set(SHARED_OPTIONS) <= set(FIELDS)
+    own = {}
+    for name in AGENT_NAMES:
+        info = agent_info(name)
+        declared = info.options + info.offline_options
+        assert len(set(declared)) == len(declared), name
+        assert not set(declared) & set(SHARED_OPTIONS), name
+        own[name] = set(declared)
+    everyone = set.intersection(*own.values())
+    assert not everyone, f"{sorted(everyone)} apply to every agent: make them SHARED_OPTIONS"
+    assert offline_agents() == ("flair",)
     assert set(field_docs()) == set(FIELDS)  # every field has its docstring
 
 
@@ -96,7 +95,7 @@ def _reads(name: str) -> set[str]:
             agent.act(obs, explore=False, step=10)
             batch = _batch(agent, spec)
             agent.update(batch)
-            if name in OFFLINE_AGENTS and spec.discrete:
+            if name in offline_agents() and spec.discrete:
                 agent.update(batch, offline=True)
             reads |= _READ
     return reads
@@ -110,7 +109,7 @@ def reads() -> dict[str, set[str]]:
 
 def test_offline_agents_take_the_offline_safeguard_of_their_config(reads):
     # the offline update reads the safeguard; with "cql+bc" it reads every offline option
-    for name in OFFLINE_AGENTS:
+    for name in offline_agents():
         assert "offline_safeguard" in reads[name]
     from test_agents import SMALL, _batch, _spec
 
@@ -122,27 +121,26 @@ def test_offline_agents_take_the_offline_safeguard_of_their_config(reads):
     batch = _batch(agent, spec)
     _READ.clear()
     agent.update(batch, offline=True)
-    assert set(OFFLINE_OPTIONS) <= _READ
+    assert set(OFFLINE_SAFEGUARD_OPTIONS) <= _READ
 
 
 @pytest.mark.parametrize("name", AGENT_NAMES)
 def test_every_option_an_agent_reads_is_declared_for_it(reads, name):
     undeclared = sorted(reads[name] - set(agent_options(name)))
-    assert undeclared == [], f"{name} reads {undeclared}: add it to AGENT_OPTIONS"
+    assert undeclared == [], f"{name} reads {undeclared}: declare it in its OPTIONS"
 
 
 @pytest.mark.parametrize("name", AGENT_NAMES)
 def test_every_option_declared_for_an_agent_is_read_by_it(reads, name):
     offline = {"cql_alpha", "cql_samples", "bc_alpha"}  # read under their safeguard only
-    extra = offline if name in OFFLINE_AGENTS else set()
+    extra = offline if name in offline_agents() else set()
     unread = sorted(set(agent_options(name)) - reads[name] - TRAINER_READS - extra)
-    assert unread == [], f"{name} never reads {unread}: remove it from AGENT_OPTIONS"
+    assert unread == [], f"{name} never reads {unread}: remove it from its OPTIONS"
 
 
 def test_shared_options_are_read_by_every_agent(reads):
-    shared = set(FIELDS) - set(AGENT_OPTIONS)
     for name in AGENT_NAMES:
-        assert shared - TRAINER_READS <= reads[name], name
+        assert set(SHARED_OPTIONS) - TRAINER_READS <= reads[name], name
 
 
 def test_the_trainer_reads_batch_size():

@@ -13,6 +13,7 @@ import torch
 from flair_rec.agents import AGENTS, AgentConfig, EnvSpec, make_agent
 from flair_rec.errors import ConfigError, UsageError
 from flair_rec.propensity import slate_probability
+from flair_rec.registry import agent_info
 from flair_rec.replay import ReplayBuffer
 
 SMALL = dict(k=4, batch_size=32, selection_hidden=(16, 8), actor_hidden=(16, 16, 16),
@@ -34,14 +35,12 @@ def _spec(kind: str) -> EnvSpec:
 
 KINDS = ("m1", "slate", "continuous", "grid")
 DISCRETE = ("m1", "slate", "grid")
-# The env kinds each agent takes; on the others making it is a ConfigError naming the agent
-# ("agent NAME: needs a ..."). Every registered agent is listed (checked below).
-SUPPORTED = {
-    "flair": KINDS, "dqn-oracle": DISCRETE, "ddpg-knn": KINDS, "ddpg2-knn": KINDS,
-    "savo": KINDS, "ddpg": ("continuous",), "td3": ("continuous",), "cem": KINDS,
-    "sac-knn": KINDS, "joint": KINDS, "flair-no-cascade": KINDS, "flair-diversity": KINDS,
-}
-NO_ACTOR = {"dqn-oracle", "cem"}  # no retrieval actor: retrieval_module raises UsageError
+# The test env kinds each agent takes, from the env kinds it declares (its ENVS); on the
+# others making it is a ConfigError naming the agent ("agent NAME: needs a ...").
+SUPPORTED = {name: tuple(kind for kind in KINDS if ("discrete" if kind in DISCRETE else
+                                                    "continuous") in agent_info(name).envs)
+             for name in AGENTS}
+NO_ACTOR = {name for name in AGENTS if not agent_info(name).exports}  # retrieval_module raises
 NO_EPSILON = {"ddpg", "td3"}  # one candidate, the action: Gaussian action noise only
 
 
@@ -56,7 +55,9 @@ UNSUPPORTED = [(name, kind) for name in AGENTS for kind in KINDS
 
 
 def test_every_agent_declares_the_env_kinds_it_takes():
-    assert set(SUPPORTED) == set(AGENTS)
+    assert all(SUPPORTED.values())
+    assert SUPPORTED["dqn-oracle"] == DISCRETE and SUPPORTED["ddpg"] == ("continuous",)
+    assert NO_ACTOR == {"dqn-oracle", "cem"}
 
 
 @pytest.mark.parametrize("name,kind", UNSUPPORTED)
@@ -341,7 +342,7 @@ def test_env_spec_from_real_envs():
 
 @pytest.mark.parametrize("m", [1, 3])
 def test_exact_torch_search_matches_faiss(m):
-    from flair_rec.agents.selection import CandidateRetriever
+    from flair_rec.agents.retriever import CandidateRetriever
 
     rng = np.random.default_rng(0)
     reps = rng.random((700, 6), dtype=np.float32)

@@ -17,6 +17,7 @@ import onnxruntime as ort  # noqa: E402
 from flair_rec.config import agent_sets, resolve_config  # noqa: E402
 from flair_rec.errors import BundleError, CheckpointError  # noqa: E402
 from flair_rec.export import export_bundle  # noqa: E402
+from flair_rec.registry import agent_info, agent_names  # noqa: E402
 from flair_rec.serving import Recommender, load_bundle  # noqa: E402
 from flair_rec.threads import onnx_session_options  # noqa: E402
 from flair_rec.training import load_run, train  # noqa: E402
@@ -29,8 +30,9 @@ TINY = [
     "agent.critic_hidden=[32]", "agent.encoder_dim=16", "agent.selection_hidden=[32]",
     "log_decisions=false",
 ]
-EXPORTABLE = ["flair", "ddpg-knn", "ddpg2-knn", "savo", "sac-knn", "joint", "flair-no-cascade",
-              "flair-diversity"]
+# the agents that declare they export and run on an item catalog
+EXPORTABLE = [name for name in agent_names()
+              if agent_info(name).exports and "discrete" in agent_info(name).envs]
 ONE_QUERY = ("ddpg-knn", "ddpg2-knn", "sac-knn")  # one query, its k nearest items
 
 

@@ -10,7 +10,7 @@ from flair_rec.agents import AgentConfig, EnvSpec
 
 
 def test_first_argmin_matches_argmin_with_ties_and_padding():
-    from flair_rec.agents.selection import _BLOCK, _first_argmin
+    from flair_rec.agents.retriever import _BLOCK, _first_argmin
 
     rng = np.random.default_rng(0)
     scores = torch.from_numpy(rng.integers(0, 5, (40, 3 * _BLOCK)).astype(np.float32))
@@ -22,7 +22,7 @@ def test_first_argmin_matches_argmin_with_ties_and_padding():
 @pytest.mark.parametrize("n", [2, 4, 16, 40])
 @pytest.mark.parametrize("blocks", [3, 8, 79])
 def test_blocked_smallest_matches_topk(n, blocks):
-    from flair_rec.agents.selection import _BLOCK, _smallest
+    from flair_rec.agents.retriever import _BLOCK, _smallest
 
     generator = torch.Generator().manual_seed(n * 100 + blocks)
     scores = torch.rand(64, blocks * _BLOCK, generator=generator)
@@ -35,7 +35,7 @@ def test_blocked_smallest_matches_topk(n, blocks):
 
 @pytest.mark.parametrize("items", [5, 128, 1000])
 def test_exact_search_reuses_its_buffer_across_batch_sizes(items):
-    from flair_rec.agents.selection import CandidateRetriever
+    from flair_rec.agents.retriever import CandidateRetriever
 
     rng = np.random.default_rng(1)
     reps = rng.random((items, 7), dtype=np.float32)
@@ -135,7 +135,7 @@ def test_bandit_targets_skip_the_target_actors_unless_smoothing_draws(td3, runs)
 # --------------------------------------------------------------- approximate training index
 
 def test_approximate_index_recall_is_measured_against_the_exact_search():
-    from flair_rec.agents.selection import CandidateRetriever
+    from flair_rec.agents.retriever import CandidateRetriever
 
     rng = np.random.default_rng(2)
     reps = rng.random((2000, 6), dtype=np.float32)

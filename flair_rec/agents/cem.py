@@ -40,11 +40,18 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from flair_rec.agents.selection import RetrievalCore, flat_state, load_parts, save_parts
-from flair_rec.errors import UsageError
-from flair_rec.propensity import sample_slates
+from flair_rec.agents.base import AgentBase, flat_state
+from flair_rec.agents.retrieval_core import RetrievalCore, slate_decision
 from flair_rec.replay import Batch
-from flair_rec.spec import AgentConfig, Decision, EnvSpec
+from flair_rec.spec import (
+    EPSILON_OPTIONS,
+    OBS_ENCODER_OPTIONS,
+    QUERY_NOISE_OPTIONS,
+    RETRIEVAL_OPTIONS,
+    AgentConfig,
+    Decision,
+    EnvSpec,
+)
 
 
 class SearchResult(NamedTuple):
@@ -113,12 +120,16 @@ def top_distinct(positions: torch.Tensor, scores: torch.Tensor, k: int
     return ids, values
 
 
-class CEMAgent:
+class CEMAgent(AgentBase):
     """A TD-trained critic ``Q(s, a)`` and a cross-entropy-method search over it."""
 
     name = "cem"
-    PARTS = ("selection",)
-    """What ``state_dict`` saves besides the greedy draws, the RNG and the counter."""
+    EXPORTS = False
+    NOT_EXPORTED_BECAUSE = ("it searches its critic by the cross-entropy method at every "
+                            "decision")
+    OPTIONS = ("k", *QUERY_NOISE_OPTIONS, *EPSILON_OPTIONS, *RETRIEVAL_OPTIONS,
+               *OBS_ENCODER_OPTIONS, "cem_samples", "cem_elites", "cem_iterations")
+    PARTS = ("core.selection", "greedy_draws")
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
         self.spec, self.config = spec, config
@@ -212,15 +223,10 @@ class CEMAgent:
                             pscore_item_position=None, epsilon=epsilon, query_noise=noise)
         ids, scores = top_distinct(found.positions, found.scores, self.config.k)
         ids_np, scores_np = ids.numpy().astype(np.int64), scores.numpy().astype(np.float32)
-        sample = sample_slates(ids_np, scores_np, m=self.spec.slate_size, epsilon=epsilon,
-                               pool=self.config.exploration_pool,
-                               num_items=self.spec.num_items, rng=self.rng)
-        exact = not explore  # exploring draws are fresh: the candidates are random
-        return Decision(actions=sample.slate, queries=None, candidate_ids=ids_np,
-                        candidate_scores=scores_np,
-                        slate_pscore=sample.slate_pscore if exact else None,
-                        pscore_item_position=sample.pscore_item_position if exact else None,
-                        epsilon=epsilon, query_noise=0.0)
+        # exploring draws are fresh: the candidates are random given the state, not exact
+        return slate_decision(ids_np, scores_np, spec=self.spec, epsilon=epsilon,
+                              pool=self.config.exploration_pool, rng=self.rng,
+                              exact=not explore)
 
     # ------------------------------------------------------------------ learning
 
@@ -237,26 +243,3 @@ class CEMAgent:
         metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
         self.updates += 1
         return metrics
-
-    # ------------------------------------------------------------------ state
-
-    def state_dict(self) -> dict:
-        return {**save_parts(self, self.PARTS), "greedy_draws": self.greedy_draws.clone(),
-                "rng": self.rng.bit_generator.state, "updates": self.updates}
-
-    def load_state_dict(self, state: dict) -> None:
-        load_parts(self, self.PARTS, state)
-        self.greedy_draws = state["greedy_draws"].clone()
-        self.rng.bit_generator.state = state["rng"]
-        self.updates = int(state["updates"])
-
-    # ------------------------------------------------------------------ export
-
-    def retrieval_module(self) -> torch.nn.Module:
-        raise UsageError("agent cem has no retrieval actor (it searches its critic by the "
-                         "cross-entropy method at every decision); it cannot be exported as "
-                         "a retrieval bundle")
-
-    def selection_module(self) -> torch.nn.Module:
-        """state (B, S), actions or items (B, n, D) -> Q (B, n)."""
-        return self.core.selection.q

@@ -19,27 +19,16 @@ refuses continuous runs (bundles serve item catalogs). A discrete env is a Confi
 from __future__ import annotations
 
 from flair_rec.agents.ddpg_knn import DDPGKnnAgent
-from flair_rec.errors import ConfigError
-from flair_rec.spec import AgentConfig, EnvSpec
-
-
-def require_continuous(name: str, spec: EnvSpec) -> None:
-    """ConfigError unless ``spec`` is a continuous env (an agent whose actor is the action)."""
-    if spec.discrete:
-        raise ConfigError(f"agent {name}: needs a continuous env (its actor outputs the "
-                          f"action, e.g. --env reacher-d5); on an item catalog use ddpg-knn, "
-                          f"flair or cem")
+from flair_rec.spec import QUERY_NOISE_OPTIONS, TD3_OPTIONS, AgentConfig
 
 
 class DDPGAgent(DDPGKnnAgent):
     """Deterministic actor, one critic, Gaussian action noise."""
 
     name = "ddpg"
+    ENVS = ("continuous",)  # its actor outputs the action
+    OPTIONS = ("actor_lr", "actor_hidden", *QUERY_NOISE_OPTIONS, *TD3_OPTIONS)
     epsilon_mixing = False
-
-    def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
-        require_continuous(self.name, spec)
-        super().__init__(spec=spec, config=config, seed=seed)
 
     @staticmethod
     def candidates_per_query(config: AgentConfig) -> int:

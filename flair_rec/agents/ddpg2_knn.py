@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 
 from flair_rec.agents.ddpg_knn import DDPGKnnAgent
-from flair_rec.agents.selection import adam, clip_and_step, frozen
+from flair_rec.agents.gradients import adam, clip_and_step, frozen
 from flair_rec.networks import CascadedCritic, initialize
 from flair_rec.replay import Batch
 from flair_rec.spec import AgentConfig, EnvSpec
@@ -57,4 +57,5 @@ class DDPG2KnnAgent(DDPGKnnAgent):
     """Wolpertinger with a retrieval critic of its own."""
 
     name = "ddpg2-knn"
+    OPTIONS = (*DDPGKnnAgent.OPTIONS, "critic_lr", "critic_hidden", "critic_form")
     actor_training = RetrievalCritic

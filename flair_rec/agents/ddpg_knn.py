@@ -25,19 +25,22 @@ import copy
 import numpy as np
 import torch
 
-from flair_rec.agents.selection import (
-    RetrievalCore,
-    adam,
-    agent_state,
-    clip_and_step,
-    flat_state,
-    frozen,
-    load_agent_state,
-)
+from flair_rec.agents.base import AgentBase, flat_state
+from flair_rec.agents.gradients import adam, clip_and_step, frozen
+from flair_rec.agents.retrieval_core import RetrievalCore
 from flair_rec.agents.twin import TD3Tricks, TwinSelectionLearner
 from flair_rec.networks import CascadedActor, IdentityListEncoder, initialize
 from flair_rec.replay import Batch
-from flair_rec.spec import AgentConfig, Decision, EnvSpec
+from flair_rec.spec import (
+    EPSILON_OPTIONS,
+    OBS_ENCODER_OPTIONS,
+    QUERY_NOISE_OPTIONS,
+    RETRIEVAL_OPTIONS,
+    TD3_OPTIONS,
+    AgentConfig,
+    Decision,
+    EnvSpec,
+)
 from flair_rec.utils import polyak_update
 
 
@@ -62,11 +65,13 @@ class SelectionAscent:
         return {"losses/actor_0": float(loss.detach())}
 
 
-class DDPGKnnAgent:
+class DDPGKnnAgent(AgentBase):
     """Wolpertinger: one DDPG actor, k-NN candidates, the actor trained by
     ``actor_training`` (here through Q_sel; DDPG2 k-NN plugs in its own critic)."""
 
     name = "ddpg-knn"
+    OPTIONS = ("k", "actor_lr", "actor_hidden", *QUERY_NOISE_OPTIONS, *EPSILON_OPTIONS,
+               *RETRIEVAL_OPTIONS, *OBS_ENCODER_OPTIONS, *TD3_OPTIONS)
     actor_training: type = SelectionAscent
     td3_tricks: tuple[str, ...] | None = None
     """TD3's changes the agent runs (``TD3Tricks``): None = the user's ``agent.td3``; the
@@ -74,6 +79,7 @@ class DDPGKnnAgent:
     epsilon_mixing = True
     """Whether acting ε-mixes over the candidates (DDPG / TD3 have one: the action)."""
     PARTS = ("actor", "actor_target", "actor_optimizer")
+    """Saved with the parts of ``actor_training`` and the selection learner (``parts``)."""
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
         self.spec, self.config = spec, config
@@ -128,15 +134,7 @@ class DDPGKnnAgent:
         self.updates += 1
         return metrics
 
-    def state_dict(self) -> dict:
-        return agent_state(self, self, self.training)
-
-    def load_state_dict(self, state: dict) -> None:
-        load_agent_state(self, state, self, self.training)
-
-    def retrieval_module(self) -> torch.nn.Module:
-        """state (B, S) -> one query (B, 1, D); serving searches k neighbours of it."""
-        return self.actor
-
-    def selection_module(self) -> torch.nn.Module:
-        return self.core.selection.q
+    def parts(self) -> tuple[str, ...]:
+        """The actor's, those of the actor training plugged in, the selection learner."""
+        return (*self.PARTS, *(f"training.{name}" for name in self.training.PARTS),
+                "core.selection")

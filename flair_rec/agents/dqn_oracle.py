@@ -15,22 +15,26 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from flair_rec.agents.selection import SelectionLearner, flat_state
-from flair_rec.errors import ConfigError, UsageError
-from flair_rec.propensity import sample_slates
+from flair_rec.agents.base import AgentBase, flat_state
+from flair_rec.agents.retrieval_core import slate_decision
+from flair_rec.agents.selection import SelectionLearner
 from flair_rec.replay import Batch
-from flair_rec.spec import AgentConfig, Decision, EnvSpec
+from flair_rec.spec import EPSILON_OPTIONS, OBS_ENCODER_OPTIONS, AgentConfig, Decision, EnvSpec
 from flair_rec.utils import linear_schedule
 
 
-class DQNOracleAgent:
+class DQNOracleAgent(AgentBase):
     """Q-learning over every item of the catalog."""
 
     name = "dqn-oracle"
+    ENVS = ("discrete",)  # it scores the catalog
+    EXPORTS = False
+    NOT_EXPORTED_BECAUSE = "it scores the whole catalog"
+    OPTIONS = ("k", *EPSILON_OPTIONS, *OBS_ENCODER_OPTIONS, "oracle_chunk")
+    PARTS = ("selection",)
+    SELECTION = "selection.q"
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
-        if not spec.discrete:
-            raise ConfigError("agent dqn-oracle: needs a discrete env (it scores the catalog)")
         self.spec, self.config = spec, config
         self.rng = np.random.default_rng(seed)
         self.query_shape: tuple[int, ...] | None = None
@@ -53,13 +57,8 @@ class DQNOracleAgent:
             if explore else 0.0
         candidate_ids = top_ids.numpy().astype(np.int64)
         candidate_scores = top_scores.numpy().astype(np.float32)
-        sample = sample_slates(candidate_ids, candidate_scores, m=self.spec.slate_size,
-                               epsilon=epsilon, pool="catalog", num_items=self.spec.num_items,
-                               rng=self.rng)
-        return Decision(actions=sample.slate, queries=None, candidate_ids=candidate_ids,
-                        candidate_scores=candidate_scores, slate_pscore=sample.slate_pscore,
-                        pscore_item_position=sample.pscore_item_position, epsilon=epsilon,
-                        query_noise=0.0)
+        return slate_decision(candidate_ids, candidate_scores, spec=self.spec, epsilon=epsilon,
+                              pool="catalog", rng=self.rng)
 
     def update(self, batch: Batch) -> dict[str, float]:
         state = flat_state(batch.obs, self.spec.state_dim)
@@ -73,19 +72,3 @@ class DQNOracleAgent:
         items = self.representations[batch.actions.reshape(batch.actions.shape[0], -1)]
         self.updates += 1
         return self.selection.update(state, items, target)
-
-    def state_dict(self) -> dict:
-        return {"selection": self.selection.state_dict(), "rng": self.rng.bit_generator.state,
-                "updates": self.updates}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.selection.load_state_dict(state["selection"])
-        self.rng.bit_generator.state = state["rng"]
-        self.updates = int(state["updates"])
-
-    def retrieval_module(self) -> torch.nn.Module:
-        raise UsageError("agent dqn-oracle has no retrieval actor (it scores the whole "
-                         "catalog); it cannot be exported as a retrieval bundle")
-
-    def selection_module(self) -> torch.nn.Module:
-        return self.selection.q

@@ -40,15 +40,9 @@ import copy
 import numpy as np
 import torch
 
-from flair_rec.agents.selection import (
-    RetrievalCore,
-    adam,
-    agent_state,
-    clip_and_step,
-    flat_state,
-    frozen,
-    load_agent_state,
-)
+from flair_rec.agents.base import AgentBase, flat_state
+from flair_rec.agents.gradients import adam, clip_and_step, frozen
+from flair_rec.agents.retrieval_core import RetrievalCore
 from flair_rec.agents.twin import TD3Tricks, TwinSelectionLearner
 from flair_rec.errors import ConfigError
 from flair_rec.networks import (
@@ -60,14 +54,33 @@ from flair_rec.networks import (
 )
 from flair_rec.profiling import stage
 from flair_rec.replay import Batch
-from flair_rec.spec import AgentConfig, Decision, EnvSpec
+from flair_rec.spec import (
+    ACTOR_OPTIONS,
+    CRITIC_OPTIONS,
+    EPSILON_OPTIONS,
+    OBS_ENCODER_OPTIONS,
+    OFFLINE_SAFEGUARD_OPTIONS,
+    QUERY_NOISE_OPTIONS,
+    RETRIEVAL_OPTIONS,
+    TD3_OPTIONS,
+    AgentConfig,
+    Decision,
+    EnvSpec,
+)
 from flair_rec.utils import polyak_update
 
 
-class FlairAgent:
+class FlairAgent(AgentBase):
     """Cascaded actor-critic retrieval of k queries + selection Q-network."""
 
     name = "flair"
+    OPTIONS = ("k", *ACTOR_OPTIONS, *CRITIC_OPTIONS, "critic_target", "list_encoder",
+               "encoder_dim", "cascade_init", *QUERY_NOISE_OPTIONS, *EPSILON_OPTIONS,
+               *RETRIEVAL_OPTIONS, *OBS_ENCODER_OPTIONS, "selection_anchor",
+               "selection_ascent", "anchor_neighbours", "anchor_rows", *TD3_OPTIONS)
+    OFFLINE_OPTIONS = OFFLINE_SAFEGUARD_OPTIONS  # flair-rec train --logs trains it
+    PARTS = ("actor", "actor_target", "critic", "actor_optimizer", "critic_optimizer",
+             "core.selection")
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
         self.spec, self.config = spec, config
@@ -199,10 +212,6 @@ class FlairAgent:
         ``flair-diversity``); ``proposed (B, k, D)`` carries each actor's gradient. FLAIR: 0."""
         return 0.0
 
-    def stored_candidates(self, queries: np.ndarray) -> np.ndarray | None:
-        """The replay buffer's ``candidates`` of stored queries the agent did not act on."""
-        return self.core.stored_candidates(queries)
-
     @torch.no_grad()
     def _critic_targets(self, state: torch.Tensor, queries: torch.Tensor,
                         target: torch.Tensor, candidates: torch.Tensor | None = None
@@ -254,24 +263,3 @@ class FlairAgent:
             anchors = items.reshape(batch, k, n, dim).gather(
                 2, best[:, :, None, None].expand(-1, -1, 1, dim))[:, :, 0]  # (B, k, D)
         return ((proposed - anchors) ** 2).sum(dim=-1).mean(dim=0)
-
-    # ------------------------------------------------------------------ state
-
-    PARTS = ('actor', 'actor_target', 'critic', 'actor_optimizer', 'critic_optimizer')
-    """What ``state_dict`` saves besides the selection learner, the RNG and the counter."""
-
-    def state_dict(self) -> dict:
-        return agent_state(self, self)
-
-    def load_state_dict(self, state: dict) -> None:
-        load_agent_state(self, state, self)
-
-    # ------------------------------------------------------------------ export
-
-    def retrieval_module(self) -> torch.nn.Module:
-        """state (B, S) -> queries (B, k, D): the whole cascade with its list encoder."""
-        return self.actor
-
-    def selection_module(self) -> torch.nn.Module:
-        """state (B, S), items (B, n, D) -> scores (B, n)."""
-        return self.core.selection.q

@@ -40,6 +40,8 @@ class FlairDiversityAgent(FlairAgent):
     """FLAIR whose actors also maximise the mean pairwise distance of their k queries."""
 
     name = "flair-diversity"
+    OPTIONS = (*FlairAgent.OPTIONS, "diversity_weight")
+    OFFLINE_OPTIONS = ()  # training from logs is FLAIR's
 
     def extra_actor_loss(self, state: torch.Tensor, proposed: torch.Tensor,
                          metrics: dict[str, float]) -> torch.Tensor | float:

@@ -39,6 +39,7 @@ class FlairNoCascadeAgent(FlairAgent):
     """FLAIR whose k actors (and critics) see only the state."""
 
     name = "flair-no-cascade"
+    OFFLINE_OPTIONS = ()  # training from logs is FLAIR's
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
         super().__init__(spec=spec, config=no_cascade_config(config), seed=seed)

@@ -33,18 +33,22 @@ import numpy as np
 import torch
 from torch import nn
 
-from flair_rec.agents.selection import (
-    RetrievalCore,
-    adam,
-    agent_state,
-    clip_and_step,
-    flat_state,
-    frozen,
-    load_agent_state,
-)
+from flair_rec.agents.base import AgentBase, flat_state
+from flair_rec.agents.gradients import adam, clip_and_step, frozen
+from flair_rec.agents.retrieval_core import RetrievalCore
 from flair_rec.networks import CascadedCritic, QuerySquash, StateEncoder, initialize, mlp
 from flair_rec.replay import Batch
-from flair_rec.spec import AgentConfig, Decision, EnvSpec
+from flair_rec.spec import (
+    ACTOR_OPTIONS,
+    CRITIC_OPTIONS,
+    EPSILON_OPTIONS,
+    OBS_ENCODER_OPTIONS,
+    QUERY_NOISE_OPTIONS,
+    RETRIEVAL_OPTIONS,
+    AgentConfig,
+    Decision,
+    EnvSpec,
+)
 from flair_rec.utils import polyak_update
 
 
@@ -81,11 +85,14 @@ class JointCritic(nn.Module):
         return self.critic(state, joined[:, :, :0], joined)[:, 0]
 
 
-class JointAgent:
+class JointAgent(AgentBase):
     """One actor for all k queries, one critic of the list, selection Q picks."""
 
     name = "joint"
-    PARTS = ("actor", "actor_target", "critic", "actor_optimizer", "critic_optimizer")
+    OPTIONS = ("k", *ACTOR_OPTIONS, *CRITIC_OPTIONS, "critic_target", *QUERY_NOISE_OPTIONS,
+               *EPSILON_OPTIONS, *RETRIEVAL_OPTIONS, *OBS_ENCODER_OPTIONS)
+    PARTS = ("actor", "actor_target", "critic", "actor_optimizer", "critic_optimizer",
+             "core.selection")
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
         self.spec, self.config = spec, config
@@ -146,16 +153,3 @@ class JointAgent:
         _, items = self.core.candidates(queries.numpy())  # (B, k, D)
         values = self.core.selection.q_target(state, torch.as_tensor(items))  # (B, k)
         return values.max(dim=1).values
-
-    def state_dict(self) -> dict:
-        return agent_state(self, self)
-
-    def load_state_dict(self, state: dict) -> None:
-        load_agent_state(self, state, self)
-
-    def retrieval_module(self) -> torch.nn.Module:
-        """state (B, S) -> queries (B, k, D); serving searches one neighbour of each."""
-        return self.actor
-
-    def selection_module(self) -> torch.nn.Module:
-        return self.core.selection.q

@@ -50,12 +50,21 @@ import numpy as np
 import torch
 from torch import nn
 
+from flair_rec.agents.base import flat_state
 from flair_rec.agents.ddpg_knn import DDPGKnnAgent
-from flair_rec.agents.selection import RetrievalCore, adam, clip_and_step, flat_state, frozen
+from flair_rec.agents.gradients import adam, clip_and_step, frozen
+from flair_rec.agents.retrieval_core import RetrievalCore
 from flair_rec.agents.twin import TD3Tricks
 from flair_rec.networks import CascadedCritic, StateEncoder, initialize, mlp
 from flair_rec.replay import Batch
-from flair_rec.spec import AgentConfig, Decision, EnvSpec
+from flair_rec.spec import (
+    EPSILON_OPTIONS,
+    OBS_ENCODER_OPTIONS,
+    RETRIEVAL_OPTIONS,
+    AgentConfig,
+    Decision,
+    EnvSpec,
+)
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -106,7 +115,7 @@ class SquashedGaussianPolicy(nn.Module):
 
 class Temperature(nn.Module):
     """SAC's learned temperature, ``alpha = exp(log_alpha)`` (a module so that it is saved
-    with ``save_parts``)."""
+    as one of the agent's parts)."""
 
     def __init__(self, initial: float) -> None:
         super().__init__()
@@ -192,6 +201,10 @@ class SacKnnAgent(DDPGKnnAgent):
     ``SoftRetrievalCritic`` as the actor training."""
 
     name = "sac-knn"
+    # no query_noise_* (its exploration is the policy's sampling) and no agent.td3
+    OPTIONS = ("k", "actor_lr", "actor_hidden", "critic_lr", "critic_hidden", "critic_form",
+               *EPSILON_OPTIONS, *RETRIEVAL_OPTIONS, *OBS_ENCODER_OPTIONS, "sac_alpha_init",
+               "sac_target_entropy")
     actor_training = SoftRetrievalCritic
     td3_tricks = ()  # SAC's own twin critics and entropy; no agent.td3
 
@@ -228,5 +241,6 @@ class SacKnnAgent(DDPGKnnAgent):
         # a sampled query's item has no closed-form probability: no propensities
         decision.slate_pscore = None
         decision.pscore_item_position = None
+        decision.pscore_cascade = None
         decision.query_noise = spread
         return decision

@@ -43,15 +43,9 @@ import copy
 import numpy as np
 import torch
 
-from flair_rec.agents.selection import (
-    RetrievalCore,
-    adam,
-    agent_state,
-    clip_and_step,
-    flat_state,
-    frozen,
-    load_agent_state,
-)
+from flair_rec.agents.base import AgentBase, flat_state
+from flair_rec.agents.gradients import adam, clip_and_step, frozen
+from flair_rec.agents.retrieval_core import RetrievalCore
 from flair_rec.agents.twin import TD3Tricks, TwinSelectionLearner
 from flair_rec.networks import (
     CascadedActor,
@@ -60,7 +54,19 @@ from flair_rec.networks import (
     make_list_encoder,
 )
 from flair_rec.replay import Batch
-from flair_rec.spec import TD3_TRICKS, AgentConfig, Decision, EnvSpec
+from flair_rec.spec import (
+    ACTOR_OPTIONS,
+    CRITIC_OPTIONS,
+    EPSILON_OPTIONS,
+    OBS_ENCODER_OPTIONS,
+    QUERY_NOISE_OPTIONS,
+    RETRIEVAL_OPTIONS,
+    TD3_SCHEDULE_OPTIONS,
+    TD3_TRICKS,
+    AgentConfig,
+    Decision,
+    EnvSpec,
+)
 from flair_rec.utils import polyak_update
 
 
@@ -70,10 +76,15 @@ def pruned_targets(values: torch.Tensor) -> torch.Tensor:
     return torch.cummax(values, dim=1).values
 
 
-class SavoAgent:
+class SavoAgent(AgentBase):
     """K successive actors ascending pruned surrogates of a twin selection critic."""
 
     name = "savo"
+    OPTIONS = ("k", *ACTOR_OPTIONS, *CRITIC_OPTIONS, "list_encoder", "encoder_dim",
+               *QUERY_NOISE_OPTIONS, *EPSILON_OPTIONS, *RETRIEVAL_OPTIONS, *OBS_ENCODER_OPTIONS,
+               *TD3_SCHEDULE_OPTIONS)
+    PARTS = ("actor", "actor_target", "surrogate", "actor_optimizer", "surrogate_optimizer",
+             "core.selection")
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
         self.spec, self.config = spec, config
@@ -163,28 +174,3 @@ class SavoAgent:
         with frozen(self.surrogate):
             proposed, prefix = self.actor.cascade_detached_prefixes(state)  # (B,K,D), (B,K,E)
             return -self.surrogate(state, prefix, proposed).mean(dim=0)
-
-    def stored_candidates(self, queries: np.ndarray) -> np.ndarray | None:
-        """The replay buffer's ``candidates`` of stored proposals the agent did not act on."""
-        return self.core.stored_candidates(queries)
-
-    # ------------------------------------------------------------------ state
-
-    PARTS = ('actor', 'actor_target', 'surrogate', 'actor_optimizer', 'surrogate_optimizer')
-    """What ``state_dict`` saves besides the selection learner, the RNG and the counter."""
-
-    def state_dict(self) -> dict:
-        return agent_state(self, self)
-
-    def load_state_dict(self, state: dict) -> None:
-        load_agent_state(self, state, self)
-
-    # ------------------------------------------------------------------ export
-
-    def retrieval_module(self) -> torch.nn.Module:
-        """state (B, S) -> proposals (B, K, D): the K successive actors with their encoder."""
-        return self.actor
-
-    def selection_module(self) -> torch.nn.Module:
-        """state (B, S), items (B, n, D) -> twin-min scores (B, n)."""
-        return self.core.selection.q

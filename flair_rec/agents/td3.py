@@ -22,13 +22,14 @@ changes of the option ``agent.td3`` always on (``DDPGKnnAgent.update`` runs them
 from __future__ import annotations
 
 from flair_rec.agents.ddpg import DDPGAgent
-from flair_rec.spec import TD3_TRICKS
+from flair_rec.spec import QUERY_NOISE_OPTIONS, TD3_SCHEDULE_OPTIONS, TD3_TRICKS
 
 
 class TD3Agent(DDPGAgent):
     """DDPG with twin critics, target policy smoothing and delayed actor updates."""
 
     name = "td3"
+    OPTIONS = ("actor_lr", "actor_hidden", *QUERY_NOISE_OPTIONS, *TD3_SCHEDULE_OPTIONS)
     td3_tricks = TD3_TRICKS  # all three, whatever agent.td3 says (not an option of td3)
 
 

@@ -19,15 +19,15 @@ What moves on an actor update is each agent's: its actors, their targets, and
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable
 
 import numpy as np
 import torch
 from torch import nn
 
-from flair_rec.agents.selection import adam, clip_and_step
-from flair_rec.networks import SelectionQNetwork, initialize
+from flair_rec.agents.gradients import clip_and_step
+from flair_rec.agents.selection import QLearner
+from flair_rec.networks import SelectionQNetwork
 from flair_rec.spec import TD3_TRICKS, AgentConfig, EnvSpec
 from flair_rec.utils import polyak_update
 
@@ -61,25 +61,14 @@ class TwinSelectionQ(nn.Module):
         return lambda state: torch.minimum(first(state), second(state))
 
 
-class TwinSelectionLearner:
+class TwinSelectionLearner(QLearner):
     """The twin selection critic, its target copy, its optimiser and its TD regression: the
     ``SelectionLearner`` interface, except that the target's polyak step is the agent's
-    (``polyak``, on TD3's delayed schedule)."""
+    (``polyak``, on TD3's delayed schedule). ``td_target``'s ``Q_targ`` is the twin min."""
 
     def __init__(self, spec: EnvSpec, config: AgentConfig) -> None:
-        self.config = config
-        self.q = TwinSelectionQ(SelectionQNetwork(spec, config), SelectionQNetwork(spec, config))
-        initialize(self.q, config.init, config.init_std)
-        self.q_target = copy.deepcopy(self.q).requires_grad_(False)
-        self.optimizer = adam(self.q.parameters(), lr=config.lr)
-
-    @torch.no_grad()
-    def td_target(self, rewards: torch.Tensor, terminated: torch.Tensor,
-                  next_state: torch.Tensor, next_items: torch.Tensor) -> torch.Tensor:
-        """``r + gamma (1 - d) max_n Q_targ(s', items)``, ``Q_targ`` twin-min; ``next_items
-        (B, n, D)`` -> ``(B,)``."""
-        next_q = self.q_target(next_state, next_items).max(dim=1).values  # (B,)
-        return rewards + self.config.gamma * (1.0 - terminated) * next_q
+        super().__init__(TwinSelectionQ(SelectionQNetwork(spec, config),
+                                        SelectionQNetwork(spec, config)), config)
 
     def update(self, state: torch.Tensor, action_items: torch.Tensor,
                target: torch.Tensor) -> dict[str, float]:
@@ -97,15 +86,6 @@ class TwinSelectionLearner:
 
     def polyak(self) -> None:
         polyak_update(self.q.parameters(), self.q_target.parameters(), self.config.tau)
-
-    def state_dict(self) -> dict:
-        return {"q": self.q.state_dict(), "q_target": self.q_target.state_dict(),
-                "optimizer": self.optimizer.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.q.load_state_dict(state["q"])
-        self.q_target.load_state_dict(state["q_target"])
-        self.optimizer.load_state_dict(state["optimizer"])
 
 
 def target_smoothing(proposals: torch.Tensor, low: torch.Tensor, high: torch.Tensor,

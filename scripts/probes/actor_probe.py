@@ -23,7 +23,7 @@ import torch
 
 import flair_rec.envs
 from flair_rec.agents import AgentConfig, EnvSpec, make_agent
-from flair_rec.agents.selection import clip_and_step, frozen
+from flair_rec.agents.gradients import clip_and_step, frozen
 from flair_rec.replay import Batch
 from flair_rec.training import load_run
 
