@@ -16,28 +16,31 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from flair_rec.envs.capabilities import EnvCapabilities, Reference
+from flair_rec.envs.mineworld_planner import _search, optimal_return
+from flair_rec.envs.mineworld_rules import (  # noqa: F401 - the rules, importable from here too
+    AGENT,
+    BREAK,
+    DIRECTION_OFFSETS,
+    DOWN,
+    EMPTY,
+    GOAL,
+    GRID_SIZE,
+    LAMBDA_GOAL,
+    LEFT,
+    MAX_TOOLS,
+    MINE,
+    NUM_BASIC_MINES,
+    NUM_MINE_TYPES,
+    NUM_MOVES,
+    R_BONUS,
+    R_GOAL,
+    R_STEP,
+    R_TOOL,
+    RIGHT,
+    UP,
+)
 from flair_rec.errors import ConfigError
-
-GRID_SIZE = 8
-NUM_MINE_TYPES = 20
-NUM_BASIC_MINES = 10  # ids 0..9 basic, 10..19 complex
-NUM_MOVES = 4
-MAX_TOOLS = NUM_BASIC_MINES + (NUM_MINE_TYPES - NUM_BASIC_MINES) * (NUM_BASIC_MINES + 1)  # 120
-
-# cell types (observation channel 0, divided by 3)
-EMPTY, MINE, GOAL, AGENT = 0, 1, 2, 3
-# directions (observation channel 2, divided by 3) == move actions 0..3
-UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
-# (row, col) offsets of each direction
-DIRECTION_OFFSETS = ((-1, 0), (1, 0), (0, -1), (0, 1))
-BREAK = -1  # tool result: the mine becomes an empty cell
-
-# Reward formula (1) of the paper.
-R_GOAL = 10.0
-R_STEP = 0.1
-R_TOOL = 0.1
-R_BONUS = 0.1
-LAMBDA_GOAL = 0.9
 
 _MAX_LAYOUT_DRAWS = 10_000
 
@@ -100,7 +103,7 @@ def breakable_mines(tools: list[Tool]) -> list[int]:
     return sorted(out)
 
 
-class MineWorldEnv(gym.Env):
+class MineWorldEnv(EnvCapabilities, gym.Env):
     """Mining grid world of the FLAIR paper, Appendix A.1.
 
     ## Description
@@ -277,8 +280,6 @@ class MineWorldEnv(gym.Env):
             self._steps = 0
             if self._route_bound() <= self.max_steps:
                 break
-            from flair_rec.envs.mineworld_planner import _search  # only for small max_steps
-
             if _search(self, self.max_steps) is not None:
                 break
         else:
@@ -383,6 +384,20 @@ class MineWorldEnv(gym.Env):
     def mine_grid(self) -> np.ndarray:
         """(8, 8) int64 mine type per cell, -1 where there is no mine."""
         return np.array(self._mines, dtype=np.int64).reshape(GRID_SIZE, GRID_SIZE)
+
+    def reference(self) -> Reference:
+        """The scripted optimal planner (``mineworld_planner``): what a run is measured
+        against (``flair_rec.envs.capabilities``)."""
+        return Reference("planner", episode_return=self.planned_return)
+
+    def planned_return(self, seed: int) -> float:
+        """The planner's return of the episode of ``reset(seed=seed)`` (this env is reset);
+        0.0 when no plan reaches the goal within the step budget."""
+        self.reset(seed=seed)
+        try:
+            return optimal_return(self)
+        except ValueError:  # no plan within the step budget: the episode earns its shaping only
+            return 0.0
 
     def state_dict(self) -> dict[str, Any]:
         """The episode's mutable state as arrays and numbers (no pickle needed).

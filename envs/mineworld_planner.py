@@ -22,7 +22,7 @@ import copy
 import heapq
 from typing import TYPE_CHECKING
 
-from flair_rec.envs.mineworld import (
+from flair_rec.envs.mineworld_rules import (
     BREAK,
     DIRECTION_OFFSETS,
     GRID_SIZE,

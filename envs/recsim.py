@@ -20,6 +20,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from flair_rec.envs.capabilities import EnvCapabilities, Reference
 from flair_rec.envs.recsim_model import RecSimConfig, RecSimModel, StepResult
 from flair_rec.errors import ConfigError, UsageError
 
@@ -38,8 +39,9 @@ def load_catalog(catalog: Any = None, catalog_path: str | None = None,
     return ItemCatalog.read(catalog_path, normalization=normalization)
 
 
-class _RecSimApi:
-    """Reference-policy helpers shared by the single and the vector env."""
+class _RecSimApi(EnvCapabilities):
+    """Reference-policy helpers shared by the single and the vector env; its capabilities
+    (``flair_rec.envs.capabilities``): the best-item reference and every item's value."""
 
     model: RecSimModel
     kwargs_config = RecSimConfig
@@ -71,6 +73,17 @@ class _RecSimApi:
     def best_item_reference(self, states: np.ndarray) -> np.ndarray:
         """The reference slate (B, m): the m items of highest expected reward, best first."""
         return self.model.best_items(states, self.model.config.slate_size)
+
+    def reference(self) -> Reference:
+        """The best-item policy (``best_item_reference``): what a run is measured against."""
+        def best(obs: np.ndarray) -> np.ndarray:
+            return np.asarray(self.best_item_reference(obs), dtype=np.int64).reshape(len(obs), -1)
+
+        return Reference("best-item", policy=best)
+
+    def item_values(self):  # noqa: ANN201 - states (B, S) -> (B, N)
+        """Every item's expected reward for states (B, S): ``RecSimModel.item_values``."""
+        return self.model.item_values
 
     def nearest_item_heuristic(self, states: np.ndarray) -> np.ndarray:
         """Naive slate (B, m): items whose representation is nearest the interest vector."""

@@ -42,10 +42,11 @@ DIAGNOSTIC_KEYS = ("best_candidate_ratio", "best_candidate_rank", "top10_share",
 
 
 def item_value_function(env: Any) -> Callable[[np.ndarray], np.ndarray] | None:
-    """``states (B, S) -> (B, N)`` expected reward of every item, when the env knows it."""
-    model = getattr(getattr(env, "unwrapped", env), "model", None)
-    values = getattr(model, "item_values", None)
-    return values if callable(values) else None
+    """``states (B, S) -> (B, N)`` expected reward of every item, when the env declares it
+    (``flair_rec.envs.capabilities``: RecSim's item values)."""
+    from flair_rec.envs.capabilities import capabilities
+
+    return capabilities(env).item_values()
 
 
 class RetrievalDiagnostics:

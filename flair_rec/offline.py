@@ -27,10 +27,8 @@ raised before the run folder is touched.
 from __future__ import annotations
 
 import json
-import random
 import time
 import uuid
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,19 +36,20 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import torch
 
 from flair_rec.agents import make_agent
 from flair_rec.config import TrainConfig
 from flair_rec.errors import ConfigError, LogError
 from flair_rec.evaluation.streaming import RowProblem, _list_matrix
-from flair_rec.logs import EpisodeLog, open_decisions
-from flair_rec.replay import ReplayBuffer
+from flair_rec.logs import open_decisions
 from flair_rec.registry import offline_agents
+from flair_rec.replay import ReplayBuffer
 from flair_rec.spec import AgentConfig, EnvSpec
 from flair_rec.threads import configure_threads
-from flair_rec.training import Trainer, build_agent_config, recorded_catalog_config
-from flair_rec.utils import atomic_write_json
+from flair_rec.training.recorder import EpisodeBook
+from flair_rec.training.run_folder import build_agent_config, recorded_catalog_config
+from flair_rec.training.run_writer import RunWriter, checkpoint_state, read_catalog, run_summary
+from flair_rec.utils import atomic_write_json, seed_everything
 
 OFFLINE_FILE = "offline.json"
 HOLDOUT_DIR = "holdout"  # the held-out decisions, a decision log inside the run folder
@@ -260,12 +259,15 @@ def _episodes(log_dir: Path, batch: pa.RecordBatch
 
 # ----------------------------------------------------------------------------- the trainer
 
-class OfflineTrainer(Trainer):
-    """``steps`` updates of the agent on the transitions of a decision log, in ``run_dir``.
+class OfflineTrainer:
+    """``steps`` updates of the agent on the transitions of a decision log, in ``run_dir``:
+    the offline loop.
 
-    Reuses the online trainer's run-folder writing (``config.toml``, the catalog files,
-    ``checkpoint.pt``, ``summary.json``); there is no env, so no evaluation episodes and
-    no reference returns (``flair-rec evaluate`` and ``collect`` measure the result)."""
+    It writes its run folder with the online loop's writer (``config.toml``, the catalog
+    files, ``checkpoint.pt``, ``summary.json``; ``flair_rec.training.run_writer``), so the
+    folder loads, exports and evaluates like any run; there is no env, so no evaluation
+    episodes and no reference returns (``flair-rec evaluate`` and ``collect`` measure the
+    result)."""
 
     def __init__(self, config: TrainConfig, run_dir: str | Path, logs: str | Path, *,
                  holdout: float = 0.0) -> None:
@@ -278,8 +280,6 @@ class OfflineTrainer(Trainer):
         self.config = config = recorded_catalog_config(config)
         self.run_dir = Path(run_dir)
         self.logs = Path(logs)
-        self.show_progress = False
-        self.ckpt_path = self.run_dir / "checkpoint.pt"
         self.agent_config = build_agent_config(AgentConfig, config)
         if "twin" in self.agent_config.td3 and "cql" in self.agent_config.offline_safeguard:
             raise ConfigError(f"agent.td3 'twin' with agent.offline_safeguard "
@@ -288,27 +288,24 @@ class OfflineTrainer(Trainer):
         if not 0.0 <= holdout < 1.0:
             raise ConfigError(f"--holdout {holdout}: the held-out share is in [0, 1)")
         self.holdout = float(holdout)
-        self.catalog = self._read_catalog()
+        self.folder = RunWriter(config, self.run_dir, read_catalog(config))
+        catalog = self.folder.catalog
         # before any file is written
-        self.transitions = read_transitions(self.logs, self.catalog, holdout=self.holdout,
+        self.transitions = read_transitions(self.logs, catalog, holdout=self.holdout,
                                             seed=config.seed)
         obs, actions = self.transitions.obs, self.transitions.actions
         self.spec = EnvSpec(obs_shape=(obs.shape[1],), discrete=True,
-                            representations=self.catalog.representations,
-                            action_dim=int(self.catalog.dim), slate_size=int(actions.shape[1]))
-        self._prepare_run_dir(resume=False)
-        self.resuming = False
+                            representations=catalog.representations,
+                            action_dim=int(catalog.dim), slate_size=int(actions.shape[1]))
+        self.folder.prepare(resume=False)
 
         configure_threads(torch_threads=config.threads, faiss_threads=1)
-        random.seed(config.seed)
-        np.random.seed(config.seed % 2**32)
-        torch.manual_seed(config.seed)
+        seed_everything(config.seed)
         self.rng = np.random.default_rng(config.seed)
         self.agent = make_agent(config.agent, spec=self.spec, config=self.agent_config,
                                 seed=config.seed)
-        count = len(obs)
         candidate_shape = getattr(self.agent, "candidate_shape", None)
-        self.buffer = ReplayBuffer(count, self.spec.obs_shape, self.spec.action_shape,
+        self.buffer = ReplayBuffer(len(obs), self.spec.obs_shape, self.spec.action_shape,
                                    self.spec.action_dtype, query_shape=self.agent.query_shape,
                                    candidate_shape=candidate_shape)
         queries = self._logged_queries(actions)
@@ -316,26 +313,19 @@ class OfflineTrainer(Trainer):
                         self.transitions.terminated, queries=queries,
                         candidates=(None if candidate_shape is None
                                     else self.agent.stored_candidates(queries)))
-        self.item_ids, self.index_version = self._write_catalog_files()
+        self.folder.write_catalog_files(self.spec.representations, resuming=False)
         atomic_write_json(self.run_dir / OFFLINE_FILE, {
             "logs": str(self.logs.resolve()), **self.transitions.stats, "holdout": self.holdout,
             "safeguard": self.agent_config.offline_safeguard,
             "cql_alpha": self.agent_config.cql_alpha, "bc_alpha": self.agent_config.bc_alpha})
 
-        self.env = self.eval_env = None
-        self.writer = None
-        self.global_step = self.vector_step = self.updates = 0
-        self.next_episode = self.episodes_done = self.eval_count = 0
-        self.episode_ids = np.zeros(0, dtype=np.int64)
-        self.episode_returns = np.zeros(0)
-        self.episode_lengths = np.zeros(0, dtype=np.int64)
-        self.obs = np.zeros((0, *self.spec.obs_shape), dtype=np.float32)
-        self.eval_history: list[dict[str, Any]] = []
-        self.recent_returns: deque[float] = deque(maxlen=50)
+        self.global_step = self.updates = 0
         self.last_metrics: dict[str, float] = {}
-        self.log_parts: list[str] = []
-        self.episode_log = EpisodeLog(self.run_dir / "episodes.parquet")
         self.run_id = f"{self.run_dir.name}-{uuid.uuid4().hex[:8]}"
+        self.episodes = EpisodeBook(0, self.folder.episode_log, run_id=self.run_id,
+                                    config=config)  # no episodes: the checkpoint's empty ones
+        self.eval_history: list[dict[str, Any]] = []
+        self.recent_returns = self.episodes.recent
         self.references = {"random_return": None, "reference_return": None, "reference": None}
         self._write_summary(final=False)
 
@@ -348,7 +338,6 @@ class OfflineTrainer(Trainer):
 
     def run(self) -> dict[str, Any]:
         """``steps`` updates (checkpoints every ``checkpoint_every``); returns the summary."""
-
         config = self.config
         batch_size = self.agent_config.batch_size
         start = time.perf_counter()
@@ -364,14 +353,26 @@ class OfflineTrainer(Trainer):
         self.steps_per_second = config.steps / max(self.wall_time, 1e-9)
         return self._write_summary(final=True)
 
+    def checkpoint(self) -> None:
+        """``checkpoint.pt``: the online loop's layout with no env, episodes nor log."""
+        self.folder.save_checkpoint(checkpoint_state(
+            config=self.config, run_id=self.run_id, spec=self.spec, agent=self.agent,
+            replay=self.buffer, rng=self.rng, env_state=None,
+            obs=np.zeros((0, *self.spec.obs_shape), dtype=np.float32), episodes=self.episodes,
+            global_step=self.global_step, vector_step=0, updates=self.updates, eval_count=0,
+            eval_history=[], log_parts=[], references=self.references), self.global_step)
+
     def _write_summary(self, *, final: bool) -> dict[str, Any]:
-        summary = super()._write_summary(final=final)
+        summary = run_summary(
+            run_id=self.run_id, config=self.config, final=final, global_step=self.global_step,
+            episodes=0, updates=self.updates, references=self.references, eval_history=[],
+            recent_returns=(), wall_time=getattr(self, "wall_time", None),
+            steps_per_second=getattr(self, "steps_per_second", None))
         summary.update(episodes=self.transitions.stats["episodes"],
                        offline={"logs": str(self.logs), **self.transitions.stats,
                                 "safeguard": self.agent_config.offline_safeguard},
                        losses=dict(self.last_metrics))
-        atomic_write_json(self.run_dir / "summary.json", summary)
-        return summary
+        return self.folder.write_summary(summary)
 
     def evaluate_held_out(self, estimators: tuple[str, ...] = HOLDOUT_ESTIMATORS):
         """Off-policy estimates of the trained policy on the held-out decisions, which are

@@ -73,6 +73,7 @@ def _training_path(tmp_path, d: SimpleNamespace) -> pa.Table:
     from flair_rec.config import resolve_config
     from flair_rec.spec import Decision
     from flair_rec.training import Trainer
+    from flair_rec.training.recorder import DecisionRecorder
 
     config = resolve_config("recsim", agent="flair", steps=8, seed=0, sets=[
         f"env.num_items={NUM_ITEMS}", f"env.dim={STATE_DIM}", f"env.slate_size={M}",
@@ -82,17 +83,20 @@ def _training_path(tmp_path, d: SimpleNamespace) -> pa.Table:
         "agent.critic_hidden=[8]", "agent.selection_hidden=[8]", "agent.encoder_dim=4"])
     trainer = Trainer(config, tmp_path / "run")
     try:
-        # the run's catalog, ids and version, as _log reads them
-        trainer.item_ids, trainer.key_map = ITEM_IDS, KEYS
-        trainer.run_id, trainer.global_step, trainer.index_version = RUN_ID, 7, INDEX_VERSION
+        # the run's catalog, ids and version, as its decision recorder writes them
         s = d.sample
         decision = Decision(actions=s.slate, queries=None, candidate_ids=d.candidates,
                             candidate_scores=d.scores, slate_pscore=s.slate_pscore,
-                            pscore_item_position=s.pscore_item_position, epsilon=EPSILON)
-        trainer._log(d.states, decision, s.slate, d.rewards, d.terminated, d.truncated,
-                     {"clicks": d.clicks}, np.ones(B, dtype=bool), d.episode_ids, d.steps,
-                     EPSILON, 0.0, s.slate_pscore, s.pscore_item_position)
-        trainer.writer.close()
+                            pscore_item_position=s.pscore_item_position,
+                            pscore_cascade=s.pscore_cascade, epsilon=EPSILON)
+        recorder = DecisionRecorder(tmp_path / "run" / "slates", spec=trainer.spec,
+                                    run_id=RUN_ID, index_version=INDEX_VERSION,
+                                    item_ids=ITEM_IDS, key_map=KEYS, rows_per_part=1000)
+        recorder.record(decision, obs=d.states, rewards=d.rewards, terminated=d.terminated,
+                        truncated=d.truncated, info={"clicks": d.clicks},
+                        valid=np.ones(B, dtype=bool), episode_ids=d.episode_ids,
+                        steps=d.steps, global_step=7)
+        recorder.close()
     finally:
         trainer.close()
     return open_decisions(tmp_path / "run" / "slates").to_table()

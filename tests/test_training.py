@@ -225,9 +225,10 @@ def test_same_seed_same_returns(tmp_path: Path) -> None:
 def test_each_evaluation_measures_the_best_item_on_its_own_users(tmp_path: Path) -> None:
     """Every evaluation also runs the best-item policy on its users (same seed, same episode
     count); the extra episodes leave the agent's evaluations and training untouched."""
+    from flair_rec.envs.capabilities import capabilities
     from flair_rec.training import make_envs, train
-    from flair_rec.training.loop import EVAL_SEED_OFFSET
-    from flair_rec.training.rollout import reference_policy, rollout_returns
+    from flair_rec.training.evaluator import EVAL_SEED_OFFSET
+    from flair_rec.training.rollout import rollout_returns
 
     config = tiny_config(seed=3)
     with_reference = train(config, tmp_path / "a")
@@ -238,7 +239,7 @@ def test_each_evaluation_measures_the_best_item_on_its_own_users(tmp_path: Path)
     assert (pq.read_table(tmp_path / "a" / "episodes.parquet")["return"].to_pylist()
             == pq.read_table(tmp_path / "b" / "episodes.parquet")["return"].to_pylist())
     env = make_envs(config, config.eval_envs, config.seed + EVAL_SEED_OFFSET)
-    _, best = reference_policy(env, None)
+    best = capabilities(env).reference().policy  # the env's declared best-item policy
     for count, entry in enumerate(history):  # evaluation i's users: seed offset + 7919 i
         seed = config.seed + EVAL_SEED_OFFSET + 7919 * count
         assert entry["reference_return"] == rollout_returns(env, best, config.eval_episodes, seed)

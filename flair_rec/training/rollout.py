@@ -1,5 +1,6 @@
 """Vector envs for training and evaluation, stepping them, and rolling a policy out
-for a mean return (random, reference and evaluation returns)."""
+for a mean return (random, reference and evaluation returns). Torch-free: ``flair-rec
+collect`` steps its envs with ``rollout``."""
 
 from __future__ import annotations
 
@@ -12,7 +13,6 @@ import numpy as np
 
 from flair_rec.config import TrainConfig
 from flair_rec.envs import make_vector  # also registers the env ids
-from flair_rec.envs.mineworld_planner import optimal_return
 from flair_rec.errors import ConfigError
 
 
@@ -87,7 +87,6 @@ def step_clicks(info: dict, batch: int, slate_size: int) -> np.ndarray | None:
     if clicks is None:
         return None
     return np.asarray(clicks, dtype=np.int8).reshape(batch, slate_size)
-
 
 
 @dataclass
@@ -169,31 +168,3 @@ def rollout_returns(env: Any, policy: Callable[[np.ndarray], np.ndarray], episod
                     seed: int) -> float:
     """Mean return of ``episodes`` episodes of ``policy`` (obs -> (B, m) actions)."""
     return float(np.mean(rollout(env, policy, episodes, seed=seed)))
-
-
-def reference_policy(env: Any, spec: Any) -> tuple[str, Callable] | None:
-    """RecSim's best-item policy (``best_item(states)`` on the env), else None."""
-    for target in (env, getattr(env, "unwrapped", env)):
-        best_item = getattr(target, "best_item_reference", getattr(target, "best_item", None))
-        if callable(best_item):
-            def best(obs: np.ndarray, best_item: Callable = best_item) -> np.ndarray:
-                return np.asarray(best_item(obs), dtype=np.int64).reshape(len(obs), -1)
-
-            return "best-item", best
-    return None
-
-
-def planner_return(config: TrainConfig, episodes: int, seed: int) -> float | None:
-    """MineWorld: mean return of the scripted planner over ``episodes`` resets."""
-    returns = []
-    env = gym.make(config.env_id, **config.env_kwargs)
-    for episode in range(episodes):
-        env.reset(seed=seed + episode)
-        try:
-            returns.append(optimal_return(env))
-        except ValueError:  # no plan within the step budget: the episode earns its shaping only
-            returns.append(0.0)
-    env.close()
-    return float(np.mean(returns))
-
-
