@@ -445,7 +445,7 @@ class SelectionQNetwork(nn.Module):
       linear by default) and an item tower (``selection_hidden``), each with ``tower_dim + 1``
       outputs. A user's response in RecSim is an interaction of interest and item features;
       the factored form learns it from far fewer updates than an MLP on the concatenation
-      (docs/architecture.md "RecSim-10k"), and it scores a whole catalog with one matrix
+      (docs/results/learning-notes.md "RecSim-10k"), and it scores a whole catalog with one matrix
       product.
 
     ``score_catalog`` scores all N items for each state: one matmul (two-tower) or, for the

@@ -83,3 +83,43 @@ def test_every_package_ships_in_the_wheel():
                  ["packages"])
     found = {name for name, path in _modules() if path.name == "__init__.py"}
     assert found - listed == set()
+
+
+def _torch_modules() -> list[str]:
+    """The list of docs/architecture.md "Ground rules": the modules that import torch."""
+    import re
+
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    found = re.search(r"checks this list both ways\):(.*?)`\.", text, re.DOTALL)
+    assert found, "docs/architecture.md lost its list of the modules that import torch"
+    return re.findall(r"`(flair_rec[\w.]*)`", found.group(1) + "`")
+
+
+def _covered(module: str, listed: list[str]) -> bool:
+    return any(module == name or module.startswith(f"{name}.") for name in listed)
+
+
+def test_the_listed_modules_are_the_ones_that_import_torch():
+    """Every module the list names imports torch (each in a fresh interpreter); all the
+    others, imported together in one, do not."""
+    import subprocess
+    import sys
+
+    listed = _torch_modules()
+    names = {name for name, _ in _modules()}
+    assert set(listed) <= names
+    probe = ("import importlib, sys\nfor name in sys.argv[1:]:\n"
+             "    importlib.import_module(name)\n"
+             "    if 'torch' in sys.modules:\n        sys.exit(f'{name} imports torch')\n")
+    free = sorted(name for name in names if not _covered(name, listed))
+    done = subprocess.run([sys.executable, "-c", probe, *free], capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    check = ("import importlib, sys\nimportlib.import_module(sys.argv[1])\n"
+             "assert 'torch' in sys.modules\n")
+    runs = {name: subprocess.Popen([sys.executable, "-c", check, name], text=True,
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            for name in listed}  # side by side: each pays for importing torch
+    for name, run in runs.items():
+        _, err = run.communicate(timeout=300)
+        assert run.returncode == 0, f"{name} does not import torch: {err[-500:]}"
