@@ -14,7 +14,7 @@ from typing import Annotated, Any
 import typer
 
 from flair_rec.cli.catalog import EmbeddingCols, IdCol, split_cols
-from flair_rec.config import ENV_PRESETS, RECSIM_PRESETS
+from flair_rec.config import ENV_PRESETS, RECSIM_PRESETS, TrainConfig
 from flair_rec.errors import UsageError
 from flair_rec.registry import AGENT_NAMES
 
@@ -113,8 +113,6 @@ def train_command(
                           "(IPS, SNIPS, DR next to the logging policy's value).")] = 0.0,
 ) -> None:
     """Train an agent: replay, warm-up, evaluation, checkpoints, Parquet logs."""
-    from flair_rec.config import resolve_config
-
     if logs is not None:
         return _train_from_logs(logs, env=env, agent=agent, catalog=catalog,
                                 embedding_cols=embedding_cols, id_col=id_col, steps=steps,
@@ -123,6 +121,27 @@ def train_command(
     if holdout:
         raise UsageError("--holdout goes with --logs (a simulator run is measured by its "
                          "evaluation episodes)")
+    env = _checked_env(env, catalog, steps, embedding_cols, id_col)
+    resolved = _resolved_config(env, agent=agent, catalog=catalog, embedding_cols=embedding_cols,
+                                id_col=id_col, steps=steps, seed=seed, out=out, config=config,
+                                sets=set_, resume=resume)
+    if out is None:
+        out = Path("runs") / f"{resolved.env}-{resolved.agent}-seed{resolved.seed}"
+    if catalog is not None and not resume and _steps_left_default(steps, config, set_):
+        # a user's first run on their own catalog: minutes, not the Table 1 half hour
+        resolved = dataclasses.replace(resolved, steps=FIRST_RUN_STEPS)
+    if not resume:
+        typer.echo(f"training {resolved.agent} on {resolved.env} for {resolved.steps} env steps "
+                   f"({_time_estimate(resolved.env, resolved.agent, resolved.steps)}--steps to "
+                   f"change)")
+    summary = _run_trainer(resolved, out, resume=resume, no_progress=no_progress)
+    typer.echo(format_summary(summary))
+    typer.echo(f"run folder: {out}")
+
+
+def _checked_env(env: str | None, catalog: Path | None, steps: int | None,
+                 embedding_cols: str | None, id_col: str | None) -> str | None:
+    """The simulator run's env after the checks of its options (UsageError)."""
     if catalog is not None:
         if env is not None and env not in RECSIM_PRESETS:
             raise UsageError(f"--catalog is a RecSim catalog; it cannot be used with --env {env}")
@@ -136,28 +155,30 @@ def train_command(
     if catalog is None and (embedding_cols is not None or id_col is not None):
         option = "--embedding-cols" if embedding_cols is not None else "--id-col"
         raise UsageError(f"{option} describes the --catalog file; give --catalog too")
-    shaping = (env, agent, catalog, steps, seed, config, set_ or None, embedding_cols, id_col)
+    return env
+
+
+def _resolved_config(env: str | None, *, agent: str | None, catalog: Path | None,
+                     embedding_cols: str | None, id_col: str | None, steps: int | None,
+                     seed: int | None, out: Path | None, config: Path | None,
+                     sets: list[str] | None, resume: bool) -> TrainConfig:
+    """The run's config: the presets with the options, or with ``--resume --out RUN`` alone
+    the run's own ``config.toml``."""
+    from flair_rec.config import config_from_dict, read_toml, resolve_config
+
+    shaping = (env, agent, catalog, steps, seed, config, sets or None, embedding_cols, id_col)
     if resume and out is not None and all(v is None for v in shaping) \
             and (out / "config.toml").is_file():
         # `train --out RUN --resume` alone: continue with the run's own config.toml
-        from flair_rec.config import config_from_dict, read_toml
+        return config_from_dict(read_toml(out / "config.toml"), str(out / "config.toml"))
+    return resolve_config(env, agent=agent, config_file=config, sets=sets or [], steps=steps,
+                          seed=seed, catalog=str(catalog) if catalog is not None else None,
+                          embedding_cols=split_cols(embedding_cols), id_col=id_col)
 
-        resolved = config_from_dict(read_toml(out / "config.toml"), str(out / "config.toml"))
-    else:
-        resolved = resolve_config(env, agent=agent, config_file=config, sets=set_ or [],
-                                  steps=steps, seed=seed,
-                                  catalog=str(catalog) if catalog is not None else None,
-                                  embedding_cols=split_cols(embedding_cols), id_col=id_col)
-    if out is None:
-        out = Path("runs") / f"{resolved.env}-{resolved.agent}-seed{resolved.seed}"
-    if catalog is not None and not resume and _steps_left_default(steps, config, set_):
-        # a user's first run on their own catalog: minutes, not the Table 1 half hour
-        resolved = dataclasses.replace(resolved, steps=FIRST_RUN_STEPS)
-    if not resume:
-        typer.echo(f"training {resolved.agent} on {resolved.env} for {resolved.steps} env steps "
-                   f"({_time_estimate(resolved.env, resolved.agent, resolved.steps)}--steps to "
-                   f"change)")
 
+def _run_trainer(resolved: TrainConfig, out: Path, *, resume: bool, no_progress: bool
+                 ) -> dict[str, Any]:
+    """Train (or resume) the run in ``out``; its summary."""
     import sys
 
     from flair_rec.training import Trainer
@@ -167,11 +188,9 @@ def train_command(
     trainer = Trainer(resolved, out, resume=resume, progress=bar)
     try:
         with _progress_lines(trainer, enabled=not no_progress and not bar):
-            summary = trainer.run()
+            return trainer.run()
     finally:
         trainer.close()
-    typer.echo(format_summary(summary))
-    typer.echo(f"run folder: {out}")
 
 
 OFFLINE_UPDATES = 5_000

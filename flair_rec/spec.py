@@ -302,8 +302,9 @@ class AgentConfig:
     ``anchor_neighbours`` nearest items of the query, items retrieved by actors < i
     excluded. It keeps queries on the item manifold and their candidates on the selection
     Q's choice (critic alone: queries saturate in a box corner; MineWorld needs it). On the
-    10 000-item RecSim it pinned every query to the region it started in, whatever the state
-    (docs/results/learning-notes.md "RecSim-10k"): the RecSim presets set 0. 0 = the paper's loss."""
+    10 000-item RecSim it pinned every query to the region it started in, whatever the
+    state (docs/results/learning-notes.md "RecSim-10k"): the RecSim presets set 0. 0 = the
+    paper's loss."""
     selection_ascent: float = 0.0
     """FLAIR: weight of ``-Q_sel(s, q_i)`` in actor i's loss: each query also climbs the
     selection Q evaluated at the query itself (as Wolpertinger's actor does). With a

@@ -33,6 +33,9 @@ import numpy as np
 import torch
 
 from flair_rec.errors import UsageError
+from flair_rec.profiling import stage
+from flair_rec.replay import Batch
+from flair_rec.spec import AgentConfig, Decision, EnvSpec
 
 
 def flat_state(obs: np.ndarray | torch.Tensor, state_dim: int) -> torch.Tensor:
@@ -93,6 +96,32 @@ class AgentBase(Parts):
     updates: int
     candidate_shape: tuple[int, ...] | None = None
     """The replay buffer's stored candidates per row (None: it stores none)."""
+    epsilon_mixing: bool = True
+    """Whether acting ε-mixes over the candidates (DDPG / TD3 have one: the action)."""
+
+    def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0,
+                 query_shape: tuple[int, ...] | None = None) -> None:
+        """What every agent holds: its env's spec, its config, its exploration RNG (seeded),
+        its update counter and ``query_shape``, the replay buffer's stored queries per row
+        (None: it stores none)."""
+        self.spec, self.config = spec, config
+        self.rng = np.random.default_rng(seed)
+        self.query_shape = query_shape
+        self.updates = 0
+
+    def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
+        """The actor's queries for ``obs``, acted on by the retrieval core (the agents with
+        an ``actor`` and a ``core``; the others act their own way)."""
+        state = flat_state(obs, self.spec.state_dim)  # (B, S)
+        with stage("act/actor"), torch.no_grad():
+            queries = self.actor(state).numpy()  # (B, q, D)
+        return self.core.act_from_queries(state, queries, explore=explore, step=step,
+                                          epsilon_mixing=self.epsilon_mixing)
+
+    def states(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """A batch's flattened states and next states, ``(B, S)`` each."""
+        return (flat_state(batch.obs, self.spec.state_dim),
+                flat_state(batch.next_obs, self.spec.state_dim))
 
     def state_dict(self) -> dict:
         """Networks, targets, optimisers (``PARTS``), the exploration RNG, the counter."""

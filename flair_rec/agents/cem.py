@@ -44,10 +44,6 @@ from flair_rec.agents.base import AgentBase, flat_state
 from flair_rec.agents.retrieval_core import RetrievalCore, slate_decision
 from flair_rec.replay import Batch
 from flair_rec.spec import (
-    EPSILON_OPTIONS,
-    OBS_ENCODER_OPTIONS,
-    QUERY_NOISE_OPTIONS,
-    RETRIEVAL_OPTIONS,
     AgentConfig,
     Decision,
     EnvSpec,
@@ -127,14 +123,11 @@ class CEMAgent(AgentBase):
     EXPORTS = False
     NOT_EXPORTED_BECAUSE = ("it searches its critic by the cross-entropy method at every "
                             "decision")
-    OPTIONS = ("k", *QUERY_NOISE_OPTIONS, *EPSILON_OPTIONS, *RETRIEVAL_OPTIONS,
-               *OBS_ENCODER_OPTIONS, "cem_samples", "cem_elites", "cem_iterations")
+    OPTIONS = (*RetrievalCore.OPTIONS, "cem_samples", "cem_elites", "cem_iterations")
     PARTS = ("core.selection", "greedy_draws")
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
-        self.spec, self.config = spec, config
-        self.rng = np.random.default_rng(seed)
-        self.query_shape: tuple[int, ...] | None = None
+        super().__init__(spec=spec, config=config, seed=seed)
         dim = spec.action_dim
         with torch.random.fork_rng():
             torch.manual_seed(seed)
@@ -147,7 +140,6 @@ class CEMAgent(AgentBase):
             self.start_mean, self.start_std = reps.mean(dim=0), reps.std(dim=0, unbiased=False)
         else:
             self.start_mean, self.start_std = (self.low + self.high) / 2, (self.high - self.low) / 2
-        self.updates = 0
 
     @property
     def selection(self):  # noqa: ANN201 - the SelectionLearner (its q, q_target, optimiser)

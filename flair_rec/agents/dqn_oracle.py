@@ -35,16 +35,13 @@ class DQNOracleAgent(AgentBase):
     SELECTION = "selection.q"
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
-        self.spec, self.config = spec, config
-        self.rng = np.random.default_rng(seed)
-        self.query_shape: tuple[int, ...] | None = None
+        super().__init__(spec=spec, config=config, seed=seed)
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             self.selection = SelectionLearner(spec, config)
         self.representations = torch.from_numpy(spec.representations)  # (N, D)
         # greedy slates only need the top max(k, m) items (see flair_rec.propensity)
         self.top = min(max(config.k, spec.slate_size), spec.num_items)
-        self.updates = 0
 
     def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
         c = self.config
@@ -61,8 +58,7 @@ class DQNOracleAgent(AgentBase):
                               pool="catalog", rng=self.rng)
 
     def update(self, batch: Batch) -> dict[str, float]:
-        state = flat_state(batch.obs, self.spec.state_dim)
-        next_state = flat_state(batch.next_obs, self.spec.state_dim)
+        state, next_state = self.states(batch)
         target = batch.rewards
         if self.config.gamma > 0:  # gamma 0 (a bandit target) needs no next-state scan
             with torch.no_grad():

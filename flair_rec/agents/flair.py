@@ -37,10 +37,9 @@ from __future__ import annotations
 
 import copy
 
-import numpy as np
 import torch
 
-from flair_rec.agents.base import AgentBase, flat_state
+from flair_rec.agents.base import AgentBase
 from flair_rec.agents.gradients import adam, clip_and_step, frozen
 from flair_rec.agents.retrieval_core import RetrievalCore
 from flair_rec.agents.twin import TD3Tricks, TwinSelectionLearner
@@ -57,14 +56,9 @@ from flair_rec.replay import Batch
 from flair_rec.spec import (
     ACTOR_OPTIONS,
     CRITIC_OPTIONS,
-    EPSILON_OPTIONS,
-    OBS_ENCODER_OPTIONS,
     OFFLINE_SAFEGUARD_OPTIONS,
-    QUERY_NOISE_OPTIONS,
-    RETRIEVAL_OPTIONS,
     TD3_OPTIONS,
     AgentConfig,
-    Decision,
     EnvSpec,
 )
 from flair_rec.utils import polyak_update
@@ -74,19 +68,16 @@ class FlairAgent(AgentBase):
     """Cascaded actor-critic retrieval of k queries + selection Q-network."""
 
     name = "flair"
-    OPTIONS = ("k", *ACTOR_OPTIONS, *CRITIC_OPTIONS, "critic_target", "list_encoder",
-               "encoder_dim", "cascade_init", *QUERY_NOISE_OPTIONS, *EPSILON_OPTIONS,
-               *RETRIEVAL_OPTIONS, *OBS_ENCODER_OPTIONS, "selection_anchor",
+    OPTIONS = (*RetrievalCore.OPTIONS, *ACTOR_OPTIONS, *CRITIC_OPTIONS, "critic_target",
+               "list_encoder", "encoder_dim", "cascade_init", "selection_anchor",
                "selection_ascent", "anchor_neighbours", "anchor_rows", *TD3_OPTIONS)
     OFFLINE_OPTIONS = OFFLINE_SAFEGUARD_OPTIONS  # flair-rec train --logs trains it
     PARTS = ("actor", "actor_target", "critic", "actor_optimizer", "critic_optimizer",
              "core.selection")
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
-        self.spec, self.config = spec, config
-        self.rng = np.random.default_rng(seed)
         k = config.k
-        self.query_shape: tuple[int, ...] | None = (k, spec.action_dim)
+        super().__init__(spec=spec, config=config, seed=seed, query_shape=(k, spec.action_dim))
         # the critics' "selection" targets score the items the stored queries retrieved:
         # the replay buffer keeps them from acting instead of the update searching again
         self.candidate_shape: tuple[int, ...] | None = (
@@ -110,15 +101,6 @@ class FlairAgent(AgentBase):
         # the shared list encoder is trained by the critic loss
         self.critic_params = list(self.critic.parameters()) + list(encoder.parameters())
         self.critic_optimizer = adam(self.critic_params, lr=config.critic_lr)
-        self.updates = 0
-
-    # ------------------------------------------------------------------ acting
-
-    def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
-        state = flat_state(obs, self.spec.state_dim)  # (B, S)
-        with stage("act/actor"), torch.no_grad():
-            queries = self.actor(state).numpy()  # (B, k, D)
-        return self.core.act_from_queries(state, queries, explore=explore, step=step)
 
     # ------------------------------------------------------------------ learning
 
@@ -127,8 +109,7 @@ class FlairAgent(AgentBase):
         train --logs``): with the ``config.offline_safeguard`` terms (``flair_rec.offline``)."""
         assert batch.queries is not None, "FLAIR needs the executed queries in the replay buffer"
         safeguard = self.config.offline_safeguard if offline else "none"
-        state = flat_state(batch.obs, self.spec.state_dim)
-        next_state = flat_state(batch.next_obs, self.spec.state_dim)
+        state, next_state = self.states(batch)
         with stage("update/next_state_target"):
             target = self.core.td_target(batch, next_state, lambda: self.tricks.smooth(
                 self.actor_target(next_state), self.rng), draws=self.tricks.smoothing)  # (B,)

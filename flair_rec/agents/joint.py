@@ -29,11 +29,10 @@ from __future__ import annotations
 
 import copy
 
-import numpy as np
 import torch
 from torch import nn
 
-from flair_rec.agents.base import AgentBase, flat_state
+from flair_rec.agents.base import AgentBase
 from flair_rec.agents.gradients import adam, clip_and_step, frozen
 from flair_rec.agents.retrieval_core import RetrievalCore
 from flair_rec.networks import CascadedCritic, QuerySquash, StateEncoder, initialize, mlp
@@ -41,12 +40,7 @@ from flair_rec.replay import Batch
 from flair_rec.spec import (
     ACTOR_OPTIONS,
     CRITIC_OPTIONS,
-    EPSILON_OPTIONS,
-    OBS_ENCODER_OPTIONS,
-    QUERY_NOISE_OPTIONS,
-    RETRIEVAL_OPTIONS,
     AgentConfig,
-    Decision,
     EnvSpec,
 )
 from flair_rec.utils import polyak_update
@@ -89,16 +83,13 @@ class JointAgent(AgentBase):
     """One actor for all k queries, one critic of the list, selection Q picks."""
 
     name = "joint"
-    OPTIONS = ("k", *ACTOR_OPTIONS, *CRITIC_OPTIONS, "critic_target", *QUERY_NOISE_OPTIONS,
-               *EPSILON_OPTIONS, *RETRIEVAL_OPTIONS, *OBS_ENCODER_OPTIONS)
+    OPTIONS = (*RetrievalCore.OPTIONS, *ACTOR_OPTIONS, *CRITIC_OPTIONS, "critic_target")
     PARTS = ("actor", "actor_target", "critic", "actor_optimizer", "critic_optimizer",
              "core.selection")
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
-        self.spec, self.config = spec, config
-        self.rng = np.random.default_rng(seed)
         k = config.k
-        self.query_shape: tuple[int, ...] | None = (k, spec.action_dim)
+        super().__init__(spec=spec, config=config, seed=seed, query_shape=(k, spec.action_dim))
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             self.core = RetrievalCore(spec, config, rng=self.rng)
@@ -109,18 +100,10 @@ class JointAgent(AgentBase):
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.actor_optimizer = adam(self.actor.parameters(), lr=config.actor_lr)
         self.critic_optimizer = adam(self.critic.parameters(), lr=config.critic_lr)
-        self.updates = 0
-
-    def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
-        state = flat_state(obs, self.spec.state_dim)
-        with torch.no_grad():
-            queries = self.actor(state).numpy()  # (B, k, D)
-        return self.core.act_from_queries(state, queries, explore=explore, step=step)
 
     def update(self, batch: Batch) -> dict[str, float]:
         assert batch.queries is not None, "Joint needs the executed queries in the buffer"
-        state = flat_state(batch.obs, self.spec.state_dim)
-        next_state = flat_state(batch.next_obs, self.spec.state_dim)
+        state, next_state = self.states(batch)
         target = self.core.td_target(batch, next_state,
                                      lambda: self.actor_target(next_state))  # (B,)
         metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)

@@ -32,7 +32,15 @@ from flair_rec.errors import ConfigError
 from flair_rec.profiling import stage
 from flair_rec.propensity import sample_slates
 from flair_rec.replay import Batch
-from flair_rec.spec import AgentConfig, Decision, EnvSpec
+from flair_rec.spec import (
+    EPSILON_OPTIONS,
+    OBS_ENCODER_OPTIONS,
+    QUERY_NOISE_OPTIONS,
+    RETRIEVAL_OPTIONS,
+    AgentConfig,
+    Decision,
+    EnvSpec,
+)
 from flair_rec.utils import linear_schedule
 
 
@@ -60,6 +68,12 @@ class RetrievalCore:
     ``> 1``: each query contributes its n nearest items (Wolpertinger k-NN baselines; in
     continuous envs, the query plus n-1 Gaussian samples around it).
     """
+
+    OPTIONS = ("k", *QUERY_NOISE_OPTIONS, *EPSILON_OPTIONS, *RETRIEVAL_OPTIONS,
+               *OBS_ENCODER_OPTIONS)
+    """The AgentConfig fields acting through the core reads: k candidates, the query noise,
+    ε-mixing, the training index, the selection Q's observation encoder (an agent built on
+    the core declares ``*RetrievalCore.OPTIONS``)."""
 
     def __init__(self, spec: EnvSpec, config: AgentConfig, *, rng: np.random.Generator,
                  neighbours_per_query: int = 1) -> None:

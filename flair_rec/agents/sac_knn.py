@@ -50,7 +50,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from flair_rec.agents.base import flat_state
+from flair_rec.agents.base import AgentBase, flat_state
 from flair_rec.agents.ddpg_knn import DDPGKnnAgent
 from flair_rec.agents.gradients import adam, clip_and_step, frozen
 from flair_rec.agents.retrieval_core import RetrievalCore
@@ -209,9 +209,8 @@ class SacKnnAgent(DDPGKnnAgent):
     td3_tricks = ()  # SAC's own twin critics and entropy; no agent.td3
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
-        self.spec, self.config = spec, config
-        self.rng = np.random.default_rng(seed)
-        self.query_shape: tuple[int, ...] | None = (1, spec.action_dim)
+        AgentBase.__init__(self, spec=spec, config=config, seed=seed,  # not DDPG k-NN's
+                           query_shape=(1, spec.action_dim))
         self.neighbours_per_query = config.k
         self.tricks = TD3Tricks(spec, config, self.td3_tricks)
         # exploration is the policy's own sampling: the core adds no Gaussian query noise
@@ -225,7 +224,6 @@ class SacKnnAgent(DDPGKnnAgent):
             self.training = self.actor_training(spec, config, rng=self.rng)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.actor_optimizer = adam(self.actor.parameters(), lr=config.actor_lr)
-        self.updates = 0
 
     def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
         state = flat_state(obs, self.spec.state_dim)

@@ -40,10 +40,9 @@ from __future__ import annotations
 
 import copy
 
-import numpy as np
 import torch
 
-from flair_rec.agents.base import AgentBase, flat_state
+from flair_rec.agents.base import AgentBase
 from flair_rec.agents.gradients import adam, clip_and_step, frozen
 from flair_rec.agents.retrieval_core import RetrievalCore
 from flair_rec.agents.twin import TD3Tricks, TwinSelectionLearner
@@ -57,14 +56,9 @@ from flair_rec.replay import Batch
 from flair_rec.spec import (
     ACTOR_OPTIONS,
     CRITIC_OPTIONS,
-    EPSILON_OPTIONS,
-    OBS_ENCODER_OPTIONS,
-    QUERY_NOISE_OPTIONS,
-    RETRIEVAL_OPTIONS,
     TD3_SCHEDULE_OPTIONS,
     TD3_TRICKS,
     AgentConfig,
-    Decision,
     EnvSpec,
 )
 from flair_rec.utils import polyak_update
@@ -80,17 +74,14 @@ class SavoAgent(AgentBase):
     """K successive actors ascending pruned surrogates of a twin selection critic."""
 
     name = "savo"
-    OPTIONS = ("k", *ACTOR_OPTIONS, *CRITIC_OPTIONS, "list_encoder", "encoder_dim",
-               *QUERY_NOISE_OPTIONS, *EPSILON_OPTIONS, *RETRIEVAL_OPTIONS, *OBS_ENCODER_OPTIONS,
-               *TD3_SCHEDULE_OPTIONS)
+    OPTIONS = (*RetrievalCore.OPTIONS, *ACTOR_OPTIONS, *CRITIC_OPTIONS, "list_encoder",
+               "encoder_dim", *TD3_SCHEDULE_OPTIONS)
     PARTS = ("actor", "actor_target", "surrogate", "actor_optimizer", "surrogate_optimizer",
              "core.selection")
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
-        self.spec, self.config = spec, config
-        self.rng = np.random.default_rng(seed)
         k = config.k  # K actors, one candidate each
-        self.query_shape: tuple[int, ...] | None = (k, spec.action_dim)
+        super().__init__(spec=spec, config=config, seed=seed, query_shape=(k, spec.action_dim))
         # the surrogate targets score the stored proposals' candidates: kept from acting
         self.candidate_shape: tuple[int, ...] | None = (k,) if spec.discrete else None
         with torch.random.fork_rng():
@@ -109,22 +100,12 @@ class SavoAgent(AgentBase):
         self.surrogate_params = list(self.surrogate.parameters()) + list(encoder.parameters())
         self.surrogate_optimizer = adam(self.surrogate_params, lr=config.critic_lr)
         self.tricks = TD3Tricks(spec, config, TD3_TRICKS)  # the smoothing and the schedule
-        self.updates = 0
-
-    # ------------------------------------------------------------------ acting
-
-    def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
-        state = flat_state(obs, self.spec.state_dim)  # (B, S)
-        with torch.no_grad():
-            proposals = self.actor(state).numpy()  # (B, K, D)
-        return self.core.act_from_queries(state, proposals, explore=explore, step=step)
 
     # ------------------------------------------------------------------ learning
 
     def update(self, batch: Batch) -> dict[str, float]:
         assert batch.queries is not None, "SAVO needs the executed proposals in the replay buffer"
-        state = flat_state(batch.obs, self.spec.state_dim)
-        next_state = flat_state(batch.next_obs, self.spec.state_dim)
+        state, next_state = self.states(batch)
         target = self.core.td_target(batch, next_state, lambda: self.tricks.smooth(
             self.actor_target(next_state), self.rng), draws=self.tricks.smoothing)  # (B,)
         metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
