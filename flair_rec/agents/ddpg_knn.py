@@ -22,22 +22,19 @@ from __future__ import annotations
 
 import copy
 
-import numpy as np
 import torch
 
-from flair_rec.agents.selection import (
-    RetrievalCore,
-    adam,
-    agent_state,
-    clip_and_step,
-    flat_state,
-    frozen,
-    load_agent_state,
-)
+from flair_rec.agents.base import AgentBase
+from flair_rec.agents.gradients import adam, clip_and_step, frozen
+from flair_rec.agents.retrieval_core import RetrievalCore
 from flair_rec.agents.twin import TD3Tricks, TwinSelectionLearner
 from flair_rec.networks import CascadedActor, IdentityListEncoder, initialize
 from flair_rec.replay import Batch
-from flair_rec.spec import AgentConfig, Decision, EnvSpec
+from flair_rec.spec import (
+    TD3_OPTIONS,
+    AgentConfig,
+    EnvSpec,
+)
 from flair_rec.utils import polyak_update
 
 
@@ -62,23 +59,21 @@ class SelectionAscent:
         return {"losses/actor_0": float(loss.detach())}
 
 
-class DDPGKnnAgent:
+class DDPGKnnAgent(AgentBase):
     """Wolpertinger: one DDPG actor, k-NN candidates, the actor trained by
     ``actor_training`` (here through Q_sel; DDPG2 k-NN plugs in its own critic)."""
 
     name = "ddpg-knn"
+    OPTIONS = (*RetrievalCore.OPTIONS, "actor_lr", "actor_hidden", *TD3_OPTIONS)
     actor_training: type = SelectionAscent
     td3_tricks: tuple[str, ...] | None = None
     """TD3's changes the agent runs (``TD3Tricks``): None = the user's ``agent.td3``; the
     ``td3`` agent: all three."""
-    epsilon_mixing = True
-    """Whether acting ε-mixes over the candidates (DDPG / TD3 have one: the action)."""
     PARTS = ("actor", "actor_target", "actor_optimizer")
+    """Saved with the parts of ``actor_training`` and the selection learner (``parts``)."""
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
-        self.spec, self.config = spec, config
-        self.rng = np.random.default_rng(seed)
-        self.query_shape: tuple[int, ...] | None = (1, spec.action_dim)
+        super().__init__(spec=spec, config=config, seed=seed, query_shape=(1, spec.action_dim))
         self.neighbours_per_query = self.candidates_per_query(config)
         self.tricks = TD3Tricks(spec, config, self.td3_tricks)
         with torch.random.fork_rng():
@@ -93,7 +88,6 @@ class DDPGKnnAgent:
                 self.core.selection = TwinSelectionLearner(spec, config)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.actor_optimizer = adam(self.actor.parameters(), lr=config.actor_lr)
-        self.updates = 0
 
     @staticmethod
     def candidates_per_query(config: AgentConfig) -> int:
@@ -101,16 +95,8 @@ class DDPGKnnAgent:
         Gaussian samples around it)."""
         return config.k
 
-    def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
-        state = flat_state(obs, self.spec.state_dim)
-        with torch.no_grad():
-            queries = self.actor(state).numpy()  # (B, 1, D)
-        return self.core.act_from_queries(state, queries, explore=explore, step=step,
-                                          epsilon_mixing=self.epsilon_mixing)
-
     def update(self, batch: Batch) -> dict[str, float]:
-        state = flat_state(batch.obs, self.spec.state_dim)
-        next_state = flat_state(batch.next_obs, self.spec.state_dim)
+        state, next_state = self.states(batch)
         target = self.core.td_target(batch, next_state, lambda: self.tricks.smooth(
             self.actor_target(next_state), self.rng), draws=self.tricks.smoothing)  # (B,)
         metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
@@ -128,15 +114,7 @@ class DDPGKnnAgent:
         self.updates += 1
         return metrics
 
-    def state_dict(self) -> dict:
-        return agent_state(self, self, self.training)
-
-    def load_state_dict(self, state: dict) -> None:
-        load_agent_state(self, state, self, self.training)
-
-    def retrieval_module(self) -> torch.nn.Module:
-        """state (B, S) -> one query (B, 1, D); serving searches k neighbours of it."""
-        return self.actor
-
-    def selection_module(self) -> torch.nn.Module:
-        return self.core.selection.q
+    def parts(self) -> tuple[str, ...]:
+        """The actor's, those of the actor training plugged in, the selection learner."""
+        return (*self.PARTS, *(f"training.{name}" for name in self.training.PARTS),
+                "core.selection")

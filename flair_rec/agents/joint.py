@@ -29,22 +29,20 @@ from __future__ import annotations
 
 import copy
 
-import numpy as np
 import torch
 from torch import nn
 
-from flair_rec.agents.selection import (
-    RetrievalCore,
-    adam,
-    agent_state,
-    clip_and_step,
-    flat_state,
-    frozen,
-    load_agent_state,
-)
+from flair_rec.agents.base import AgentBase
+from flair_rec.agents.gradients import adam, clip_and_step, frozen
+from flair_rec.agents.retrieval_core import RetrievalCore
 from flair_rec.networks import CascadedCritic, QuerySquash, StateEncoder, initialize, mlp
 from flair_rec.replay import Batch
-from flair_rec.spec import AgentConfig, Decision, EnvSpec
+from flair_rec.spec import (
+    ACTOR_OPTIONS,
+    CRITIC_OPTIONS,
+    AgentConfig,
+    EnvSpec,
+)
 from flair_rec.utils import polyak_update
 
 
@@ -81,17 +79,17 @@ class JointCritic(nn.Module):
         return self.critic(state, joined[:, :, :0], joined)[:, 0]
 
 
-class JointAgent:
+class JointAgent(AgentBase):
     """One actor for all k queries, one critic of the list, selection Q picks."""
 
     name = "joint"
-    PARTS = ("actor", "actor_target", "critic", "actor_optimizer", "critic_optimizer")
+    OPTIONS = (*RetrievalCore.OPTIONS, *ACTOR_OPTIONS, *CRITIC_OPTIONS, "critic_target")
+    PARTS = ("actor", "actor_target", "critic", "actor_optimizer", "critic_optimizer",
+             "core.selection")
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
-        self.spec, self.config = spec, config
-        self.rng = np.random.default_rng(seed)
         k = config.k
-        self.query_shape: tuple[int, ...] | None = (k, spec.action_dim)
+        super().__init__(spec=spec, config=config, seed=seed, query_shape=(k, spec.action_dim))
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             self.core = RetrievalCore(spec, config, rng=self.rng)
@@ -102,18 +100,10 @@ class JointAgent:
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.actor_optimizer = adam(self.actor.parameters(), lr=config.actor_lr)
         self.critic_optimizer = adam(self.critic.parameters(), lr=config.critic_lr)
-        self.updates = 0
-
-    def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
-        state = flat_state(obs, self.spec.state_dim)
-        with torch.no_grad():
-            queries = self.actor(state).numpy()  # (B, k, D)
-        return self.core.act_from_queries(state, queries, explore=explore, step=step)
 
     def update(self, batch: Batch) -> dict[str, float]:
         assert batch.queries is not None, "Joint needs the executed queries in the buffer"
-        state = flat_state(batch.obs, self.spec.state_dim)
-        next_state = flat_state(batch.next_obs, self.spec.state_dim)
+        state, next_state = self.states(batch)
         target = self.core.td_target(batch, next_state,
                                      lambda: self.actor_target(next_state))  # (B,)
         metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
@@ -146,16 +136,3 @@ class JointAgent:
         _, items = self.core.candidates(queries.numpy())  # (B, k, D)
         values = self.core.selection.q_target(state, torch.as_tensor(items))  # (B, k)
         return values.max(dim=1).values
-
-    def state_dict(self) -> dict:
-        return agent_state(self, self)
-
-    def load_state_dict(self, state: dict) -> None:
-        load_agent_state(self, state, self)
-
-    def retrieval_module(self) -> torch.nn.Module:
-        """state (B, S) -> queries (B, k, D); serving searches one neighbour of each."""
-        return self.actor
-
-    def selection_module(self) -> torch.nn.Module:
-        return self.core.selection.q

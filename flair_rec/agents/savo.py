@@ -40,18 +40,11 @@ from __future__ import annotations
 
 import copy
 
-import numpy as np
 import torch
 
-from flair_rec.agents.selection import (
-    RetrievalCore,
-    adam,
-    agent_state,
-    clip_and_step,
-    flat_state,
-    frozen,
-    load_agent_state,
-)
+from flair_rec.agents.base import AgentBase
+from flair_rec.agents.gradients import adam, clip_and_step, frozen
+from flair_rec.agents.retrieval_core import RetrievalCore
 from flair_rec.agents.twin import TD3Tricks, TwinSelectionLearner
 from flair_rec.networks import (
     CascadedActor,
@@ -60,7 +53,14 @@ from flair_rec.networks import (
     make_list_encoder,
 )
 from flair_rec.replay import Batch
-from flair_rec.spec import TD3_TRICKS, AgentConfig, Decision, EnvSpec
+from flair_rec.spec import (
+    ACTOR_OPTIONS,
+    CRITIC_OPTIONS,
+    TD3_SCHEDULE_OPTIONS,
+    TD3_TRICKS,
+    AgentConfig,
+    EnvSpec,
+)
 from flair_rec.utils import polyak_update
 
 
@@ -70,16 +70,18 @@ def pruned_targets(values: torch.Tensor) -> torch.Tensor:
     return torch.cummax(values, dim=1).values
 
 
-class SavoAgent:
+class SavoAgent(AgentBase):
     """K successive actors ascending pruned surrogates of a twin selection critic."""
 
     name = "savo"
+    OPTIONS = (*RetrievalCore.OPTIONS, *ACTOR_OPTIONS, *CRITIC_OPTIONS, "list_encoder",
+               "encoder_dim", *TD3_SCHEDULE_OPTIONS)
+    PARTS = ("actor", "actor_target", "surrogate", "actor_optimizer", "surrogate_optimizer",
+             "core.selection")
 
     def __init__(self, *, spec: EnvSpec, config: AgentConfig, seed: int = 0) -> None:
-        self.spec, self.config = spec, config
-        self.rng = np.random.default_rng(seed)
         k = config.k  # K actors, one candidate each
-        self.query_shape: tuple[int, ...] | None = (k, spec.action_dim)
+        super().__init__(spec=spec, config=config, seed=seed, query_shape=(k, spec.action_dim))
         # the surrogate targets score the stored proposals' candidates: kept from acting
         self.candidate_shape: tuple[int, ...] | None = (k,) if spec.discrete else None
         with torch.random.fork_rng():
@@ -98,22 +100,12 @@ class SavoAgent:
         self.surrogate_params = list(self.surrogate.parameters()) + list(encoder.parameters())
         self.surrogate_optimizer = adam(self.surrogate_params, lr=config.critic_lr)
         self.tricks = TD3Tricks(spec, config, TD3_TRICKS)  # the smoothing and the schedule
-        self.updates = 0
-
-    # ------------------------------------------------------------------ acting
-
-    def act(self, obs: np.ndarray, *, explore: bool, step: int = 0) -> Decision:
-        state = flat_state(obs, self.spec.state_dim)  # (B, S)
-        with torch.no_grad():
-            proposals = self.actor(state).numpy()  # (B, K, D)
-        return self.core.act_from_queries(state, proposals, explore=explore, step=step)
 
     # ------------------------------------------------------------------ learning
 
     def update(self, batch: Batch) -> dict[str, float]:
         assert batch.queries is not None, "SAVO needs the executed proposals in the replay buffer"
-        state = flat_state(batch.obs, self.spec.state_dim)
-        next_state = flat_state(batch.next_obs, self.spec.state_dim)
+        state, next_state = self.states(batch)
         target = self.core.td_target(batch, next_state, lambda: self.tricks.smooth(
             self.actor_target(next_state), self.rng), draws=self.tricks.smoothing)  # (B,)
         metrics = self.core.selection.update(state, self.core.action_items(batch.actions), target)
@@ -163,28 +155,3 @@ class SavoAgent:
         with frozen(self.surrogate):
             proposed, prefix = self.actor.cascade_detached_prefixes(state)  # (B,K,D), (B,K,E)
             return -self.surrogate(state, prefix, proposed).mean(dim=0)
-
-    def stored_candidates(self, queries: np.ndarray) -> np.ndarray | None:
-        """The replay buffer's ``candidates`` of stored proposals the agent did not act on."""
-        return self.core.stored_candidates(queries)
-
-    # ------------------------------------------------------------------ state
-
-    PARTS = ('actor', 'actor_target', 'surrogate', 'actor_optimizer', 'surrogate_optimizer')
-    """What ``state_dict`` saves besides the selection learner, the RNG and the counter."""
-
-    def state_dict(self) -> dict:
-        return agent_state(self, self)
-
-    def load_state_dict(self, state: dict) -> None:
-        load_agent_state(self, state, self)
-
-    # ------------------------------------------------------------------ export
-
-    def retrieval_module(self) -> torch.nn.Module:
-        """state (B, S) -> proposals (B, K, D): the K successive actors with their encoder."""
-        return self.actor
-
-    def selection_module(self) -> torch.nn.Module:
-        """state (B, S), items (B, n, D) -> twin-min scores (B, n)."""
-        return self.core.selection.q
