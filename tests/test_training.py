@@ -265,6 +265,31 @@ def test_resume_in_process_equals_uninterrupted(tmp_path: Path) -> None:
     assert full["eval_history"] == resumed["eval_history"]
 
 
+def test_a_resumed_runs_wall_time_counts_every_segment(tmp_path: Path) -> None:
+    """summary.json's wall_time_s of a resumed run is the checkpoint's wall time plus the
+    resumed segment's (steps_per_second stays the last segment's rate); an older checkpoint
+    without the key resumes from 0."""
+    from flair_rec.checkpoints import read_checkpoint, save_checkpoint
+    from flair_rec.training import Trainer, train
+
+    config = tiny_config(steps=480)
+    trainer = Trainer(config, tmp_path / "cut")
+    trainer.run(stop_after_vector_steps=50)  # checkpoint at vector step 40
+    trainer.close()
+    path = tmp_path / "cut" / "checkpoint.pt"
+    state = read_checkpoint(path)
+    assert 0 < state["wall_time_s"] < 600
+    state["wall_time_s"] = 1000.0  # as if the first segment had taken 1 000 s
+    save_checkpoint(path, state)
+    resumed = train(config, tmp_path / "cut", resume=True)
+    assert 1000.0 < resumed["wall_time_s"] < 1600.0
+    assert resumed["steps_per_second"] > 440 / 600  # the resumed 440 steps, not 1 000 s
+    del state["wall_time_s"]
+    save_checkpoint(path, state)
+    again = train(config, tmp_path / "cut", resume=True)
+    assert again["wall_time_s"] < 600
+
+
 def test_resume_of_a_checkpoint_without_stored_candidates_refills_them(tmp_path: Path) -> None:
     """A checkpoint written before the replay buffer kept FLAIR's candidates: the resumed run
     searches the stored queries once and continues exactly as an uninterrupted run."""

@@ -93,6 +93,8 @@ class Trainer:
         self.folder.write_catalog_files(self.spec.representations, resuming=self.resuming)
 
         self.global_step = self.vector_step = self.updates = 0
+        self.wall_before = 0.0  # wall seconds of the segments before a resume
+        self._segment_start = time.perf_counter()
         self.last_metrics: dict[str, float] = {}
         self.stepper = Stepper(self.env)
         self.run_id = (str(saved["run_id"]) if saved is not None
@@ -129,7 +131,7 @@ class Trainer:
         """Run the remaining schedule; returns the summary (also written to summary.json)."""
         config = self.config
         total = config.vector_steps
-        start_time = time.perf_counter()
+        start_time = self._segment_start = time.perf_counter()
         start_step = self.global_step
         progress = _Progress(self, total) if self.show_progress else None
         try:
@@ -154,8 +156,9 @@ class Trainer:
         finally:
             if progress is not None:
                 progress.close()
-        self.wall_time = time.perf_counter() - start_time
-        self.steps_per_second = (self.global_step - start_step) / max(self.wall_time, 1e-9)
+        segment = time.perf_counter() - start_time
+        self.wall_time = self.wall_before + segment  # a resumed run: all its segments
+        self.steps_per_second = (self.global_step - start_step) / max(segment, 1e-9)
         finished = self.vector_step >= total
         if finished:
             self.recorder.close()
@@ -238,13 +241,16 @@ class Trainer:
             episodes=self.episodes, global_step=self.global_step,
             vector_step=self.vector_step, updates=self.updates,
             eval_count=self.evaluator.count, eval_history=self.eval_history,
-            log_parts=self.log_parts, references=self.references), self.global_step)
+            log_parts=self.log_parts, references=self.references,
+            wall_time_s=self.wall_before + time.perf_counter() - self._segment_start),
+            self.global_step)
 
     def _restore(self, saved: dict[str, Any]) -> np.ndarray:
         """Load a checkpoint's state into this trainer; returns the obs to act on."""
         path = self.folder.checkpoint_path
         self.global_step = int(saved["global_step"])
         self.vector_step = int(saved["vector_step"])
+        self.wall_before = float(saved.get("wall_time_s", 0.0))
         load_into(path, "agent", self.agent, saved["agent"])
         load_into(path, "replay", self.buffer, saved["replay"])
         if "candidates" in self.buffer.missing:  # a checkpoint from before they were stored

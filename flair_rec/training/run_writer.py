@@ -211,9 +211,10 @@ def checkpoint_state(*, config: TrainConfig, run_id: str, spec: Any, agent: Any,
                      rng: np.random.Generator, env_state: Any, obs: np.ndarray,
                      episodes: Any, global_step: int, vector_step: int, updates: int,
                      eval_count: int, eval_history: list, log_parts: list[str],
-                     references: dict) -> dict[str, Any]:
-    """What ``checkpoint.pt`` holds (``run_folder.CHECKPOINT_KEYS``), as plain data:
-    ``episodes`` is the loop's ``EpisodeBook``."""
+                     references: dict, wall_time_s: float) -> dict[str, Any]:
+    """What ``checkpoint.pt`` holds (``run_folder.CHECKPOINT_KEYS``, and ``wall_time_s``,
+    the run's wall time so far, which older checkpoints lack), as plain data: ``episodes``
+    is the loop's ``EpisodeBook``."""
     return {
         "format": CHECKPOINT_FORMAT,
         "config": config.to_dict(),
@@ -238,6 +239,7 @@ def checkpoint_state(*, config: TrainConfig, run_id: str, spec: Any, agent: Any,
         "updates": updates,
         "log_parts": list(log_parts),
         "references": dict(references),
+        "wall_time_s": float(wall_time_s),
     }
 
 
