@@ -124,9 +124,10 @@ def test_recsim_oracle_closes_half_the_gap():
     assert gap >= 0.5
 
 
-# FLAIR with the RecSim presets' retrieval settings (docs/architecture.md "RecSim-10k: what
-# made FLAIR learn"): two-tower selection Q and critics, critic i regressing the selection
-# Q's value of the list's first i+1 candidates, no selection anchor, gamma 0.
+# FLAIR with the RecSim presets' retrieval settings (docs/results/learning-notes.md
+# "RecSim-10k: what made FLAIR learn"): two-tower selection Q and critics, critic i
+# regressing the selection Q's value of the list's first i+1 candidates, no selection
+# anchor, gamma 0.
 FLAIR_RECSIM_CONFIG = dataclasses.replace(
     RECSIM_CONFIG, gamma=0.0, selection_form="two-tower", critic_form="two-tower",
     critic_target="selection", selection_anchor=0.0)
@@ -187,8 +188,8 @@ MINEWORLD = dict(num_mines=10, layout_seed=0, representation_dim=30)
 MINEWORLD_CONFIG = AgentConfig(
     k=4, gamma=0.9, batch_size=64, lr=1e-3, actor_lr=1e-3, critic_lr=1e-3,
     selection_hidden=(128, 128), actor_hidden=(64, 64, 64), critic_hidden=(64,),
-    encoder_dim=32, query_noise_start=0.2, query_noise_end=0.02, query_noise_decay=9_600,
-    epsilon_start=1.0, epsilon_end=0.02, epsilon_decay=9_600, tau=0.01,
+    encoder_dim=32, query_noise_start=0.2, query_noise_end=0.02, query_noise_decay=6_400,
+    epsilon_start=1.0, epsilon_end=0.02, epsilon_decay=6_400, tau=0.01,
     exploration_pool="catalog",
 )
 
@@ -209,15 +210,17 @@ def mineworld_references(env_kwargs: dict) -> tuple[float, float, float]:
 # FLAIR reaches the goal here only with its selection anchor (AgentConfig.selection_anchor,
 # on by default): with the critic alone its queries saturated in a corner of the query box
 # or became state-independent, and the right move was not among the k candidates (0-100%
-# of episodes by seed; docs/architecture.md "MineWorld learning check"). Seed 0 here;
-# seeds 0-4 all reach the goal in every evaluation episode. ~60 s for FLAIR: in the default
-# suite all the same, so CI checks that FLAIR learns MineWorld.
+# of episodes by seed; docs/results/learning-notes.md "MineWorld learning check"). Seed 0
+# here. At 16 000 env steps (exploration decayed over 6 400) seeds 0-2 of FLAIR and 0-1 of
+# the oracle reach the goal in every evaluation episode (learned 10.06 each; at 24 000 steps
+# seeds 0-4 of FLAIR did too): 120-130 CPU s for FLAIR against 197 at 24 000, 30 for the
+# oracle against 55, so CI still checks that FLAIR learns MineWorld.
 @pytest.mark.parametrize("agent_name", ["dqn-oracle", "flair"])
 def test_mineworld_reaches_the_goal(agent_name):
     start = time.perf_counter()
     random_return, random_goal, optimal = mineworld_references(MINEWORLD)
     agent = train(agent_name, "FlairRec/MineWorld-small-v0", MINEWORLD, MINEWORLD_CONFIG,
-                  steps=24_000, num_envs=8, seed=0)
+                  steps=16_000, num_envs=8, seed=0)
     learned, ended = evaluate(agent_policy(agent, agent.spec), "FlairRec/MineWorld-small-v0",
                               MINEWORLD)
     print(f"{agent_name}: random {random_return:.2f} (goal {random_goal:.0%}) optimal "
