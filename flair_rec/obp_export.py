@@ -28,6 +28,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from flair_rec.errors import LogError, UsageError
+from flair_rec.id_map import IdMap
 from flair_rec.logs import open_decisions, slot_offsets, to_obp_long
 from flair_rec.utils import atomic_path
 
@@ -127,10 +128,8 @@ def bandit_feedback(table: pa.Table, *, item_ids: np.ndarray, representations: n
     decision = np.repeat(np.arange(len(lengths)), lengths)  # (rounds,)
     place = np.arange(len(ids)) - (np.cumsum(lengths) - lengths)[decision]
     position = slot_offsets(table.column("position"))[decision] + place
-    order = np.argsort(item_ids, kind="stable")
-    where = np.minimum(np.searchsorted(item_ids[order], ids), len(item_ids) - 1)
-    actions = order[where]
-    unknown = item_ids[actions] != ids
+    actions, known = IdMap(item_ids).find(ids)
+    unknown = ~known
     if unknown.any():
         row = int(decision[np.argmax(unknown)])
         raise LogError(f"column 'slate_ids' row {row}: item id {int(ids[unknown][0])} is not in "

@@ -43,9 +43,9 @@ of a string-id catalog (``manifest.id_type == "string"``; None pads candidates t
 The bundle's rows (positions in ``item_ids.npy`` / ``representations.npy``) are
 ``item_positions`` / ``candidate_positions``. Integer ids stay int64 end to end:
 ``exclude`` is parsed as integers (never through float64, which cannot tell ids apart
-above 2^53). ``exclude`` ids the catalog does not hold (an item retired by ``bundle
-update``) are ignored and counted (``excluded_unknown``), or refused with
-``strict_exclude=True``.
+above 2^53; :mod:`flair_rec.serving.exclude`). ``exclude`` ids the catalog does not hold
+(an item retired by ``bundle update``) are ignored and counted (``excluded_unknown``), or
+refused with ``strict_exclude=True``.
 
 Batching. :meth:`Recommender.recommend_many` answers several requests (each its own
 states, ``m``, ``exclude`` and ε) with one actor and one selection call; each request's
@@ -66,7 +66,9 @@ import numpy as np
 
 from flair_rec import candidates as candidate_rule
 from flair_rec.errors import BundleError, UsageError
+from flair_rec.id_map import IdMap
 from flair_rec.serving.bundle import Bundle, BundleManifest, load_bundle
+from flair_rec.serving.exclude import exclusions
 
 PROBE_BATCH = 2
 """States of the probe run that opening a bundle makes (every output shape checked)."""
@@ -186,10 +188,7 @@ class Recommender:
         ef = ef_search if ef_search is not None else self.manifest.index.get("efSearch")
         if ef is not None and "hnsw" in str(self.manifest.index.get("kind", "")).lower():
             faiss.ParameterSpace().set_index_parameter(self.index, "efSearch", int(ef))
-        # item id -> row position: identity when ids are 0..N-1, else a sorted lookup.
-        self._identity_ids = bool(np.array_equal(self.item_ids, np.arange(self.num_items)))
-        self._id_order = np.argsort(self.item_ids, kind="stable")
-        self._sorted_ids = self.item_ids[self._id_order]
+        self.id_map = IdMap(self.item_ids)  # item id <-> row position
         self.last_timings: dict[str, float] = {}  # seconds per stage of the last call
         self._probe()
 
@@ -238,9 +237,7 @@ class Recommender:
 
     def positions(self, item_ids: np.ndarray) -> np.ndarray:
         """Bundle item ids (any shape, all in the catalog) -> rows of representations."""
-        if self._identity_ids:
-            return item_ids
-        return self._id_order[np.searchsorted(self._sorted_ids, item_ids)]
+        return self.id_map.known_positions(item_ids)
 
     # --------------------------------------------------------------- recommend
     def recommend(
@@ -276,7 +273,8 @@ class Recommender:
             raise UsageError(f"epsilon must be in [0, 1], got {epsilon!r}")
         if epsilon > 0 and rng is None:
             raise UsageError("epsilon > 0 needs an rng (numpy Generator) for exploration")
-        excluded, unknown = self._check_exclude(exclude, batch)
+        excluded, unknown = exclusions(exclude, batch, id_map=self.id_map,
+                                       item_keys=self.item_keys, strict=self.strict_exclude)
         max_excluded = max((len(row) for row in excluded), default=0) if excluded else 0
         self._check_enough_items(excluded, int(m))
         return SlateRequest(states=states, m=int(m), excluded=excluded, excluded_unknown=unknown,
@@ -378,14 +376,11 @@ class Recommender:
     def catalog_ids(self, positions: np.ndarray) -> np.ndarray:
         """Bundle rows (any shape, ``-1`` = none) -> the catalog's own ids: int64 (``-1``
         kept), or the strings of a string-id catalog in an object array (None for ``-1``)."""
+        if self.item_keys is None:
+            return self.id_map.ids(positions)
         positions = np.asarray(positions, dtype=np.int64)
-        if self._identity_ids and self.item_keys is None:
-            return positions  # ids 0..N-1: a position is its id (-1 stays -1)
         none = positions < 0
         safe = np.where(none, 0, positions) if none.any() else positions
-        if self.item_keys is None:
-            ids = self.item_ids[safe]
-            return np.where(none, -1, ids) if none.any() else ids
         keys = self.item_keys.keys[safe]
         if none.any():
             keys[none] = None
@@ -441,55 +436,6 @@ class Recommender:
         if self.item_keys is None:
             return None
         return self.item_keys.ragged_lists([np.asarray(row, dtype=np.int64) for row in rows])
-
-    def _check_exclude(self, exclude, batch: int) -> tuple[list[np.ndarray] | None, np.ndarray]:
-        """``exclude`` -> per row the bundle ids the catalog holds, and per row the count of
-        ids it does not hold (``UsageError`` for those with ``strict_exclude``)."""
-        unknown = np.zeros(batch, dtype=np.int64)
-        if exclude is None:
-            return None, unknown
-        rows = list(exclude) if not isinstance(exclude, np.ndarray) else exclude
-        if len(rows) == 0:
-            return None, unknown
-        nested = isinstance(rows[0], (Sequence, np.ndarray)) and not isinstance(rows[0], str)
-        if not nested:
-            rows = [rows] * batch
-        if len(rows) != batch:
-            raise UsageError(f"exclude has {len(rows)} rows, states have {batch}")
-        known = []
-        for i, row in enumerate(rows):
-            ids, missing = self._exclude_ids(row, i)
-            known.append(ids)
-            unknown[i] = missing
-        return known, unknown
-
-    def _exclude_ids(self, row, i: int) -> tuple[np.ndarray, int]:
-        """One ``exclude`` row -> (the distinct bundle ids of it the catalog holds, how many
-        distinct ids it names that the catalog does not hold)."""
-        items = row.tolist() if isinstance(row, np.ndarray) else list(row)
-        strings = [item for item in items if isinstance(item, str)]
-        if strings and self.item_keys is None:
-            raise UsageError(f"exclude row {i}: {strings[0]!r} is not an item id (this "
-                             f"catalog's ids are integers)"[:300])
-        if self.item_keys is not None and items:
-            if len(strings) != len(items):
-                bad = next(item for item in items if not isinstance(item, str))
-                raise UsageError(f"exclude row {i}: {bad!r} is not an item id of this catalog "
-                                 f"(its ids are strings)"[:300])
-            names = set(strings)
-            held = [key for key in names if key in self.item_keys]
-            if self.strict_exclude and len(held) != len(names):
-                self.item_keys.positions(sorted(names - set(held)), what=f"exclude row {i}: item")
-            return np.unique(self.item_ids[self.item_keys.positions(held)]), len(names) - len(
-                held)
-        ids = np.unique(_int64_ids(row, i))
-        inside = self.contains(ids)
-        if inside.all():
-            return ids, 0
-        if self.strict_exclude:
-            raise UsageError(f"exclude row {i}: {int(ids[~inside][0])} is not an item id of "
-                             f"this catalog")
-        return ids[inside], int((~inside).sum())
 
     def _candidates(self, neighbour_ids: np.ndarray, excluded: list[np.ndarray] | None,
                     m: int) -> np.ndarray:
@@ -549,10 +495,7 @@ class Recommender:
 
     def contains(self, item_ids: np.ndarray) -> np.ndarray:
         """Whether each bundle item id is in the catalog. Same shape, bool."""
-        if self._identity_ids:
-            return (item_ids >= 0) & (item_ids < self.num_items)
-        where = np.minimum(np.searchsorted(self._sorted_ids, item_ids), self.num_items - 1)
-        return self._sorted_ids[where] == item_ids
+        return self.id_map.contains(item_ids)
 
     # ---------------------------------------------------------------- metadata
     def metadata(self) -> dict:
@@ -567,43 +510,6 @@ def _greedy_pscores(batch: int, m: int) -> dict[str, np.ndarray]:
     """The propensities of greedy slates: every one is certain."""
     return {"slate_pscore": np.ones(batch), "pscore_item_position": np.ones((batch, m)),
             "pscore_cascade": np.ones((batch, m)), "epsilon": 0.0}
-
-
-INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
-
-
-def _int64_ids(row, i: int) -> np.ndarray:
-    """One row of ``exclude`` as exact int64 ids (UsageError naming the row otherwise).
-
-    Python ints and integer arrays are taken as they are; floats only when they are
-    integers that float64 holds exactly (|x| <= 2^53): above that, a float cannot say
-    which id it means.
-    """
-    if isinstance(row, np.ndarray) and row.dtype.kind in "iu":
-        values = row
-    else:
-        items = list(row) if not isinstance(row, np.ndarray) else row.tolist()
-        out = []
-        for item in items:
-            if isinstance(item, bool) or not isinstance(item, int | float | np.integer |
-                                                        np.floating):
-                raise UsageError(f"exclude row {i} must be a flat list of integer item ids, "
-                                 f"got {item!r}"[:200])
-            if isinstance(item, float | np.floating):
-                if not (np.isfinite(item) and float(item).is_integer()
-                        and abs(item) <= 2**53):
-                    raise UsageError(f"exclude row {i}: {item!r} is not an integer item id "
-                                     "(give ids as integers; floats are exact only to 2^53)")
-                item = int(item)
-            if not INT64_MIN <= int(item) <= INT64_MAX:
-                raise UsageError(f"exclude row {i}: {int(item)} is outside int64")
-            out.append(int(item))
-        values = np.asarray(out, dtype=np.int64)
-    if values.ndim != 1:
-        raise UsageError(f"exclude row {i} must be a flat list of integer item ids")
-    if values.dtype == np.uint64 and len(values) and values.max() > INT64_MAX:
-        raise UsageError(f"exclude row {i}: {int(values.max())} is outside int64")
-    return values.astype(np.int64)
 
 
 def _check_shape(path: Path, name: str, shape: list, expected: list) -> None:

@@ -14,6 +14,7 @@ from flair_rec.catalog.constants import NORMALIZATIONS, check_choice
 from flair_rec.catalog.index import ItemIndex
 from flair_rec.catalog.normalize import Normalizer
 from flair_rec.errors import CatalogError, UsageError
+from flair_rec.id_map import IdMap
 from flair_rec.utils import atomic_path, sha256_arrays
 
 
@@ -52,8 +53,7 @@ class ItemCatalog:
         if string_ids is not None:
             hashed.append(np.asarray(string_ids, dtype=np.str_))
         self.sha256 = sha256_arrays(*hashed)
-        self._identity_ids = bool(np.array_equal(self.item_ids, np.arange(len(self.item_ids))))
-        self._sorted_order: np.ndarray | None = None
+        self.id_map = IdMap(self.item_ids)  # item id <-> row position
 
     @property
     def num_items(self) -> int:
@@ -274,17 +274,8 @@ class ItemCatalog:
         """
         ids = np.asarray(item_ids, dtype=np.int64)
         missing = ids == -1
-        if self._identity_ids:
-            out = ids.copy()
-            unknown = (~missing) & ((ids < 0) | (ids >= self.num_items))
-        else:
-            if self._sorted_order is None:
-                self._sorted_order = np.argsort(self.item_ids, kind="stable")
-            sorted_ids = self.item_ids[self._sorted_order]
-            where = np.searchsorted(sorted_ids, ids)
-            where = np.minimum(where, self.num_items - 1)
-            out = self._sorted_order[where]
-            unknown = (~missing) & (sorted_ids[where] != ids)
+        out, known = self.id_map.find(ids)
+        unknown = ~missing & ~known
         if unknown.any():
             raise CatalogError(f"item id {ids[unknown].flat[0].item()} is not in the catalog")
         out[missing] = -1

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from flair_rec.errors import CheckpointError, UsageError
+from flair_rec.id_map import IdMap
 from flair_rec.propensity import (
     POOLS,
     conditional_expectations,
@@ -89,22 +90,17 @@ class TargetPolicy:
         return self.candidates(states, m)
 
     # ------------------------------------------------------------ id mapping
-    def _prepare_ids(self) -> None:
-        self._identity = bool(np.array_equal(self.item_ids, np.arange(self.num_items)))
-        self._order = np.argsort(self.item_ids, kind="stable")
-        self._sorted = self.item_ids[self._order]
+    @property
+    def id_map(self) -> IdMap:
+        """The map of ``item_ids`` (made on first use, again if ``item_ids`` is replaced)."""
+        made = self.__dict__.get("_id_map")
+        if made is None or made[0] is not self.item_ids:
+            made = self._id_map = (self.item_ids, IdMap(self.item_ids))
+        return made[1]
 
     def positions(self, item_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Item ids (any shape) -> (positions, known) with -1 where the id is not in the catalog."""
-        if not hasattr(self, "_order"):
-            self._prepare_ids()
-        item_ids = np.asarray(item_ids, dtype=np.int64)
-        if self._identity:
-            known = (item_ids >= 0) & (item_ids < self.num_items)
-            return np.where(known, item_ids, -1), known
-        where = np.minimum(np.searchsorted(self._sorted, item_ids), self.num_items - 1)
-        known = self._sorted[where] == item_ids
-        return np.where(known, self._order[where], -1), known
+        return self.id_map.find(item_ids)
 
     # ----------------------------------------------------------- probabilities
     def probabilities(self, cands: TargetCandidates, logged: np.ndarray, *,
@@ -387,7 +383,6 @@ class VersionedBundleTarget(TargetPolicy):
         reps = np.concatenate([t.representations for t in self.versions])
         self.item_ids, first_row = np.unique(ids, return_index=True)
         self.representations = reps[first_row]
-        self._prepare_ids()
         for target in self.versions:  # one representation per item id
             positions, _ = self.positions(target.item_ids)
             changed = ~np.all(self.representations[positions] == target.representations, axis=1)
