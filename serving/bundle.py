@@ -177,8 +177,10 @@ def read_manifest(bundle_dir: str | Path) -> BundleManifest:
         raise BundleError(f"{bundle_dir}: missing {MANIFEST_FILE}; not a flair-rec bundle")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise BundleError(f"{path}: cannot be read as JSON ({exc})") from exc
+    except (OSError, ValueError, RecursionError) as exc:  # ValueError: bad UTF-8, bad JSON,
+        # an integer of too many digits; RecursionError: arrays nested too deeply
+        reason = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)[:200]
+        raise BundleError(f"{path}: cannot be read as JSON ({reason})") from None
     return BundleManifest.from_dict(data, source=str(path))
 
 
@@ -284,6 +286,10 @@ def _verify_files(bundle_dir: Path, manifest: BundleManifest) -> None:
 
     where = bundle_dir / MANIFEST_FILE
     if manifest.files:
+        blank = [name for name, digest in manifest.files.items() if not digest.strip()]
+        if blank:
+            raise BundleError(f"{where}: field 'files' has a blank sha256 of {blank[0]}; "
+                              f"re-export the bundle"[:300])
         names = BUNDLE_FILES + ((ITEM_KEYS_FILE,) if manifest.id_type == "string" else ())
         for name in names:
             if name == MANIFEST_FILE:
@@ -299,6 +305,10 @@ def _verify_files(bundle_dir: Path, manifest: BundleManifest) -> None:
                                   f"export: re-export the bundle")
         return
     # bundles exported before 'files' was recorded: the versions are digests of the parts
+    for name in ("policy_version", "index_version", "representations_sha256"):
+        if not getattr(manifest, name).strip():  # a blank digest would verify nothing
+            raise BundleError(f"{where}: field 'files' is empty and field '{name}' is blank: "
+                              f"nothing verifies the bundle's files; re-export the bundle")
     for version, names in (("policy_version", (ACTOR_FILE, SELECTION_FILE)),
                            ("index_version", (INDEX_FILE, ITEM_IDS_FILE))):
         want = getattr(manifest, version)

@@ -313,6 +313,52 @@ def test_manifest_fields_of_the_wrong_type_are_one_line_errors(bundle, tmp_path)
         one_error_line(cli("recommend", copy, "--state", "0.1"), "manifest.json", message)
 
 
+@pytest.mark.parametrize("text, fragment", [
+    ("[" * 100_000 + "]" * 100_000, "cannot be read as JSON (nested too deeply)"),
+    ('{"num_items": ' + "9" * 5000 + "}", "cannot be read as JSON (Exceeds the limit"),
+    ("{\"m\": 1", "cannot be read as JSON (Expecting"),
+    ("\udcff".encode("utf-8", "surrogatepass").decode("latin-1"), "cannot be read as JSON"),
+])
+def test_a_hostile_manifest_json_is_one_line(tmp_path, text, fragment):
+    from flair_rec.serving import load_bundle
+
+    path, *_ = make_tiny_bundle(tmp_path / "b", num_items=20)
+    (path / "manifest.json").write_text(text, encoding="latin-1")
+    with pytest.raises(BundleError) as raised:
+        load_bundle(path)
+    message = str(raised.value)
+    assert message.startswith(f"{path / 'manifest.json'}: ") and fragment in message
+    assert "\n" not in message and len(message) < 400
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"files": {}, "policy_version": ""}, "field 'files' is empty and field 'policy_version' "
+                                          "is blank: nothing verifies the bundle's files"),
+    ({"files": {}, "index_version": " "}, "field 'index_version' is blank"),
+    ({"files": {}, "representations_sha256": ""}, "field 'representations_sha256' is blank"),
+    ({"files": {}, "policy_version": "", "index_version": "", "representations_sha256": ""},
+     "field 'policy_version' is blank"),
+    ("blank files", "field 'files' has a blank sha256 of actor.onnx"),
+])
+def test_a_manifest_with_blank_digests_verifies_nothing_and_is_refused(tmp_path, change,
+                                                                       message):
+    from flair_rec.serving import load_bundle
+
+    path, *_ = make_tiny_bundle(tmp_path / "b", num_items=20)
+    manifest = json.loads((path / "manifest.json").read_text())
+    if change == "blank files":
+        change = {"files": {name: "" for name in manifest["files"]}}
+    (path / "manifest.json").write_text(json.dumps({**manifest, **change}))
+    with pytest.raises(BundleError) as raised:
+        load_bundle(path)
+    assert str(raised.value).startswith(f"{path / 'manifest.json'}: ") and message in str(
+        raised.value) and str(raised.value).endswith("re-export the bundle")
+    load_bundle(path, verify_hash=False)  # the digests are what is refused, nothing else
+    if change.get("files") == {}:  # the versions alone still verify a pre-'files' bundle
+        (path / "manifest.json").write_text(json.dumps({**manifest, "files": {}}))
+        load_bundle(path)
+
+
 def test_collect_refuses_another_catalog(bundle, trained, tmp_path):
     other = tmp_path / "other.parquet"
     write_table(synthesize_catalog(150, 6, seed=5), other)  # same size, other content
