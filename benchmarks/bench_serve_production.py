@@ -20,6 +20,7 @@ for part 3). Prints one JSON object.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import re
@@ -93,11 +94,13 @@ def profile(bundle: Path, calls: int) -> dict:
     """p50 per stage of one request's path through the server, in-process and in sequence."""
     from pydantic_core import to_json
 
-    from flair_rec.serving.app import RecommendRequest, _DecisionLog, _response, _Served
     from flair_rec.serving.recommender import Recommender
+    from flair_rec.serving.schemas import RecommendRequest
+    from flair_rec.serving.served_log import decision_log, served_rows
+    from flair_rec.serving.state import Served, response
 
     rec = Recommender(bundle)
-    served = _Served(rec)
+    served = Served(rec)
     rng = np.random.default_rng(2)
     bodies = [json.dumps({"state": rng.standard_normal(STATE_DIM).round(5).tolist(),
                           "m": 1, "exclude": [int(i) for i in rng.integers(0, 3000, 4)]}
@@ -107,7 +110,7 @@ def profile(bundle: Path, calls: int) -> dict:
         "slate+ids", "answer JSON", "log buffer")}
     clock = time.perf_counter_ns
     with tempfile.TemporaryDirectory() as log_dir:
-        log = _DecisionLog(Path(log_dir), flush_seconds=3600)
+        log = decision_log(Path(log_dir), flush_seconds=3600)
         try:
             for i, body in enumerate(bodies):
                 t0 = clock()
@@ -118,9 +121,12 @@ def profile(bundle: Path, calls: int) -> dict:
                 t2 = clock()
                 out = rec.recommend_many([checked])[0]
                 t3 = clock()
-                answer = to_json(_response(out, False, [f"0123456789abcdef-{i + 1}"], "p", "i"))
+                answer = to_json(response(out, False, [f"0123456789abcdef-{i + 1}"], "p", "i"))
                 t4 = clock()
-                log.add(states, out, [f"0123456789abcdef-{i + 1}"], served=served)
+                log.add(functools.partial(
+                    served_rows, states=states, rec=out,
+                    request_ids=[f"0123456789abcdef-{i + 1}"], user_id=None, session_id=None,
+                    served=served, request_number=i + 1), 1)
                 t5 = clock()
                 assert answer
                 stages["parse+validate"].append(t1 - t0)

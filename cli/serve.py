@@ -259,7 +259,7 @@ def _serve(settings: dict, *, host: str, port: int, workers: int, access_log: bo
     app = create_app(**settings)  # validates the bundle (and log folder) before binding the port
     _check_bindable(host, port)
     typer.echo(f"serving {settings['bundle_dir']} (model "
-               f"{app.state.recommender.manifest.policy_version}) on http://{host}:{port} with "
+               f"{app.state.serving.served.manifest.policy_version}) on http://{host}:{port} with "
                f"{workers} worker(s)", err=True)
     os.environ[HEADER_TIMEOUT_ENV] = str(header_timeout)  # read by each worker's connections
     options = {"host": host, "port": port, "access_log": access_log, "log_level": "warning",

@@ -100,8 +100,8 @@ def _training_path(tmp_path, d: SimpleNamespace) -> pa.Table:
 
 def _serving_path(tmp_path, d: SimpleNamespace) -> pa.Table:
     pytest.importorskip("fastapi")
-    from flair_rec.serving.app import _DecisionLog
     from flair_rec.serving.recommender import Recommendation
+    from flair_rec.serving.served_log import decision_log, served_rows
 
     # the log keeps bundle positions and looks their ids and keys up when it writes
     recommender = SimpleNamespace(item_keys=KEYS, item_ids=ITEM_IDS,
@@ -114,9 +114,10 @@ def _serving_path(tmp_path, d: SimpleNamespace) -> pa.Table:
                          slate_pscore=s.slate_pscore, pscore_item_position=s.pscore_item_position,
                          epsilon=EPSILON, pscore_cascade=s.pscore_cascade,
                          item_positions=s.slate, candidate_positions=d.candidates)
-    log = _DecisionLog(tmp_path / "served", epsilon=EPSILON, flush_seconds=3600)
-    log.add(d.states, rec, [f"req-{b}" for b in range(B)], "user-1", None,
-            served=SimpleNamespace(manifest=manifest, recommender=recommender))
+    log = decision_log(tmp_path / "served", epsilon=EPSILON, flush_seconds=3600)
+    log.add(lambda now: served_rows(now, d.states, rec, [f"req-{b}" for b in range(B)],
+                                    "user-1", None, request_number=7, served=SimpleNamespace(
+                                        manifest=manifest, recommender=recommender)), B)
     log.close()  # flushes
     return open_decisions(tmp_path / "served").to_table()
 
