@@ -177,7 +177,7 @@ def target_action_dist(table: pa.Table, target) -> np.ndarray:
     slot is the target's distribution at position j of decision i; the other slots' columns
     repeat the nearest position's (OBP reads only ``action_dist[r, :, position[r]]`` and
     checks every column is a distribution)."""
-    from flair_rec.evaluation.streaming import _by_slate_size, _list_matrix
+    from flair_rec.evaluation.log_columns import by_slate_size, list_matrix
 
     batch = table.combine_chunks().to_batches()[0]
     lengths = pc.list_value_length(batch.column("slate_ids")).to_numpy(zero_copy_only=False)
@@ -186,8 +186,8 @@ def target_action_dist(table: pa.Table, target) -> np.ndarray:
     starts = np.cumsum(lengths) - lengths
     out = np.zeros((int(lengths.sum()), target.num_items, slots))
     rows = np.arange(batch.num_rows, dtype=np.int64)
-    for m, index, part in _by_slate_size(batch, lengths):
-        states = _list_matrix(part, "state", np.float32, rows[index])
+    for m, index, part in by_slate_size(batch, lengths):
+        states = list_matrix(part, "state", np.float32, rows[index])
         own = offsets[index][:, None] + np.arange(m)
         cands = target.candidates_for_log(states, m, part, rows=rows[index], slots=own)
         dist = target.item_distribution(cands, m)  # (B, m, N)

@@ -43,7 +43,7 @@ import torch
 from flair_rec.agents import make_agent
 from flair_rec.config import TrainConfig
 from flair_rec.errors import ConfigError, LogError
-from flair_rec.evaluation.streaming import RowProblem, _list_matrix
+from flair_rec.evaluation.log_columns import RowProblem, list_matrix
 from flair_rec.logs import EpisodeLog, open_decisions
 from flair_rec.replay import ReplayBuffer
 from flair_rec.spec import OFFLINE_AGENTS, AgentConfig, EnvSpec
@@ -141,8 +141,8 @@ def _transitions(log_dir: Path, catalog: Any, batch: pa.RecordBatch) -> LoggedTr
     n = batch.num_rows
     rows = np.arange(n)
     try:
-        states = _list_matrix(batch, "state", np.float32, rows)
-        slate_ids = _list_matrix(batch, "slate_ids", np.int64, rows)
+        states = list_matrix(batch, "state", np.float32, rows)
+        slate_ids = list_matrix(batch, "slate_ids", np.int64, rows)
     except RowProblem as exc:
         raise LogError(f"{log_dir}: {exc.template.format(row=exc.row)}") from None
     bad = ~np.isfinite(states).all(axis=1)

@@ -446,15 +446,15 @@ def test_bundle_target_in_chunks_equals_one_call(tmp_path):
 def test_read_ahead_keeps_order_raises_and_stops_early():
     import threading
 
-    from flair_rec.evaluation.streaming import _read_ahead
+    from flair_rec.evaluation.slices import read_ahead
 
-    assert list(_read_ahead(iter(range(50)), 2)) == list(range(50))
+    assert list(read_ahead(iter(range(50)), 2)) == list(range(50))
 
     def failing():
         yield 1
         raise ValueError("bad part")
 
-    reader = _read_ahead(failing(), 2)
+    reader = read_ahead(failing(), 2)
     assert next(reader) == 1
     with pytest.raises(ValueError, match="bad part"):
         next(reader)
@@ -465,7 +465,7 @@ def test_read_ahead_keeps_order_raises_and_stops_early():
             produced.append(len(produced))
             yield produced[-1]
 
-    reader = _read_ahead(endless(), 2)
+    reader = read_ahead(endless(), 2)
     assert [next(reader) for _ in range(3)] == [0, 1, 2]
     reader.close()  # joins the reader thread
     assert not any(t.name == "decision-log-reader" for t in threading.enumerate())

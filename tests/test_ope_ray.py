@@ -25,7 +25,7 @@ pytest.importorskip("torch")
 from test_evaluation import DIM, _log_columns, _tiny_bundle, _world  # noqa: E402
 
 from flair_rec.evaluation.distributed import split_slices  # noqa: E402
-from flair_rec.evaluation.streaming import LogSlice  # noqa: E402
+from flair_rec.evaluation.slices import LogSlice  # noqa: E402
 from flair_rec.logs import DecisionLogWriter  # noqa: E402
 
 # make test runs the suite on 2 workers (pytest-xdist, --dist loadgroup): every test that

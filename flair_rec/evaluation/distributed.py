@@ -1,10 +1,10 @@
 """``flair-rec evaluate --executor ray``: a decision log's slices evaluated by Ray tasks.
 
 The driver (this process) cuts the log into slices from the Parquet metadata alone
-(:func:`~flair_rec.evaluation.streaming.plan_slices`), gives each of T tasks a contiguous run
+(:func:`~flair_rec.evaluation.slices.plan_slices`), gives each of T tasks a contiguous run
 of slices holding about 1/T of the rows, and merges what the tasks return -- the same
-streaming accumulators as a local run (:func:`~flair_rec.evaluation.streaming.scan_shard`,
-:func:`~flair_rec.evaluation.streaming.estimate_shard`):
+streaming accumulators as a local run (:func:`~flair_rec.evaluation.scan.scan_shard`,
+:func:`~flair_rec.evaluation.estimate.estimate_shard`):
 
 * scan pass: counts, the first impossible value (smallest row wins) and a reservoir of at
   most ``reservoir_size`` decisions per task, merged by keeping the smallest keys;
@@ -34,16 +34,9 @@ from typing import Any
 import numpy as np
 
 from flair_rec.errors import FlairError, UsageError
-from flair_rec.evaluation.streaming import (
-    EstimatePlan,
-    EstimateState,
-    LogSlice,
-    ScanPlan,
-    ScanState,
-    estimate_shard,
-    scan_shard,
-    slice_stream,
-)
+from flair_rec.evaluation.estimate import EstimatePlan, EstimateState, estimate_shard
+from flair_rec.evaluation.scan import ScanPlan, ScanState, scan_shard
+from flair_rec.evaluation.slices import LogSlice, slice_stream
 from flair_rec.evaluation.targets import TargetPolicy
 
 
