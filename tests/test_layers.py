@@ -37,12 +37,15 @@ def _part(module: str) -> str | None:
     return parts[1] if parts[0] == "flair_rec" and len(parts) > 1 else None
 
 
-def _imports(path: Path, module: str):
+def _imports(path: Path, module: str, *, typing: bool = False):
+    """The modules ``module`` imports (at the top or in a function); with ``typing``, also
+    those imported for annotations only (under ``if TYPE_CHECKING``)."""
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     tree = ast.parse(path.read_text())
-    typing_only = {id(inner) for node in ast.walk(tree) if isinstance(node, ast.If)
-                   and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING"
-                   for inner in ast.walk(node)}  # annotations only: not an import at run time
+    typing_only = set() if typing else {
+        id(inner) for node in ast.walk(tree) if isinstance(node, ast.If)
+        and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING"
+        for inner in ast.walk(node)}  # annotations only: not an import at run time
     for node in ast.walk(tree):
         if id(node) in typing_only:
             continue
@@ -73,6 +76,54 @@ def test_no_import_points_up():
             if there in LAYER_OF and LAYER_OF[there] > LAYER_OF[here]:
                 upward.append(f"{module} -> {target}")
     assert upward == []
+
+
+# the one circle left, in envs/ (the training side of issue 31 removes it: then delete it here)
+KNOWN_CIRCLES = [["flair_rec.envs.mineworld", "flair_rec.envs.mineworld_planner"]]
+
+
+def _circles() -> list[list[str]]:
+    """The module groups that import each other, round and round (strongly connected
+    components of the import graph, annotation-only imports included), sorted."""
+    paths = dict(_modules())
+    graph = {}
+    for module, path in paths.items():
+        targets = set()
+        for target in _imports(path, module, typing=True):
+            while target and target not in paths:  # ``a.b.name`` -> the module ``a.b``
+                target = target.rpartition(".")[0]
+            if target and target != module:
+                targets.add(target)
+        graph[module] = sorted(targets)
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    circles = []
+
+    def visit(node: str) -> None:  # Tarjan's algorithm
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        for other in graph[node]:
+            if other not in index:
+                visit(other)
+                low[node] = min(low[node], low[other])
+            elif other in stack:
+                low[node] = min(low[node], index[other])
+        if low[node] == index[node]:
+            group = []
+            while not group or group[-1] != node:
+                group.append(stack.pop())
+            if len(group) > 1:
+                circles.append(sorted(group))
+
+    for node in graph:
+        if node not in index:
+            visit(node)
+    return sorted(circles)
+
+
+def test_no_module_imports_itself_round_a_circle():
+    assert [c for c in _circles() if c not in KNOWN_CIRCLES] == []
 
 
 def test_every_package_ships_in_the_wheel():

@@ -8,7 +8,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -26,8 +26,14 @@ from flair_rec.errors import CatalogError, UsageError
 from flair_rec.threads import faiss_threads
 from flair_rec.utils import atomic_write_json
 
-if TYPE_CHECKING:  # annotations only: items imports this module
-    from flair_rec.catalog.items import ItemCatalog
+
+class CatalogFacts(Protocol):
+    """What an index checks of the catalog it serves (an ``ItemCatalog``; the index does not
+    import it: items.py builds indexes, so the arrow points one way)."""
+
+    sha256: str
+    source: Path | None
+    normalizer: Normalizer
 
 
 def default_ivf_nlist(count: int) -> int:
@@ -263,7 +269,7 @@ class ItemIndex:
                 atomic_write_json(tmp / MANIFEST_FILE, self.manifest())
 
     @classmethod
-    def load(cls, directory: str | os.PathLike, catalog: ItemCatalog | None = None) -> ItemIndex:
+    def load(cls, directory: str | os.PathLike, catalog: CatalogFacts | None = None) -> ItemIndex:
         """Read a saved index; ``CatalogError`` if it is incomplete or built for another catalog."""
         import faiss
 
@@ -305,7 +311,7 @@ class ItemIndex:
             loaded.check_catalog(catalog, directory)
         return loaded
 
-    def check_catalog(self, catalog: ItemCatalog, where: str | os.PathLike = "index") -> None:
+    def check_catalog(self, catalog: CatalogFacts, where: str | os.PathLike = "index") -> None:
         """``CatalogError`` unless this index was built over ``catalog`` (content, normaliser)."""
         if catalog.sha256 != self.catalog_sha256:
             raise CatalogError(
