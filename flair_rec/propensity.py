@@ -234,17 +234,175 @@ def _uniform_candidates(rng: np.random.Generator, rows: _Rows, prefix: np.ndarra
     return rows.ranked[np.arange(len(column)), column]
 
 
-def sample_slates(
-    candidate_ids: np.ndarray,
-    candidate_scores: np.ndarray,
-    *,
-    m: int,
-    epsilon: float,
-    pool: str = "candidates",
-    num_items: int,
-    rng: np.random.Generator,
-    exclude: ExcludeLike = None,
-) -> SlateSample:
+class EpsilonMixing:
+    """The epsilon-mixing slate policy over one batch of candidates (module docstring).
+
+    Made once from ``(B, k)`` candidate ids and scores (ranked, deduplicated, excluded ids
+    dropped), it draws slates (:meth:`sample`) and gives the exact probabilities of given
+    ones: of the whole slate, of each prefix, of each item at its position, and expected
+    values at each position. The module's functions are each one use of it.
+    """
+
+    def __init__(self, candidate_ids: np.ndarray, candidate_scores: np.ndarray, *,
+                 epsilon: float, pool: str = "candidates", num_items: int,
+                 exclude: ExcludeLike = None, m: int | None = None) -> None:
+        _check_settings(epsilon, pool, num_items, m)
+        self.epsilon, self.pool, self.num_items = epsilon, pool, num_items
+        self.rows = _prepare(candidate_ids, candidate_scores, pool=pool, num_items=num_items,
+                             exclude=exclude)
+
+    def given(self, slate: np.ndarray) -> np.ndarray:
+        """A given slate as (B, m) int64 (a (B,) slate: m = 1), checked against the batch."""
+        batch = self.rows.ranked.shape[0]
+        slate = np.asarray(slate)
+        if slate.ndim == 1:
+            slate = slate[:, None]
+        if slate.ndim != 2 or slate.shape[0] != batch:
+            raise UsageError(f"slate must have shape (B={batch}, m), got {slate.shape}")
+        slate = slate.astype(np.int64, copy=False)
+        _check_pool(self.rows, slate.shape[1], self.pool)
+        return slate
+
+    def sample(self, m: int, rng: np.random.Generator) -> SlateSample:
+        """Slates (B, m) drawn by epsilon-mixing, with their exact propensities."""
+        rows, pool, epsilon = self.rows, self.pool, self.epsilon
+        _check_pool(rows, m, pool)
+        batch = rows.ranked.shape[0]
+        slate = np.full((batch, m), -1, dtype=np.int64)
+        for j in range(m):
+            prefix = slate[:, :j]
+            greedy = _greedy(rows, prefix)
+            if pool == "candidates":
+                uniform = _uniform_candidates(rng, rows, prefix)
+            else:
+                forbidden = np.concatenate([rows.excluded, prefix], axis=1)
+                uniform = _uniform_catalog(rng, forbidden, rows.pool_size - j)
+            explore = (rng.random(batch) < epsilon) | (greedy < 0)
+            slate[:, j] = np.where(explore, uniform, greedy)
+        cascade = self.prefix_probabilities(slate)
+        return SlateSample(slate, cascade[:, -1].copy(), self.position_marginals(slate),
+                           cascade)
+
+    def greedy(self, m: int) -> np.ndarray:
+        """The epsilon = 0 slate (B, m) int64 (see :func:`greedy_slates`)."""
+        rows = self.rows
+        _check_pool(rows, m, self.pool)
+        batch = rows.ranked.shape[0]
+        slate = np.full((batch, m), -1, dtype=np.int64)
+        for j in range(m):
+            greedy = _greedy(rows, slate[:, :j])
+            if np.any(greedy < 0):
+                forbidden = np.concatenate([rows.excluded, slate[:, :j]], axis=1)
+                lowest = _uniform_catalog(_ZeroRng(), forbidden, rows.pool_size - j)
+                greedy = np.where(greedy < 0, lowest, greedy)
+            slate[:, j] = greedy
+        return slate
+
+    def prefix_probabilities(self, slate: np.ndarray) -> np.ndarray:
+        """P(slate[:, :j+1]) for j = 0..m-1: running products of the conditionals. (B, m)"""
+        rows, epsilon = self.rows, self.epsilon
+        batch, m = slate.shape
+        prefix_probability = np.empty((batch, m), dtype=np.float64)
+        probability = np.ones(batch, dtype=np.float64)
+        for j in range(m):
+            prefix = slate[:, :j]
+            item = slate[:, j]
+            greedy = _greedy(rows, prefix)
+            allowed = _in_pool(rows, item, self.pool, self.num_items)
+            if j:
+                allowed &= ~np.any(prefix == item[:, None], axis=1)
+            remaining = (rows.pool_size - j).astype(np.float64)  # |pool \ prefix| (prefix in pool)
+            uniform_mass = np.where(greedy < 0, 1.0, epsilon)  # fallback: uniform with prob 1
+            is_greedy = (greedy >= 0) & (item == greedy)
+            probability = probability * (uniform_mass * allowed / remaining
+                                         + (1.0 - epsilon) * is_greedy)
+            prefix_probability[:, j] = probability
+        return prefix_probability
+
+    def slate_probability(self, slate: np.ndarray) -> np.ndarray:
+        """P(slate) (B,): the last prefix probability."""
+        return self.prefix_probabilities(slate)[:, -1].copy()
+
+    def position_marginals(self, slate: np.ndarray) -> np.ndarray:
+        """P(slate[b, j] at position j) (B, m), marginal over the earlier positions."""
+        rows, epsilon = self.rows, self.epsilon
+        batch, m = slate.shape
+        marginals = np.zeros((batch, m), dtype=np.float64)
+        size = rows.pool_size.astype(np.float64)
+        states = np.arange(m + 1)[None, :]  # u = number of better candidates already taken
+        for j in range(m):
+            item = slate[:, j]
+            match = rows.ranked == item[:, None]  # (B, k)
+            is_candidate = match.any(axis=1)
+            # t = greedy rank of the item; for a non-candidate, all valid candidates come first.
+            rank = np.where(is_candidate, np.argmax(match, axis=1), rows.num_candidates)
+            rank = rank[:, None].astype(np.int64)  # (B, 1)
+            cand = is_candidate[:, None]
+            alive = np.zeros((batch, m + 1), dtype=np.float64)  # P(item free, u) before i
+            alive[:, 0] = 1.0
+            for i in range(j):
+                remaining = (size - i)[:, None]  # (B, 1)
+                below = states < rank  # u < t: greedy takes a better candidate
+                at = states == rank  # u == t: greedy would take the item (or fallback)
+                better_free = (rank - states).astype(np.float64)
+                up = np.where(below, (1.0 - epsilon) + epsilon * better_free / remaining, 0.0)
+                stay = np.where(
+                    below,
+                    epsilon * (remaining - better_free - 1.0) / remaining,
+                    np.where(at, np.where(cand, epsilon, 1.0) * (remaining - 1.0) / remaining,
+                             0.0),
+                )
+                moved = np.zeros_like(alive)
+                moved[:, 1:] = (alive * up)[:, :-1]
+                alive = alive * stay + moved
+            remaining = (size - j)[:, None]
+            weight = np.where(
+                states < rank,
+                epsilon / remaining,
+                np.where(
+                    states == rank,
+                    np.where(cand, 1.0 - epsilon + epsilon / remaining, 1.0 / remaining),
+                    0.0,
+                ),
+            )
+            marginals[:, j] = (alive * weight).sum(axis=1) * _in_pool(rows, item, self.pool,
+                                                                      self.num_items)
+        return marginals
+
+    def conditional_expectations(self, values: np.ndarray, slate: np.ndarray) -> np.ndarray:
+        """``E[values[a_j] | slate[:, :j]]`` (B, m, V) (see :func:`conditional_expectations`)."""
+        rows, epsilon, pool, num_items = self.rows, self.epsilon, self.pool, self.num_items
+        values = np.asarray(values, dtype=np.float64)
+        if values.ndim != 2 or values.shape[0] != num_items:
+            raise UsageError(f"values must have shape (num_items={num_items}, V), got "
+                             f"{values.shape}")
+        batch, m = slate.shape
+        valid = rows.ranked >= 0  # (B, k)
+        if pool == "catalog":
+            pool_sum = np.broadcast_to(values.sum(axis=0), (batch, values.shape[1])).copy()
+        else:
+            pool_sum = np.zeros((batch, values.shape[1]))
+            for column in range(rows.ranked.shape[1]):
+                pool_sum += valid[:, column, None] * values[np.maximum(rows.ranked[:, column], 0)]
+        out = np.empty((batch, m, values.shape[1]))
+        for j in range(m):
+            if j:  # the item at j - 1 is no longer in the pool
+                previous = slate[:, j - 1]
+                in_pool = _in_pool(rows, previous, pool, num_items)
+                pool_sum -= in_pool[:, None] * values[np.clip(previous, 0, num_items - 1)]
+            greedy = _greedy(rows, slate[:, :j])
+            has_greedy = greedy >= 0
+            remaining = (rows.pool_size - j).astype(np.float64)[:, None]
+            uniform_mass = np.where(has_greedy, epsilon, 1.0)[:, None]
+            greedy_mass = ((1.0 - epsilon) * has_greedy)[:, None]
+            out[:, j] = (greedy_mass * values[np.maximum(greedy, 0)]
+                         + uniform_mass * pool_sum / np.maximum(remaining, 1.0))
+        return out
+
+
+def sample_slates(candidate_ids: np.ndarray, candidate_scores: np.ndarray, *, m: int,
+                  epsilon: float, pool: str = "candidates", num_items: int,
+                  rng: np.random.Generator, exclude: ExcludeLike = None) -> SlateSample:
     """Sample ordered slates by epsilon-mixing and return them with exact propensities.
 
     candidate_ids: (B, k) int64 item ids (duplicates and -1 allowed);
@@ -252,179 +410,41 @@ def sample_slates(
     ids that may not be shown, either a (B, e) int array padded with -1 or a
     sequence of B id lists. See the module docstring for the exact policy.
     """
-    _check_settings(epsilon, pool, num_items, m)
-    rows = _prepare(
-        candidate_ids, candidate_scores, pool=pool, num_items=num_items, exclude=exclude
-    )
-    _check_pool(rows, m, pool)
-    batch = rows.ranked.shape[0]
-    slate = np.full((batch, m), -1, dtype=np.int64)
-    for j in range(m):
-        prefix = slate[:, :j]
-        greedy = _greedy(rows, prefix)
-        if pool == "candidates":
-            uniform = _uniform_candidates(rng, rows, prefix)
-        else:
-            forbidden = np.concatenate([rows.excluded, prefix], axis=1)
-            uniform = _uniform_catalog(rng, forbidden, rows.pool_size - j)
-        explore = (rng.random(batch) < epsilon) | (greedy < 0)
-        slate[:, j] = np.where(explore, uniform, greedy)
-    cascade = _prefix_probabilities(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
-    marginals = _position_marginals(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
-    return SlateSample(slate, cascade[:, -1].copy(), marginals, cascade)
+    return EpsilonMixing(candidate_ids, candidate_scores, epsilon=epsilon, pool=pool,
+                         num_items=num_items, exclude=exclude, m=m).sample(m, rng)
 
 
-def _prepare_given_slate(
-    slate: np.ndarray,
-    candidate_ids: np.ndarray,
-    candidate_scores: np.ndarray,
-    *,
-    epsilon: float,
-    pool: str,
-    num_items: int,
-    exclude: ExcludeLike,
-) -> tuple[_Rows, np.ndarray]:
-    """Checked settings, per-row ranking and the slate as (B, m) int64 (a (B,) slate: m = 1)."""
-    _check_settings(epsilon, pool, num_items)
-    rows = _prepare(
-        candidate_ids, candidate_scores, pool=pool, num_items=num_items, exclude=exclude
-    )
-    batch = rows.ranked.shape[0]
-    slate = np.asarray(slate)
-    if slate.ndim == 1:
-        slate = slate[:, None]
-    if slate.ndim != 2 or slate.shape[0] != batch:
-        raise UsageError(f"slate must have shape (B={batch}, m), got {slate.shape}")
-    slate = slate.astype(np.int64, copy=False)
-    _check_pool(rows, slate.shape[1], pool)
-    return rows, slate
-
-
-def _prefix_probabilities(
-    rows: _Rows, slate: np.ndarray, *, epsilon: float, pool: str, num_items: int
-) -> np.ndarray:
-    """P(slate[:, :j+1]) for j = 0..m-1: running products of the conditionals. (B, m)"""
-    batch, m = slate.shape
-    prefix_probability = np.empty((batch, m), dtype=np.float64)
-    probability = np.ones(batch, dtype=np.float64)
-    for j in range(m):
-        prefix = slate[:, :j]
-        item = slate[:, j]
-        greedy = _greedy(rows, prefix)
-        allowed = _in_pool(rows, item, pool, num_items)
-        if j:
-            allowed &= ~np.any(prefix == item[:, None], axis=1)
-        remaining = (rows.pool_size - j).astype(np.float64)  # |pool \ prefix| (prefix in pool)
-        uniform_mass = np.where(greedy < 0, 1.0, epsilon)  # fallback: uniform with prob 1
-        is_greedy = (greedy >= 0) & (item == greedy)
-        probability = probability * (uniform_mass * allowed / remaining
-                                     + (1.0 - epsilon) * is_greedy)
-        prefix_probability[:, j] = probability
-    return prefix_probability
-
-
-def _slate_probability(
-    rows: _Rows, slate: np.ndarray, *, epsilon: float, pool: str, num_items: int
-) -> np.ndarray:
-    return _prefix_probabilities(rows, slate, epsilon=epsilon, pool=pool,
-                                 num_items=num_items)[:, -1].copy()
-
-
-def _position_marginals(
-    rows: _Rows, slate: np.ndarray, *, epsilon: float, pool: str, num_items: int
-) -> np.ndarray:
-    batch, m = slate.shape
-    marginals = np.zeros((batch, m), dtype=np.float64)
-    size = rows.pool_size.astype(np.float64)
-    states = np.arange(m + 1)[None, :]  # u = number of better candidates already taken
-    for j in range(m):
-        item = slate[:, j]
-        match = rows.ranked == item[:, None]  # (B, k)
-        is_candidate = match.any(axis=1)
-        # t = greedy rank of the item; for a non-candidate, all valid candidates come first.
-        rank = np.where(is_candidate, np.argmax(match, axis=1), rows.num_candidates)
-        rank = rank[:, None].astype(np.int64)  # (B, 1)
-        cand = is_candidate[:, None]
-        alive = np.zeros((batch, m + 1), dtype=np.float64)  # P(item free, u) before position i
-        alive[:, 0] = 1.0
-        for i in range(j):
-            remaining = (size - i)[:, None]  # (B, 1)
-            below = states < rank  # u < t: greedy takes a better candidate
-            at = states == rank  # u == t: greedy would take the item (or fallback)
-            better_free = (rank - states).astype(np.float64)
-            up = np.where(below, (1.0 - epsilon) + epsilon * better_free / remaining, 0.0)
-            stay = np.where(
-                below,
-                epsilon * (remaining - better_free - 1.0) / remaining,
-                np.where(at, np.where(cand, epsilon, 1.0) * (remaining - 1.0) / remaining, 0.0),
-            )
-            moved = np.zeros_like(alive)
-            moved[:, 1:] = (alive * up)[:, :-1]
-            alive = alive * stay + moved
-        remaining = (size - j)[:, None]
-        weight = np.where(
-            states < rank,
-            epsilon / remaining,
-            np.where(
-                states == rank,
-                np.where(cand, 1.0 - epsilon + epsilon / remaining, 1.0 / remaining),
-                0.0,
-            ),
-        )
-        marginals[:, j] = (alive * weight).sum(axis=1) * _in_pool(rows, item, pool, num_items)
-    return marginals
-
-
-def slate_probability(
-    slate: np.ndarray,
-    candidate_ids: np.ndarray,
-    candidate_scores: np.ndarray,
-    *,
-    epsilon: float,
-    pool: str = "candidates",
-    num_items: int,
-    exclude: ExcludeLike = None,
-) -> np.ndarray:
+def slate_probability(slate: np.ndarray, candidate_ids: np.ndarray,
+                      candidate_scores: np.ndarray, *, epsilon: float,
+                      pool: str = "candidates", num_items: int,
+                      exclude: ExcludeLike = None) -> np.ndarray:
     """Exact probability (B,) float64 of each given ordered slate (B, m) under epsilon-mixing.
 
     A slate with a repeated, excluded or out-of-pool item has probability 0.
     """
-    rows, slate = _prepare_given_slate(slate, candidate_ids, candidate_scores, epsilon=epsilon,
-                                       pool=pool, num_items=num_items, exclude=exclude)
-    return _slate_probability(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
+    policy = EpsilonMixing(candidate_ids, candidate_scores, epsilon=epsilon, pool=pool,
+                           num_items=num_items, exclude=exclude)
+    return policy.slate_probability(policy.given(slate))
 
 
-def prefix_probabilities(
-    slate: np.ndarray,
-    candidate_ids: np.ndarray,
-    candidate_scores: np.ndarray,
-    *,
-    epsilon: float,
-    pool: str = "candidates",
-    num_items: int,
-    exclude: ExcludeLike = None,
-) -> np.ndarray:
+def prefix_probabilities(slate: np.ndarray, candidate_ids: np.ndarray,
+                         candidate_scores: np.ndarray, *, epsilon: float,
+                         pool: str = "candidates", num_items: int,
+                         exclude: ExcludeLike = None) -> np.ndarray:
     """Exact probability (B, m) float64 of each prefix ``slate[b, :j+1]`` under epsilon-mixing.
 
     The product of the first ``j + 1`` per-position conditionals, so it is non-increasing in
     ``j`` and its last column is :func:`slate_probability` (bit for bit). This is the
     ``pscore_cascade`` column of a decision log.
     """
-    rows, slate = _prepare_given_slate(slate, candidate_ids, candidate_scores, epsilon=epsilon,
-                                       pool=pool, num_items=num_items, exclude=exclude)
-    return _prefix_probabilities(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
+    policy = EpsilonMixing(candidate_ids, candidate_scores, epsilon=epsilon, pool=pool,
+                           num_items=num_items, exclude=exclude)
+    return policy.prefix_probabilities(policy.given(slate))
 
 
-def conditional_expectations(
-    values: np.ndarray,
-    slate: np.ndarray,
-    candidate_ids: np.ndarray,
-    candidate_scores: np.ndarray,
-    *,
-    epsilon: float,
-    pool: str = "candidates",
-    num_items: int,
-) -> np.ndarray:
+def conditional_expectations(values: np.ndarray, slate: np.ndarray, candidate_ids: np.ndarray,
+                             candidate_scores: np.ndarray, *, epsilon: float,
+                             pool: str = "candidates", num_items: int) -> np.ndarray:
     """``E[values[a_j] | slate[:, :j]]`` under epsilon-mixing, for every position j: (B, m, V).
 
     ``values``: (N, V) per catalog item (e.g. representations); the item at j is drawn given
@@ -434,33 +454,9 @@ def conditional_expectations(
     prefix outside it has probability 0, so what is returned for it does not matter).
     Works in (B, V) pieces: no (B, k, V) array.
     """
-    rows, slate = _prepare_given_slate(slate, candidate_ids, candidate_scores, epsilon=epsilon,
-                                       pool=pool, num_items=num_items, exclude=None)
-    values = np.asarray(values, dtype=np.float64)
-    if values.ndim != 2 or values.shape[0] != num_items:
-        raise UsageError(f"values must have shape (num_items={num_items}, V), got {values.shape}")
-    batch, m = slate.shape
-    valid = rows.ranked >= 0  # (B, k)
-    if pool == "catalog":
-        pool_sum = np.broadcast_to(values.sum(axis=0), (batch, values.shape[1])).copy()
-    else:
-        pool_sum = np.zeros((batch, values.shape[1]))
-        for column in range(rows.ranked.shape[1]):
-            pool_sum += valid[:, column, None] * values[np.maximum(rows.ranked[:, column], 0)]
-    out = np.empty((batch, m, values.shape[1]))
-    for j in range(m):
-        if j:  # the item at j - 1 is no longer in the pool
-            previous = slate[:, j - 1]
-            in_pool = _in_pool(rows, previous, pool, num_items)
-            pool_sum -= in_pool[:, None] * values[np.clip(previous, 0, num_items - 1)]
-        greedy = _greedy(rows, slate[:, :j])
-        has_greedy = greedy >= 0
-        remaining = (rows.pool_size - j).astype(np.float64)[:, None]
-        uniform_mass = np.where(has_greedy, epsilon, 1.0)[:, None]
-        greedy_mass = ((1.0 - epsilon) * has_greedy)[:, None]
-        out[:, j] = (greedy_mass * values[np.maximum(greedy, 0)]
-                     + uniform_mass * pool_sum / np.maximum(remaining, 1.0))
-    return out
+    policy = EpsilonMixing(candidate_ids, candidate_scores, epsilon=epsilon, pool=pool,
+                           num_items=num_items)
+    return policy.conditional_expectations(values, policy.given(slate))
 
 
 def uniform_prefix_probabilities(num_items: int, m: int, batch: int) -> np.ndarray:
@@ -469,56 +465,31 @@ def uniform_prefix_probabilities(num_items: int, m: int, batch: int) -> np.ndarr
     return np.broadcast_to(np.cumprod(steps), (int(batch), int(m))).copy()
 
 
-def position_marginals(
-    slate: np.ndarray,
-    candidate_ids: np.ndarray,
-    candidate_scores: np.ndarray,
-    *,
-    epsilon: float,
-    pool: str = "candidates",
-    num_items: int,
-    exclude: ExcludeLike = None,
-) -> np.ndarray:
+def position_marginals(slate: np.ndarray, candidate_ids: np.ndarray,
+                       candidate_scores: np.ndarray, *, epsilon: float,
+                       pool: str = "candidates", num_items: int,
+                       exclude: ExcludeLike = None) -> np.ndarray:
     """Exact marginal probability (B, m) float64 that ``slate[b, j]`` is shown at position j.
 
     Marginal over everything at earlier positions (see the module docstring for the
     chain used); it does not depend on the other items of the given slate.
     """
-    rows, slate = _prepare_given_slate(slate, candidate_ids, candidate_scores, epsilon=epsilon,
-                                       pool=pool, num_items=num_items, exclude=exclude)
-    return _position_marginals(rows, slate, epsilon=epsilon, pool=pool, num_items=num_items)
+    policy = EpsilonMixing(candidate_ids, candidate_scores, epsilon=epsilon, pool=pool,
+                           num_items=num_items, exclude=exclude)
+    return policy.position_marginals(policy.given(slate))
 
 
-def greedy_slates(
-    candidate_ids: np.ndarray,
-    candidate_scores: np.ndarray,
-    *,
-    m: int,
-    pool: str = "candidates",
-    num_items: int,
-    exclude: ExcludeLike = None,
-) -> np.ndarray:
+def greedy_slates(candidate_ids: np.ndarray, candidate_scores: np.ndarray, *, m: int,
+                  pool: str = "candidates", num_items: int,
+                  exclude: ExcludeLike = None) -> np.ndarray:
     """The epsilon = 0 slate (B, m) int64: top-m unique candidates, then the fallback.
 
     With the catalog pool and fewer than m valid candidates the remaining positions are
     the fallback uniform draw, so the slate is not deterministic there; this helper then
     fills them with the lowest free item ids (use :func:`sample_slates` for a real draw).
     """
-    _check_settings(0.0, pool, num_items, m)
-    rows = _prepare(
-        candidate_ids, candidate_scores, pool=pool, num_items=num_items, exclude=exclude
-    )
-    _check_pool(rows, m, pool)
-    batch = rows.ranked.shape[0]
-    slate = np.full((batch, m), -1, dtype=np.int64)
-    for j in range(m):
-        greedy = _greedy(rows, slate[:, :j])
-        if np.any(greedy < 0):
-            forbidden = np.concatenate([rows.excluded, slate[:, :j]], axis=1)
-            lowest = _uniform_catalog(_ZeroRng(), forbidden, rows.pool_size - j)
-            greedy = np.where(greedy < 0, lowest, greedy)
-        slate[:, j] = greedy
-    return slate
+    return EpsilonMixing(candidate_ids, candidate_scores, epsilon=0.0, pool=pool,
+                         num_items=num_items, exclude=exclude, m=m).greedy(m)
 
 
 class _ZeroRng:
