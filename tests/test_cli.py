@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 
 from flair_rec import __version__
 from flair_rec.catalog import ItemCatalog, ItemIndex
+from flair_rec.catalog.index import default_ivf_nlist
 from flair_rec.cli.main import app, main
 from flair_rec.errors import CatalogError
 
@@ -256,12 +257,21 @@ def test_bench_retrieval_small(tmp_path):
                                  "--queries", "40", "--out-json", str(out)])
     assert result.exit_code == 0, result.output
     figures = json.loads(out.read_text())
-    assert set(figures["kinds"]) == {"flat", "hnsw", "ivf"}
-    assert figures["kinds"]["flat"]["recall_at_1"] == 1.0
-    for row in figures["kinds"].values():
-        assert row["latency"]["p99_ms"] >= row["latency"]["p50_ms"] > 0
-        assert row["batched_qps"] > 0 and row["index_mib"] > 0
-    assert "| hnsw |" in result.output
+    kinds = figures["kinds"]
+    assert set(kinds) == {"flat", "hnsw", "ivf"}
+    assert (figures["items"], figures["dim"], figures["queries"]) == (3000, 8, 40)
+    vectors_mib = 3000 * 8 * 4 / 2**20  # what every kind stores at the least
+    assert kinds["flat"]["recall_at_1"] == 1.0  # exact search
+    assert kinds["flat"]["index_mib"] == pytest.approx(vectors_mib, rel=0.01)
+    assert kinds["hnsw"]["params"] == {"M": 32, "efConstruction": 80, "efSearch": 64}
+    assert kinds["ivf"]["params"]["nlist"] == default_ivf_nlist(3000)
+    for kind, row in kinds.items():
+        assert row["recall_at_1"] >= 0.9, kind  # 3 000 items of dimension 8: near exact
+        assert row["index_mib"] >= vectors_mib, kind
+        assert row["latency"]["requests"] == 40 // figures["queries_per_request"], kind
+        assert row["latency"]["p99_ms"] >= row["latency"]["p50_ms"] > 0, kind
+        assert row["batched_qps"] > 0, kind
+        assert f"| {kind} |" in result.output
 
 
 def test_console_script_has_no_traceback(tmp_path):

@@ -133,7 +133,11 @@ def test_slate_estimators_on_multinomial_logit_slates(tmp_path):
     # The position-wise estimators trade bias for variance: smaller standard errors.
     assert report.estimates["iips"].stderr < report.estimates["ips"].stderr
     assert report.estimates["rips"].ess > report.estimates["ips"].ess
-    assert report.metrics["intra_list_diversity"] > 0
+    # the mean distance between the target's two slate items (on a subsample of each batch)
+    slates = target.candidates(columns["state"], m).greedy
+    distance = np.linalg.norm(reps[slates[:, 0]].astype(np.float64) - reps[slates[:, 1]],
+                              axis=1)
+    assert report.metrics["intra_list_diversity"] == pytest.approx(distance.mean(), rel=0.02)
 
 
 def test_streaming_equals_in_memory(tmp_path):

@@ -180,7 +180,20 @@ def test_collect_and_evaluate_keep_ids(bundle, capsys):
                   "--estimators", "ips,snips", "--out", root / "report.json")
     assert "wrote" in out
     report = json.loads((root / "report.json").read_text())
-    assert 0.0 <= report["estimates"]["ips"]["value"] < float("inf")  # clicks: >= 0
+    # IPS by hand: the (greedy) bundle's slate of each logged state, in bundle ids
+    from flair_rec.serving import Recommender
+
+    recommender = Recommender(root / "bundle")
+    states = np.asarray(table.column("state").to_pylist(), dtype=np.float32)
+    greedy = recommender.item_ids[recommender.recommend(states, m=2).item_positions]
+    logged = np.asarray(table.column("slate_ids").to_pylist(), dtype=np.int64)
+    same = (logged == greedy).all(axis=1)
+    reward = np.asarray(table.column("reward").to_pylist(), dtype=np.float64)
+    pscore = np.asarray(table.column("slate_pscore").to_pylist(), dtype=np.float64)
+    assert same.any() and not same.all()  # epsilon 0.3: some slates explored
+    assert report["num_decisions"] == table.num_rows
+    assert report["estimates"]["ips"]["value"] == pytest.approx(
+        float(np.mean(reward * same / pscore)), rel=1e-9)
     if bundle["kind"] == "string":
         # a log whose keys disagree with the policy's catalog is refused, naming the row
         keys = table.column("slate_keys").to_pylist()
