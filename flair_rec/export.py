@@ -221,16 +221,8 @@ def _check_catalog(run_dir: Path, info: dict[str, Any], item_ids: np.ndarray,
 
 
 def write_bundle(
-    out_dir: str | Path,
-    *,
-    retrieval: Any,
-    selection: Any,
-    state_dim: int,
-    item_ids: np.ndarray,
-    representations: np.ndarray,
-    agent: str,
-    k: int,
-    m: int = 1,
+    out_dir: str | Path, *, retrieval: Any, selection: Any, state_dim: int,
+    item_ids: np.ndarray, representations: np.ndarray, agent: str, k: int, m: int = 1,
     normalization: dict[str, Any] | None = None,
     catalog_sha256: str = "",
     run: str = "",
@@ -255,37 +247,15 @@ def write_bundle(
     index whose ids are the item ids (else one of ``index_kind`` is built). ``overwrite``
     replaces an existing bundle only (never a ``protected`` folder or one containing it).
     """
-    import torch
 
     out_dir = Path(out_dir)
     check_bundle_target(out_dir, overwrite=overwrite, protected=protected)
-    item_ids = np.ascontiguousarray(item_ids, dtype=np.int64)
-    representations = np.ascontiguousarray(representations, dtype=np.float32)
-    if representations.ndim != 2 or item_ids.shape != (representations.shape[0],):
-        raise BundleError(f"item_ids {item_ids.shape} / representations {representations.shape}:"
-                          f" expected (N,) and (N, D)")
-    if len(np.unique(item_ids)) != len(item_ids):
-        raise BundleError("item_ids: not unique")
-    if item_keys is not None and len(item_keys) != len(item_ids):
-        raise BundleError(f"item_keys: {len(item_keys)} keys for {len(item_ids)} items")
+    item_ids, representations = _checked_items(item_ids, representations, item_keys, opset)
     num_items, dim = representations.shape
-    if opset < 17:
-        raise BundleError(f"opset {opset}: bundles need opset >= 17")
-
     retrieval = copy.deepcopy(retrieval).eval()
     selection = copy.deepcopy(selection).eval()
-    with torch.no_grad():
-        probe = retrieval(torch.zeros(2, state_dim))
-    if probe.ndim != 3 or probe.shape[0] != 2 or probe.shape[2] != dim:
-        raise BundleError(f"retrieval module returns {tuple(probe.shape)} for 2 states, "
-                          f"expected (2, q, {dim})")
-    num_queries = int(probe.shape[1])
-    if k % num_queries:
-        raise BundleError(f"k={k} is not a multiple of the actor's {num_queries} queries")
+    num_queries = _num_queries(retrieval, state_dim=state_dim, dim=dim, k=k, m=m)
     neighbours_per_query = k // num_queries
-    if not 1 <= m <= k:
-        raise BundleError(f"m={m}: slate size must be in 1..k={k}")
-
     _check_finite_weights(run, retrieval=retrieval, selection=selection)
     with writer_lock(out_dir, what="bundle"):
         check_bundle_target(out_dir, overwrite=overwrite, protected=protected)
@@ -312,33 +282,57 @@ def write_bundle(
             stage(f"{index_info.get('kind')} index over {num_items} items built")
             index_version = write_item_parts(tmp, index, item_ids, representations, item_keys)
             manifest = BundleManifest(
-                format_version=BUNDLE_FORMAT_VERSION,
-                agent=agent,
-                state_dim=int(state_dim),
-                dim=int(dim),
-                k=int(k),
-                num_queries=num_queries,
-                m=int(m),
-                num_items=int(num_items),
-                neighbours_per_query=neighbours_per_query,
-                normalization=dict(normalization or {}),
-                opset=int(opset),
-                catalog_sha256=catalog_sha256,
-                run=run,
-                exported_at=exported_at,
+                format_version=BUNDLE_FORMAT_VERSION, agent=agent, state_dim=int(state_dim),
+                dim=int(dim), k=int(k), num_queries=num_queries, m=int(m),
+                num_items=int(num_items), neighbours_per_query=neighbours_per_query,
+                normalization=dict(normalization or {}), opset=int(opset),
+                catalog_sha256=catalog_sha256, run=run, exported_at=exported_at,
                 policy_version=_files_digest(tmp / ACTOR_FILE, tmp / SELECTION_FILE),
                 index_version=index_version,
                 representations_sha256=sha256_arrays(item_ids, representations),
-                files=part_hashes(tmp),
-                index=index_info,
-                run_id=run_id,
-                parity_max_abs_diff=parity,
-                flair_rec_version=__version__,
+                files=part_hashes(tmp), index=index_info, run_id=run_id,
+                parity_max_abs_diff=parity, flair_rec_version=__version__,
                 id_type="int64" if item_keys is None else "string",
-                catalog_options=dict(catalog_options or {}),
-            )
+                catalog_options=dict(catalog_options or {}))
             atomic_write_json(tmp / MANIFEST_FILE, manifest.to_dict())
     return out_dir
+
+
+def _checked_items(item_ids: np.ndarray, representations: np.ndarray,
+                   item_keys: np.ndarray | None, opset: int) -> tuple[np.ndarray, np.ndarray]:
+    """The item table as contiguous int64 ids ``(N,)`` and float32 representations
+    ``(N, D)``; BundleError for mismatched shapes, repeated ids, keys of another count or
+    an opset too old."""
+    item_ids = np.ascontiguousarray(item_ids, dtype=np.int64)
+    representations = np.ascontiguousarray(representations, dtype=np.float32)
+    if representations.ndim != 2 or item_ids.shape != (representations.shape[0],):
+        raise BundleError(f"item_ids {item_ids.shape} / representations {representations.shape}:"
+                          f" expected (N,) and (N, D)")
+    if len(np.unique(item_ids)) != len(item_ids):
+        raise BundleError("item_ids: not unique")
+    if item_keys is not None and len(item_keys) != len(item_ids):
+        raise BundleError(f"item_keys: {len(item_keys)} keys for {len(item_ids)} items")
+    if opset < 17:
+        raise BundleError(f"opset {opset}: bundles need opset >= 17")
+    return item_ids, representations
+
+
+def _num_queries(retrieval: Any, *, state_dim: int, dim: int, k: int, m: int) -> int:
+    """The queries q the retrieval module emits per state (a probe of 2 states); BundleError
+    when its output is not ``(2, q, dim)``, k is not a multiple of q or m is not in 1..k."""
+    import torch
+
+    with torch.no_grad():
+        probe = retrieval(torch.zeros(2, state_dim))
+    if probe.ndim != 3 or probe.shape[0] != 2 or probe.shape[2] != dim:
+        raise BundleError(f"retrieval module returns {tuple(probe.shape)} for 2 states, "
+                          f"expected (2, q, {dim})")
+    num_queries = int(probe.shape[1])
+    if k % num_queries:
+        raise BundleError(f"k={k} is not a multiple of the actor's {num_queries} queries")
+    if not 1 <= m <= k:
+        raise BundleError(f"m={m}: slate size must be in 1..k={k}")
+    return num_queries
 
 
 def write_item_parts(directory: Path, index: Any, item_ids: np.ndarray,
