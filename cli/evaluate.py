@@ -1,6 +1,6 @@
-"""``flair-rec evaluate`` (off-policy estimates of a logged slate log), ``flair-rec collect``
-(OPE-grade logs from RecSim rollouts) and ``flair-rec bench evaluate``
-(the harness is ``benchmarks/bench_evaluate.py``)."""
+"""``flair-rec evaluate`` (off-policy estimates of a logged slate log) and ``flair-rec bench
+evaluate`` (the harness is ``benchmarks/bench_evaluate.py``); ``collect`` is in
+``flair_rec.cli.collect``."""
 
 from __future__ import annotations
 
@@ -22,23 +22,33 @@ class Pool(StrEnum):
     candidates = "candidates"
 
 
-class Env(StrEnum):
-    recsim = "recsim"
-
-
 class Executor(StrEnum):
     local = "local"
     ray = "ray"
+
+
+# the longer options of `evaluate`, named
+TargetProbs = Annotated[Path | None, typer.Option(
+    "--target-probs", help="A stochastic target instead of --policy: Parquet with columns "
+    "'decision' (the decision's row in the log) and 'probs' (per item: N values; per slate "
+    "position: N lists of P values, OBP's action_dist[i]); needs --catalog.")]
+PolicyVersions = Annotated[list[Path] | None, typer.Option(
+    "--policy-versions", help="Other catalog versions of the --policy bundle (flair-rec "
+    "bundle update): each decision is evaluated against the version whose index_version "
+    "it was logged with. Repeatable.")]
+Estimators = Annotated[str, typer.Option(
+    "--estimators", help="Comma-separated: ips, snips, dm, dr, sndr, switch-dr, dros, iips, "
+    "rips, cascade-dr (sips = ips, cdr = cascade-dr).")]
+EstimatorParam = Annotated[list[str] | None, typer.Option(
+    "--estimator-param", help="A tuning parameter: NAME.PARAM=VALUE, e.g. switch-dr.lambda=10,"
+    " dros.lambda=100 (default inf: DR). Repeatable.")]
 
 
 def evaluate(
     logs: Annotated[Path, typer.Option("--logs", help="Decision log directory (part-*.parquet).")],
     policy: Annotated[Path | None, typer.Option(
         "--policy", help="Model bundle or training run folder (or --target-probs).")] = None,
-    target_probs: Annotated[Path | None, typer.Option(
-        "--target-probs", help="A stochastic target instead of --policy: Parquet with columns "
-        "'decision' (the decision's row in the log) and 'probs' (per item: N values; per slate "
-        "position: N lists of P values, OBP's action_dist[i]); needs --catalog.")] = None,
+    target_probs: TargetProbs = None,
     catalog: Annotated[Path | None, typer.Option(
         "--catalog", help="items.parquet the --target-probs items are over (row p = item p).")
     ] = None,
@@ -47,17 +57,9 @@ def evaluate(
     normalization: Annotated[str, typer.Option(
         "--normalization", help="Normaliser of --catalog's embeddings (the reward model's item "
         "features): minmax, zscore, l2, none.")] = "minmax",
-    policy_versions: Annotated[list[Path] | None, typer.Option(
-        "--policy-versions", help="Other catalog versions of the --policy bundle (flair-rec "
-        "bundle update): each decision is evaluated against the version whose index_version "
-        "it was logged with. Repeatable.")] = None,
-    estimators: Annotated[str, typer.Option(
-        "--estimators", help="Comma-separated: ips, snips, dm, dr, sndr, switch-dr, dros, iips, "
-        "rips, cascade-dr (sips = ips, cdr = cascade-dr).")
-    ] = "ips,snips,dm,dr",
-    estimator_param: Annotated[list[str] | None, typer.Option(
-        "--estimator-param", help="A tuning parameter: NAME.PARAM=VALUE, e.g. switch-dr.lambda=10,"
-        " dros.lambda=100 (default inf: DR). Repeatable.")] = None,
+    policy_versions: PolicyVersions = None,
+    estimators: Estimators = "ips,snips,dm,dr",
+    estimator_param: EstimatorParam = None,
     bootstrap: Annotated[int, typer.Option(
         "--bootstrap", min=0, max=MAX_COUNT,
             help="Poisson bootstrap replicates for the 95% CIs (0: normal).")
@@ -108,10 +110,23 @@ def evaluate(
         estimator_params=parse_estimator_params(estimator_param),
         skip_missing_pscore=skip_missing_pscore, batch_size=batch_size,
         reservoir_size=reservoir, seed=seed)
-    from flair_rec.progress import ProgressLines
-
     target = _target(policy, target_probs, catalog, embedding_cols, id_col, normalization,
                      epsilon=target_epsilon, pool=target_pool.value, versions=policy_versions)
+    report = evaluate_log(logs, target, config, executor=executor.value,
+                          ray_address=ray_address, ray_tasks=ray_tasks, progress=_progress())
+    print_report(report, on_policy=on_policy)
+    if out is not None:
+        data = report.to_dict()
+        if on_policy is not None:
+            data["on_policy"] = on_policy if math.isfinite(on_policy) else None
+        atomic_write_json(out, data)
+        typer.echo(f"wrote {out}")
+
+
+def _progress():
+    """``progress(pass, rows done, total)`` for ``evaluate_log``: a progress line per pass."""
+    from flair_rec.progress import ProgressLines
+
     lines: dict[str, ProgressLines] = {}
 
     def progress(name: str, done: int, total: int) -> None:
@@ -121,15 +136,7 @@ def evaluate(
         if done >= total:
             lines[name].finish()
 
-    report = evaluate_log(logs, target, config, executor=executor.value,
-                          ray_address=ray_address, ray_tasks=ray_tasks, progress=progress)
-    print_report(report, on_policy=on_policy)
-    if out is not None:
-        data = report.to_dict()
-        if on_policy is not None:
-            data["on_policy"] = on_policy if math.isfinite(on_policy) else None
-        atomic_write_json(out, data)
-        typer.echo(f"wrote {out}")
+    return progress
 
 
 def _target(policy: Path | None, target_probs: Path | None, catalog: Path | None,
@@ -159,119 +166,6 @@ def _target(policy: Path | None, target_probs: Path | None, catalog: Path | None
                              normalization=normalization)
     return catalog_target(TargetProbsFile(target_probs), items,
                           name=f"probs:{target_probs}")
-
-
-def collect(
-    policy: Annotated[Path, typer.Argument(help="Model bundle or training run folder.")],
-    out: Annotated[Path, typer.Option("--out", help="New decision log directory.")],
-    env: Annotated[Env, typer.Option("--env", help="Simulator.")] = Env.recsim,
-    catalog: Annotated[Path | None, typer.Option(
-        "--catalog", help="items.parquet of the simulator (the policy's catalog; a run "
-        "folder's own by default).")] = None,
-    embedding_cols: EmbeddingCols = None,
-    id_col: IdCol = None,
-    episodes: Annotated[int, typer.Option("--episodes", min=1, max=MAX_COUNT,
-        help="Episodes to roll out.")
-                        ] = 100,
-    epsilon: Annotated[float, typer.Option(
-        "--epsilon", min=0.0, max=1.0, help="epsilon-mixing exploration per slate position.")
-    ] = 0.1,
-    pool: Annotated[Pool, typer.Option("--pool", help="Where exploration draws items from.")
-                    ] = Pool.catalog,
-    m: Annotated[int, typer.Option("--m", min=1, max=MAX_COUNT, help="Slate size.")] = 1,
-    freeze_interests: Annotated[bool, typer.Option(
-        "--freeze-interests", help="Freeze user interests (contextual bandit).")] = False,
-    seed: Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED,
-        help="Seed of users and exploration.")] = 0,
-    num_envs: Annotated[int, typer.Option("--num-envs", min=1, max=MAX_COUNT,
-        help="Users stepped together.")
-                        ] = 64,
-) -> None:
-    """Roll a policy out in a simulator with epsilon-mixing and log exact propensities.
-
-    POLICY kinds: a model bundle folder (its simulator catalog with --catalog) or a training
-    run folder (rolled out in the RecSim it was trained on unless --catalog is given)."""
-    from flair_rec.evaluation.collect import CollectConfig, simulator_of_run
-    from flair_rec.evaluation.collect import collect as run_collect
-    from flair_rec.evaluation.targets import load_target
-    from flair_rec.threads import configure_threads
-
-    configure_threads(torch_threads=1, faiss_threads=1)
-    if catalog is not None and not catalog.exists():
-        raise UsageError(f"--catalog: {catalog} does not exist")
-    target = load_target(policy)
-    # the catalog is read as the policy's was (recorded at training) unless told otherwise
-    options = dict(target.catalog_options)
-    if embedding_cols is not None:
-        options["embedding_cols"] = split_cols(embedding_cols)
-    if id_col is not None:
-        options["id_col"] = id_col
-    if catalog is not None:
-        _check_catalog_matches(catalog, policy, options)
-    # a run folder brings its own RecSim settings; a bundle's catalog comes with --catalog
-    sim_catalog, env_kwargs = simulator_of_run(target, None if catalog is None else str(catalog))
-    config = CollectConfig(env=env.value, catalog=sim_catalog, episodes=episodes,
-                           epsilon=epsilon, pool=pool.value, m=m,
-                           freeze_interests=freeze_interests, seed=seed, num_envs=num_envs,
-                           env_kwargs=env_kwargs, catalog_options=options)
-    from flair_rec.progress import ProgressLines
-
-    summary = run_collect(target, out, config,
-                          progress=ProgressLines("collect", episodes, "episodes"))
-    typer.echo(f"wrote {summary.decisions} decisions ({summary.episodes} episodes, "
-               f"{len(summary.parts)} parts) to {out} in {summary.seconds:.1f}s; "
-               f"logging policy mean reward {summary.mean_reward:.4f}, "
-               f"mean return {summary.mean_return:.3f}")
-
-
-def _check_catalog_matches(catalog: Path, policy: Path, options: dict) -> None:
-    """Refuse a simulator catalog whose content hash is not the policy's catalog's
-    (``manifest.json`` field ``catalog_sha256`` of a bundle, ``catalog.json`` of a run)."""
-    recorded, where = "", ""
-    for name, field in (("manifest.json", "catalog_sha256"), ("catalog.json", "sha256")):
-        if (policy / name).is_file():
-            try:
-                recorded = str(json.loads((policy / name).read_text()).get(field) or "")
-            except (OSError, ValueError, AttributeError, RecursionError):
-                recorded = ""
-            where = f"{policy / name} field '{field}'"
-            break
-    if not recorded:
-        return
-    from flair_rec.evaluation.collect import read_catalog
-
-    simulated = read_catalog(catalog, options)
-    if (policy / "manifest.json").is_file() and _updated_bundle_matches(policy, simulated,
-                                                                        catalog):
-        return
-    sha = simulated.sha256
-    if sha != recorded:
-        raise UsageError(f"--catalog {catalog}: content sha256 {sha[:12]} differs from the "
-                         f"policy's catalog ({where}: {recorded[:12]}); collect needs the "
-                         f"catalog the policy was trained on")
-
-
-def _updated_bundle_matches(policy: Path, simulated, catalog: Path) -> bool:
-    """A bundle changed by ``flair-rec bundle update`` serves a catalog no file hashes to:
-    the simulator's catalog matches it when its ids are the bundle's and its embeddings,
-    under the bundle's (training) normaliser, are the bundle's representations. False for
-    a bundle never updated; UsageError when an updated bundle does not match."""
-    import numpy as np
-
-    from flair_rec.catalog import Normalizer
-    from flair_rec.serving.bundle import load_bundle
-
-    bundle = load_bundle(policy, verify_hash=False)
-    if not bundle.manifest.updates:
-        return False
-    normalizer = Normalizer.from_dict(bundle.manifest.normalization or {"kind": "none"})
-    if (np.array_equal(simulated.item_ids, bundle.item_ids) and np.allclose(
-            normalizer.transform(simulated.embeddings), bundle.representations, atol=1e-6)):
-        return True
-    raise UsageError(f"--catalog {catalog}: its items (ids, or embeddings under the bundle's "
-                     f"normaliser) are not those bundle {policy} serves after its "
-                     f"{len(bundle.manifest.updates)} update(s); collect needs the served "
-                     f"catalog")
 
 
 def bench_evaluate(
@@ -325,7 +219,6 @@ def bench_evaluate(
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
-    """Add ``evaluate``, ``collect`` and ``bench evaluate`` to the CLI."""
+    """Add ``evaluate`` and ``bench evaluate`` to the CLI."""
     app.command("evaluate")(evaluate)
-    app.command("collect")(collect)
     bench_app.command("evaluate")(bench_evaluate)

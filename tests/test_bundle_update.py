@@ -224,7 +224,7 @@ def test_build_index_ivf_keeps_item_ids():
 
 
 def test_collect_accepts_the_served_catalog_of_an_updated_bundle(tmp_path):
-    from flair_rec.cli.evaluate import _check_catalog_matches
+    from flair_rec.cli.collect import _check_catalog_matches
     from flair_rec.errors import UsageError
 
     bundle, _, _, ids, reps = make_tiny_bundle(tmp_path / "b", num_items=NUM_ITEMS)

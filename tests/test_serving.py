@@ -263,7 +263,7 @@ def test_serving_never_imports_torch(tiny, tmp_path):
         out = rec.recommend(np.zeros((3, {STATE_DIM}), dtype=np.float32), m=2, exclude=[1, 2],
                             epsilon=0.2, rng=np.random.default_rng(0))
         create_app({str(tiny[0])!r})
-        import flair_rec.cli.serve
+        import flair_rec.cli.recommend, flair_rec.cli.serve
         assert out.item_ids.shape == (3, 2)
         print("ok", sorted(m for m in sys.modules if m.startswith("torch")))
     """)
