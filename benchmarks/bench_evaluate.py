@@ -252,7 +252,8 @@ def _compare_estimates(log_dir: Path, bundles: dict[str, Path], config, num_deci
 
 def _estimators_alone(num_decisions: int, batch_size: int, seed: int = 0) -> dict[str, Any]:
     """IPS + SNIPS + DR given the target's actions: weights, DR terms, accumulation."""
-    from flair_rec.evaluation.estimators import EstimatorSuite, importance_weights
+    from flair_rec.evaluation.accumulators import EstimatorSuite
+    from flair_rec.evaluation.estimators import importance_weights
 
     rng = np.random.default_rng(seed)
     num_items = 10_000

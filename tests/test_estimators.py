@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 
 from flair_rec.errors import UsageError
+from flair_rec.evaluation.accumulators import EstimatorSuite, evaluate_arrays
 from flair_rec.evaluation.estimators import (
-    EstimatorSuite,
-    evaluate_arrays,
     parse_estimators,
     position_rewards,
 )

@@ -12,7 +12,8 @@ import pyarrow as pa
 import pytest
 
 from flair_rec.errors import LogError, UsageError
-from flair_rec.evaluation.estimators import estimator_terms, evaluate_arrays
+from flair_rec.evaluation.accumulators import evaluate_arrays
+from flair_rec.evaluation.estimators import estimator_terms
 from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log, evaluate_table
 from flair_rec.evaluation.targets import ScoringTarget
 from flair_rec.logs import DecisionLogWriter, decision_batch, iter_decision_batches
@@ -345,7 +346,7 @@ def test_bootstrap_and_normal_intervals_agree_on_a_large_log():
 
 
 def test_bootstrap_replicates_do_not_depend_on_the_batches():
-    from flair_rec.evaluation.estimators import EstimatorSuite, bootstrap_weights
+    from flair_rec.evaluation.accumulators import EstimatorSuite, bootstrap_weights
 
     rng = np.random.default_rng(6)
     n = 5_000

@@ -11,11 +11,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from flair_rec.evaluation.accumulators import EstimatorSuite
 from flair_rec.evaluation.config import EvaluationConfig
 from flair_rec.evaluation.estimators import (
     SELF_NORMALISED_REPLICATES,
     SLATE_ESTIMATORS,
-    EstimatorSuite,
     importance_weights,
     position_rewards,
 )
