@@ -258,7 +258,7 @@ def _cli(*args: str):
 
 
 def test_cli_option_of_another_agent_is_one_error_line(tmp_path):
-    from test_hostile import one_error_line
+    from support.cli import one_error_line
 
     done = _cli("train", "--agent", "flair", "--steps", "10", "--out", tmp_path / "run",
                 "--set", "agent.cem_samples=8")
@@ -276,17 +276,17 @@ def test_cli_option_of_another_agent_is_one_error_line(tmp_path):
 
 
 def test_agents_list_and_show(capsys):
-    from test_cli import _run_main
+    from support.cli import run_main
 
     from flair_rec.registry import AGENT_NAMES
 
-    code, out, _ = _run_main(capsys, "agents", "list")
+    code, out, _ = run_main(capsys, "agents", "list")
     assert code == 0
     lines = out.splitlines()
     assert [line.split()[0] for line in lines] == list(AGENT_NAMES)
     assert lines[0].split(None, 1)[1] == ("Cascaded actor-critic retrieval of k queries + "
                                           "selection Q-network.")
-    code, out, _ = _run_main(capsys, "agents", "show", "cem")
+    code, out, _ = run_main(capsys, "agents", "show", "cem")
     assert code == 0
     assert out.splitlines()[0].startswith("cem: A TD-trained critic")
     names = [line.split()[0] for line in out.splitlines() if line.startswith("  ")]
@@ -295,13 +295,13 @@ def test_agents_list_and_show(capsys):
     row = next(line for line in out.splitlines() if line.startswith("  cem_samples"))
     assert row.split()[:3] == ["cem_samples", "=", "64"]
     assert "CEM: actions sampled from the search Gaussian at each iteration" in row
-    code, out, _ = _run_main(capsys, "agents", "show", "flair")
+    code, out, _ = run_main(capsys, "agents", "show", "flair")
     assert "[training from logs]" in out and "cem_samples" not in out
     assert '  selection_hidden   = [64, 32]' in out
 
 
 def test_agents_show_unknown_name_is_one_error_line():
-    from test_hostile import one_error_line
+    from support.cli import one_error_line
 
     done = _cli("agents", "show", "flar")
     assert done.returncode == 2

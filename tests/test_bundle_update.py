@@ -14,31 +14,17 @@ import pytest
 
 pytest.importorskip("torch")
 
-from test_serving import DIM, STATE_DIM, make_tiny_bundle, random_states  # noqa: E402
+from support.bundles import DIM, STATE_DIM, make_tiny_bundle, random_states  # noqa: E402
+from support.catalogs import write_ids, write_items  # noqa: E402
 
 from flair_rec.bundle_update import update_bundle  # noqa: E402
-from flair_rec.catalog import Normalizer, write_table  # noqa: E402
+from flair_rec.catalog import Normalizer  # noqa: E402
 from flair_rec.errors import BundleError, CatalogError  # noqa: E402
 from flair_rec.export import build_index, write_bundle  # noqa: E402
 from flair_rec.serving import Recommender, load_bundle  # noqa: E402
 
 faiss.omp_set_num_threads(1)
 NUM_ITEMS = 300
-
-
-def write_items(path: Path, ids, embeddings) -> Path:
-    embeddings = np.asarray(embeddings, dtype=np.float32)
-    values = pa.array(embeddings.reshape(-1))
-    write_table(pa.table({"item_id": pa.array(ids),
-                          "embedding": pa.FixedSizeListArray.from_arrays(values,
-                                                                         embeddings.shape[1])}),
-                path)
-    return path
-
-
-def write_ids(path: Path, ids) -> Path:
-    path.write_text("# retired today\n" + "".join(f"{i}\n" for i in ids) + "\n")
-    return path
 
 
 def served_ids(bundle: Path, states: np.ndarray, *, epsilon: float = 0.0) -> set[int]:

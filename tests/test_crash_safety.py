@@ -21,7 +21,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from test_serving import DIM, make_tiny_bundle  # noqa: E402
+from support.bundles import DIM, make_tiny_bundle  # noqa: E402
 
 from flair_rec.bundle_update import update_bundle  # noqa: E402
 from flair_rec.catalog import synthesize_catalog, write_table  # noqa: E402

@@ -6,6 +6,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from support.ope import (
+    DIM,
+    NO_CLICK,
+    NUM_ITEMS,
+    click_probabilities,
+    dot_scores,
+    linear_bundle,
+    log_columns,
+    world,
+)
 
 from flair_rec.errors import LogError
 from flair_rec.evaluation.metrics import RankingMetrics
@@ -14,25 +24,6 @@ from flair_rec.evaluation.targets import ScoringTarget
 from flair_rec.logs import DecisionLogWriter, decision_batch, iter_decision_batches
 from flair_rec.propensity import sample_slates
 
-NUM_ITEMS, DIM = 200, 5
-NO_CLICK = 1.5  # log-weight of the no-click option
-
-
-def _world(seed: int = 0):
-    rng = np.random.default_rng(seed)
-    reps = rng.normal(size=(NUM_ITEMS, DIM)).astype(np.float32)
-    return rng, reps
-
-
-def _click_probabilities(states, reps, slates):
-    """Multinomial logit over the slate with a no-click option. (B, m)"""
-    v = np.exp(np.einsum("bd,bmd->bm", states, reps[slates]))
-    return v / (np.exp(NO_CLICK) + v.sum(axis=1, keepdims=True))
-
-
-def _dot(states, reps):
-    return states @ reps.T
-
 
 def _neg_l2(states, reps):
     return -((states[:, None, :] - reps[None, :, :]) ** 2).sum(axis=2)
@@ -40,33 +31,11 @@ def _neg_l2(states, reps):
 
 def _rerank_top4(states, reps):
     """Nearest-first among the 4 best items by dot product (the logging policy's pool)."""
-    dot = _dot(states, reps)
+    dot = dot_scores(states, reps)
     top = np.argpartition(-dot, 3, axis=1)[:, :4]
     scores = np.full_like(dot, -1e9)
     np.put_along_axis(scores, top, np.take_along_axis(_neg_l2(states, reps), top, axis=1), axis=1)
     return scores
-
-
-def _log_columns(rng, reps, n, m, epsilon=0.5, pool="catalog", k=10):
-    states = rng.normal(size=(n, DIM)).astype(np.float32)
-    logging = ScoringTarget(_dot, representations=reps, state_dim=DIM, k=k)
-    cands = logging.candidates(states, m)
-    sample = sample_slates(cands.candidate_pos, cands.candidate_scores, m=m, epsilon=epsilon,
-                           pool=pool, num_items=NUM_ITEMS, rng=rng)
-    probs = _click_probabilities(states, reps, sample.slate)
-    u = rng.random(n)[:, None]
-    upper = probs.cumsum(axis=1)
-    clicks = ((u < upper) & (u >= upper - probs)).astype(np.int8)
-    return {
-        "state": states,
-        "slate_ids": sample.slate,
-        "slate_pscore": sample.slate_pscore,
-        "pscore_item_position": sample.pscore_item_position,
-        "pscore_cascade": sample.pscore_cascade,
-        "clicks": clicks,
-        "reward": clicks.sum(axis=1).astype(np.float64),
-        "epsilon": np.full(n, epsilon, dtype=np.float32),
-    }
 
 
 def _write(directory, columns, rows_per_part=1_000):
@@ -78,7 +47,7 @@ def _write(directory, columns, rows_per_part=1_000):
 def _truth(target, states, reps, m):
     """The target's exact expected reward on the logged states (m = 1: closed form)."""
     cands = target.candidates(states, m)
-    greedy_value = _click_probabilities(states, reps, cands.greedy).sum(axis=1)
+    greedy_value = click_probabilities(states, reps, cands.greedy).sum(axis=1)
     if target.epsilon == 0:
         return greedy_value.mean()
     assert m == 1 and target.pool == "catalog"
@@ -88,17 +57,17 @@ def _truth(target, states, reps, m):
 
 
 TARGETS = [
-    ("dot", _dot, 0.0),
+    ("dot", dot_scores, 0.0),
     ("nearest", _neg_l2, 0.0),
-    ("dot-eps", _dot, 0.3),
+    ("dot-eps", dot_scores, 0.3),
     ("nearest-eps", _neg_l2, 0.2),
 ]
 
 
 @pytest.mark.parametrize(("name", "score", "epsilon"), TARGETS, ids=[t[0] for t in TARGETS])
 def test_estimators_land_within_three_standard_errors(tmp_path, name, score, epsilon):
-    rng, reps = _world(1)
-    columns = _log_columns(rng, reps, 20_000, 1)
+    rng, reps = world(1)
+    columns = log_columns(rng, reps, 20_000, 1)
     log_dir = _write(tmp_path / "log", columns, rows_per_part=5_000)
     target = ScoringTarget(score, representations=reps, state_dim=DIM, k=10, epsilon=epsilon)
     truth = _truth(target, columns["state"], reps, 1)
@@ -116,10 +85,10 @@ def test_estimators_land_within_three_standard_errors(tmp_path, name, score, eps
 
 
 def test_slate_estimators_on_multinomial_logit_slates(tmp_path):
-    rng, reps = _world(2)
+    rng, reps = world(2)
     m = 2
     # The target re-ranks the logging policy's 4 candidates, so its slates have support.
-    columns = _log_columns(rng, reps, 30_000, m, epsilon=0.8, pool="candidates", k=4)
+    columns = log_columns(rng, reps, 30_000, m, epsilon=0.8, pool="candidates", k=4)
     log_dir = _write(tmp_path / "log", columns, rows_per_part=10_000)
     target = ScoringTarget(_rerank_top4, representations=reps, state_dim=DIM, k=4,
                            pool="candidates")
@@ -141,8 +110,8 @@ def test_slate_estimators_on_multinomial_logit_slates(tmp_path):
 
 
 def test_streaming_equals_in_memory(tmp_path):
-    rng, reps = _world(3)
-    columns = _log_columns(rng, reps, 3_000, 2, epsilon=0.4)
+    rng, reps = world(3)
+    columns = log_columns(rng, reps, 3_000, 2, epsilon=0.4)
     log_dir = _write(tmp_path / "log", columns, rows_per_part=500)
     target = ScoringTarget(_neg_l2, representations=reps, state_dim=DIM, k=8, epsilon=0.1)
     names = ("ips", "snips", "dm", "dr", "iips", "rips")
@@ -162,10 +131,10 @@ def test_streaming_equals_in_memory(tmp_path):
 
 
 def test_expected_representations_match_monte_carlo():
-    rng, reps = _world(4)
+    rng, reps = world(4)
     states = rng.normal(size=(6, DIM)).astype(np.float32)
     for pool in ("candidates", "catalog"):
-        target = ScoringTarget(_dot, representations=reps, state_dim=DIM, k=5, epsilon=0.4,
+        target = ScoringTarget(dot_scores, representations=reps, state_dim=DIM, k=5, epsilon=0.4,
                                pool=pool)
         cands = target.candidates(states, 2)
         exact = target.expected_representations(cands, 2)  # (B, m, D)
@@ -200,9 +169,9 @@ def test_ranking_metrics_by_hand():
 
 @pytest.fixture
 def small_log(tmp_path):
-    rng, reps = _world(5)
-    columns = _log_columns(rng, reps, 100, 1)
-    target = ScoringTarget(_dot, representations=reps, state_dim=DIM, k=5)
+    rng, reps = world(5)
+    columns = log_columns(rng, reps, 100, 1)
+    target = ScoringTarget(dot_scores, representations=reps, state_dim=DIM, k=5)
     return tmp_path, columns, target
 
 
@@ -297,7 +266,7 @@ def test_recsim_log_estimators_match_simulator_truth(tmp_path):
                          state_dim=state_dim, k=5, name="best-item")
     targets = [
         best,
-        ScoringTarget(_dot, representations=reps, state_dim=state_dim, k=5, name="dot"),
+        ScoringTarget(dot_scores, representations=reps, state_dim=state_dim, k=5, name="dot"),
         ScoringTarget(_neg_l2, representations=reps, state_dim=state_dim, k=5, epsilon=0.1,
                       name="logging greedy, eps 0.1"),
     ]
@@ -323,7 +292,7 @@ def test_recsim_slate_estimators(tmp_path, choice_model):
         near = _neg_l2(s, r)
         top = np.argpartition(-near, 3, axis=1)[:, :4]
         scores = np.full_like(near, -1e9)
-        np.put_along_axis(scores, top, np.take_along_axis(_dot(s, r), top, axis=1), axis=1)
+        np.put_along_axis(scores, top, np.take_along_axis(dot_scores(s, r), top, axis=1), axis=1)
         return scores
 
     target = ScoringTarget(rerank, representations=reps, state_dim=state_dim, k=4,
@@ -340,36 +309,6 @@ def test_recsim_slate_estimators(tmp_path, choice_model):
 # ---------------------------------------------------------------------------------- CLI
 
 
-def _tiny_bundle(path, reps, state_dim, k=4, seed=0):
-    """A real exported bundle whose actor and selection are fixed random linear rules."""
-    torch = pytest.importorskip("torch")
-    from flair_rec.export import write_bundle
-
-    dim = reps.shape[1]
-
-    class Actor(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.linear = torch.nn.Linear(state_dim, k * dim)
-
-        def forward(self, state):
-            return torch.sigmoid(self.linear(state)).reshape(-1, k, dim)
-
-    class Selection(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.linear = torch.nn.Linear(state_dim, dim)
-
-        def forward(self, state, items):
-            return (items * self.linear(state).unsqueeze(1)).sum(-1)
-
-    torch.manual_seed(seed)
-    return write_bundle(path, retrieval=Actor().eval(), selection=Selection().eval(),
-                        state_dim=state_dim, item_ids=np.arange(len(reps), dtype=np.int64),
-                        representations=np.asarray(reps, dtype=np.float32), agent="rule", k=k,
-                        m=1, index_kind="flat", run_id="rule-run")
-
-
 def test_cli_collect_and_evaluate_a_bundle(tmp_path):
     import json
 
@@ -381,7 +320,7 @@ def test_cli_collect_and_evaluate_a_bundle(tmp_path):
 
     sim = make_env(CollectConfig(), 1)  # the default 10k-item RecSim: the bundle's catalog
     state_dim = sim.single_observation_space.shape[0]
-    bundle = _tiny_bundle(tmp_path / "bundle", sim.action_representations, state_dim)
+    bundle = linear_bundle(tmp_path / "bundle", sim.action_representations, state_dim)
     runner = CliRunner()
     log_dir = tmp_path / "log"
     result = runner.invoke(app, ["collect", str(bundle), "--env", "recsim", "--episodes", "30",
@@ -412,9 +351,9 @@ def test_cli_collect_and_evaluate_a_bundle(tmp_path):
 def test_cli_bad_logs_are_one_line_errors(tmp_path, capsys):
     from flair_rec.cli.main import main
 
-    rng, reps = _world(6)
-    bundle = _tiny_bundle(tmp_path / "bundle", reps, DIM)
-    columns = _log_columns(rng, reps, 100, 1)
+    rng, reps = world(6)
+    bundle = linear_bundle(tmp_path / "bundle", reps, DIM)
+    columns = log_columns(rng, reps, 100, 1)
     cases = [
         ({**columns, "slate_pscore": np.zeros(100)}, 1,
          "100 of 100 decisions have missing or zero propensities"),
@@ -437,8 +376,8 @@ def test_cli_bad_logs_are_one_line_errors(tmp_path, capsys):
 def test_bundle_target_in_chunks_equals_one_call(tmp_path):
     from flair_rec.evaluation.targets import BundleTarget
 
-    rng, reps = _world(4)
-    bundle = _tiny_bundle(tmp_path / "bundle", reps, DIM)
+    rng, reps = world(4)
+    bundle = linear_bundle(tmp_path / "bundle", reps, DIM)
     states = rng.normal(size=(50, DIM)).astype(np.float32)
     whole = BundleTarget(bundle).candidates(states, 2)
     chunked = BundleTarget(bundle, chunk_rows=7).candidates(states, 2)
@@ -480,12 +419,12 @@ def test_a_log_of_mixed_slate_sizes_evaluates_each_decision_with_its_own_m(tmp_p
     """A served log holds requests of several m: every estimate over the mixed log is the
     decision-weighted mean of the estimates over its one-size parts (same rows, same
     target); the reward model is fitted on all of them."""
-    rng, reps = _world(5)
-    parts = {m: _log_columns(rng, reps, n, m) for m, n in ((1, 600), (3, 400), (2, 500))}
+    rng, reps = world(5)
+    parts = {m: log_columns(rng, reps, n, m) for m, n in ((1, 600), (3, 400), (2, 500))}
     with DecisionLogWriter(tmp_path / "mixed", rows_per_part=700, row_group_size=250) as writer:
         for columns in parts.values():
             writer.write(columns)
-    target = ScoringTarget(_dot, representations=reps, state_dim=DIM, k=10, epsilon=0.2)
+    target = ScoringTarget(dot_scores, representations=reps, state_dim=DIM, k=10, epsilon=0.2)
     names = ("ips", "snips", "iips", "rips")
     mixed = evaluate_log(tmp_path / "mixed", target, EvaluationConfig(estimators=(*names, "dr"),
                                                                       batch_size=512))

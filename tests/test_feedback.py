@@ -16,7 +16,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from test_http import free_port, wait_healthy  # noqa: E402
+from support.bundles import AffinitySelection, InterestActor  # noqa: E402
+from support.cli import cli  # noqa: E402
+from support.server import free_port, wait_healthy  # noqa: E402
 
 from flair_rec.envs.recsim import RecSimVectorEnv  # noqa: E402
 from flair_rec.export import write_bundle  # noqa: E402
@@ -28,29 +30,6 @@ NUM_ITEMS, DIM, M = 200, 8, 2
 DECISIONS, BATCH = 3000, 100
 
 
-def cli(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "flair_rec.cli.main", *map(str, args)],
-                          capture_output=True, text=True, timeout=300)
-
-
-class InterestActor(torch.nn.Module):
-    """queries = the user's interests plus fixed offsets: candidates near the interests."""
-
-    def __init__(self, dim: int, num_queries: int) -> None:
-        super().__init__()
-        offsets = 0.3 * torch.randn(num_queries, dim, generator=torch.Generator().manual_seed(0))
-        self.register_buffer("offsets", offsets)
-
-    def forward(self, state: torch.Tensor) -> torch.Tensor:
-        return state.unsqueeze(1) + self.offsets
-
-
-class AffinitySelection(torch.nn.Module):
-    """scores = <state, item>: with identity features, the user's own affinity, so the greedy
-    slate is the best of its candidates (a target clearly better than the exploring logger)."""
-
-    def forward(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
-        return (items * state.unsqueeze(1)).sum(dim=-1)
 
 
 @pytest.fixture(scope="module")

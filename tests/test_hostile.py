@@ -20,7 +20,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from test_serving import make_tiny_bundle, random_states  # noqa: E402
+from support.bundles import make_tiny_bundle, random_states  # noqa: E402
+from support.cli import cli, one_error_line  # noqa: E402
 
 from flair_rec.catalog import synthesize_catalog, write_table  # noqa: E402
 from flair_rec.errors import BundleError, CheckpointError, ConfigError  # noqa: E402
@@ -32,25 +33,6 @@ TINY = [
     "agent.actor_hidden=[32, 32]", "agent.critic_hidden=[32]", "agent.encoder_dim=16",
     "rows_per_part=200",
 ]
-
-
-def cli(*args: str, cwd: Path | None = None, env: dict | None = None,
-        timeout: float = 180) -> subprocess.CompletedProcess:
-    """``flair-rec ARGS`` in a child process."""
-    return subprocess.run([sys.executable, "-m", "flair_rec.cli.main", *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout, cwd=cwd,
-                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
-
-
-def one_error_line(done: subprocess.CompletedProcess, *fragments: str) -> str:
-    """The single ``error: ...`` line of a failed command (asserts the format)."""
-    assert done.returncode != 0, done.stdout + done.stderr
-    lines = [line for line in done.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), done.stderr
-    assert "Traceback" not in done.stderr
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
-    return lines[0]
 
 
 def train_tiny(run: Path, catalog: Path, steps: int = 320, extra: tuple[str, ...] = ()) -> None:
@@ -503,7 +485,7 @@ def make_hostile_bundle(out: Path, *, state_dim: int = 6, num_items: int = 200, 
 
 def start_server(bundle: Path, *args: str, prefix: list[str] | None = None):
     """``flair-rec serve`` on a free 127.0.0.1 port; returns (process, base url)."""
-    from test_http import free_port, wait_healthy
+    from support.server import free_port, wait_healthy
 
     port = free_port()
     argv = [sys.executable, "-m", "flair_rec.cli.main", "serve", str(bundle), "--port",

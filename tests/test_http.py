@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,29 +15,11 @@ import pytest
 
 pytest.importorskip("torch")
 
-from test_serving import STATE_DIM, make_tiny_bundle, random_states  # noqa: E402
+from support.bundles import STATE_DIM, make_tiny_bundle, random_states  # noqa: E402
+from support.server import free_port, wait_healthy  # noqa: E402
 
 from flair_rec.logs import open_decisions  # noqa: E402
 from flair_rec.serving import Recommender  # noqa: E402
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def wait_healthy(base: str, process: subprocess.Popen, timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise AssertionError(f"server exited: {process.stderr.read()}")
-        try:
-            if httpx.get(f"{base}/healthz", timeout=1.0).status_code == 200:
-                return
-        except httpx.HTTPError:
-            time.sleep(0.1)
-    raise AssertionError("server did not become healthy")
 
 
 def stop_gracefully(process: subprocess.Popen) -> None:

@@ -18,7 +18,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from test_http import free_port, wait_healthy  # noqa: E402
+from support.server import free_port, wait_healthy  # noqa: E402
 
 from flair_rec.catalog import synthesize_catalog, write_table  # noqa: E402
 from flair_rec.cli.main import main  # noqa: E402

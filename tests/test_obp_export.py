@@ -3,49 +3,19 @@ and the long table, checked against flair-rec's own IPS; log folders hold only p
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import numpy as np
 import pyarrow.dataset as ds
 import pytest
 
 pytest.importorskip("torch")
 
-from test_feedback import AffinitySelection, InterestActor  # noqa: E402
+from support.cli import cli  # noqa: E402
+from support.settings import SIM  # noqa: E402
 
-from flair_rec.evaluation.collect import CollectConfig, collect  # noqa: E402
 from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log  # noqa: E402
 from flair_rec.evaluation.targets import BundleTarget  # noqa: E402
-from flair_rec.export import write_bundle  # noqa: E402
 from flair_rec.logs import open_decisions  # noqa: E402
 from flair_rec.serving import Recommender  # noqa: E402
-
-SIM = {"num_items": 150, "dim": 6, "complexity": "identity", "score_scale": 3.0,
-       "no_click_mass": 1.0}
-
-
-def cli(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "flair_rec.cli.main", *map(str, args)],
-                          capture_output=True, text=True, timeout=300)
-
-
-@pytest.fixture(scope="module", params=[1, 3])
-def logged(request, tmp_path_factory):
-    from flair_rec.envs.recsim import RecSimVectorEnv
-
-    m = request.param
-    root = tmp_path_factory.mktemp(f"obp-m{m}")
-    env = RecSimVectorEnv(num_envs=1, **SIM)
-    bundle = write_bundle(root / "bundle", retrieval=InterestActor(SIM["dim"], 6),
-                          selection=AffinitySelection(), state_dim=SIM["dim"],
-                          item_ids=np.asarray(env.item_ids),
-                          representations=np.asarray(env.action_representations),
-                          agent="tiny", k=6, m=m, index_kind="flat", run_id="obp")
-    config = CollectConfig(episodes=40, epsilon=0.4, m=m, freeze_interests=True, seed=2,
-                           env_kwargs=SIM)
-    collect(BundleTarget(bundle), root / "log", config)
-    return {"root": root, "bundle": bundle, "m": m}
 
 
 def test_log_folder_is_a_plain_parquet_dataset(logged):

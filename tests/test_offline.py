@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
-from test_cli import _run_main  # noqa: E402
+from support.cli import run_main  # noqa: E402
 
 from flair_rec.agents import AgentConfig, EnvSpec, make_agent
 from flair_rec.agents.selection import conservative_penalty
@@ -175,18 +175,18 @@ TINY = ["--set", "agent.batch_size=16", "--set", "agent.actor_hidden=[16]",
 def test_train_from_logs_makes_a_run_folder(tmp_path, catalog, capsys):
     path, _ = catalog
     _random_log(tmp_path / "log", IDS)
-    code, out, err = _run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
+    code, out, err = run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
                                str(path), "--steps", "30", "--out", str(tmp_path / "run"), *TINY)
     assert code == 0, err
     assert "200 decisions -> 180 transitions" in out and "30 updates" in out
     for name in ("config.toml", "checkpoint.pt", "catalog.json", "representations.npy",
                  "item_ids.npy", "summary.json", "offline.json"):
         assert (tmp_path / "run" / name).is_file(), name
-    code, out, err = _run_main(capsys, "export", str(tmp_path / "run"), "--out",
+    code, out, err = run_main(capsys, "export", str(tmp_path / "run"), "--out",
                                str(tmp_path / "bundle"))
     assert code == 0, err
     assert (tmp_path / "bundle" / "manifest.json").is_file()
-    code, out, err = _run_main(capsys, "evaluate", "--logs", str(tmp_path / "log"), "--policy",
+    code, out, err = run_main(capsys, "evaluate", "--logs", str(tmp_path / "log"), "--policy",
                                str(tmp_path / "bundle"), "--estimators", "ips,snips")
     assert code == 0, err
     assert "SNIPS" in out
@@ -197,7 +197,7 @@ def test_holdout_leaves_whole_episodes_out_and_estimates_on_them(tmp_path, catal
     path, _ = catalog
     _random_log(tmp_path / "log", IDS)
     monkeypatch.setenv("FLAIR_REC_PROGRESS_SECONDS", "0")  # every update prints a line
-    code, out, err = _run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
+    code, out, err = run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
                                str(path), "--steps", "20", "--holdout", "0.3", "--seed", "4",
                                "--out", str(tmp_path / "run"), *TINY)
     assert code == 0, err
@@ -218,7 +218,7 @@ def test_holdout_leaves_whole_episodes_out_and_estimates_on_them(tmp_path, catal
     assert summary["holdout"]["logged"]["value"] == pytest.approx(logged)
     assert f"logging policy {logged:.4f}" in line
     # the printed numbers are flair-rec evaluate's on the held-out folder
-    code, out, err = _run_main(capsys, "evaluate", "--logs", str(tmp_path / "run" / "holdout"),
+    code, out, err = run_main(capsys, "evaluate", "--logs", str(tmp_path / "run" / "holdout"),
                                "--policy", str(tmp_path / "run"), "--estimators", "ips",
                                "--out", str(tmp_path / "report.json"))
     assert code == 0, err
@@ -227,7 +227,7 @@ def test_holdout_leaves_whole_episodes_out_and_estimates_on_them(tmp_path, catal
 
 
 def _one_line_error(capsys, log: Path, catalog: Path, tmp_path: Path) -> str:
-    code, out, err = _run_main(capsys, "train", "--logs", str(log), "--catalog", str(catalog),
+    code, out, err = run_main(capsys, "train", "--logs", str(log), "--catalog", str(catalog),
                                "--steps", "5", "--out", str(tmp_path / "run"), *TINY)
     assert code != 0
     lines = err.strip().splitlines()
@@ -274,16 +274,16 @@ def test_bad_logs_are_one_line_errors(tmp_path, catalog, capsys):
 def test_options_are_checked(tmp_path, catalog, capsys):
     path, _ = catalog
     _random_log(tmp_path / "log", IDS)
-    code, _, err = _run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--out",
+    code, _, err = run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--out",
                              str(tmp_path / "run"))
     assert code == 2 and "--logs needs --catalog" in err
-    code, _, err = _run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
+    code, _, err = run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
                              str(path), "--set", "agent.offline_safeguard=bcq")
     assert code == 2 and "agent.offline_safeguard" in err and "bcq" in err
-    code, _, err = _run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
+    code, _, err = run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
                              str(path), "--agent", "ddpg-knn", "--out", str(tmp_path / "run"))
     assert code == 2 and "training from logs supports flair" in err
-    code, _, err = _run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
+    code, _, err = run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
                              str(path), "--set", 'agent.td3=["twin"]', "--set",
                              "agent.offline_safeguard=cql", "--out", str(tmp_path / "run"))
     assert code == 2 and "agent.td3 'twin' with agent.offline_safeguard 'cql'" in err

@@ -374,11 +374,11 @@ def test_bootstrap_replicates_do_not_depend_on_the_batches():
 
 
 def _bundle_and_log(tmp_path, n=200, m=2):
-    from test_evaluation import DIM, _log_columns, _tiny_bundle, _world
+    from support.ope import DIM, linear_bundle, log_columns, world
 
-    rng, reps = _world(7)
-    bundle = _tiny_bundle(tmp_path / "bundle", reps, DIM)
-    return bundle, _log_columns(rng, reps, n, m)
+    rng, reps = world(7)
+    bundle = linear_bundle(tmp_path / "bundle", reps, DIM)
+    return bundle, log_columns(rng, reps, n, m)
 
 
 def _write(directory, columns):
@@ -491,7 +491,7 @@ def test_the_report_is_valid_json_and_warns_when_few_decisions_carry_it(tmp_path
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    from test_training import TINY
+    from support.settings import TINY
 
     from flair_rec.config import resolve_config
     from flair_rec.training import train

@@ -22,7 +22,7 @@ import pytest
 pytest.importorskip("ray")
 pytest.importorskip("torch")
 
-from test_evaluation import DIM, _log_columns, _tiny_bundle, _world  # noqa: E402
+from support.ope import DIM, linear_bundle, log_columns, world  # noqa: E402
 
 from flair_rec.evaluation.distributed import split_slices  # noqa: E402
 from flair_rec.evaluation.slices import LogSlice  # noqa: E402
@@ -106,9 +106,9 @@ def _close(a, b, path=""):
 
 
 def test_ray_executor_gives_the_local_numbers(tmp_path, ray_cluster):
-    rng, reps = _world(11)
-    bundle = _tiny_bundle(tmp_path / "bundle", reps, DIM)
-    columns = _log_columns(rng, reps, 3_000, 2)
+    rng, reps = world(11)
+    bundle = linear_bundle(tmp_path / "bundle", reps, DIM)
+    columns = log_columns(rng, reps, 3_000, 2)
     with DecisionLogWriter(tmp_path / "log", rows_per_part=700, row_group_size=250) as writer:
         writer.write(columns)
     common = ["evaluate", "--logs", str(tmp_path / "log"), "--policy", str(bundle),

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import datetime
 import json
-import os
 import re
 import signal
 import subprocess
@@ -17,17 +16,11 @@ import pytest
 
 pytest.importorskip("torch")
 
-from test_http import free_port, wait_healthy  # noqa: E402
-from test_obp_export import logged  # noqa: E402,F401 - the fixture
-from test_serving import STATE_DIM, make_tiny_bundle, random_states  # noqa: E402
+from support.bundles import STATE_DIM, make_tiny_bundle, random_states  # noqa: E402
+from support.cli import cli  # noqa: E402
+from support.server import free_port, wait_healthy  # noqa: E402
 
 from flair_rec.catalog import synthesize_catalog, write_table  # noqa: E402
-
-
-def cli(*args, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "flair_rec.cli.main", *map(str, args)],
-                          capture_output=True, text=True, timeout=300,
-                          env={**os.environ, **(env or {})})
 
 
 def metric(text: str, name: str, **labels: str) -> float:
@@ -104,7 +97,7 @@ def test_onnx_graphs_carry_their_metadata(tmp_path):
 
 
 @pytest.mark.parametrize("logged", [1], indirect=True)
-def test_progress_lines_when_stdout_is_not_a_terminal(tmp_path, logged):  # noqa: F811
+def test_progress_lines_when_stdout_is_not_a_terminal(tmp_path, logged):
     root, bundle = logged["root"], logged["bundle"]
     fast = {"FLAIR_REC_PROGRESS_SECONDS": "0"}
     done = cli("evaluate", "--logs", root / "log", "--policy", bundle, "--estimators", "ips",

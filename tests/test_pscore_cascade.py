@@ -29,7 +29,7 @@ def _check_cascade(table: pa.Table, m: int) -> np.ndarray:
 
 @pytest.mark.parametrize(("agent", "pool"), [("flair", "candidates"), ("dqn-oracle", "catalog")])
 def test_training_logs_exact_prefix_propensities(tmp_path, agent, pool):
-    from test_training import TINY
+    from support.settings import TINY
 
     from flair_rec.config import resolve_config
     from flair_rec.training import train
@@ -81,8 +81,8 @@ def test_collect_logs_exact_prefix_propensities(tmp_path):
 def test_served_decisions_log_exact_prefix_propensities(tmp_path):
     pytest.importorskip("torch")
     import httpx
-    from test_http import free_port, wait_healthy
-    from test_serving import STATE_DIM, make_tiny_bundle, random_states
+    from support.bundles import STATE_DIM, make_tiny_bundle, random_states
+    from support.server import free_port, wait_healthy
 
     path, *_ = make_tiny_bundle(tmp_path / "bundle", m=2)
     port, log_dir = free_port(), tmp_path / "log"

@@ -22,9 +22,9 @@ import pytest
 
 pytest.importorskip("torch")
 
-from test_bundle_update import write_ids, write_items  # noqa: E402
-from test_http import free_port, wait_healthy  # noqa: E402
-from test_serving import make_tiny_bundle, random_states  # noqa: E402
+from support.bundles import make_tiny_bundle, random_states  # noqa: E402
+from support.catalogs import write_ids, write_items  # noqa: E402
+from support.server import free_port, wait_healthy  # noqa: E402
 
 from flair_rec.bundle_update import update_bundle  # noqa: E402
 from flair_rec.logs import open_decisions  # noqa: E402
@@ -167,7 +167,7 @@ def test_admin_reload_needs_loopback_or_token_and_watch_reloads(tmp_path):
 
 def test_hostile_reload_bodies_get_one_line_4xx(tmp_path):
     from fastapi.testclient import TestClient
-    from test_serving import ShortSelection, TinyActor
+    from support.bundles import ShortSelection, TinyActor
 
     from flair_rec.export import write_bundle
 

@@ -95,9 +95,9 @@ def test_the_option_belongs_to_the_retrieval_agents_only():
 
 
 def test_agents_show_lists_the_option(capsys):
-    from test_cli import _run_main
+    from support.cli import run_main
 
-    code, out, _ = _run_main(capsys, "agents", "show", "flair")
+    code, out, _ = run_main(capsys, "agents", "show", "flair")
     assert code == 0
     row = next(line for line in out.splitlines() if line.startswith("  td3 "))
     assert row.split()[:3] == ["td3", "=", "[]"]

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from support.settings import TINY  # noqa: E402
 
 from flair_rec.config import (
     ENV_PRESETS,
@@ -25,14 +26,6 @@ from flair_rec.config import (
     resolve_config,
 )
 from flair_rec.errors import CheckpointError, ConfigError
-
-# A tiny RecSim: 200 items, D = 8, 4 envs; every run below takes a few seconds.
-TINY = [
-    "env.num_items=200", "env.dim=8", "num_envs=4", "warmup_steps=64", "eval_every=160",
-    "eval_episodes=4", "eval_envs=4", "reference_episodes=4", "checkpoint_every=160",
-    "buffer_size=5000", "agent.batch_size=32", "agent.actor_hidden=[32, 32]",
-    "agent.critic_hidden=[32]", "agent.encoder_dim=16", "rows_per_part=200",
-]
 
 
 def tiny_config(steps: int = 320, seed: int = 0, extra: list[str] | None = None) -> TrainConfig:
