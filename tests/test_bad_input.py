@@ -1,4 +1,4 @@
-"""Hostile input and faults (issue 12): each case reproduces a problem with real files,
+"""Bad input and faults: each case reproduces a problem with real files,
 real processes and a real server on 127.0.0.1, and asserts the fixed behaviour.
 
 Bad input must end with one line ``error: ...`` naming the file / field / value and a
@@ -60,7 +60,7 @@ def copy_run(trained, dest: Path) -> Path:
     return dest
 
 
-# ----------------------------------------------------------------------------- 1. no pickle
+# ---------------------------------------------------------------------- checkpoints are not pickles
 
 
 class Payload:
@@ -124,7 +124,7 @@ def test_broken_checkpoints_are_one_line_errors(trained, tmp_path):
                    "cannot read checkpoint")
 
 
-# ----------------------------------------------------------------------------- 9. resume
+# ------------------------------------------------------------------------------------------- resume
 
 
 def _snapshot(folder: Path) -> dict[str, bytes]:
@@ -182,7 +182,7 @@ def test_resume_refuses_another_catalog_before_touching_the_run(tmp_path):
     assert json.loads((run / "summary.json").read_text())["finished"]
 
 
-# ----------------------------------------------------------------------------- 2. --overwrite
+# -------------------------------------------------------------------------------------- --overwrite
 
 
 @pytest.fixture(scope="module")
@@ -219,7 +219,7 @@ def test_export_overwrite_replaces_only_a_bundle(trained, bundle, tmp_path):
     assert json.loads((target / "manifest.json").read_text())["run"] == str(run.resolve())
 
 
-# ----------------------------------------------------------------------------- 3. file modes
+# --------------------------------------------------------------------------------------- file modes
 
 
 def _modes(folder: Path) -> set[tuple[str, int]]:
@@ -254,7 +254,7 @@ def test_atomic_writes_respect_the_umask(trained, tmp_path, umask):
     assert (tmp_path / "x.json").stat().st_mode & 0o777 == file_mode
 
 
-# ----------------------------------------------------------------------------- 4. hashes
+# ---------------------------------------------------------------------- bundle hashes and manifests
 
 
 def test_a_replaced_bundle_part_is_refused_at_load(bundle, tmp_path):
@@ -352,7 +352,7 @@ def test_collect_refuses_another_catalog(bundle, trained, tmp_path):
     assert done.returncode == 0, done.stderr
 
 
-# ----------------------------------------------------------------------------- 13. messages
+# ----------------------------------------------------------------------------------------- messages
 
 
 def test_out_naming_a_folder_names_the_folder(bundle, trained, tmp_path):
@@ -437,7 +437,7 @@ def test_killed_export_leaves_a_temporary_folder_the_next_export_removes(trained
     assert sorted(p.name for p in tmp_path.glob(".bundle.*")) == [".bundle.lock", live.name]
 
 
-# ----------------------------------------------------------------------------- HTTP: 5, 6, 7, 11
+# --------------------------------------------------------------------------------------------- HTTP
 
 BIG = 2**62  # ids near 2^62: float64 cannot tell 2^62 + 1 from 2^62
 
@@ -720,7 +720,7 @@ def test_read_only_log_folder_is_refused_at_start(tmp_path):
                              f"system (EROFS)); every log row would be lost")
 
 
-# ----------------------------------------------------------------------------- 10. configs
+# ------------------------------------------------------------------------------------------ configs
 
 
 @pytest.mark.parametrize(("sets", "fragment"), [
@@ -814,7 +814,7 @@ def test_cli_seed_and_lr_are_checked_before_a_run_starts(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
-# ----------------------------------------------------------------------------- 12. pipelines
+# ---------------------------------------------------------------------------------------- pipelines
 
 
 def test_rerun_pipeline_resumes_a_killed_train_step(tmp_path):
