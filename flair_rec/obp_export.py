@@ -28,6 +28,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from flair_rec.errors import LogError, UsageError
+from flair_rec.id_map import IdMap
 from flair_rec.logs import open_decisions, slot_offsets, to_obp_long
 from flair_rec.utils import atomic_path
 
@@ -127,10 +128,8 @@ def bandit_feedback(table: pa.Table, *, item_ids: np.ndarray, representations: n
     decision = np.repeat(np.arange(len(lengths)), lengths)  # (rounds,)
     place = np.arange(len(ids)) - (np.cumsum(lengths) - lengths)[decision]
     position = slot_offsets(table.column("position"))[decision] + place
-    order = np.argsort(item_ids, kind="stable")
-    where = np.minimum(np.searchsorted(item_ids[order], ids), len(item_ids) - 1)
-    actions = order[where]
-    unknown = item_ids[actions] != ids
+    actions, known = IdMap(item_ids).find(ids)
+    unknown = ~known
     if unknown.any():
         row = int(decision[np.argmax(unknown)])
         raise LogError(f"column 'slate_ids' row {row}: item id {int(ids[unknown][0])} is not in "
@@ -178,7 +177,7 @@ def target_action_dist(table: pa.Table, target) -> np.ndarray:
     slot is the target's distribution at position j of decision i; the other slots' columns
     repeat the nearest position's (OBP reads only ``action_dist[r, :, position[r]]`` and
     checks every column is a distribution)."""
-    from flair_rec.evaluation.streaming import _by_slate_size, _list_matrix
+    from flair_rec.evaluation.log_columns import by_slate_size, list_matrix
 
     batch = table.combine_chunks().to_batches()[0]
     lengths = pc.list_value_length(batch.column("slate_ids")).to_numpy(zero_copy_only=False)
@@ -187,8 +186,8 @@ def target_action_dist(table: pa.Table, target) -> np.ndarray:
     starts = np.cumsum(lengths) - lengths
     out = np.zeros((int(lengths.sum()), target.num_items, slots))
     rows = np.arange(batch.num_rows, dtype=np.int64)
-    for m, index, part in _by_slate_size(batch, lengths):
-        states = _list_matrix(part, "state", np.float32, rows[index])
+    for m, index, part in by_slate_size(batch, lengths):
+        states = list_matrix(part, "state", np.float32, rows[index])
         own = offsets[index][:, None] + np.arange(m)
         cands = target.candidates_for_log(states, m, part, rows=rows[index], slots=own)
         dist = target.item_distribution(cands, m)  # (B, m, N)

@@ -1,4 +1,4 @@
-"""Hostile input and faults (issue 12): each case reproduces a problem with real files,
+"""Bad input and faults: each case reproduces a problem with real files,
 real processes and a real server on 127.0.0.1, and asserts the fixed behaviour.
 
 Bad input must end with one line ``error: ...`` naming the file / field / value and a
@@ -20,7 +20,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from test_serving import make_tiny_bundle, random_states  # noqa: E402
+from support.bundles import make_tiny_bundle, random_states  # noqa: E402
+from support.cli import cli, one_error_line  # noqa: E402
 
 from flair_rec.catalog import synthesize_catalog, write_table  # noqa: E402
 from flair_rec.errors import BundleError, CheckpointError, ConfigError  # noqa: E402
@@ -32,25 +33,6 @@ TINY = [
     "agent.actor_hidden=[32, 32]", "agent.critic_hidden=[32]", "agent.encoder_dim=16",
     "rows_per_part=200",
 ]
-
-
-def cli(*args: str, cwd: Path | None = None, env: dict | None = None,
-        timeout: float = 180) -> subprocess.CompletedProcess:
-    """``flair-rec ARGS`` in a child process."""
-    return subprocess.run([sys.executable, "-m", "flair_rec.cli.main", *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout, cwd=cwd,
-                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
-
-
-def one_error_line(done: subprocess.CompletedProcess, *fragments: str) -> str:
-    """The single ``error: ...`` line of a failed command (asserts the format)."""
-    assert done.returncode != 0, done.stdout + done.stderr
-    lines = [line for line in done.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), done.stderr
-    assert "Traceback" not in done.stderr
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
-    return lines[0]
 
 
 def train_tiny(run: Path, catalog: Path, steps: int = 320, extra: tuple[str, ...] = ()) -> None:
@@ -78,7 +60,7 @@ def copy_run(trained, dest: Path) -> Path:
     return dest
 
 
-# ----------------------------------------------------------------------------- 1. no pickle
+# ---------------------------------------------------------------------- checkpoints are not pickles
 
 
 class Payload:
@@ -142,7 +124,7 @@ def test_broken_checkpoints_are_one_line_errors(trained, tmp_path):
                    "cannot read checkpoint")
 
 
-# ----------------------------------------------------------------------------- 9. resume
+# ------------------------------------------------------------------------------------------- resume
 
 
 def _snapshot(folder: Path) -> dict[str, bytes]:
@@ -200,7 +182,7 @@ def test_resume_refuses_another_catalog_before_touching_the_run(tmp_path):
     assert json.loads((run / "summary.json").read_text())["finished"]
 
 
-# ----------------------------------------------------------------------------- 2. --overwrite
+# -------------------------------------------------------------------------------------- --overwrite
 
 
 @pytest.fixture(scope="module")
@@ -237,7 +219,7 @@ def test_export_overwrite_replaces_only_a_bundle(trained, bundle, tmp_path):
     assert json.loads((target / "manifest.json").read_text())["run"] == str(run.resolve())
 
 
-# ----------------------------------------------------------------------------- 3. file modes
+# --------------------------------------------------------------------------------------- file modes
 
 
 def _modes(folder: Path) -> set[tuple[str, int]]:
@@ -272,7 +254,7 @@ def test_atomic_writes_respect_the_umask(trained, tmp_path, umask):
     assert (tmp_path / "x.json").stat().st_mode & 0o777 == file_mode
 
 
-# ----------------------------------------------------------------------------- 4. hashes
+# ---------------------------------------------------------------------- bundle hashes and manifests
 
 
 def test_a_replaced_bundle_part_is_refused_at_load(bundle, tmp_path):
@@ -313,6 +295,52 @@ def test_manifest_fields_of_the_wrong_type_are_one_line_errors(bundle, tmp_path)
         one_error_line(cli("recommend", copy, "--state", "0.1"), "manifest.json", message)
 
 
+@pytest.mark.parametrize("text, fragment", [
+    ("[" * 100_000 + "]" * 100_000, "cannot be read as JSON (nested too deeply)"),
+    ('{"num_items": ' + "9" * 5000 + "}", "cannot be read as JSON (Exceeds the limit"),
+    ("{\"m\": 1", "cannot be read as JSON (Expecting"),
+    ("\udcff".encode("utf-8", "surrogatepass").decode("latin-1"), "cannot be read as JSON"),
+])
+def test_a_hostile_manifest_json_is_one_line(tmp_path, text, fragment):
+    from flair_rec.serving import load_bundle
+
+    path, *_ = make_tiny_bundle(tmp_path / "b", num_items=20)
+    (path / "manifest.json").write_text(text, encoding="latin-1")
+    with pytest.raises(BundleError) as raised:
+        load_bundle(path)
+    message = str(raised.value)
+    assert message.startswith(f"{path / 'manifest.json'}: ") and fragment in message
+    assert "\n" not in message and len(message) < 400
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"files": {}, "policy_version": ""}, "field 'files' is empty and field 'policy_version' "
+                                          "is blank: nothing verifies the bundle's files"),
+    ({"files": {}, "index_version": " "}, "field 'index_version' is blank"),
+    ({"files": {}, "representations_sha256": ""}, "field 'representations_sha256' is blank"),
+    ({"files": {}, "policy_version": "", "index_version": "", "representations_sha256": ""},
+     "field 'policy_version' is blank"),
+    ("blank files", "field 'files' has a blank sha256 of actor.onnx"),
+])
+def test_a_manifest_with_blank_digests_verifies_nothing_and_is_refused(tmp_path, change,
+                                                                       message):
+    from flair_rec.serving import load_bundle
+
+    path, *_ = make_tiny_bundle(tmp_path / "b", num_items=20)
+    manifest = json.loads((path / "manifest.json").read_text())
+    if change == "blank files":
+        change = {"files": {name: "" for name in manifest["files"]}}
+    (path / "manifest.json").write_text(json.dumps({**manifest, **change}))
+    with pytest.raises(BundleError) as raised:
+        load_bundle(path)
+    assert str(raised.value).startswith(f"{path / 'manifest.json'}: ") and message in str(
+        raised.value) and str(raised.value).endswith("re-export the bundle")
+    load_bundle(path, verify_hash=False)  # the digests are what is refused, nothing else
+    if change.get("files") == {}:  # the versions alone still verify a pre-'files' bundle
+        (path / "manifest.json").write_text(json.dumps({**manifest, "files": {}}))
+        load_bundle(path)
+
+
 def test_collect_refuses_another_catalog(bundle, trained, tmp_path):
     other = tmp_path / "other.parquet"
     write_table(synthesize_catalog(150, 6, seed=5), other)  # same size, other content
@@ -324,7 +352,7 @@ def test_collect_refuses_another_catalog(bundle, trained, tmp_path):
     assert done.returncode == 0, done.stderr
 
 
-# ----------------------------------------------------------------------------- 13. messages
+# ----------------------------------------------------------------------------------------- messages
 
 
 def test_out_naming_a_folder_names_the_folder(bundle, trained, tmp_path):
@@ -409,7 +437,7 @@ def test_killed_export_leaves_a_temporary_folder_the_next_export_removes(trained
     assert sorted(p.name for p in tmp_path.glob(".bundle.*")) == [".bundle.lock", live.name]
 
 
-# ----------------------------------------------------------------------------- HTTP: 5, 6, 7, 11
+# --------------------------------------------------------------------------------------------- HTTP
 
 BIG = 2**62  # ids near 2^62: float64 cannot tell 2^62 + 1 from 2^62
 
@@ -457,7 +485,7 @@ def make_hostile_bundle(out: Path, *, state_dim: int = 6, num_items: int = 200, 
 
 def start_server(bundle: Path, *args: str, prefix: list[str] | None = None):
     """``flair-rec serve`` on a free 127.0.0.1 port; returns (process, base url)."""
-    from test_http import free_port, wait_healthy
+    from support.server import free_port, wait_healthy
 
     port = free_port()
     argv = [sys.executable, "-m", "flair_rec.cli.main", "serve", str(bundle), "--port",
@@ -692,7 +720,7 @@ def test_read_only_log_folder_is_refused_at_start(tmp_path):
                              f"system (EROFS)); every log row would be lost")
 
 
-# ----------------------------------------------------------------------------- 10. configs
+# ------------------------------------------------------------------------------------------ configs
 
 
 @pytest.mark.parametrize(("sets", "fragment"), [
@@ -786,7 +814,7 @@ def test_cli_seed_and_lr_are_checked_before_a_run_starts(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
-# ----------------------------------------------------------------------------- 12. pipelines
+# ---------------------------------------------------------------------------------------- pipelines
 
 
 def test_rerun_pipeline_resumes_a_killed_train_step(tmp_path):
