@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import copy
 import heapq
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 from flair_rec.envs.mineworld_rules import (
     BREAK,
@@ -30,13 +30,25 @@ from flair_rec.envs.mineworld_rules import (
     NUM_MINE_TYPES,
 )
 
-if TYPE_CHECKING:
-    from flair_rec.envs.mineworld import MineWorldEnv
+
+class MineWorldState(Protocol):
+    """What the planner reads of a ``MineWorldEnv`` (its current state; the env's own
+    fields, named here so that the planner does not import the env that imports it)."""
+
+    max_steps: int
+    steps: int
+    tools_for_mine: dict[int, list[tuple[int, int]]]
+    _mines: list[int]
+    _goal: int
+    _agent: int
+    _direction: int
+
+    def step(self, action: int) -> tuple[Any, float, bool, bool, dict]: ...
 
 _BIG = 1000  # > any number of tool units (at most 3 per mine, 62 mines)
 
 
-def _potentials(env: MineWorldEnv) -> list[int]:
+def _potentials(env: MineWorldState) -> list[int]:
     """Most tool units that can still be earned from a mine of each type."""
     pot = [0] * NUM_MINE_TYPES
     for mine in range(NUM_BASIC_MINES):  # basic: only breakers
@@ -50,7 +62,7 @@ def _potentials(env: MineWorldEnv) -> list[int]:
     return pot
 
 
-def _search(env: MineWorldEnv, max_steps: int) -> list[int] | None:
+def _search(env: MineWorldState, max_steps: int) -> list[int] | None:
     """Best plan of at most ``max_steps`` steps from the env's current state, or None."""
     n = GRID_SIZE * GRID_SIZE
     grid = env._mines
@@ -128,7 +140,7 @@ def _search(env: MineWorldEnv, max_steps: int) -> list[int] | None:
     return None
 
 
-def plan(env: MineWorldEnv) -> list[int]:
+def plan(env: MineWorldState) -> list[int]:
     """Shortest action sequence from the env's current state to the goal.
 
     Among the shortest plans, the one with the most tool/bonus reward (so the
@@ -143,7 +155,7 @@ def plan(env: MineWorldEnv) -> list[int]:
     return actions
 
 
-def optimal_return(env: MineWorldEnv) -> float:
+def optimal_return(env: MineWorldState) -> float:
     """Return (from the current state) of executing ``plan(env)``, on a copy of the env."""
     env = getattr(env, "unwrapped", env)
     actions = plan(env)

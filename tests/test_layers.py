@@ -78,8 +78,7 @@ def test_no_import_points_up():
     assert upward == []
 
 
-# the one circle left, in envs/ (the training side of issue 31 removes it: then delete it here)
-KNOWN_CIRCLES = [["flair_rec.envs.mineworld", "flair_rec.envs.mineworld_planner"]]
+KNOWN_CIRCLES: list[list[str]] = []  # none: a new circle fails the test
 
 
 def _circles() -> list[list[str]]:
