@@ -354,7 +354,9 @@ def test_export_round_trip_scores_the_twin_minimum(name, tmp_path):
 
 # ----------------------------------------------------------------------------- learning
 
-# ~30 s on an idle core: outside `make test` (its 8-minute budget); run it with -m slow
+# ~30 s on an idle core, a variant of test_learning's FLAIR check: outside `make test` (its
+# 8-minute budget); `pytest -m slow` runs it
+@pytest.mark.slow
 def test_flair_with_every_trick_beats_random_on_the_tiny_recsim():
     # FLAIR's learning-test config with gamma 0.5 (at its gamma 0 the smoothing has no s'
     # to reach), on half the budget of test_learning's FLAIR test. Gap closed, seeds 0 / 1:
