@@ -340,7 +340,7 @@ class OfflineTrainer:
         """``steps`` updates (checkpoints every ``checkpoint_every``); returns the summary."""
         config = self.config
         batch_size = self.agent_config.batch_size
-        start = time.perf_counter()
+        start = self._start = time.perf_counter()
         for update in range(1, config.steps + 1):
             batch = self.buffer.sample(batch_size, self.rng)
             self.last_metrics = self.agent.update(batch, offline=True)
@@ -360,7 +360,8 @@ class OfflineTrainer:
             replay=self.buffer, rng=self.rng, env_state=None,
             obs=np.zeros((0, *self.spec.obs_shape), dtype=np.float32), episodes=self.episodes,
             global_step=self.global_step, vector_step=0, updates=self.updates, eval_count=0,
-            eval_history=[], log_parts=[], references=self.references), self.global_step)
+            eval_history=[], log_parts=[], references=self.references,
+            wall_time_s=time.perf_counter() - self._start), self.global_step)
 
     def _write_summary(self, *, final: bool) -> dict[str, Any]:
         summary = run_summary(

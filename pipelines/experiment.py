@@ -383,7 +383,9 @@ def _run_ray(
     if started_here:
         if address:
             ray.init(address=address, log_to_driver=False)
-        else:
+        else:  # a local cluster: its workers at this process's priority (Ray's default is
+            # niceness 15, so a loaded machine starved the runs); the user's setting wins
+            os.environ.setdefault("RAY_worker_niceness", "0")
             ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False, log_to_driver=False)
     try:
         task = ray.remote(num_cpus=1)(_run_one)

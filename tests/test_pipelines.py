@@ -81,7 +81,7 @@ def _finished_runs(exp_dir: Path) -> set[str]:
 
 
 @pytest.mark.xdist_group("ray")  # with tests/test_ope_ray.py on one worker of make test
-def test_grid_local_and_ray_give_the_same_runs(tmp_path: Path) -> None:
+def test_grid_local_and_ray_give_the_same_runs(tmp_path: Path, monkeypatch) -> None:
     local_dir, ray_dir = tmp_path / "local", tmp_path / "ray"
     local = run_experiment(_tiny_grid(), local_dir, executor="local", workers=2)
     assert [o.status for o in local] == ["finished", "finished"]
@@ -89,6 +89,9 @@ def test_grid_local_and_ray_give_the_same_runs(tmp_path: Path) -> None:
     pytest.importorskip("ray")
     import ray
 
+    # the workers at the test's priority: at Ray's default niceness 15 the other pytest
+    # worker starved them (383 s for this test in make test, against ~40 s)
+    monkeypatch.setenv("RAY_worker_niceness", "0")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
              runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
     try:

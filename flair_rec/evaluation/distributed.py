@@ -101,7 +101,9 @@ class RayExecutor:
             # one-line errors
             if address:
                 ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
-            else:
+            else:  # a local cluster: workers at this process's priority (Ray's default
+                # niceness 15 starved them on a loaded machine); the user's setting wins
+                os.environ.setdefault("RAY_worker_niceness", "0")
                 ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False,
                          log_to_driver=False, logging_level=logging.WARNING)
         self.address = address or "local"
