@@ -235,7 +235,14 @@ class FlairAgent(AgentBase):
             positions = torch.from_numpy(
                 retriever.neighbours(proposed.detach().numpy(), n)).reshape(batch, k, n)
             items = retriever.items(positions.reshape(batch, k * n))  # (B, k*n, D)
-            scores = self.core.selection.q(state, items).reshape(batch, k, n)
+            if self.spec.num_items < k * n:
+                # a small catalog (MineWorld's 14 actions): the k neighbour lists of a row
+                # overlap, so score each distinct item once (B*N rows, not B*k*n) and gather
+                catalog = retriever.representations.expand(batch, -1, -1)  # (B, N, D)
+                scores = self.core.selection.q(state, catalog).gather(
+                    1, positions.reshape(batch, k * n)).reshape(batch, k, n)
+            else:
+                scores = self.core.selection.q(state, items).reshape(batch, k, n)
             nearest = positions[:, :, 0]  # (B, k) each query's 1-NN
             taken = torch.zeros(batch, k, n, dtype=torch.bool)
             for i in range(1, k):  # k is small; vectorised over the batch
