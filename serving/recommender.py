@@ -57,6 +57,7 @@ Never imports torch (tested in a process where ``import torch`` fails).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -295,60 +296,66 @@ class Recommender:
         t1 = clock()
         # queries: (B, q, D) float32; each request's rows are searched on their own
         q = self.num_queries
-        all_finite = bool(np.isfinite(queries.sum()))  # one pass; a NaN/inf makes it so
-        parts, search, start = [], 0.0, 0
+        all_finite = _finite_sum(queries)  # one pass; a NaN/inf (or overflow) fails it
+        parts, search, start, complete = [], 0.0, 0, True
         for r in requests:
             b = r.rows
-            flat = queries[start: start + b].reshape(b * q, self.dim)
+            flat = queries.reshape(b * q, self.dim) if len(requests) == 1 else np.ascontiguousarray(
+                queries[start: start + b].reshape(b * q, self.dim))
             start += b
             finite = None if all_finite else np.isfinite(flat).all(axis=1)  # (b*q,)
             if finite is not None:
                 flat = np.where(finite[:, None], flat, np.float32(0.0))
             s0 = clock()
-            _, neighbour_ids = self.index.search(np.ascontiguousarray(flat), r.fetch)
+            _, neighbour_ids = self.index.search(flat, r.fetch)
             search += clock() - s0  # neighbour_ids: (b*q, fetch), -1 = none
             if finite is not None:
                 neighbour_ids[~finite] = -1  # a non-finite query retrieves nothing
-            parts.append(self._candidates(neighbour_ids.reshape(b, q, r.fetch),
-                                          r.excluded, r.m))
+            part, full = self._candidates(neighbour_ids.reshape(b, q, r.fetch), r.excluded, r.m)
+            parts.append(part)
+            complete = complete and full
         candidate_ids = parts[0] if len(parts) == 1 else np.concatenate(parts)  # (B, K)
-        valid = candidate_ids >= 0
-        padded = not valid.all()
-        candidate_pos = self.positions(np.where(valid, candidate_ids, self.item_ids[0])
-                                       if padded else candidate_ids)
-        items = self.representations[candidate_pos]  # (B, K, D)
-        if padded:
-            candidate_pos = np.where(valid, candidate_pos, -1)
+        valid = None if complete else candidate_ids >= 0  # None: every slot holds an item
+        if valid is None:
+            candidate_pos = self.positions(candidate_ids)
+            items = self.representations[candidate_pos]  # (B, K, D)
+        else:
+            candidate_pos = np.where(valid, self.positions(
+                np.where(valid, candidate_ids, self.item_ids[0])), -1)
+            items = self.representations[np.maximum(candidate_pos, 0)]
         t2 = clock()
-        candidate_scores = np.asarray(self._selection.run(
-            [self._sel_output], {self._sel_state: states, self._sel_items: items})[0],
-            dtype=np.float32)
+        candidate_scores = self._selection.run(
+            [self._sel_output], {self._sel_state: states, self._sel_items: items})[0]  # float32
         t3 = clock()
-        if padded:
+        if valid is not None:
             candidate_scores = np.where(valid, candidate_scores, np.float32(-np.inf))
         out, start = [], 0
         for r in requests:
             rows = slice(start, start + r.rows)
             start += r.rows
-            out.append(self._slate(r, candidate_pos[rows], candidate_scores[rows], valid[rows]))
+            out.append(self._slate(r, candidate_pos[rows], candidate_scores[rows],
+                                   None if valid is None else valid[rows]))
         self.last_timings = {"actor": t1 - t0, "search": search,
                              "candidates": t2 - t1 - search, "selection": t3 - t2,
                              "slate": clock() - t3}
         return out
 
     def _slate(self, r: SlateRequest, candidate_pos: np.ndarray, candidate_scores: np.ndarray,
-               valid: np.ndarray) -> Recommendation:
+               valid: np.ndarray | None) -> Recommendation:
         """One request's slate from its scored candidates: top ``m`` (ties to the earlier
-        candidate; non-finite scores rank last, padding after them) or ε-mixing."""
+        candidate; non-finite scores rank last, padding after them) or ε-mixing.
+        ``valid``: which slots hold an item (None: all of them)."""
         m, batch = r.m, r.rows
         if r.epsilon > 0:
             return self._explore(r, candidate_pos, candidate_scores)
-        if not np.isfinite(candidate_scores.sum()):  # (an overflowing sum only costs time)
+        if not _finite_sum(candidate_scores):  # (an overflowing sum only costs time)
+            if valid is None:
+                valid = candidate_pos >= 0
             key = np.where(np.isfinite(candidate_scores), -candidate_scores.astype(np.float64),
                            np.finfo(np.float64).max)
             order = np.argsort(np.where(valid, key, np.inf), axis=1, kind="stable")[:, :m]
         elif m == 1 and batch == 1:  # one user, one item: views, no fancy indexing
-            best = int(np.argmax(candidate_scores[0]))  # first max wins
+            best = int(candidate_scores[0].argmax())  # first max wins
             return self._answer(r, candidate_pos[:, best: best + 1],
                                 candidate_scores[:, best: best + 1], candidate_pos,
                                 candidate_scores, **_greedy_pscores(1, 1))
@@ -415,10 +422,11 @@ class Recommender:
         if array.ndim != 2 or array.shape[1] != self.state_dim or array.shape[0] == 0:
             raise UsageError(f"states must have shape (B, {self.state_dim}) (manifest state_dim), "
                              f"got {tuple(np.shape(states))}")
-        if not np.isfinite(array).all():
+        # one reduction first: a finite sum means finite values (an overflow only costs time)
+        if not _finite_sum(array) and not np.isfinite(array).all():
             row = int(np.argwhere(~np.isfinite(array))[0, 0])
             raise UsageError(f"states row {row} has NaN or infinite values")
-        return np.ascontiguousarray(array)
+        return array if array.flags.c_contiguous else np.ascontiguousarray(array)
 
     def public_ids(self, item_ids: np.ndarray) -> list:
         """Bundle item ids (any shape, ``-1`` = none) as the catalog's own ids, nested lists:
@@ -438,16 +446,16 @@ class Recommender:
         return self.item_keys.ragged_lists([np.asarray(row, dtype=np.int64) for row in rows])
 
     def _candidates(self, neighbour_ids: np.ndarray, excluded: list[np.ndarray] | None,
-                    m: int) -> np.ndarray:
+                    m: int) -> tuple[np.ndarray, bool]:
         """``(B, q, fetch)`` neighbour ids -> ``(B, K)`` candidate ids by the package's one
-        candidate rule (``flair_rec.candidates``, as in training); a row left with fewer
-        than ``m`` (a non-finite query retrieved nothing) gets the catalog's first free items
-        in its empty columns."""
+        candidate rule (``flair_rec.candidates``, as in training), and whether every slot
+        holds an item; a row left with fewer than ``m`` (a non-finite query retrieved
+        nothing) gets the catalog's first free items in its empty columns."""
         candidates = candidate_rule.candidates(
             neighbour_ids, per_query=self.neighbours_per_query,
             distinct=self._distinct(m), exclude=excluded)
-        if candidates.min() >= 0:
-            return candidates
+        if np.minimum.reduce(candidates, axis=None) >= 0:  # (ndarray.min: a Python wrapper)
+            return candidates, True
         short = np.flatnonzero((candidates >= 0).sum(axis=1) < m)
         for b in short:  # rare
             have = [int(c) for c in candidates[b] if c >= 0]
@@ -455,7 +463,7 @@ class Recommender:
             fill = self._catalog_fill(have, None if excluded is None else excluded[b],
                                       m - len(have))
             candidates[b, empty[: len(fill)]] = fill
-        return candidates
+        return candidates, False
 
     def _distinct(self, m: int) -> bool:
         """Whether a request of slate size ``m`` takes distinct candidates (the rule's flag)."""
@@ -508,8 +516,24 @@ class Recommender:
 
 def _greedy_pscores(batch: int, m: int) -> dict[str, np.ndarray]:
     """The propensities of greedy slates: every one is certain."""
-    return {"slate_pscore": np.ones(batch), "pscore_item_position": np.ones((batch, m)),
-            "pscore_cascade": np.ones((batch, m)), "epsilon": 0.0}
+    return {"slate_pscore": _ones((batch,)), "pscore_item_position": _ones((batch, m)),
+            "pscore_cascade": _ones((batch, m)), "epsilon": 0.0}
+
+
+# The one-user path makes a handful of tiny arrays per call, where numpy's Python-level
+# wrappers (np.ones, ndarray.sum, np.argmax) cost several times the C call under them
+# (benchmarks/RESULTS.md "Serving for production"): these two call the C parts directly.
+def _ones(shape: tuple[int, ...]) -> np.ndarray:
+    """``np.ones(shape)`` (float64) without its Python-level fill."""
+    array = np.empty(shape)
+    array.fill(1.0)
+    return array
+
+
+def _finite_sum(array: np.ndarray) -> bool:
+    """Whether the sum of ``array`` is finite: true when all its values are finite and the
+    sum does not overflow (callers check value by value when it is false)."""
+    return math.isfinite(np.add.reduce(array, axis=None))
 
 
 def _check_shape(path: Path, name: str, shape: list, expected: list) -> None:
