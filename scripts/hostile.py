@@ -10,7 +10,9 @@ written lost. One line per case, then the tally::
 
 Severity is the issue's: ``severe`` (data loss, silent corruption), ``medium``, ``low``.
 Cases owned by the serving work (``serving/bundle.py``) are run and reported apart
-(``owner: serving``). Not part of ``make test``: a few minutes on 2 cores.
+(``owner: serving``). Not part of ``make test``: a few minutes on 2 cores. The harness (the
+child process, the checks, the shared world, the files the cases make) is
+``scripts/hostile_kit.py``.
 """
 
 from __future__ import annotations
@@ -19,140 +21,37 @@ import argparse
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
 import time
-import traceback
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-
-REPO = Path(__file__).resolve().parents[1]
-FAULTS = REPO / "tests" / "faults"
-TINY = ["num_envs=4", "warmup_steps=64", "eval_every=160", "eval_episodes=4", "eval_envs=4",
-        "reference_episodes=4", "checkpoint_every=160", "buffer_size=5000",
-        "agent.batch_size=32", "agent.actor_hidden=[32, 32]", "agent.critic_hidden=[32]",
-        "agent.encoder_dim=16", "rows_per_part=200"]
-
-
-def flair_rec(*args, env: dict | None = None, timeout: float = 180,
-              cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "flair_rec.cli.main", *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout, cwd=cwd,
-                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
-
-
-def ok(done: subprocess.CompletedProcess) -> None:
-    assert done.returncode == 0, f"exit {done.returncode}: {done.stderr.strip()[-300:]}"
-
-
-def one_error_line(done: subprocess.CompletedProcess, *fragments: str) -> str:
-    lines = [line for line in done.stderr.splitlines() if line.strip()]
-    assert done.returncode not in (0, None), f"exit 0, expected an error ({fragments})"
-    assert "Traceback" not in done.stderr, done.stderr[-400:]
-    assert len(lines) == 1 and lines[0].startswith("error: "), f"not one error line: {lines}"
-    for fragment in fragments:
-        assert fragment in lines[0], f"{fragment!r} not in {lines[0]!r}"
-    return lines[0]
-
-
-def tiny_sets(*extra: str) -> list[str]:
-    return [a for s in (*TINY, *extra) for a in ("--set", s)]
-
-
-@dataclass
-class World:
-    """What the cases share (built once): a catalog, a tiny trained run, its bundle."""
-
-    root: Path
-    catalog: Path
-    run: Path
-    bundle: Path
-    n: int = 0
-
-    def fresh(self, name: str) -> Path:
-        self.n += 1
-        path = self.root / f"{self.n:02d}-{name}"
-        path.mkdir()
-        return path
-
-    def bundle_copy(self, where: Path, name: str = "b") -> Path:
-        return Path(shutil.copytree(self.bundle, where / name))
-
-
-def build_world(root: Path) -> World:
-    from flair_rec.catalog import synthesize_catalog, write_table
-
-    catalog = root / "items.parquet"
-    write_table(synthesize_catalog(150, 6, seed=0), catalog)
-    run = root / "run"
-    ok(flair_rec("train", "--catalog", catalog, "--steps", 320, "--out", run, "--no-progress",
-                 *tiny_sets(), timeout=600))
-    bundle = root / "bundle"
-    ok(flair_rec("export", run, "--out", bundle, timeout=300))
-    return World(root=root, catalog=catalog, run=run, bundle=bundle)
-
-
-def items_file(path: Path, ids, dim: int = 6, seed: int = 1) -> Path:
-    from flair_rec.catalog import write_table
-
-    emb = np.random.default_rng(seed).random((len(ids), dim), dtype=np.float32)
-    write_table(pa.table({"item_id": pa.array(np.asarray(ids, dtype=np.int64)),
-                          "embedding": pa.FixedSizeListArray.from_arrays(
-                              pa.array(emb.reshape(-1)), dim)}), path)
-    return path
-
-
-def served_logs(where: Path, decisions: int = 40, m: int = 1, shared: bool = True,
-                ids: list[str] | None = None) -> tuple[Path, Path]:
-    """A served decision log and its feedback log, as a server writes them."""
-    from flair_rec.logs import FEEDBACK_SCHEMA, DecisionLogWriter
-
-    ids = ids or [f"r{i}" for i in range(decisions)]
-    now = 1.7e9
-    with DecisionLogWriter(where / "served", shared=shared) as writer:
-        writer.write({"request_id": ids, "slate_ids": np.arange(len(ids) * m).reshape(-1, m) % 150,
-                      "slate_pscore": 0.5, "pscore_item_position": np.full((len(ids), m), 0.5),
-                      "state": np.zeros((len(ids), 6), np.float32),
-                      "timestamp": now + np.arange(len(ids))})
-    with DecisionLogWriter(where / "feedback", shared=True, schema=FEEDBACK_SCHEMA) as writer:
-        writer.write({"request_id": ids[::2], "reward": 1.0, "timestamp": now})
-    return where / "served", where / "feedback"
-
-
-def commits_of(args: list, env: dict | None = None) -> list[str]:
-    """The commits (renames, swaps, fsyncs) ``flair-rec ARGS`` makes, in order."""
-    trace = Path(tempfile.mktemp(suffix=".trace"))
-    done = flair_rec(*args, env={"PYTHONPATH": str(FAULTS), "FLAIR_REC_FAULT_TRACE": str(trace),
-                                 **(env or {})})
-    ok(done)
-    lines = trace.read_text().splitlines()
-    trace.unlink()
-    return lines
-
-
-def killed_after(args: list, n: int, env: dict | None = None) -> None:
-    done = flair_rec(*args, env={"PYTHONPATH": str(FAULTS), "FLAIR_REC_KILL_AT": str(n),
-                                 **(env or {})})
-    assert done.returncode == -signal.SIGKILL, f"not killed at commit {n}: {done.returncode}"
-
+from hostile_kit import (
+    REPO,
+    SkipCase,
+    World,
+    build_world,
+    case,
+    commits_of,
+    files_of,
+    flair_rec,
+    items_file,
+    killed_after,
+    ok,
+    one_error_line,
+    overflow_catalog,
+    print_tally,
+    run_cases,
+    served_logs,
+    three_decision_log,
+    tiny_sets,
+)
 
 # ----------------------------------------------------------------------------- cases
-
-CASES: list[tuple[str, str, str, Callable[[World], None]]] = []
-
-
-def case(severity: str, owner: str = "reliability"):
-    def register(function: Callable[[World], None]):
-        CASES.append((function.__name__, severity, owner, function))
-        return function
-    return register
 
 
 def _two_updates_at_once(w: World, trial: int) -> None:
@@ -284,56 +183,44 @@ def join_of_a_running_servers_open_log(w: World) -> None:
     assert state["state"] == "complete" and sum(state["parts"].values()) == 40
 
 
-def _files(folder: Path) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in folder.iterdir()}
+def _refused_even_with_overwrite(args: list, fragment: str) -> None:
+    for extra in ([], ["--overwrite"]):
+        one_error_line(flair_rec(*args, *extra), fragment)
 
 
 @case("severe")
 def catalog_index_out_a_bundle_is_refused(w: World) -> None:
-    where = w.fresh("index-into-bundle")
-    bundle = w.bundle_copy(where)
-    before = _files(bundle)
-    for extra in ([], ["--overwrite"]):
-        one_error_line(flair_rec("catalog", "index", w.catalog, "--out", bundle, *extra), "--out")
-    assert _files(bundle) == before
+    bundle = w.bundle_copy(w.fresh("index-into-bundle"))
+    before = files_of(bundle)
+    _refused_even_with_overwrite(["catalog", "index", w.catalog, "--out", bundle], "--out")
+    assert files_of(bundle) == before
 
 
 @case("severe")
 def catalog_index_out_root_is_refused(w: World) -> None:
-    for extra in ([], ["--overwrite"]):
-        one_error_line(flair_rec("catalog", "index", w.catalog, "--out", "/", *extra), "--out /")
+    _refused_even_with_overwrite(["catalog", "index", w.catalog, "--out", "/"], "--out /")
     assert not Path("/index.faiss").exists()
 
 
 @case("severe")
 def catalog_synth_out_a_manifest_is_refused(w: World) -> None:
-    where = w.fresh("synth-over-manifest")
-    bundle = w.bundle_copy(where)
-    before = _files(bundle)
-    for extra in ([], ["--overwrite"]):
-        one_error_line(flair_rec("catalog", "synth", "--items", 10, "--dim", 3, "--out",
-                                 bundle / "manifest.json", *extra), "manifest.json")
-    assert _files(bundle) == before
-
-
-def _overflow_catalog(where: Path) -> Path:
-    x = np.random.default_rng(0).random((50, 4), dtype=np.float32)
-    x[3, 1], x[7, 1] = 3.0e38, -3.0e38
-    path = where / "huge.parquet"
-    pq.write_table(pa.table({"item_id": np.arange(50), "embedding": list(x)}), path)
-    return path
+    bundle = w.bundle_copy(w.fresh("synth-over-manifest"))
+    before = files_of(bundle)
+    _refused_even_with_overwrite(["catalog", "synth", "--items", 10, "--dim", 3, "--out",
+                                  bundle / "manifest.json"], "manifest.json")
+    assert files_of(bundle) == before
 
 
 @case("severe")
 def overflow_catalog_validate_flags_it(w: World) -> None:
-    path = _overflow_catalog(w.fresh("overflow"))
+    path = overflow_catalog(w.fresh("overflow"))
     one_error_line(flair_rec("catalog", "validate", path), "row 3", "overflow float32")
 
 
 @case("severe")
 def overflow_catalog_never_indexes_nan(w: World) -> None:
     where = w.fresh("overflow-index")
-    path = _overflow_catalog(where)
+    path = overflow_catalog(where)
     for norm in ("minmax", "none"):
         one_error_line(flair_rec("catalog", "index", path, "--out", where / f"i-{norm}",
                                  "--normalization", norm), "row 3")
@@ -389,21 +276,10 @@ def evaluate_refuses_a_fifo_part(w: World) -> None:
     assert time.monotonic() - start < 60
 
 
-def _log(where: Path, name: str, **change) -> Path:
-    from flair_rec.logs import DecisionLogWriter
-
-    columns = {"slate_ids": np.array([[1], [2], [3]]), "slate_pscore": [0.5, 0.5, 0.5],
-               "pscore_item_position": np.full((3, 1), 0.5), "reward": [1.0, 0.0, 1.0],
-               "state": np.zeros((3, 6), np.float32), **change}
-    with DecisionLogWriter(where / name) as writer:
-        writer.write(columns)
-    return where / name
-
-
 @case("medium")
 def logs_export_obp_refuses_nan_pscore(w: World) -> None:
     where = w.fresh("obp-nan")
-    log = _log(where, "log", slate_pscore=[0.5, np.nan, 0.5])
+    log = three_decision_log(where, "log", slate_pscore=[0.5, np.nan, 0.5])
     one_error_line(flair_rec("logs", "export", "--logs", log, "--format", "obp", "--policy",
                              w.bundle, "--out", where / "bf.npz"), "slate_pscore", "nan")
     assert not (where / "bf.npz").exists()
@@ -412,7 +288,7 @@ def logs_export_obp_refuses_nan_pscore(w: World) -> None:
 @case("medium")
 def logs_export_obp_slate_refuses_nan_reward(w: World) -> None:
     where = w.fresh("obp-slate-nan")
-    log = _log(where, "log", reward=[1.0, np.nan, 0.0])
+    log = three_decision_log(where, "log", reward=[1.0, np.nan, 0.0])
     one_error_line(flair_rec("logs", "export", "--logs", log, "--format", "obp-slate",
                              "--policy", w.bundle, "--out", where / "bf.npz"), "reward", "nan")
 
@@ -420,7 +296,7 @@ def logs_export_obp_slate_refuses_nan_reward(w: World) -> None:
 @case("medium")
 def logs_export_long_refuses_null_rewards(w: World) -> None:
     where = w.fresh("long-null")
-    log = _log(where, "log", reward=[1.0, None, 0.0])
+    log = three_decision_log(where, "log", reward=[1.0, None, 0.0])
     one_error_line(flair_rec("logs", "export", "--logs", log, "--format", "long", "--out",
                              where / "long.parquet"), "reward", "null")
 
@@ -428,7 +304,7 @@ def logs_export_long_refuses_null_rewards(w: World) -> None:
 @case("medium")
 def logs_export_long_never_overwrites_its_input(w: World) -> None:
     where = w.fresh("long-self")
-    log = _log(where, "log")
+    log = three_decision_log(where, "log")
     before = (log / "part-00000.parquet").read_bytes()
     one_error_line(flair_rec("logs", "export", "--logs", log, "--format", "long", "--out",
                              log / "part-00000.parquet"), "inside the log folder")
@@ -680,10 +556,10 @@ def truncated_part_is_one_line(w: World) -> None:
 def bundle_update_refusal_leaves_the_bundle(w: World) -> None:
     where = w.fresh("update-refused")
     bundle = w.bundle_copy(where)
-    before = _files(bundle)
+    before = files_of(bundle)
     one_error_line(flair_rec("bundle", "update", bundle, "--add",
                              items_file(where / "n.parquet", [3])), "already in bundle")
-    assert _files(bundle) == before
+    assert files_of(bundle) == before
 
 
 @case("low")
@@ -695,10 +571,6 @@ def evaluate_on_a_complete_collect_log_runs(w: World) -> None:
     ok(flair_rec("evaluate", "--logs", where / "log", "--policy", w.bundle))
 
 
-class SkipCase(Exception):
-    pass
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="", help="run only cases whose name contains this")
@@ -706,41 +578,16 @@ def main() -> None:
     args = parser.parse_args()
     root = Path(tempfile.mkdtemp(prefix="flair-rec-hostile-"))
     start = time.monotonic()
-    results: list[tuple[str, str, str, str, str]] = []
     try:
         world = build_world(root)
         print(f"world ready in {time.monotonic() - start:.0f} s ({root})", flush=True)
-        for name, severity, owner, function in CASES:
-            if args.only not in name:
-                continue
-            began = time.monotonic()
-            try:
-                function(world)
-                outcome, detail = "PASS", ""
-            except SkipCase as exc:
-                outcome, detail = "SKIP", str(exc)
-            except Exception as exc:  # noqa: BLE001 - a failed case is a finding
-                outcome = "FAIL"
-                detail = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
-                if not isinstance(exc, AssertionError):
-                    detail += " | " + traceback.format_exc().splitlines()[-1][:200]
-            results.append((name, severity, owner, outcome, detail))
-            print(f"{outcome} [{severity}{'' if owner == 'reliability' else ', ' + owner}] "
-                  f"{name} ({time.monotonic() - began:.0f} s){': ' + detail if detail else ''}",
-                  flush=True)
+        results = run_cases(world, args.only)
     finally:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)
-    for owners, label in ((("reliability",), "reliability cases"),
-                          (("reliability", "serving"), "all cases")):
-        rows = [r for r in results if r[2] in owners and r[3] != "SKIP"]
-        passed = sum(r[3] == "PASS" for r in rows)
-        severe = sum(r[3] == "FAIL" and r[1] == "severe" for r in rows)
-        share = 100.0 * passed / max(1, len(rows))
-        print(f"{label}: {passed}/{len(rows)} clean ({share:.1f}%), {severe} severe failing, "
-              f"{sum(r[3] == 'SKIP' for r in results if r[2] in owners)} skipped")
+    print_tally(results)
     print(f"total {time.monotonic() - start:.0f} s")
-    sys.exit(0 if all(r[3] != "FAIL" for r in results if r[2] == "reliability") else 1)
+    sys.exit(0 if all(r.outcome != "FAIL" for r in results if r.owner == "reliability") else 1)
 
 
 if __name__ == "__main__":
