@@ -331,29 +331,11 @@ def _evaluate_ray(log_dir: Path, bundle: Path, config, *, tasks: int, cpus: int,
     }
 
 
-def run(*, num_decisions: int = 10_000_000, num_items: int = 10_000,
-        workdir: Path = Path("bench-output/evaluate"), batch_size: int = 65_536,
-        index: str = "ivf", nlist: int = NLIST, nprobe: int = NPROBE, faiss_threads: int = 1,
-        compare_decisions: int = 200_000, executor: str = "local", ray_tasks: int = 0,
-        ray_cpus: int = 0, ray_address: str | None = None, echo=print) -> dict[str, Any]:
-    """Set up (if needed) and run the measurements; returns the figures.
-
-    ``index``: which bundle the end-to-end run uses (``ivf`` or the exact ``flat``);
-    ``compare_decisions``: prefix of the log both bundles are evaluated on (0: skip);
-    ``executor``: ``local``, ``ray`` or ``both`` (local first, then Ray on the same log:
-    ``ray_cpus`` CPUs, default all, split into ``ray_tasks`` tasks, default one per CPU).
-    """
-    from flair_rec.errors import UsageError
-    from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log
-    from flair_rec.evaluation.targets import CHUNK_ROWS, BundleTarget
-    from flair_rec.logs import iter_decision_batches
-    from flair_rec.threads import configure_threads
-
-    if index not in ("ivf", "flat"):
-        raise UsageError(f"--index must be ivf or flat, got {index!r}")
-    if executor not in ("local", "ray", "both"):
-        raise UsageError(f"--executor must be local, ray or both, got {executor!r}")
-    workdir = Path(workdir)
+def _ensure_setup(workdir: Path, num_decisions: int, num_items: int, *, nlist: int,
+                  nprobe: int, echo=print) -> dict[str, Any]:
+    """The set-up's record (``setup.json``): the one on disk when it has these sizes, else a
+    fresh one (bundles and log) built in a child process (its torch import and buffers must
+    not count towards the evaluation's memory)."""
     setup_file = workdir / "setup.json"
     info = json.loads(setup_file.read_text()) if setup_file.exists() else {}
     if (info.get("num_decisions") != num_decisions or info.get("num_items") != num_items
@@ -372,36 +354,73 @@ def run(*, num_decisions: int = 10_000_000, num_items: int = 10_000,
     echo(f"setup: bundle {info['bundle_seconds']:.1f}s, log {info['log_seconds']:.1f}s "
          f"({info['num_decisions'] / info['log_seconds']:,.0f} decisions/s written, "
          f"{info['log_bytes'] / 2**20:,.0f} MiB)")
+    return info
+
+
+def _evaluate_local(log: Path, bundle: Path, config, *, faiss_threads: int, echo=print):
+    """The end-to-end evaluation in this process: its report and the measured figures."""
+    from flair_rec.evaluation.streaming import evaluate_log
+    from flair_rec.evaluation.targets import BundleTarget
+
+    target = BundleTarget(bundle, faiss_threads=faiss_threads)
+    load_before = os.getloadavg()
+    with _PeakRss() as rss:
+        cpu = time.process_time()
+        start = time.perf_counter()
+        report = evaluate_log(log, target, config)
+        seconds = time.perf_counter() - start
+        cpu = time.process_time() - cpu
+    # Process high-water mark so far (bundle loading included; the checks below come after).
+    ru_maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    load_after = os.getloadavg()
+    echo(f"end to end: {report.num_decisions:,} decisions in {seconds:.1f}s "
+         f"(load {load_before[0]:.1f} -> {load_after[0]:.1f})")
+    return report, {
+        "decisions": report.num_decisions,
+        "seconds": seconds,
+        "cpu_seconds": cpu,
+        "decisions_per_s": report.num_decisions / seconds,
+        "load_average_before_after": [load_before[0], load_after[0]],
+        "timings": report.timings,
+        "peak_rss_mib": rss.peak / 2**20,
+        "ru_maxrss_mib": ru_maxrss,
+        "estimates": {name: est.to_dict() for name, est in report.estimates.items()},
+    }
+
+
+def run(*, num_decisions: int = 10_000_000, num_items: int = 10_000,
+        workdir: Path = Path("bench-output/evaluate"), batch_size: int = 65_536,
+        index: str = "ivf", nlist: int = NLIST, nprobe: int = NPROBE, faiss_threads: int = 1,
+        compare_decisions: int = 200_000, executor: str = "local", ray_tasks: int = 0,
+        ray_cpus: int = 0, ray_address: str | None = None, echo=print) -> dict[str, Any]:
+    """Set up (if needed) and run the measurements; returns the figures.
+
+    ``index``: which bundle the end-to-end run uses (``ivf`` or the exact ``flat``);
+    ``compare_decisions``: prefix of the log both bundles are evaluated on (0: skip);
+    ``executor``: ``local``, ``ray`` or ``both`` (local first, then Ray on the same log:
+    ``ray_cpus`` CPUs, default all, split into ``ray_tasks`` tasks, default one per CPU).
+    """
+    from flair_rec.errors import UsageError
+    from flair_rec.evaluation.streaming import EvaluationConfig
+    from flair_rec.evaluation.targets import CHUNK_ROWS
+    from flair_rec.logs import iter_decision_batches
+    from flair_rec.threads import configure_threads
+
+    if index not in ("ivf", "flat"):
+        raise UsageError(f"--index must be ivf or flat, got {index!r}")
+    if executor not in ("local", "ray", "both"):
+        raise UsageError(f"--executor must be local, ray or both, got {executor!r}")
+    workdir = Path(workdir)
+    info = _ensure_setup(workdir, num_decisions, num_items, nlist=nlist, nprobe=nprobe,
+                         echo=echo)
     bundle = Path(info["bundle_ivf"] if index == "ivf" else info["bundle"])
 
     configure_threads(faiss_threads=faiss_threads)
     config = EvaluationConfig(estimators=("ips", "snips", "dr"), batch_size=batch_size)
     end_to_end = report = None
     if executor in ("local", "both"):
-        target = BundleTarget(bundle, faiss_threads=faiss_threads)
-        load_before = os.getloadavg()
-        with _PeakRss() as rss:
-            cpu = time.process_time()
-            start = time.perf_counter()
-            report = evaluate_log(workdir / "log", target, config)
-            seconds = time.perf_counter() - start
-            cpu = time.process_time() - cpu
-        # Process high-water mark so far (bundle loading included; the checks below come after).
-        ru_maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        load_after = os.getloadavg()
-        echo(f"end to end: {report.num_decisions:,} decisions in {seconds:.1f}s "
-             f"(load {load_before[0]:.1f} -> {load_after[0]:.1f})")
-        end_to_end = {
-            "decisions": report.num_decisions,
-            "seconds": seconds,
-            "cpu_seconds": cpu,
-            "decisions_per_s": report.num_decisions / seconds,
-            "load_average_before_after": [load_before[0], load_after[0]],
-            "timings": report.timings,
-            "peak_rss_mib": rss.peak / 2**20,
-            "ru_maxrss_mib": ru_maxrss,
-            "estimates": {name: est.to_dict() for name, est in report.estimates.items()},
-        }
+        report, end_to_end = _evaluate_local(workdir / "log", bundle, config,
+                                             faiss_threads=faiss_threads, echo=echo)
     ray_results = None
     if executor in ("ray", "both"):
         ray_results = _evaluate_ray(workdir / "log", bundle, config, tasks=ray_tasks,
