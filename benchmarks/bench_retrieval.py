@@ -79,6 +79,16 @@ def _batched_qps(index: ItemIndex, queries: np.ndarray, n: int) -> float:
     return done / elapsed
 
 
+def _search_settings(kind: str, ef_search_sweep: list[int] | None,
+                     nprobe_sweep: list[int] | None) -> list[dict]:
+    """The default search setting first (labelled by the kind), then any sweep values."""
+    if kind == "hnsw":
+        return [{}, *({"efSearch": v} for v in ef_search_sweep or [])]
+    if kind == "ivf":
+        return [{}, *({"nprobe": v} for v in nprobe_sweep or [])]
+    return [{}]
+
+
 def run(
     *,
     num_items: int = 1_000_000,
@@ -139,13 +149,7 @@ def run(
             "index_mib": _index_bytes(index) / 2**20,
             "rss_delta_mib": rss_delta / 2**20,
         }
-        # The default search setting first (labelled by the kind), then any sweep values.
-        settings: list[dict] = [{}]
-        if kind == "hnsw":
-            settings += [{"efSearch": v} for v in (ef_search_sweep or [])]
-        elif kind == "ivf":
-            settings += [{"nprobe": v} for v in (nprobe_sweep or [])]
-        for setting in settings:
+        for setting in _search_settings(kind, ef_search_sweep, nprobe_sweep):
             index.set_search_params(**setting)
             approx_d, approx_i = index.search(queries, 1)
             row = {

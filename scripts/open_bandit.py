@@ -76,6 +76,37 @@ def predictions(log: Path, items: Path, probs: Path, report_params: dict) -> np.
                      for p in range(3)], axis=2)
 
 
+def _estimates_table(ours: dict, reference: dict | None, summary: dict) -> tuple[str, float]:
+    """BTS's estimates, OBP's beside ours (Markdown), and the largest gap between them."""
+    rows = ["| estimator | OBP 0.5.7 | flair-rec | flair-rec 95% CI | ESS |",
+            "|---|---|---|---|---|"]
+    worst = 0.0
+    for name in ESTIMATORS:
+        est = ours["estimates"][name]
+        theirs = reference["estimates"][name] if reference else None
+        if theirs is not None:
+            worst = max(worst, abs(theirs - est["value"]))
+        shown = "-" if theirs is None else f"{theirs:.6f}"
+        rows.append(f"| {LABELS[name]} | {shown} | {est['value']:.6f} | "
+                    f"[{est['ci_low']:.4f}, {est['ci_high']:.4f}] ({est['interval']}) | "
+                    f"{est['ess']:,.0f} |")
+    rows.append(f"| BTS log, on-policy mean | {summary['bts_mean_reward']:.4f} | | | |")
+    rows.append(f"| random log, on-policy mean | {summary['random_mean_reward']:.4f} | | | |")
+    return "\n".join(rows), worst
+
+
+def _holdout_table(held: dict) -> str:
+    """FLAIR's held-out estimates and the logging policy's mean (Markdown)."""
+    lines = ["| held-out estimate | value | 95% CI | ESS | reliable |", "|---|---|---|---|---|"]
+    for name in ("ips", "snips", "dr", "logged"):
+        est = held[name]
+        label = "logging (random) policy" if name == "logged" else f"FLAIR, {name.upper()}"
+        lines.append(f"| {label} | {est['value']:.4f} | [{est['ci_low']:.4f}, "
+                     f"{est['ci_high']:.4f}] | {est['ess']:,.0f} | "
+                     f"{'yes' if est['reliable'] else 'no'} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, required=True, help="scratch folder (replaced)")
@@ -129,35 +160,15 @@ def main(argv: list[str] | None = None) -> None:
     print(trained, end="")
     held = json.loads((work / "flair" / "summary.json").read_text())["holdout"]
 
-    # 5: the table
-    rows = ["| estimator | OBP 0.5.7 | flair-rec | flair-rec 95% CI | ESS |",
-            "|---|---|---|---|---|"]
-    worst = 0.0
-    for name in ESTIMATORS:
-        est = ours["estimates"][name]
-        theirs = reference["estimates"][name] if reference else None
-        if theirs is not None:
-            worst = max(worst, abs(theirs - est["value"]))
-        shown = "-" if theirs is None else f"{theirs:.6f}"
-        rows.append(f"| {LABELS[name]} | {shown} | {est['value']:.6f} | "
-                    f"[{est['ci_low']:.4f}, {est['ci_high']:.4f}] ({est['interval']}) | "
-                    f"{est['ess']:,.0f} |")
-    rows.append(f"| BTS log, on-policy mean | {summary['bts_mean_reward']:.4f} | | | |")
-    rows.append(f"| random log, on-policy mean | {summary['random_mean_reward']:.4f} | | | |")
-    print("\n".join(rows))
+    # 5: the tables
+    table, worst = _estimates_table(ours, reference, summary)
+    print(table)
     if reference:
         print(f"largest |OBP - flair-rec|: {worst:.2e}")
     print(f"evaluate: {evaluate_seconds:.1f} s; train: {train_seconds:.1f} s")
-    lines = ["| held-out estimate | value | 95% CI | ESS | reliable |", "|---|---|---|---|---|"]
-    for name in ("ips", "snips", "dr", "logged"):
-        est = held[name]
-        label = "logging (random) policy" if name == "logged" else f"FLAIR, {name.upper()}"
-        lines.append(f"| {label} | {est['value']:.4f} | [{est['ci_low']:.4f}, "
-                     f"{est['ci_high']:.4f}] | {est['ess']:,.0f} | "
-                     f"{'yes' if est['reliable'] else 'no'} |")
     print(f"FLAIR on {held['decisions']} held-out decisions ({args.holdout:.0%} of the "
           f"episodes), {args.steps} updates:")
-    print("\n".join(lines))
+    print(_holdout_table(held))
 
 
 if __name__ == "__main__":

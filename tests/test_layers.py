@@ -1,5 +1,7 @@
 """The import graph points one way: no module imports from a higher layer
-(docs/architecture.md "Layers"), at the top of a file or inside a function."""
+(docs/architecture.md "Layers"), at the top of a file or inside a function. And other facts
+of the source tree's layout: every package ships in the wheel, the list of modules that
+import torch is true, no file or function outside tests/ is overlong."""
 
 from __future__ import annotations
 
@@ -173,3 +175,29 @@ def test_the_listed_modules_are_the_ones_that_import_torch():
     for name, run in runs.items():
         _, err = run.communicate(timeout=300)
         assert run.returncode == 0, f"{name} does not import torch: {err[-500:]}"
+
+
+MAX_FILE_LINES = 600
+MAX_FUNCTION_LINES = 80
+
+
+def _source_files() -> list[Path]:
+    """The Python files outside tests/: the package's folders, scripts/ and benchmarks/."""
+    folders = [*PACKAGES.values(), ROOT / "scripts", ROOT / "benchmarks"]
+    return sorted(path for folder in folders for path in folder.rglob("*.py"))
+
+
+def test_no_file_or_function_outside_the_tests_is_too_long():
+    """Files of at most 600 lines, functions (their decorators not counted) of at most 80."""
+    too_long = []
+    for path in _source_files():
+        text = path.read_text()
+        where = path.relative_to(ROOT)
+        if len(text.splitlines()) > MAX_FILE_LINES:
+            too_long.append(f"{where}: {len(text.splitlines())} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES:
+                    too_long.append(f"{where}:{node.lineno} {node.name}: {lines} lines")
+    assert too_long == []
