@@ -79,21 +79,21 @@ VARIANTS = ({}, {"selection_form": "two-tower", "critic_form": "two-tower", "tow
 
 def _reads(name: str) -> set[str]:
     """Every AgentConfig field ``name`` reads on the env kinds it supports."""
-    from test_agents import SMALL, SUPPORTED, _batch, _spec
+    from support.agents import SMALL, SUPPORTED, replay_batch, tiny_spec
 
     from flair_rec.agents import make_agent
 
     reads: set[str] = set()
     for kind in SUPPORTED[name]:
         for variant in VARIANTS:
-            spec = _spec(kind)
+            spec = tiny_spec(kind)
             _READ.clear()
             agent = make_agent(name, spec=spec, config=RecordingConfig(**SMALL, **variant),
                                seed=3)
             obs = np.random.default_rng(1).random((5, *spec.obs_shape), dtype=np.float32)
             agent.act(obs, explore=True, step=10)
             agent.act(obs, explore=False, step=10)
-            batch = _batch(agent, spec)
+            batch = replay_batch(agent, spec)
             agent.update(batch)
             if name in offline_agents() and spec.discrete:
                 agent.update(batch, offline=True)
@@ -111,14 +111,14 @@ def test_offline_agents_take_the_offline_safeguard_of_their_config(reads):
     # the offline update reads the safeguard; with "cql+bc" it reads every offline option
     for name in offline_agents():
         assert "offline_safeguard" in reads[name]
-    from test_agents import SMALL, _batch, _spec
+    from support.agents import SMALL, replay_batch, tiny_spec
 
     from flair_rec.agents import make_agent
 
-    spec = _spec("m1")
+    spec = tiny_spec("m1")
     agent = make_agent("flair", spec=spec, seed=3,
                        config=RecordingConfig(**SMALL, offline_safeguard="cql+bc"))
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     _READ.clear()
     agent.update(batch, offline=True)
     assert set(OFFLINE_SAFEGUARD_OPTIONS) <= _READ

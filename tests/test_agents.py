@@ -9,37 +9,13 @@ import math
 import numpy as np
 import pytest
 import torch
+from support.agents import DISCRETE, KINDS, SMALL, SUPPORTED, replay_batch, tiny_spec
 
 from flair_rec.agents import AGENTS, AgentConfig, EnvSpec, make_agent
 from flair_rec.errors import ConfigError, UsageError
 from flair_rec.propensity import slate_probability
 from flair_rec.registry import agent_info
-from flair_rec.replay import ReplayBuffer
 
-SMALL = dict(k=4, batch_size=32, selection_hidden=(16, 8), actor_hidden=(16, 16, 16),
-             critic_hidden=(16,), encoder_dim=8)
-
-
-def _spec(kind: str) -> EnvSpec:
-    rng = np.random.default_rng(0)
-    if kind == "continuous":
-        return EnvSpec(obs_shape=(7,), discrete=False, representations=None, action_dim=3,
-                       action_low=(-1.0,) * 3, action_high=(1.0,) * 3)
-    reps = rng.random((60, 5), dtype=np.float32)
-    if kind == "grid":
-        return EnvSpec(obs_shape=(4, 4, 3), discrete=True, representations=reps, action_dim=5,
-                       obs_encoder=True)
-    return EnvSpec(obs_shape=(6,), discrete=True, representations=reps, action_dim=5,
-                   slate_size=3 if kind == "slate" else 1)
-
-
-KINDS = ("m1", "slate", "continuous", "grid")
-DISCRETE = ("m1", "slate", "grid")
-# The test env kinds each agent takes, from the env kinds it declares (its ENVS); on the
-# others making it is a ConfigError naming the agent ("agent NAME: needs a ...").
-SUPPORTED = {name: tuple(kind for kind in KINDS if ("discrete" if kind in DISCRETE else
-                                                    "continuous") in agent_info(name).envs)
-             for name in AGENTS}
 NO_ACTOR = {name for name in AGENTS if not agent_info(name).exports}  # retrieval_module raises
 NO_EPSILON = {"ddpg", "td3"}  # one candidate, the action: Gaussian action noise only
 
@@ -67,22 +43,8 @@ def test_unsupported_env_kinds_are_config_errors(name, kind):
 
 
 def _agent(name, kind, **changes):
-    spec = _spec(kind)
+    spec = tiny_spec(kind)
     return make_agent(name, spec=spec, config=AgentConfig(**{**SMALL, **changes}), seed=3), spec
-
-
-def _batch(agent, spec, rows: int = 64, seed: int = 0):
-    rng = np.random.default_rng(seed)
-    candidate_shape = getattr(agent, "candidate_shape", None)
-    buffer = ReplayBuffer(1000, spec.obs_shape, spec.action_shape, spec.action_dtype,
-                          query_shape=agent.query_shape, candidate_shape=candidate_shape)
-    for _ in range(rows // 16):
-        obs = rng.random((16, *spec.obs_shape), dtype=np.float32)
-        decision = agent.act(obs, explore=True, step=0)
-        buffer.add(obs, decision.actions, rng.random(16), rng.random(obs.shape),
-                   rng.random(16) < 0.2, queries=decision.queries,
-                   candidates=None if candidate_shape is None else decision.candidate_ids)
-    return buffer.sample(32, rng)
 
 
 @pytest.mark.parametrize("name,kind", CASES)
@@ -113,7 +75,7 @@ def test_act_shapes(name, kind):
 @pytest.mark.parametrize("name,kind", CASES)
 def test_update_metrics_and_targets_move_by_polyak(name, kind):
     agent, spec = _agent(name, kind, tau=0.1)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     selection = agent.selection if name == "dqn-oracle" else agent.core.selection
     target_before = [p.detach().clone() for p in selection.q_target.parameters()]
     online_before = [p.detach().clone() for p in selection.q.parameters()]
@@ -150,7 +112,7 @@ def _changed(before, module) -> list[bool]:
 def test_flair_update_moves_only_what_it_should(encoder):
     # actor_lr = 0: only the critics, the shared encoder and the selection Q move
     agent, spec = _agent("flair", "m1", actor_lr=0.0, list_encoder=encoder)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     actor_only = _params(agent.actor.actor_parameters())
     critic = _params(agent.critic.parameters())
     enc = _params(agent.actor.encoder.parameters())
@@ -161,7 +123,7 @@ def test_flair_update_moves_only_what_it_should(encoder):
         assert any(_changed(enc, agent.actor.encoder.parameters()))
     # critic_lr = 0 and lr = 0: only the actors move (the encoder is the critic's)
     agent, spec = _agent("flair", "m1", critic_lr=0.0, lr=0.0, list_encoder=encoder)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     actor_only = _params(agent.actor.actor_parameters())
     critic = _params(agent.critic.parameters())
     enc = _params(agent.actor.encoder.parameters())
@@ -179,11 +141,11 @@ def test_flair_selection_anchor_pulls_queries_onto_items(kind):
     # selection Q frozen, a strong anchor shrinks the query -> anchor distance
     agent, spec = _agent("flair", kind, lr=0.0, critic_lr=0.0, actor_lr=1e-2,
                          selection_anchor=100.0)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     distances = [agent.update(batch)["charts/anchor_distance"] for _ in range(100)]
     assert distances[-1] < 0.5 * distances[0]
     off, spec = _agent("flair", kind, selection_anchor=0.0)
-    assert "charts/anchor_distance" not in off.update(_batch(off, spec))
+    assert "charts/anchor_distance" not in off.update(replay_batch(off, spec))
     with pytest.raises(ConfigError, match="agent.selection_anchor"):
         AgentConfig(selection_anchor=-1.0)
 
@@ -191,7 +153,7 @@ def test_flair_selection_anchor_pulls_queries_onto_items(kind):
 @pytest.mark.parametrize("name", ["ddpg-knn", "ddpg2-knn"])
 def test_knn_actor_is_trained_through_its_critic(name):
     agent, spec = _agent(name, "m1", lr=0.0, critic_lr=0.0)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     actor = _params(agent.actor.parameters())
     selection = _params(agent.core.selection.q.parameters())
     agent.update(batch)
@@ -200,7 +162,7 @@ def test_knn_actor_is_trained_through_its_critic(name):
     if name == "ddpg2-knn":
         # with actor_lr = 0 the retrieval critic still learns
         agent, spec = _agent(name, "m1", actor_lr=0.0)
-        batch = _batch(agent, spec)
+        batch = replay_batch(agent, spec)
         critic = _params(agent.training.critic.parameters())
         actor = _params(agent.actor.parameters())
         agent.update(batch)
@@ -286,7 +248,7 @@ def test_retrieval_and_selection_modules_match_act(name, kind):
 @pytest.mark.parametrize("name,kind", [c for c in CASES if c[1] in ("m1", "continuous")])
 def test_state_dict_round_trip(name, kind):
     agent, spec = _agent(name, kind)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     agent.update(batch)
     buffer = io.BytesIO()  # through bytes, as a checkpoint: no tensor shared with `agent`
     torch.save(agent.state_dict(), buffer)
@@ -301,13 +263,13 @@ def test_state_dict_round_trip(name, kind):
 
 
 def test_make_agent_errors_and_seeding():
-    spec = _spec("m1")
+    spec = tiny_spec("m1")
     with pytest.raises(ConfigError, match="unknown agent"):
         make_agent("sac", spec=spec, config=AgentConfig(), seed=0)
     with pytest.raises(ConfigError, match="discrete"):
-        make_agent("dqn-oracle", spec=_spec("continuous"), config=AgentConfig(), seed=0)
+        make_agent("dqn-oracle", spec=tiny_spec("continuous"), config=AgentConfig(), seed=0)
     with pytest.raises(ConfigError, match="agent.k"):
-        make_agent("flair", spec=_spec("slate"), config=AgentConfig(k=2), seed=0)
+        make_agent("flair", spec=tiny_spec("slate"), config=AgentConfig(k=2), seed=0)
     with pytest.raises(ConfigError, match="agent.list_encoder"):
         AgentConfig(list_encoder="gru")
     a = make_agent("flair", spec=spec, config=AgentConfig(**SMALL), seed=1)
@@ -368,7 +330,7 @@ def test_flair_selection_critic_targets_ignore_explored_actions(kind):
     """critic_target="selection": critic i regresses max_{j<=i} Q_sel_targ(s, item(q_j)) for
     the stored list, whatever item was executed (an ε-explored item is not in the list)."""
     agent, spec = _agent("flair", kind, critic_target="selection")
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     state = torch.as_tensor(batch.obs).reshape(len(batch.obs), -1)
     queries = batch.queries
     targets = agent._critic_targets(state, queries, batch.rewards)
@@ -387,7 +349,7 @@ def test_flair_selection_critic_targets_ignore_explored_actions(kind):
 
 def test_flair_td_critic_targets_are_the_executed_td_target():
     agent, spec = _agent("flair", "m1", critic_target="td")
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     state = torch.as_tensor(batch.obs).reshape(len(batch.obs), -1)
     target = torch.arange(len(batch.obs), dtype=torch.float32)
     out = agent._critic_targets(state, batch.queries, target)
@@ -408,7 +370,7 @@ def test_two_tower_forms_score_like_forward(name, skip):
         direct = q(state, reps[None].expand(3, -1, -1))
     np.testing.assert_allclose(catalog.numpy(), direct.numpy(), rtol=1e-5, atol=1e-5)
     if name == "flair":  # the two-tower critics train like the MLP ones
-        metrics = agent.update(_batch(agent, spec))
+        metrics = agent.update(replay_batch(agent, spec))
         assert all(math.isfinite(v) for v in metrics.values())
 
 
@@ -418,7 +380,7 @@ def test_logistic_selection_link_fits_click_probabilities():
     that rate (a squared-error fit of the same batch would converge to the rate itself)."""
     from flair_rec.agents.selection import SelectionLearner
 
-    spec = _spec("m1")
+    spec = tiny_spec("m1")
     config = AgentConfig(**{**SMALL, "gamma": 0.0, "selection_link": "logistic",
                             "lr": 0.05, "grad_clip": 0.0})
     torch.manual_seed(0)

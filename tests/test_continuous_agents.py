@@ -14,8 +14,8 @@ import time
 import numpy as np
 import pytest
 import torch
-from test_agents import _batch as agent_batch
-from test_learning import RECSIM, RECSIM_CONFIG, agent_policy, evaluate, recsim_references, train
+from support.agents import replay_batch
+from support.learning import RECSIM, RECSIM_CONFIG, agent_policy, evaluate, recsim_references, train
 from torch import nn
 from typer.testing import CliRunner
 
@@ -45,7 +45,7 @@ def _agent(name: str, spec: EnvSpec | None = None, seed: int = 3, **changes):
 
 
 def _batch(agent, rows: int = 64, seed: int = 0):
-    return agent_batch(agent, agent.spec, rows, seed)
+    return replay_batch(agent, agent.spec, rows, seed)
 
 
 def _copy(module) -> list[torch.Tensor]:

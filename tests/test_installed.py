@@ -199,7 +199,7 @@ def test_serving_and_evaluation_run_without_the_training_extra(tmp_path):
     import re
 
     pytest.importorskip("torch")
-    from test_serving import make_tiny_bundle
+    from support.bundles import make_tiny_bundle
 
     from flair_rec.catalog import synthesize_catalog, write_table
 

@@ -13,8 +13,8 @@ import time
 import numpy as np
 import pytest
 import torch
-from test_agents import _batch
-from test_learning import (
+from support.agents import replay_batch
+from support.learning import (
     FLAIR_RECSIM_CONFIG,
     RECSIM,
     RECSIM_CONFIG,
@@ -84,7 +84,7 @@ def test_sac_policy_samples_squashed_queries_with_their_log_density():
 
 def test_sac_update_moves_actor_twin_critics_temperature_and_selection():
     agent, spec = _agent("sac-knn")
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     parts = {"actor": agent.actor.parameters, "critic": agent.training.critic.parameters,
              "temperature": agent.training.temperature.parameters,
              "selection": agent.core.selection.q.parameters}
@@ -99,7 +99,7 @@ def test_sac_update_moves_actor_twin_critics_temperature_and_selection():
     # actor_lr = 0: the actor and the temperature (it shares the actor's lr) stay, the
     # critics still learn
     agent, spec = _agent("sac-knn", actor_lr=0.0)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     actor, critic = _params(agent.actor.parameters()), _params(agent.training.critic.parameters())
     alpha = float(agent.training.temperature.alpha.detach())
     agent.update(batch)
@@ -113,7 +113,7 @@ def test_sac_alpha_moves_toward_the_target_entropy(target, direction):
     # the initial policy's entropy lies between -20 and +20 nats per dimension: alpha falls
     # when the policy is more random than the target, rises when it is less random
     agent, spec = _agent("sac-knn", sac_target_entropy=target, actor_lr=1e-2)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     alphas = [float(agent.training.temperature.alpha.detach())]
     for _ in range(5):
         metrics = agent.update(batch)
@@ -152,7 +152,7 @@ def test_sac_checkpoint_continues_the_sampling_exactly():
     config = AgentConfig(**SMALL, gamma=0.9)  # gamma > 0: the soft target samples at s'
     spec = _spec()
     agent = make_agent("sac-knn", spec=spec, config=config, seed=0)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     agent.update(batch)
     buffer = io.BytesIO()
     torch.save(agent.state_dict(), buffer)
@@ -199,14 +199,14 @@ def test_joint_critic_reads_every_query_of_the_list():
 
 def test_joint_update_moves_what_it_should():
     agent, spec = _agent("joint", actor_lr=0.0)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     actor, critic = _params(agent.actor.parameters()), _params(agent.critic.parameters())
     metrics = agent.update(batch)
     assert {"losses/selection", "losses/critic_0", "losses/actor_0"} <= set(metrics)
     assert not any(_moved(actor, agent.actor.parameters()))
     assert all(_moved(critic, agent.critic.parameters()))
     agent, spec = _agent("joint", critic_lr=0.0, lr=0.0)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     actor, critic = _params(agent.actor.parameters()), _params(agent.critic.parameters())
     selection = _params(agent.core.selection.q.parameters())
     agent.update(batch)
@@ -217,7 +217,7 @@ def test_joint_update_moves_what_it_should():
 
 def test_joint_critic_targets():
     agent, spec = _agent("joint", critic_target="selection")
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     state = batch.obs.reshape(len(batch.obs), -1)
     target = torch.arange(len(batch.obs), dtype=torch.float32)
     got = agent.critic_target(state, batch.queries, target)
@@ -263,7 +263,7 @@ def test_no_cascade_refuses_another_list_encoder():
     agent, spec = _agent("flair-no-cascade", list_encoder="identity")
     assert agent.config.list_encoder == "identity"
     before = _params(agent.actor.actor_parameters())
-    metrics = agent.update(_batch(agent, spec))
+    metrics = agent.update(replay_batch(agent, spec))
     assert {f"losses/actor_{i}" for i in range(4)} <= set(metrics)
     assert any(_moved(before, agent.actor.actor_parameters()))
 
@@ -301,7 +301,7 @@ def test_diversity_weight_spreads_the_queries_and_zero_is_flair():
     # critics and selection frozen, the actors trained on the diversity term mostly
     kwargs = dict(lr=0.0, critic_lr=0.0, actor_lr=1e-2, selection_anchor=0.0)
     agent, spec = _agent("flair-diversity", diversity_weight=100.0, **kwargs)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     spread = [agent.update(batch)["charts/query_diversity"] for _ in range(30)]
     assert spread[-1] > 1.5 * spread[0]
     with pytest.raises(ConfigError, match="agent.diversity_weight"):
@@ -309,7 +309,7 @@ def test_diversity_weight_spreads_the_queries_and_zero_is_flair():
     # weight 0: exactly FLAIR's update
     plain, spec = _agent("flair", seed=4)
     zero, _ = _agent("flair-diversity", seed=4, diversity_weight=0.0)
-    batch = _batch(plain, spec)
+    batch = replay_batch(plain, spec)
     first, second = plain.update(batch), zero.update(batch)
     assert "charts/query_diversity" in second
     second.pop("charts/query_diversity")

@@ -12,8 +12,8 @@ import time
 import numpy as np
 import pytest
 import torch
-from test_agents import _batch
-from test_learning import (
+from support.agents import replay_batch
+from support.learning import (
     RECSIM,
     RECSIM_CONFIG,
     agent_policy,
@@ -104,7 +104,7 @@ def test_each_actors_gradients_flow_only_into_its_own_parameters():
 def test_actors_and_targets_update_every_policy_delay_updates():
     spec = _spec()
     agent = make_agent("savo", spec=spec, config=AgentConfig(**SMALL, policy_delay=3), seed=0)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
 
     def moved(before, params) -> bool:
         return any(not torch.equal(a, b) for a, b in zip(before, params, strict=True))
@@ -130,7 +130,7 @@ def test_state_dict_round_trip_keeps_the_delayed_schedule():
     spec = _spec()
     config = AgentConfig(**SMALL, gamma=0.9)  # gamma > 0: the target smoothing draws noise
     agent = make_agent("savo", spec=spec, config=config, seed=0)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     for _ in range(3):  # an odd count: the next update skips the actors
         agent.update(batch)
     buffer = io.BytesIO()

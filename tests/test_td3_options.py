@@ -13,8 +13,8 @@ import time
 import numpy as np
 import pytest
 import torch
-from test_agents import SMALL, _batch, _spec
-from test_learning import (
+from support.agents import SMALL, replay_batch, tiny_spec
+from support.learning import (
     FLAIR_RECSIM_CONFIG,
     RECSIM,
     agent_policy,
@@ -33,7 +33,7 @@ AGENTS = ("flair", "ddpg-knn")
 
 
 def _agent(name: str, kind: str = "m1", seed: int = 3, **changes):
-    spec = _spec(kind)
+    spec = tiny_spec(kind)
     return make_agent(name, spec=spec, config=AgentConfig(**{**SMALL, **changes}), seed=seed)
 
 
@@ -106,7 +106,7 @@ def test_agents_show_lists_the_option(capsys):
 
 def test_flair_offline_twin_takes_bc_and_refuses_cql():
     agent = _agent("flair", td3=ALL, offline_safeguard="bc")
-    batch = _batch(agent, agent.spec)
+    batch = replay_batch(agent, agent.spec)
     assert "losses/bc" in agent.update(batch, offline=True)  # update 0: an actor update
     agent = _agent("flair", td3=["twin"], offline_safeguard="cql+bc")
     with pytest.raises(ConfigError, match="agent.td3 'twin' with agent.offline_safeguard"):
@@ -154,7 +154,7 @@ def test_twin_has_two_members_and_acts_by_their_minimum(name, kind):
 def test_twin_without_delay_moves_both_members_and_its_target_by_polyak(name):
     agent = _agent(name, td3=["twin"], tau=0.1)
     selection = agent.core.selection
-    batch = _batch(agent, agent.spec)
+    batch = replay_batch(agent, agent.spec)
     online = [_copy(member.parameters()) for member in selection.q.members]
     target = _copy(selection.q_target.parameters())
     actor_target = _copy(agent.actor_target.parameters())
@@ -178,7 +178,7 @@ def test_ddpg_knn_twin_actor_ascends_the_first_critic():
     with torch.no_grad():
         for p in other.core.selection.q.members[1].parameters():
             p.mul_(-3.0)
-    batch = _batch(agent, agent.spec)
+    batch = replay_batch(agent, agent.spec)
     agent.update(batch)
     other.update(batch)
     for a, b in zip(agent.actor.parameters(), other.actor.parameters(), strict=True):
@@ -188,7 +188,7 @@ def test_ddpg_knn_twin_actor_ascends_the_first_critic():
 @pytest.mark.parametrize("mode", ["selection", "query"])
 def test_flair_critic_targets_and_anchor_read_the_twin_minimum(mode):
     agent = _agent("flair", td3=["twin"], critic_target=mode)
-    batch = _batch(agent, agent.spec)
+    batch = replay_batch(agent, agent.spec)
     state = torch.as_tensor(batch.obs, dtype=torch.float32).reshape(len(batch.obs), -1)
     queries = batch.queries
     got = agent._critic_targets(state, queries, torch.zeros(len(state)))
@@ -216,7 +216,7 @@ def test_smoothing_changes_the_td_target_only_with_gamma_and_noise(name, kind):
         return metrics["charts/target_mean"], _copy(agent.core.selection.q.parameters()), \
             agent.rng.bit_generator.state
 
-    batch = _batch(_agent(name, kind), _spec(kind))
+    batch = replay_batch(_agent(name, kind), tiny_spec(kind))
     plain = target_after_update(**noise)
     smoothed = target_after_update(td3=["smoothing"], **noise)
     assert smoothed[0] != plain[0]
@@ -236,7 +236,7 @@ def test_smoothing_changes_the_td_target_only_with_gamma_and_noise(name, kind):
 def test_delay_moves_the_actors_every_policy_delay_updates_the_critics_always(name, tricks):
     agent = _agent(name, td3=tricks, policy_delay=3, tau=0.1)
     selection = agent.core.selection
-    batch = _batch(agent, agent.spec)
+    batch = replay_batch(agent, agent.spec)
     critic = _critic(agent)
     for update in range(6):
         actor = _copy(_actor_parameters(agent))
@@ -259,10 +259,10 @@ def test_delay_moves_the_actors_every_policy_delay_updates_the_critics_always(na
 
 
 def test_ddpg_with_all_three_is_the_td3_agent():
-    spec = _spec("continuous")
+    spec = tiny_spec("continuous")
     td3 = make_agent("td3", spec=spec, config=AgentConfig(**SMALL), seed=5)
     ddpg = make_agent("ddpg", spec=spec, config=AgentConfig(**SMALL, td3=ALL), seed=5)
-    batch = _batch(make_agent("ddpg", spec=spec, config=AgentConfig(**SMALL), seed=1), spec)
+    batch = replay_batch(make_agent("ddpg", spec=spec, config=AgentConfig(**SMALL), seed=1), spec)
     for _ in range(3):
         assert td3.update(batch) == ddpg.update(batch)
     for a, b in zip(td3.state_dict()["selection"]["q_target"].values(),
@@ -277,7 +277,7 @@ def test_ddpg_with_all_three_is_the_td3_agent():
 @pytest.mark.parametrize("kind", ["m1", "continuous"])
 def test_state_dict_round_trip_with_every_trick(name, kind):
     agent = _agent(name, kind, td3=ALL, policy_delay=2)
-    batch = _batch(agent, agent.spec)
+    batch = replay_batch(agent, agent.spec)
     agent.update(batch)  # the next update is an off one: the counter must come back
     buffer = io.BytesIO()
     torch.save(agent.state_dict(), buffer)

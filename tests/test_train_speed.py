@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from support.agents import acted_buffer
 
 from flair_rec.agents import AgentConfig, EnvSpec
 
@@ -63,24 +64,6 @@ def _discrete_spec(slate_size: int = 1) -> EnvSpec:
                    slate_size=slate_size)
 
 
-def _acted_buffer(agent, spec, *, rows: int = 128, seed: int = 0, store: bool = True):
-    """A replay buffer of the agent's own exploring decisions, with the candidates acting
-    retrieved (``store``) or without them."""
-    from flair_rec.replay import ReplayBuffer
-
-    rng = np.random.default_rng(seed)
-    shape = agent.candidate_shape if store else None
-    buffer = ReplayBuffer(1000, spec.obs_shape, spec.action_shape, spec.action_dtype,
-                          query_shape=agent.query_shape, candidate_shape=shape)
-    for _ in range(rows // 16):
-        obs = rng.random((16, *spec.obs_shape), dtype=np.float32)
-        decision = agent.act(obs, explore=True, step=0)
-        buffer.add(obs, decision.actions, rng.random(16), rng.random(obs.shape),
-                   rng.random(16) < 0.2, queries=decision.queries,
-                   candidates=decision.candidate_ids if store else None)
-    return buffer
-
-
 def _parameters(agent) -> list[torch.Tensor]:
     modules = [agent.actor, agent.actor_target, agent.core.selection.q,
                agent.core.selection.q_target]
@@ -100,7 +83,7 @@ def test_stored_candidates_give_the_updates_of_a_fresh_search(name, slate_size):
     results = []
     for store in (True, False):
         agent = make_agent(name, spec=spec, config=AgentConfig(**TINY), seed=5)
-        buffer = _acted_buffer(agent, spec, store=store)
+        buffer = acted_buffer(agent, spec, np.random.default_rng(0), rows=128, store=store)
         if store:
             filled = len(buffer)
             np.testing.assert_array_equal(buffer.candidates[:filled],
@@ -125,7 +108,8 @@ def test_bandit_targets_skip_the_target_actors_unless_smoothing_draws(td3, runs)
     spec = _discrete_spec()
     agent = make_agent("flair", spec=spec, config=AgentConfig(**TINY, gamma=0.0, td3=td3),
                        seed=5)
-    batch = _acted_buffer(agent, spec).sample(32, np.random.default_rng(0))
+    batch = acted_buffer(agent, spec, np.random.default_rng(0), rows=128).sample(
+        32, np.random.default_rng(0))
     calls = []
     agent.actor_target.register_forward_hook(lambda *args: calls.append(1))
     agent.update(batch)
