@@ -21,6 +21,7 @@ import os
 import random
 import re
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -48,25 +49,25 @@ def encode(obj: Any) -> Any:
         return {_ARRAY_TAG: data, "dtype": array.dtype.str, "shape": list(array.shape)}
     if isinstance(obj, np.generic):
         return obj.item()
-    if isinstance(obj, dict):
-        return type(obj)((key, encode(value)) for key, value in obj.items())
-    if isinstance(obj, list):
-        return [encode(value) for value in obj]
-    if isinstance(obj, tuple):
-        return tuple(encode(value) for value in obj)
-    return obj
+    return _map_inside(obj, encode)
 
 
 def decode(obj: Any) -> Any:
     """Inverse of :func:`encode`."""
+    if isinstance(obj, dict) and _ARRAY_TAG in obj:
+        return _array(obj)
+    return _map_inside(obj, decode)
+
+
+def _map_inside(obj: Any, function: Callable[[Any], Any]) -> Any:
+    """A dict, list or tuple rebuilt of ``function`` of each of its values (a dict keeps its
+    type and keys); any other object as it is."""
     if isinstance(obj, dict):
-        if _ARRAY_TAG in obj:
-            return _array(obj)
-        return type(obj)((key, decode(value)) for key, value in obj.items())
+        return type(obj)((key, function(value)) for key, value in obj.items())
     if isinstance(obj, list):
-        return [decode(value) for value in obj]
+        return [function(value) for value in obj]
     if isinstance(obj, tuple):
-        return tuple(decode(value) for value in obj)
+        return tuple(function(value) for value in obj)
     return obj
 
 

@@ -35,7 +35,13 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from flair_rec.utils import current_umask, exchange_paths, process_alive, write_error
+from flair_rec.utils import (
+    current_umask,
+    exchange_paths,
+    process_alive,
+    write_error,
+    write_errors_named,
+)
 
 
 def lock_path(target: Path) -> Path:
@@ -103,13 +109,9 @@ def new_version(target: Path) -> Iterator[Path]:
     stays behind."""
     tmp = temp_folder(target)
     try:
-        yield tmp
-        publish(tmp, target)
-    except (OSError, RuntimeError) as exc:
-        named = write_error_in(exc, tmp, target)
-        if named is None:
-            raise
-        raise named from None
+        with write_errors_named(lambda exc: write_error_in(exc, tmp, target)):
+            yield tmp
+            publish(tmp, target)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -20,7 +20,7 @@ import shutil
 import sys
 import tempfile
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -55,14 +55,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     try:
         os.fchmod(fd, 0o666 & ~current_umask())
         os.close(fd)
-        try:
+        with write_errors_named(lambda exc: write_error(exc, path, tmp_path)):
             yield tmp_path
             replace_synced(tmp_path, path)
-        except (OSError, RuntimeError) as exc:
-            named = write_error(exc, path, tmp_path)
-            if named is None:
-                raise
-            raise named from None
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
@@ -85,6 +80,20 @@ def current_umask() -> int:
 
 _UMASK_LOCK = threading.Lock()
 _LOW_SPACE = 1 << 20  # bytes: a failed write with less free space than this was ENOSPC
+
+
+@contextlib.contextmanager
+def write_errors_named(name: Callable[[BaseException], OSError | None]) -> Iterator[None]:
+    """A write error of the block (an OSError, or the RuntimeError torch or faiss raise) raised
+    as the OSError ``name`` makes of it, naming the file the user asked for; an error ``name``
+    gives None for, as it was."""
+    try:
+        yield
+    except (OSError, RuntimeError) as exc:
+        named = name(exc)
+        if named is None:
+            raise
+        raise named from None
 
 
 def write_error(exc: BaseException, path: str | os.PathLike,

@@ -61,23 +61,20 @@ def _catalog_file(dirs: dict[str, Path]) -> Path:
     return dirs["catalog"] / CATALOG_FILE
 
 
+def _options(settings: dict[str, Any], **defaults: Any) -> list[str]:
+    """``--NAME VALUE`` for each of a step's settings, in the order given: its value in the
+    pipeline's config, else the step's default."""
+    return [arg for name, default in defaults.items()
+            for arg in (f"--{name}", str(settings.get(name, default)))]
+
+
 def _catalog_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
     out = _catalog_file(dirs)
     if "path" in settings:
         # A user catalog: copied in, so the run folder holds every input it used.
         return lambda: _copy_catalog(Path(settings["path"]), out)
-    return [
-        "catalog",
-        "synth",
-        "--items",
-        str(settings.get("items", 10_000)),
-        "--dim",
-        str(settings.get("dim", 30)),
-        "--seed",
-        str(settings.get("seed", 0)),
-        "--out",
-        str(out),
-    ]
+    return ["catalog", "synth", *_options(settings, items=10_000, dim=30, seed=0), "--out",
+            str(out)]
 
 
 def _copy_catalog(source: Path, out: Path) -> None:
@@ -111,8 +108,7 @@ def _index_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
         str(_catalog_file(dirs)),
         "--out",
         str(dirs["index"] / "index"),  # the step folder also holds the step's records
-        "--kind",
-        str(settings.get("kind", "auto")),
+        *_options(settings, kind="auto"),
         *_catalog_options(settings),
     ]
 
@@ -122,12 +118,7 @@ def _train_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
         "train",
         "--catalog",
         str(_catalog_file(dirs)),
-        "--agent",
-        str(settings.get("agent", "flair")),
-        "--steps",
-        str(settings.get("steps", 20_000)),
-        "--seed",
-        str(settings.get("seed", 0)),
+        *_options(settings, agent="flair", steps=20_000, seed=0),
         "--out",
         str(dirs["train"]),
         "--no-progress",
@@ -148,12 +139,7 @@ def _collect_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]:
         "recsim",
         "--catalog",
         str(_catalog_file(dirs)),
-        "--episodes",
-        str(settings.get("episodes", 50)),
-        "--epsilon",
-        str(settings.get("epsilon", 0.2)),
-        "--seed",
-        str(settings.get("seed", 1)),
+        *_options(settings, episodes=50, epsilon=0.2, seed=1),
         "--out",
         str(dirs["collect"] / "log"),
     ]
@@ -171,8 +157,7 @@ def _evaluate_args(settings: dict[str, Any], dirs: dict[str, Path]) -> list[str]
         str(dirs["export"] / "bundle"),
         "--estimators",
         ",".join(settings.get("estimators", ["ips", "snips", "dm", "dr"])),
-        "--bootstrap",
-        str(settings.get("bootstrap", 200)),
+        *_options(settings, bootstrap=200),
         "--out",
         str(dirs["evaluate"] / "report.json"),
     ]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import fnmatch
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -306,14 +307,11 @@ def _check_representations(representations: np.ndarray, embeddings: np.ndarray, 
     """Finite embeddings can still overflow float32 once normalised (a min-max span of
     values near +-3e38 is infinite) or in faiss's squared distances: refuse them, naming the
     row, rather than index NaN."""
-    found = _first_non_finite(representations)
-    if found is not None:
-        row, pos = found
-        raise CatalogError(
-            f"{name}: embedding row {row} becomes {representations[row, pos].item()} at "
-            f"position {pos} under {kind} normalisation (raw value "
-            f"{embeddings[row, pos].item():.4g}: values this large overflow float32); "
-            "rescale the embeddings")
+    _refuse_non_finite(representations, lambda row, pos: (
+        f"{name}: embedding row {row} becomes {representations[row, pos].item()} at "
+        f"position {pos} under {kind} normalisation (raw value "
+        f"{embeddings[row, pos].item():.4g}: values this large overflow float32); "
+        "rescale the embeddings"))
     with np.errstate(over="ignore"):
         squared = np.einsum("ij,ij->i", representations, representations)  # (N,) float32
     if not np.isfinite(squared).all():
@@ -363,13 +361,14 @@ def _first(mask: np.ndarray) -> int:
     return int(np.flatnonzero(mask)[0])
 
 
-def _first_non_finite(x: np.ndarray) -> tuple[int, int] | None:
-    """``(row, position)`` of the first NaN or infinity of ``x`` (N, D); None if none."""
+def _refuse_non_finite(x: np.ndarray, message: Callable[[int, int], str]) -> None:
+    """CatalogError with ``message(row, position)`` of the first NaN or infinity of ``x``
+    (N, D), if it holds one."""
     finite = np.isfinite(x)
     if finite.all():
-        return None
+        return
     row = _first(~finite.all(axis=1))
-    return row, _first(~finite[row])
+    raise CatalogError(message(row, _first(~finite[row])))
 
 
 def expand_embedding_cols(name: str, columns: list[str],
@@ -508,13 +507,9 @@ def _read_list_column(
     x = np.asarray(flat.to_numpy(zero_copy_only=False)).reshape(len(array), dim)
     with np.errstate(over="ignore"):  # float64 beyond float32 range becomes inf: reported below
         x = x.astype(np.float32)
-    found = _first_non_finite(x)
-    if found is not None:
-        row, pos = found
-        raise CatalogError(
-            f"{name}: column {col!r} row {row} has a non-finite value ({x[row, pos].item()}) at "
-            f"position {pos}"
-        )
+    _refuse_non_finite(x, lambda row, pos: (
+        f"{name}: column {col!r} row {row} has a non-finite value ({x[row, pos].item()}) at "
+        f"position {pos}"))
     return x
 
 
