@@ -16,7 +16,7 @@ import pytest
 pytest.importorskip("torch")
 
 from support.bundles import STATE_DIM, make_tiny_bundle, random_states  # noqa: E402
-from support.server import free_port, wait_healthy  # noqa: E402
+from support.server import free_port, start_server, wait_healthy  # noqa: E402
 
 from flair_rec.logs import open_decisions  # noqa: E402
 from flair_rec.serving import Recommender  # noqa: E402
@@ -41,10 +41,8 @@ def served(tmp_path_factory):
     path, *_ = make_tiny_bundle(root / "bundle", m=1)
     port = free_port()
     log_dir = root / "log"
-    process = subprocess.Popen(
-        [sys.executable, "-c", "from flair_rec.cli.main import main; main()", "serve", str(path),
-         "--port", str(port), "--log-dir", str(log_dir), "--epsilon", "0.1", "--seed", "0"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = start_server(path, "--port", port, "--log-dir", log_dir, "--epsilon", 0.1,
+                           "--seed", 0)
     base = f"http://127.0.0.1:{port}"
     try:
         wait_healthy(base, process)
@@ -161,10 +159,7 @@ def test_two_workers_log_every_slate_to_one_folder(tmp_path):
     # supervisor flushes both, and every served slate is there exactly once.
     path, *_ = make_tiny_bundle(tmp_path / "bundle", m=1)
     port, log_dir = free_port(), tmp_path / "log"
-    process = subprocess.Popen(
-        [sys.executable, "-c", "from flair_rec.cli.main import main; main()", "serve", str(path),
-         "--port", str(port), "--log-dir", str(log_dir), "--workers", "2"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = start_server(path, "--port", port, "--log-dir", log_dir, "--workers", 2)
     base = f"http://127.0.0.1:{port}"
     try:
         wait_healthy(base, process)
@@ -239,10 +234,8 @@ def test_micro_batches_answer_as_alone_and_probes_stay_fast(tmp_path):
 
     path, *_ = make_tiny_bundle(tmp_path / "bundle", num_items=300, m=1)
     port, log_dir = free_port(), tmp_path / "log"
-    process = subprocess.Popen(
-        [sys.executable, "-c", "from flair_rec.cli.main import main; main()", "serve", str(path),
-         "--port", str(port), "--log-dir", str(log_dir), "--max-batch", "64",
-         "--max-wait-ms", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = start_server(path, "--port", port, "--log-dir", log_dir, "--max-batch", 64,
+                           "--max-wait-ms", 1)
     base = f"http://127.0.0.1:{port}"
     asked: list[tuple[dict, dict]] = []
     try:

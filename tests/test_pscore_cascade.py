@@ -4,8 +4,6 @@ training, ``flair-rec collect`` and ``flair-rec serve``; recomputed independentl
 from __future__ import annotations
 
 import signal
-import subprocess
-import sys
 
 import numpy as np
 import pyarrow as pa
@@ -82,14 +80,12 @@ def test_served_decisions_log_exact_prefix_propensities(tmp_path):
     pytest.importorskip("torch")
     import httpx
     from support.bundles import STATE_DIM, make_tiny_bundle, random_states
-    from support.server import free_port, wait_healthy
+    from support.server import free_port, start_server, wait_healthy
 
     path, *_ = make_tiny_bundle(tmp_path / "bundle", m=2)
     port, log_dir = free_port(), tmp_path / "log"
-    process = subprocess.Popen(
-        [sys.executable, "-c", "from flair_rec.cli.main import main; main()", "serve", str(path),
-         "--port", str(port), "--log-dir", str(log_dir), "--epsilon", "0.3", "--seed", "1"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = start_server(path, "--port", port, "--log-dir", log_dir, "--epsilon", 0.3,
+                           "--seed", 1)
     base = f"http://127.0.0.1:{port}"
     try:
         wait_healthy(base, process)

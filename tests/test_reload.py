@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 import threading
 import time
 
@@ -24,7 +22,7 @@ pytest.importorskip("torch")
 
 from support.bundles import make_tiny_bundle, random_states  # noqa: E402
 from support.catalogs import write_ids, write_items  # noqa: E402
-from support.server import free_port, wait_healthy  # noqa: E402
+from support.server import free_port, start_server, wait_healthy  # noqa: E402
 
 from flair_rec.bundle_update import update_bundle  # noqa: E402
 from flair_rec.logs import open_decisions  # noqa: E402
@@ -40,11 +38,8 @@ def test_reload_under_load(tmp_path):
     # new items right where the actor looks (copies of served items, slightly moved)
     new_reps = Recommender(bundle).representations[60:120] + np.float32(1e-3)
     port, log_dir = free_port(), tmp_path / "log"
-    process = subprocess.Popen(
-        [sys.executable, "-c", "from flair_rec.cli.main import main; main()", "serve",
-         str(bundle), "--port", str(port), "--log-dir", str(log_dir),
-         "--log-flush-seconds", "0.2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True)
+    process = start_server(bundle, "--port", port, "--log-dir", log_dir,
+                           "--log-flush-seconds", 0.2)
     base = f"http://127.0.0.1:{port}"
     answers: list[tuple[float, list[float], dict]] = []  # (sent at, state, body)
     failures: list[str] = []
