@@ -102,18 +102,26 @@ def test_monte_carlo_matches_exact_propensities(pool: str, m: int, exclude: list
             assert unseen_mass[:, j].sum() < 20.0 / SAMPLES
 
 
-@pytest.mark.parametrize("pool", ["candidates", "catalog"])
-@pytest.mark.parametrize("m", [1, 2, 3])
-def test_enumerated_slates_sum_to_one_and_marginals_are_exact(pool: str, m: int) -> None:
+def _every_slate(pool: str, m: int):
+    """Every slate of m items a small case can draw, with the case's candidates repeated for
+    each: ``(items, slates, ids, scores, kwargs)``. Its 5 candidates hold a duplicate (3, best
+    copy 0.95) and faiss padding; in the catalog pool 2 of the 8 items are excluded, so only 2
+    candidates are left and the fallback is exercised."""
     num_items = 8
-    ids = np.array([[3, 5, 3, -1, 1]])  # duplicate 3 (best copy 0.95) and faiss padding
+    ids = np.array([[3, 5, 3, -1, 1]])
     scores = np.array([[0.5, 0.9, 0.95, 2.0, 0.1]])
-    exclude = [6, 1] if pool == "catalog" else [6]  # catalog: 2 candidates left -> fallback
+    exclude = [6, 1] if pool == "catalog" else [6]
     items = [1, 3, 5] if pool == "candidates" else [i for i in range(num_items) if i not in exclude]
     slates = np.array(list(itertools.permutations(items, m)), dtype=np.int64)
     n = len(slates)
     kwargs = dict(epsilon=0.3, pool=pool, num_items=num_items, exclude=[exclude] * n)
-    ids_b, scores_b = np.repeat(ids, n, 0), np.repeat(scores, n, 0)
+    return items, slates, np.repeat(ids, n, 0), np.repeat(scores, n, 0), kwargs
+
+
+@pytest.mark.parametrize("pool", ["candidates", "catalog"])
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_enumerated_slates_sum_to_one_and_marginals_are_exact(pool: str, m: int) -> None:
+    items, slates, ids_b, scores_b, kwargs = _every_slate(pool, m)
     probability = slate_probability(slates, ids_b, scores_b, **kwargs)
     assert probability.sum() == pytest.approx(1.0, abs=1e-12)
     marginals = position_marginals(slates, ids_b, scores_b, **kwargs)
@@ -130,15 +138,8 @@ def test_enumerated_slates_sum_to_one_and_marginals_are_exact(pool: str, m: int)
 @pytest.mark.parametrize("m", [1, 2, 3])
 def test_prefix_probabilities_are_sums_over_completions(pool: str, m: int) -> None:
     """P(slate[:j+1]) = sum of P(slate) over every completion; last column = slate_pscore."""
-    num_items = 8
-    ids = np.array([[3, 5, 3, -1, 1]])
-    scores = np.array([[0.5, 0.9, 0.95, 2.0, 0.1]])
-    exclude = [6, 1] if pool == "catalog" else [6]  # catalog: the fallback is exercised
-    items = [1, 3, 5] if pool == "candidates" else [i for i in range(num_items) if i not in exclude]
-    slates = np.array(list(itertools.permutations(items, m)), dtype=np.int64)
+    _, slates, ids_b, scores_b, kwargs = _every_slate(pool, m)
     n = len(slates)
-    kwargs = dict(epsilon=0.3, pool=pool, num_items=num_items, exclude=[exclude] * n)
-    ids_b, scores_b = np.repeat(ids, n, 0), np.repeat(scores, n, 0)
     probability = slate_probability(slates, ids_b, scores_b, **kwargs)
     prefix = prefix_probabilities(slates, ids_b, scores_b, **kwargs)
     assert prefix.shape == (n, m)
