@@ -3,13 +3,21 @@ round trips, export modules, EnvSpec from real envs."""
 
 from __future__ import annotations
 
-import io
 import math
 
 import numpy as np
 import pytest
 import torch
-from support.agents import DISCRETE, KINDS, SMALL, SUPPORTED, replay_batch, tiny_spec
+from support.agents import (
+    DISCRETE,
+    KINDS,
+    SMALL,
+    SUPPORTED,
+    assert_same_updates,
+    loaded_through_bytes,
+    replay_batch,
+    tiny_spec,
+)
 
 from flair_rec.agents import AGENTS, AgentConfig, EnvSpec, make_agent
 from flair_rec.errors import ConfigError, UsageError
@@ -250,16 +258,11 @@ def test_state_dict_round_trip(name, kind):
     agent, spec = _agent(name, kind)
     batch = replay_batch(agent, spec)
     agent.update(batch)
-    buffer = io.BytesIO()  # through bytes, as a checkpoint: no tensor shared with `agent`
-    torch.save(agent.state_dict(), buffer)
-    buffer.seek(0)
-    copy, _ = _agent(name, kind)
-    copy.load_state_dict(torch.load(buffer, weights_only=False))
+    copy = loaded_through_bytes(_agent(name, kind)[0], agent)
     obs = np.random.default_rng(5).random((4, *spec.obs_shape), dtype=np.float32)
     a, b = agent.act(obs, explore=True, step=3), copy.act(obs, explore=True, step=3)
     np.testing.assert_array_equal(a.actions, b.actions)  # same nets and same RNG state
-    ma, mb = agent.update(batch), copy.update(batch)  # same optimiser state
-    assert ma == pytest.approx(mb, rel=1e-6, abs=1e-7)
+    assert_same_updates(agent, copy, batch)  # same optimiser state
 
 
 def test_make_agent_errors_and_seeding():

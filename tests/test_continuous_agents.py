@@ -7,15 +7,20 @@ and experiment grids, and learning tests on a short Reacher (D = 5) and the tiny
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import time
 
 import numpy as np
 import pytest
 import torch
-from support.agents import replay_batch
-from support.learning import RECSIM, RECSIM_CONFIG, agent_policy, evaluate, recsim_references, train
+from support.agents import Coordinate, assert_same_updates, loaded_through_bytes, replay_batch
+from support.learning import (
+    RECSIM_CONFIG,
+    agent_policy,
+    evaluate,
+    recsim_gap_closed,
+    train,
+)
 from torch import nn
 from typer.testing import CliRunner
 
@@ -156,20 +161,9 @@ def test_td3_actor_ascends_the_first_critic():
     assert (q2 < q1 - 5).all()  # so the min would have given a loss ~10 larger
 
 
-class _Coordinate(nn.Module):
-    """A stand-in critic: ``Q(s, a) = a[axis] + s[0]``."""
-
-    def __init__(self, axis: int) -> None:
-        super().__init__()
-        self.axis = axis
-
-    def forward(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
-        return items[..., self.axis] + state[:, :1]
-
-
 def test_td3_td_target_is_the_twin_min_and_smoothing_is_clipped():
     agent = _agent("td3", gamma=0.5, target_noise=0.0)
-    agent.core.selection.q_target = TwinSelectionQ(_Coordinate(0), _Coordinate(1))
+    agent.core.selection.q_target = TwinSelectionQ(Coordinate(0), Coordinate(1))
     state = torch.tensor([[1.0] + [0.0] * 6, [0.0] * 7])
     actions = torch.tensor([[[0.5, -0.5, 0.0]], [[0.2, 0.3, 0.0]]])  # (B, 1, A)
     rewards, terminated = torch.tensor([1.0, 2.0]), torch.tensor([0.0, 1.0])
@@ -348,19 +342,14 @@ def test_state_round_trip_gives_the_same_actions(name, discrete):
     batch = _batch(agent)
     for _ in range(3):  # td3: an odd count, so the next update skips the actor
         agent.update(batch)
-    buffer = io.BytesIO()
-    torch.save(agent.state_dict(), buffer)
-    buffer.seek(0)
-    restored = _agent(name, spec, seed=11, gamma=0.9)  # another seed: everything is loaded
-    restored.load_state_dict(torch.load(buffer, weights_only=False))
+    # another seed: everything is loaded
+    restored = loaded_through_bytes(_agent(name, spec, seed=11, gamma=0.9), agent)
     obs = np.random.default_rng(5).random((6, *spec.obs_shape), dtype=np.float32)
     for explore in (False, True):
         a, b = agent.act(obs, explore=explore, step=3), restored.act(obs, explore=explore, step=3)
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.candidate_scores, b.candidate_scores)
-    for _ in range(2):
-        ma, mb = agent.update(batch), restored.update(batch)
-        assert ma == pytest.approx(mb, rel=1e-6, abs=1e-7)
+    assert_same_updates(agent, restored, batch, times=2)
 
 
 # ------------------------------------------------------------------ CLI and grids
@@ -474,13 +463,5 @@ CEM_RECSIM_CONFIG = dataclasses.replace(RECSIM_CONFIG, gamma=0.0, selection_form
 
 
 def test_recsim_cem_closes_half_the_gap():
-    start = time.perf_counter()
-    random_return, best_return = recsim_references(RECSIM)
-    agent = train("cem", "FlairRec/RecSim-v0", RECSIM, CEM_RECSIM_CONFIG, steps=24_000,
-                  updates_per_step=2)
-    learned, _ = evaluate(agent_policy(agent, agent.spec), "FlairRec/RecSim-v0", RECSIM)
-    gap = (learned - random_return) / (best_return - random_return)
-    print(f"cem: random {random_return:.2f} best-item {best_return:.2f} learned {learned:.2f} "
-          f"gap closed {gap:.0%} ({time.perf_counter() - start:.0f}s)")
-    assert best_return > random_return + 5.0  # the task is not trivial
+    gap = recsim_gap_closed("cem", CEM_RECSIM_CONFIG, steps=24_000, updates_per_step=2)
     assert gap >= 0.5

@@ -13,6 +13,7 @@ torch = pytest.importorskip("torch")
 
 import onnx  # noqa: E402
 import onnxruntime as ort  # noqa: E402
+from support.settings import EXPORT_TINY  # noqa: E402
 
 from flair_rec.config import agent_sets, resolve_config  # noqa: E402
 from flair_rec.errors import BundleError, CheckpointError  # noqa: E402
@@ -22,14 +23,6 @@ from flair_rec.serving import Recommender, load_bundle  # noqa: E402
 from flair_rec.threads import onnx_session_options  # noqa: E402
 from flair_rec.training import load_run, train  # noqa: E402
 
-# A tiny RecSim run: 200 items, D = 8; a few hundred steps so the weights leave their init.
-TINY = [
-    "env.num_items=200", "env.dim=8", "num_envs=4", "warmup_steps=64", "eval_every=0",
-    "eval_episodes=4", "eval_envs=4", "reference_episodes=4", "checkpoint_every=0",
-    "buffer_size=2000", "agent.batch_size=32", "agent.actor_hidden=[32, 32]",
-    "agent.critic_hidden=[32]", "agent.encoder_dim=16", "agent.selection_hidden=[32]",
-    "log_decisions=false",
-]
 # the agents that declare they export and run on an item catalog
 EXPORTABLE = [name for name in agent_names()
               if agent_info(name).exports and "discrete" in agent_info(name).envs]
@@ -41,8 +34,8 @@ def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     out = {}
     for agent in [*EXPORTABLE, "dqn-oracle"]:
-        config = resolve_config("recsim", agent=agent, sets=agent_sets(agent, TINY), steps=200,
-                                seed=0)
+        config = resolve_config("recsim", agent=agent, sets=agent_sets(agent, EXPORT_TINY),
+                                steps=200, seed=0)
         train(config, root / agent)
         out[agent] = root / agent
     return out

@@ -29,6 +29,7 @@ from support.learning import (
     RECSIM_CONFIG,
     agent_policy,
     evaluate,
+    recsim_gap_closed,
     recsim_references,
     train,
 )
@@ -39,16 +40,7 @@ from flair_rec.diagnostics import RetrievalDiagnostics, item_value_function
 
 
 def test_recsim_oracle_closes_half_the_gap():
-    agent_name = "dqn-oracle"
-    start = time.perf_counter()
-    random_return, best_return = recsim_references(RECSIM)
-    agent = train(agent_name, "FlairRec/RecSim-v0", RECSIM, RECSIM_CONFIG, steps=24_000,
-                  updates_per_step=2)
-    learned, _ = evaluate(agent_policy(agent, agent.spec), "FlairRec/RecSim-v0", RECSIM)
-    gap = (learned - random_return) / (best_return - random_return)
-    print(f"{agent_name}: random {random_return:.2f} best-item {best_return:.2f} "
-          f"learned {learned:.2f} gap closed {gap:.0%} ({time.perf_counter() - start:.0f}s)")
-    assert best_return > random_return + 5.0  # the task is not trivial
+    gap = recsim_gap_closed("dqn-oracle", RECSIM_CONFIG, steps=24_000, updates_per_step=2)
     assert gap >= 0.5
 
 

@@ -6,23 +6,18 @@
 from __future__ import annotations
 
 import dataclasses
-import io
 import math
-import time
 
 import numpy as np
 import pytest
 import torch
-from support.agents import replay_batch
+from support.agents import assert_same_updates, loaded_through_bytes, replay_batch
 from support.learning import (
     FLAIR_RECSIM_CONFIG,
-    RECSIM,
     RECSIM_CONFIG,
-    agent_policy,
-    evaluate,
-    recsim_references,
-    train,
+    recsim_gap_closed,
 )
+from support.settings import EXPORT_TINY
 from typer.testing import CliRunner
 
 from flair_rec.agents import AgentConfig, EnvSpec, make_agent
@@ -154,16 +149,12 @@ def test_sac_checkpoint_continues_the_sampling_exactly():
     agent = make_agent("sac-knn", spec=spec, config=config, seed=0)
     batch = replay_batch(agent, spec)
     agent.update(batch)
-    buffer = io.BytesIO()
-    torch.save(agent.state_dict(), buffer)
-    buffer.seek(0)
-    restored = make_agent("sac-knn", spec=spec, config=config, seed=1)
-    restored.load_state_dict(torch.load(buffer, weights_only=False))
+    restored = loaded_through_bytes(make_agent("sac-knn", spec=spec, config=config, seed=1),
+                                    agent)
     obs = np.random.default_rng(5).random((4, 6), dtype=np.float32)
     np.testing.assert_array_equal(agent.act(obs, explore=True).queries,
                                   restored.act(obs, explore=True).queries)
-    for _ in range(2):
-        assert agent.update(batch) == pytest.approx(restored.update(batch), rel=1e-6, abs=1e-7)
+    assert_same_updates(agent, restored, batch, times=2)
 
 
 # ----------------------------------------------------------------------------- joint
@@ -320,13 +311,6 @@ def test_diversity_weight_spreads_the_queries_and_zero_is_flair():
 
 # --------------------------------------------------------------- train CLI and grids
 
-TINY = [
-    "env.num_items=200", "env.dim=8", "num_envs=4", "warmup_steps=64", "eval_every=0",
-    "eval_episodes=4", "eval_envs=4", "reference_episodes=4", "checkpoint_every=0",
-    "buffer_size=2000", "agent.batch_size=32", "agent.actor_hidden=[32, 32]",
-    "agent.critic_hidden=[32]", "agent.encoder_dim=16", "agent.selection_hidden=[32]",
-    "log_decisions=false",
-]
 
 
 @pytest.mark.parametrize("name", NEW_AGENTS)
@@ -334,7 +318,7 @@ def test_cli_trains_each_agent(name, tmp_path, capsys):
     from flair_rec.cli.main import app, main
     from flair_rec.config import agent_sets
 
-    sets = [arg for item in agent_sets(name, TINY) for arg in ("--set", item)]
+    sets = [arg for item in agent_sets(name, EXPORT_TINY) for arg in ("--set", item)]
     result = CliRunner().invoke(app, ["train", "--env", "recsim", "--agent", name, "--steps",
                                       "200", "--out", str(tmp_path / "run"), "--no-progress",
                                       *sets])
@@ -397,13 +381,5 @@ LEARNING_THRESHOLD = 0.5  # lowest of the 12 measured runs: 58% (joint, seed 0)
 
 @pytest.mark.parametrize("name", NEW_AGENTS)
 def test_recsim_agent_closes_a_clear_margin_of_the_gap(name):
-    start = time.perf_counter()
-    random_return, best_return = recsim_references(RECSIM)
-    agent = train(name, "FlairRec/RecSim-v0", RECSIM, LEARNING_CONFIGS[name], steps=24_000,
-                  updates_per_step=2)
-    learned, _ = evaluate(agent_policy(agent, agent.spec), "FlairRec/RecSim-v0", RECSIM)
-    gap = (learned - random_return) / (best_return - random_return)
-    print(f"{name}: random {random_return:.2f} best-item {best_return:.2f} learned "
-          f"{learned:.2f} gap closed {gap:.0%} ({time.perf_counter() - start:.0f}s)")
-    assert best_return > random_return + 5.0  # the task is not trivial
+    gap = recsim_gap_closed(name, LEARNING_CONFIGS[name], steps=24_000, updates_per_step=2)
     assert gap >= LEARNING_THRESHOLD

@@ -5,23 +5,17 @@ test on the tiny RecSim of ``test_learning.py``."""
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
-import time
 
 import numpy as np
 import pytest
 import torch
-from support.agents import replay_batch
+from support.agents import Coordinate, assert_same_updates, loaded_through_bytes, replay_batch
 from support.learning import (
-    RECSIM,
     RECSIM_CONFIG,
-    agent_policy,
-    evaluate,
-    recsim_references,
-    train,
+    recsim_gap_closed,
 )
-from torch import nn
+from support.settings import EXPORT_TINY
 from typer.testing import CliRunner
 
 from flair_rec.agents import AgentConfig, EnvSpec, make_agent
@@ -38,26 +32,13 @@ def _spec(seed: int = 0) -> EnvSpec:
     return EnvSpec(obs_shape=(6,), discrete=True, representations=reps, action_dim=5)
 
 
-
-
-class _Coordinate(nn.Module):
-    """A stand-in critic: ``Q(s, c) = c[axis] + s[0]``."""
-
-    def __init__(self, axis: int) -> None:
-        super().__init__()
-        self.axis = axis
-
-    def forward(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
-        return items[..., self.axis] + state[:, :1]
-
-
 def test_surrogate_targets_are_the_cumulative_max_of_the_target_critic():
     # 4 items in D = 2; the twin target critic is min(c_x + s_0, c_y + s_0), so the items
     # are worth min(1, 2) = 1, min(3, 0) = 0, min(2, 2) = 2, min(0, 5) = 0 (plus s_0)
     reps = np.array([[1, 2], [3, 0], [2, 2], [0, 5]], dtype=np.float32)
     spec = EnvSpec(obs_shape=(2,), discrete=True, representations=reps, action_dim=2)
     agent = make_agent("savo", spec=spec, config=AgentConfig(**SMALL), seed=0)
-    agent.core.selection.q_target = TwinSelectionQ(_Coordinate(0), _Coordinate(1))
+    agent.core.selection.q_target = TwinSelectionQ(Coordinate(0), Coordinate(1))
     state = torch.tensor([[0.0, 0.0], [10.0, 0.0]])
     lists = [[2, 1, 0], [1, 0, 3]]  # each proposal sits next to one item: its 1-NN
     proposals = torch.from_numpy(reps[lists] + 0.1)  # (B=2, K=3, D=2)
@@ -71,7 +52,7 @@ def test_surrogate_targets_are_the_cumulative_max_of_the_target_critic():
 def test_surrogate_targets_on_continuous_proposals_and_twin_min():
     spec = EnvSpec(obs_shape=(4,), discrete=False, representations=None, action_dim=2)
     agent = make_agent("savo", spec=spec, config=AgentConfig(**SMALL), seed=0)
-    agent.core.selection.q_target = TwinSelectionQ(_Coordinate(0), _Coordinate(1))
+    agent.core.selection.q_target = TwinSelectionQ(Coordinate(0), Coordinate(1))
     state = torch.zeros(1, 4)
     proposals = torch.tensor([[[0.5, -0.5], [0.2, 0.3], [0.9, 0.1]]])  # the candidates
     # twin-min values [-0.5, 0.2, 0.1] -> cumulative max [-0.5, 0.2, 0.2]
@@ -133,31 +114,15 @@ def test_state_dict_round_trip_keeps_the_delayed_schedule():
     batch = replay_batch(agent, spec)
     for _ in range(3):  # an odd count: the next update skips the actors
         agent.update(batch)
-    buffer = io.BytesIO()
-    torch.save(agent.state_dict(), buffer)
-    buffer.seek(0)
-    restored = make_agent("savo", spec=spec, config=config, seed=1)
-    restored.load_state_dict(torch.load(buffer, weights_only=False))
+    restored = loaded_through_bytes(make_agent("savo", spec=spec, config=config, seed=1), agent)
     obs = np.random.default_rng(5).random((4, 6), dtype=np.float32)
     a, b = agent.act(obs, explore=True, step=3), restored.act(obs, explore=True, step=3)
     np.testing.assert_array_equal(a.actions, b.actions)
     np.testing.assert_array_equal(a.queries, b.queries)
-    for _ in range(2):
-        ma, mb = agent.update(batch), restored.update(batch)
-        assert ma == pytest.approx(mb, rel=1e-6, abs=1e-7)
+    assert_same_updates(agent, restored, batch, times=2)
     for x, y in zip(agent.selection_module().parameters(), restored.selection_module().parameters(),
                     strict=True):
         torch.testing.assert_close(x, y)
-
-
-# The export TINY run of tests/test_export.py: 200 items, D = 8.
-TINY = [
-    "env.num_items=200", "env.dim=8", "num_envs=4", "warmup_steps=64", "eval_every=0",
-    "eval_episodes=4", "eval_envs=4", "reference_episodes=4", "checkpoint_every=0",
-    "buffer_size=2000", "agent.batch_size=32", "agent.actor_hidden=[32, 32]",
-    "agent.critic_hidden=[32]", "agent.encoder_dim=16", "agent.selection_hidden=[32]",
-    "log_decisions=false",
-]
 
 
 def test_cli_train_export_recommend_round_trip(tmp_path):
@@ -169,7 +134,7 @@ def test_cli_train_export_recommend_round_trip(tmp_path):
 
     runner = CliRunner()
     run_dir, bundle = tmp_path / "run", tmp_path / "bundle"
-    sets = [arg for item in TINY for arg in ("--set", item)]
+    sets = [arg for item in EXPORT_TINY for arg in ("--set", item)]
     result = runner.invoke(app, ["train", "--env", "recsim", "--agent", "savo", "--steps", "300",
                                  "--out", str(run_dir), "--no-progress", *sets])
     assert result.exit_code == 0, result.output
@@ -217,13 +182,5 @@ SAVO_RECSIM_CONFIG = dataclasses.replace(RECSIM_CONFIG, gamma=0.0, selection_for
 
 
 def test_recsim_savo_closes_a_clear_margin_of_the_gap():
-    start = time.perf_counter()
-    random_return, best_return = recsim_references(RECSIM)
-    agent = train("savo", "FlairRec/RecSim-v0", RECSIM, SAVO_RECSIM_CONFIG, steps=24_000,
-                  updates_per_step=2)
-    learned, _ = evaluate(agent_policy(agent, agent.spec), "FlairRec/RecSim-v0", RECSIM)
-    gap = (learned - random_return) / (best_return - random_return)
-    print(f"savo: random {random_return:.2f} best-item {best_return:.2f} learned {learned:.2f} "
-          f"gap closed {gap:.0%} ({time.perf_counter() - start:.0f}s)")
-    assert best_return > random_return + 5.0  # the task is not trivial
+    gap = recsim_gap_closed("savo", SAVO_RECSIM_CONFIG, steps=24_000, updates_per_step=2)
     assert gap >= 0.4

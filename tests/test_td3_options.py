@@ -6,21 +6,15 @@ learning check on the tiny RecSim of ``test_learning.py``."""
 
 from __future__ import annotations
 
-import io
 import json
-import time
 
 import numpy as np
 import pytest
 import torch
-from support.agents import SMALL, replay_batch, tiny_spec
+from support.agents import SMALL, assert_same_updates, loaded_through_bytes, replay_batch, tiny_spec
 from support.learning import (
     FLAIR_RECSIM_CONFIG,
-    RECSIM,
-    agent_policy,
-    evaluate,
-    recsim_references,
-    train,
+    recsim_gap_closed,
 )
 
 from flair_rec.agents import AgentConfig, make_agent
@@ -279,19 +273,15 @@ def test_state_dict_round_trip_with_every_trick(name, kind):
     agent = _agent(name, kind, td3=ALL, policy_delay=2)
     batch = replay_batch(agent, agent.spec)
     agent.update(batch)  # the next update is an off one: the counter must come back
-    buffer = io.BytesIO()
-    torch.save(agent.state_dict(), buffer)
-    buffer.seek(0)
-    copy = _agent(name, kind, td3=ALL, policy_delay=2)
-    copy.load_state_dict(torch.load(buffer, weights_only=False))
+    copy = loaded_through_bytes(_agent(name, kind, td3=ALL, policy_delay=2), agent)
     assert copy.updates == 1
     obs = np.random.default_rng(5).random((4, *agent.spec.obs_shape), dtype=np.float32)
     for explore in (False, True):
         a, b = agent.act(obs, explore=explore, step=3), copy.act(obs, explore=explore, step=3)
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.candidate_scores, b.candidate_scores)
-    for _ in range(2):  # an off update, then an actor update: the same smoothing draws
-        assert agent.update(batch) == pytest.approx(copy.update(batch), rel=1e-6, abs=1e-7)
+    # an off update, then an actor update: the same smoothing draws
+    assert_same_updates(agent, copy, batch, times=2)
     # a plain agent cannot take a twin's checkpoint
     with pytest.raises(RuntimeError):
         _agent(name, kind).load_state_dict(agent.state_dict())
@@ -361,13 +351,7 @@ def test_flair_with_every_trick_beats_random_on_the_tiny_recsim():
     # FLAIR's learning-test config with gamma 0.5 (at its gamma 0 the smoothing has no s'
     # to reach), on half the budget of test_learning's FLAIR test. Gap closed, seeds 0 / 1:
     # 46% / 58% with every trick, 60% / 46% without (shared 2-core machine, ~30 s a run)
-    start = time.perf_counter()
-    random_return, best_return = recsim_references(RECSIM)
     config = FLAIR_RECSIM_CONFIG.replace(gamma=0.5, td3=ALL)
-    agent = train("flair", "FlairRec/RecSim-v0", RECSIM, config, steps=12_000,
-                  updates_per_step=2)
-    learned, _ = evaluate(agent_policy(agent, agent.spec), "FlairRec/RecSim-v0", RECSIM)
-    gap = (learned - random_return) / (best_return - random_return)
-    print(f"flair td3={list(ALL)}: random {random_return:.2f} best-item {best_return:.2f} "
-          f"learned {learned:.2f} gap closed {gap:.0%} ({time.perf_counter() - start:.0f}s)")
+    gap = recsim_gap_closed("flair", config, steps=12_000, updates_per_step=2,
+                            label=f"flair td3={list(ALL)}")
     assert gap >= 0.25

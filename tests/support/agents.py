@@ -1,9 +1,15 @@
 """Small agents on made-up env specs, for the agent tests: the specs of each test env kind,
-the small networks, the env kinds each agent takes and a replay batch its own acting filled."""
+the small networks, the env kinds each agent takes, a replay batch its own acting filled, a
+stand-in critic and a state_dict round trip."""
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
+import pytest
+import torch
+from torch import nn
 
 from flair_rec.agents import AGENTS, EnvSpec
 from flair_rec.registry import agent_info
@@ -58,3 +64,31 @@ def replay_batch(agent, spec: EnvSpec, rows: int = 64, seed: int = 0):
     """A batch of 32 sampled from an ``acted_buffer`` of ``rows`` transitions."""
     rng = np.random.default_rng(seed)
     return acted_buffer(agent, spec, rng, rows=rows).sample(32, rng)
+
+
+def loaded_through_bytes(fresh, agent):
+    """``fresh`` (an agent of the same kind) with ``agent``'s state_dict loaded through bytes,
+    as from a checkpoint: no tensor shared with ``agent``."""
+    buffer = io.BytesIO()
+    torch.save(agent.state_dict(), buffer)
+    buffer.seek(0)
+    fresh.load_state_dict(torch.load(buffer, weights_only=False))
+    return fresh
+
+
+def assert_same_updates(agent, other, batch, times: int = 1) -> None:
+    """The two agents' next ``times`` updates on ``batch`` report the same metrics (but for
+    float rounding): the same networks, optimiser states and random streams."""
+    for _ in range(times):
+        assert agent.update(batch) == pytest.approx(other.update(batch), rel=1e-6, abs=1e-7)
+
+
+class Coordinate(nn.Module):
+    """A stand-in critic: ``Q(s, a) = a[axis] + s[0]``."""
+
+    def __init__(self, axis: int) -> None:
+        super().__init__()
+        self.axis = axis
+
+    def forward(self, state: torch.Tensor, items: torch.Tensor) -> torch.Tensor:
+        return items[..., self.axis] + state[:, :1]

@@ -9,6 +9,7 @@ non-linear complexity, ``score_scale=2`` (why: the docstring of ``tests/test_lea
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 import torch
@@ -106,3 +107,20 @@ RECSIM_CONFIG = AgentConfig(
 FLAIR_RECSIM_CONFIG = dataclasses.replace(
     RECSIM_CONFIG, gamma=0.0, selection_form="two-tower", critic_form="two-tower",
     critic_target="selection", selection_anchor=0.0)
+
+
+def recsim_gap_closed(agent_name: str, config: AgentConfig, *, steps: int,
+                      updates_per_step: int = 1, label: str | None = None) -> float:
+    """Train ``agent_name`` on the tiny RecSim; the share of the gap from the random policy's
+    return to the best-item reference's that its greedy policy closes, printed with the
+    returns (``pytest -s``) under ``label`` (default: the agent's name)."""
+    start = time.perf_counter()
+    random_return, best_return = recsim_references(RECSIM)
+    agent = train(agent_name, "FlairRec/RecSim-v0", RECSIM, config, steps=steps,
+                  updates_per_step=updates_per_step)
+    learned, _ = evaluate(agent_policy(agent, agent.spec), "FlairRec/RecSim-v0", RECSIM)
+    gap = (learned - random_return) / (best_return - random_return)
+    print(f"{label or agent_name}: random {random_return:.2f} best-item {best_return:.2f} "
+          f"learned {learned:.2f} gap closed {gap:.0%} ({time.perf_counter() - start:.0f}s)")
+    assert best_return > random_return + 5.0  # the task is not trivial
+    return gap
