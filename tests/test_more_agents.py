@@ -6,23 +6,18 @@
 from __future__ import annotations
 
 import dataclasses
-import io
 import math
-import time
 
 import numpy as np
 import pytest
 import torch
-from test_agents import _batch
-from test_learning import (
+from support.agents import assert_same_updates, loaded_through_bytes, replay_batch
+from support.learning import (
     FLAIR_RECSIM_CONFIG,
-    RECSIM,
     RECSIM_CONFIG,
-    agent_policy,
-    evaluate,
-    recsim_references,
-    train,
+    recsim_gap_closed,
 )
+from support.settings import EXPORT_TINY
 from typer.testing import CliRunner
 
 from flair_rec.agents import AgentConfig, EnvSpec, make_agent
@@ -84,7 +79,7 @@ def test_sac_policy_samples_squashed_queries_with_their_log_density():
 
 def test_sac_update_moves_actor_twin_critics_temperature_and_selection():
     agent, spec = _agent("sac-knn")
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     parts = {"actor": agent.actor.parameters, "critic": agent.training.critic.parameters,
              "temperature": agent.training.temperature.parameters,
              "selection": agent.core.selection.q.parameters}
@@ -99,7 +94,7 @@ def test_sac_update_moves_actor_twin_critics_temperature_and_selection():
     # actor_lr = 0: the actor and the temperature (it shares the actor's lr) stay, the
     # critics still learn
     agent, spec = _agent("sac-knn", actor_lr=0.0)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     actor, critic = _params(agent.actor.parameters()), _params(agent.training.critic.parameters())
     alpha = float(agent.training.temperature.alpha.detach())
     agent.update(batch)
@@ -113,7 +108,7 @@ def test_sac_alpha_moves_toward_the_target_entropy(target, direction):
     # the initial policy's entropy lies between -20 and +20 nats per dimension: alpha falls
     # when the policy is more random than the target, rises when it is less random
     agent, spec = _agent("sac-knn", sac_target_entropy=target, actor_lr=1e-2)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     alphas = [float(agent.training.temperature.alpha.detach())]
     for _ in range(5):
         metrics = agent.update(batch)
@@ -152,18 +147,14 @@ def test_sac_checkpoint_continues_the_sampling_exactly():
     config = AgentConfig(**SMALL, gamma=0.9)  # gamma > 0: the soft target samples at s'
     spec = _spec()
     agent = make_agent("sac-knn", spec=spec, config=config, seed=0)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     agent.update(batch)
-    buffer = io.BytesIO()
-    torch.save(agent.state_dict(), buffer)
-    buffer.seek(0)
-    restored = make_agent("sac-knn", spec=spec, config=config, seed=1)
-    restored.load_state_dict(torch.load(buffer, weights_only=False))
+    restored = loaded_through_bytes(make_agent("sac-knn", spec=spec, config=config, seed=1),
+                                    agent)
     obs = np.random.default_rng(5).random((4, 6), dtype=np.float32)
     np.testing.assert_array_equal(agent.act(obs, explore=True).queries,
                                   restored.act(obs, explore=True).queries)
-    for _ in range(2):
-        assert agent.update(batch) == pytest.approx(restored.update(batch), rel=1e-6, abs=1e-7)
+    assert_same_updates(agent, restored, batch, times=2)
 
 
 # ----------------------------------------------------------------------------- joint
@@ -199,14 +190,14 @@ def test_joint_critic_reads_every_query_of_the_list():
 
 def test_joint_update_moves_what_it_should():
     agent, spec = _agent("joint", actor_lr=0.0)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     actor, critic = _params(agent.actor.parameters()), _params(agent.critic.parameters())
     metrics = agent.update(batch)
     assert {"losses/selection", "losses/critic_0", "losses/actor_0"} <= set(metrics)
     assert not any(_moved(actor, agent.actor.parameters()))
     assert all(_moved(critic, agent.critic.parameters()))
     agent, spec = _agent("joint", critic_lr=0.0, lr=0.0)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     actor, critic = _params(agent.actor.parameters()), _params(agent.critic.parameters())
     selection = _params(agent.core.selection.q.parameters())
     agent.update(batch)
@@ -217,7 +208,7 @@ def test_joint_update_moves_what_it_should():
 
 def test_joint_critic_targets():
     agent, spec = _agent("joint", critic_target="selection")
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     state = batch.obs.reshape(len(batch.obs), -1)
     target = torch.arange(len(batch.obs), dtype=torch.float32)
     got = agent.critic_target(state, batch.queries, target)
@@ -263,7 +254,7 @@ def test_no_cascade_refuses_another_list_encoder():
     agent, spec = _agent("flair-no-cascade", list_encoder="identity")
     assert agent.config.list_encoder == "identity"
     before = _params(agent.actor.actor_parameters())
-    metrics = agent.update(_batch(agent, spec))
+    metrics = agent.update(replay_batch(agent, spec))
     assert {f"losses/actor_{i}" for i in range(4)} <= set(metrics)
     assert any(_moved(before, agent.actor.actor_parameters()))
 
@@ -301,7 +292,7 @@ def test_diversity_weight_spreads_the_queries_and_zero_is_flair():
     # critics and selection frozen, the actors trained on the diversity term mostly
     kwargs = dict(lr=0.0, critic_lr=0.0, actor_lr=1e-2, selection_anchor=0.0)
     agent, spec = _agent("flair-diversity", diversity_weight=100.0, **kwargs)
-    batch = _batch(agent, spec)
+    batch = replay_batch(agent, spec)
     spread = [agent.update(batch)["charts/query_diversity"] for _ in range(30)]
     assert spread[-1] > 1.5 * spread[0]
     with pytest.raises(ConfigError, match="agent.diversity_weight"):
@@ -309,7 +300,7 @@ def test_diversity_weight_spreads_the_queries_and_zero_is_flair():
     # weight 0: exactly FLAIR's update
     plain, spec = _agent("flair", seed=4)
     zero, _ = _agent("flair-diversity", seed=4, diversity_weight=0.0)
-    batch = _batch(plain, spec)
+    batch = replay_batch(plain, spec)
     first, second = plain.update(batch), zero.update(batch)
     assert "charts/query_diversity" in second
     second.pop("charts/query_diversity")
@@ -320,13 +311,6 @@ def test_diversity_weight_spreads_the_queries_and_zero_is_flair():
 
 # --------------------------------------------------------------- train CLI and grids
 
-TINY = [
-    "env.num_items=200", "env.dim=8", "num_envs=4", "warmup_steps=64", "eval_every=0",
-    "eval_episodes=4", "eval_envs=4", "reference_episodes=4", "checkpoint_every=0",
-    "buffer_size=2000", "agent.batch_size=32", "agent.actor_hidden=[32, 32]",
-    "agent.critic_hidden=[32]", "agent.encoder_dim=16", "agent.selection_hidden=[32]",
-    "log_decisions=false",
-]
 
 
 @pytest.mark.parametrize("name", NEW_AGENTS)
@@ -334,7 +318,7 @@ def test_cli_trains_each_agent(name, tmp_path, capsys):
     from flair_rec.cli.main import app, main
     from flair_rec.config import agent_sets
 
-    sets = [arg for item in agent_sets(name, TINY) for arg in ("--set", item)]
+    sets = [arg for item in agent_sets(name, EXPORT_TINY) for arg in ("--set", item)]
     result = CliRunner().invoke(app, ["train", "--env", "recsim", "--agent", name, "--steps",
                                       "200", "--out", str(tmp_path / "run"), "--no-progress",
                                       *sets])
@@ -397,13 +381,5 @@ LEARNING_THRESHOLD = 0.5  # lowest of the 12 measured runs: 58% (joint, seed 0)
 
 @pytest.mark.parametrize("name", NEW_AGENTS)
 def test_recsim_agent_closes_a_clear_margin_of_the_gap(name):
-    start = time.perf_counter()
-    random_return, best_return = recsim_references(RECSIM)
-    agent = train(name, "FlairRec/RecSim-v0", RECSIM, LEARNING_CONFIGS[name], steps=24_000,
-                  updates_per_step=2)
-    learned, _ = evaluate(agent_policy(agent, agent.spec), "FlairRec/RecSim-v0", RECSIM)
-    gap = (learned - random_return) / (best_return - random_return)
-    print(f"{name}: random {random_return:.2f} best-item {best_return:.2f} learned "
-          f"{learned:.2f} gap closed {gap:.0%} ({time.perf_counter() - start:.0f}s)")
-    assert best_return > random_return + 5.0  # the task is not trivial
+    gap = recsim_gap_closed(name, LEARNING_CONFIGS[name], steps=24_000, updates_per_step=2)
     assert gap >= LEARNING_THRESHOLD

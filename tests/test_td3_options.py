@@ -6,21 +6,15 @@ learning check on the tiny RecSim of ``test_learning.py``."""
 
 from __future__ import annotations
 
-import io
 import json
-import time
 
 import numpy as np
 import pytest
 import torch
-from test_agents import SMALL, _batch, _spec
-from test_learning import (
+from support.agents import SMALL, assert_same_updates, loaded_through_bytes, replay_batch, tiny_spec
+from support.learning import (
     FLAIR_RECSIM_CONFIG,
-    RECSIM,
-    agent_policy,
-    evaluate,
-    recsim_references,
-    train,
+    recsim_gap_closed,
 )
 
 from flair_rec.agents import AgentConfig, make_agent
@@ -33,7 +27,7 @@ AGENTS = ("flair", "ddpg-knn")
 
 
 def _agent(name: str, kind: str = "m1", seed: int = 3, **changes):
-    spec = _spec(kind)
+    spec = tiny_spec(kind)
     return make_agent(name, spec=spec, config=AgentConfig(**{**SMALL, **changes}), seed=seed)
 
 
@@ -106,7 +100,7 @@ def test_agents_show_lists_the_option(capsys):
 
 def test_flair_offline_twin_takes_bc_and_refuses_cql():
     agent = _agent("flair", td3=ALL, offline_safeguard="bc")
-    batch = _batch(agent, agent.spec)
+    batch = replay_batch(agent, agent.spec)
     assert "losses/bc" in agent.update(batch, offline=True)  # update 0: an actor update
     agent = _agent("flair", td3=["twin"], offline_safeguard="cql+bc")
     with pytest.raises(ConfigError, match="agent.td3 'twin' with agent.offline_safeguard"):
@@ -154,7 +148,7 @@ def test_twin_has_two_members_and_acts_by_their_minimum(name, kind):
 def test_twin_without_delay_moves_both_members_and_its_target_by_polyak(name):
     agent = _agent(name, td3=["twin"], tau=0.1)
     selection = agent.core.selection
-    batch = _batch(agent, agent.spec)
+    batch = replay_batch(agent, agent.spec)
     online = [_copy(member.parameters()) for member in selection.q.members]
     target = _copy(selection.q_target.parameters())
     actor_target = _copy(agent.actor_target.parameters())
@@ -178,7 +172,7 @@ def test_ddpg_knn_twin_actor_ascends_the_first_critic():
     with torch.no_grad():
         for p in other.core.selection.q.members[1].parameters():
             p.mul_(-3.0)
-    batch = _batch(agent, agent.spec)
+    batch = replay_batch(agent, agent.spec)
     agent.update(batch)
     other.update(batch)
     for a, b in zip(agent.actor.parameters(), other.actor.parameters(), strict=True):
@@ -188,7 +182,7 @@ def test_ddpg_knn_twin_actor_ascends_the_first_critic():
 @pytest.mark.parametrize("mode", ["selection", "query"])
 def test_flair_critic_targets_and_anchor_read_the_twin_minimum(mode):
     agent = _agent("flair", td3=["twin"], critic_target=mode)
-    batch = _batch(agent, agent.spec)
+    batch = replay_batch(agent, agent.spec)
     state = torch.as_tensor(batch.obs, dtype=torch.float32).reshape(len(batch.obs), -1)
     queries = batch.queries
     got = agent._critic_targets(state, queries, torch.zeros(len(state)))
@@ -216,7 +210,7 @@ def test_smoothing_changes_the_td_target_only_with_gamma_and_noise(name, kind):
         return metrics["charts/target_mean"], _copy(agent.core.selection.q.parameters()), \
             agent.rng.bit_generator.state
 
-    batch = _batch(_agent(name, kind), _spec(kind))
+    batch = replay_batch(_agent(name, kind), tiny_spec(kind))
     plain = target_after_update(**noise)
     smoothed = target_after_update(td3=["smoothing"], **noise)
     assert smoothed[0] != plain[0]
@@ -236,7 +230,7 @@ def test_smoothing_changes_the_td_target_only_with_gamma_and_noise(name, kind):
 def test_delay_moves_the_actors_every_policy_delay_updates_the_critics_always(name, tricks):
     agent = _agent(name, td3=tricks, policy_delay=3, tau=0.1)
     selection = agent.core.selection
-    batch = _batch(agent, agent.spec)
+    batch = replay_batch(agent, agent.spec)
     critic = _critic(agent)
     for update in range(6):
         actor = _copy(_actor_parameters(agent))
@@ -259,10 +253,10 @@ def test_delay_moves_the_actors_every_policy_delay_updates_the_critics_always(na
 
 
 def test_ddpg_with_all_three_is_the_td3_agent():
-    spec = _spec("continuous")
+    spec = tiny_spec("continuous")
     td3 = make_agent("td3", spec=spec, config=AgentConfig(**SMALL), seed=5)
     ddpg = make_agent("ddpg", spec=spec, config=AgentConfig(**SMALL, td3=ALL), seed=5)
-    batch = _batch(make_agent("ddpg", spec=spec, config=AgentConfig(**SMALL), seed=1), spec)
+    batch = replay_batch(make_agent("ddpg", spec=spec, config=AgentConfig(**SMALL), seed=1), spec)
     for _ in range(3):
         assert td3.update(batch) == ddpg.update(batch)
     for a, b in zip(td3.state_dict()["selection"]["q_target"].values(),
@@ -277,21 +271,17 @@ def test_ddpg_with_all_three_is_the_td3_agent():
 @pytest.mark.parametrize("kind", ["m1", "continuous"])
 def test_state_dict_round_trip_with_every_trick(name, kind):
     agent = _agent(name, kind, td3=ALL, policy_delay=2)
-    batch = _batch(agent, agent.spec)
+    batch = replay_batch(agent, agent.spec)
     agent.update(batch)  # the next update is an off one: the counter must come back
-    buffer = io.BytesIO()
-    torch.save(agent.state_dict(), buffer)
-    buffer.seek(0)
-    copy = _agent(name, kind, td3=ALL, policy_delay=2)
-    copy.load_state_dict(torch.load(buffer, weights_only=False))
+    copy = loaded_through_bytes(_agent(name, kind, td3=ALL, policy_delay=2), agent)
     assert copy.updates == 1
     obs = np.random.default_rng(5).random((4, *agent.spec.obs_shape), dtype=np.float32)
     for explore in (False, True):
         a, b = agent.act(obs, explore=explore, step=3), copy.act(obs, explore=explore, step=3)
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.candidate_scores, b.candidate_scores)
-    for _ in range(2):  # an off update, then an actor update: the same smoothing draws
-        assert agent.update(batch) == pytest.approx(copy.update(batch), rel=1e-6, abs=1e-7)
+    # an off update, then an actor update: the same smoothing draws
+    assert_same_updates(agent, copy, batch, times=2)
     # a plain agent cannot take a twin's checkpoint
     with pytest.raises(RuntimeError):
         _agent(name, kind).load_state_dict(agent.state_dict())
@@ -361,13 +351,7 @@ def test_flair_with_every_trick_beats_random_on_the_tiny_recsim():
     # FLAIR's learning-test config with gamma 0.5 (at its gamma 0 the smoothing has no s'
     # to reach), on half the budget of test_learning's FLAIR test. Gap closed, seeds 0 / 1:
     # 46% / 58% with every trick, 60% / 46% without (shared 2-core machine, ~30 s a run)
-    start = time.perf_counter()
-    random_return, best_return = recsim_references(RECSIM)
     config = FLAIR_RECSIM_CONFIG.replace(gamma=0.5, td3=ALL)
-    agent = train("flair", "FlairRec/RecSim-v0", RECSIM, config, steps=12_000,
-                  updates_per_step=2)
-    learned, _ = evaluate(agent_policy(agent, agent.spec), "FlairRec/RecSim-v0", RECSIM)
-    gap = (learned - random_return) / (best_return - random_return)
-    print(f"flair td3={list(ALL)}: random {random_return:.2f} best-item {best_return:.2f} "
-          f"learned {learned:.2f} gap closed {gap:.0%} ({time.perf_counter() - start:.0f}s)")
+    gap = recsim_gap_closed("flair", config, steps=12_000, updates_per_step=2,
+                            label=f"flair td3={list(ALL)}")
     assert gap >= 0.25
