@@ -68,7 +68,10 @@ def inprocess(bundle: Path, calls: int) -> dict:
         rec.recommend(state, 1)
         rec2.recommend(state, 1)
         minimal(state)
-    times = {"recommender": [], "minimal": [], "recommender_faiss2": []}
+    # Two interleaved loops, not one: after a 2-thread search faiss's OpenMP thread keeps
+    # spinning for a while and takes the core from whatever call comes next, so a 2-thread
+    # call in the first loop would slow the next 1-thread call and inflate the ratio.
+    times = {"recommender": [], "minimal": [], "recommender_faiss1": [], "recommender_faiss2": []}
     agree = 0
     clock = time.perf_counter_ns
     for state in states:
@@ -77,17 +80,22 @@ def inprocess(bundle: Path, calls: int) -> dict:
         t1 = clock()
         want = minimal(state)
         t2 = clock()
-        rec2.recommend(state, 1)
-        t3 = clock()
         times["recommender"].append(t1 - t0)
         times["minimal"].append(t2 - t1)
-        times["recommender_faiss2"].append(t3 - t2)
         agree += int(got.item_ids[0, 0]) == want
+    for state in states:
+        t0 = clock()
+        rec.recommend(state, 1)
+        t1 = clock()
+        rec2.recommend(state, 1)
+        t2 = clock()
+        times["recommender_faiss1"].append(t1 - t0)
+        times["recommender_faiss2"].append(t2 - t1)
     p50 = {name: float(np.median(v)) / 1e6 for name, v in times.items()}
     p99 = {name: float(np.percentile(v, 99)) / 1e6 for name, v in times.items()}
     return {"calls": calls, "p50_ms": p50, "p99_ms": p99, "same_item": agree / calls,
             "ratio_p50": p50["recommender"] / p50["minimal"],
-            "faiss2_over_faiss1_p50": p50["recommender_faiss2"] / p50["recommender"]}
+            "faiss2_over_faiss1_p50": p50["recommender_faiss2"] / p50["recommender_faiss1"]}
 
 
 def profile(bundle: Path, calls: int) -> dict:

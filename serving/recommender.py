@@ -57,7 +57,6 @@ Never imports torch (tested in a process where ``import torch`` fails).
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -289,32 +288,22 @@ class Recommender:
         ``exclude`` and ε. ``last_timings`` holds the stages of this call."""
         self._set_faiss_threads(self.faiss_threads)  # this thread's OpenMP setting
         clock = time.perf_counter
-        states = requests[0].states if len(requests) == 1 else np.concatenate(
-            [r.states for r in requests])
+        single = len(requests) == 1  # the common case, kept free of per-request slicing
+        states = requests[0].states if single else np.concatenate([r.states for r in requests])
         t0 = clock()
         queries = self._actor.run([self._actor_output], {self._actor_input: states})[0]
-        t1 = clock()
-        # queries: (B, q, D) float32; each request's rows are searched on their own
-        q = self.num_queries
-        all_finite = _finite_sum(queries)  # one pass; a NaN/inf (or overflow) fails it
-        parts, search, start, complete = [], 0.0, 0, True
-        for r in requests:
-            b = r.rows
-            flat = queries.reshape(b * q, self.dim) if len(requests) == 1 else np.ascontiguousarray(
-                queries[start: start + b].reshape(b * q, self.dim))
-            start += b
-            finite = None if all_finite else np.isfinite(flat).all(axis=1)  # (b*q,)
-            if finite is not None:
-                flat = np.where(finite[:, None], flat, np.float32(0.0))
-            s0 = clock()
-            _, neighbour_ids = self.index.search(flat, r.fetch)
-            search += clock() - s0  # neighbour_ids: (b*q, fetch), -1 = none
-            if finite is not None:
-                neighbour_ids[~finite] = -1  # a non-finite query retrieves nothing
-            part, full = self._candidates(neighbour_ids.reshape(b, q, r.fetch), r.excluded, r.m)
-            parts.append(part)
-            complete = complete and full
-        candidate_ids = parts[0] if len(parts) == 1 else np.concatenate(parts)  # (B, K)
+        t1 = clock()  # queries: (B, q, D) float32; each request's rows are searched on their own
+        all_finite = _all_finite(queries)
+        if single:
+            candidate_ids, complete, search = self._retrieve(requests[0], queries, all_finite)
+        else:
+            found, start = [], 0
+            for r in requests:
+                found.append(self._retrieve(r, queries[start: start + r.rows], all_finite))
+                start += r.rows
+            candidate_ids = np.concatenate([ids for ids, _, _ in found])  # (B, K)
+            complete = all(full for _, full, _ in found)
+            search = sum(seconds for _, _, seconds in found)
         valid = None if complete else candidate_ids >= 0  # None: every slot holds an item
         if valid is None:
             candidate_pos = self.positions(candidate_ids)
@@ -329,16 +318,37 @@ class Recommender:
         t3 = clock()
         if valid is not None:
             candidate_scores = np.where(valid, candidate_scores, np.float32(-np.inf))
-        out, start = [], 0
-        for r in requests:
-            rows = slice(start, start + r.rows)
-            start += r.rows
-            out.append(self._slate(r, candidate_pos[rows], candidate_scores[rows],
-                                   None if valid is None else valid[rows]))
+        if single:
+            out = [self._slate(requests[0], candidate_pos, candidate_scores, valid)]
+        else:
+            out, start = [], 0
+            for r in requests:
+                rows = slice(start, start + r.rows)
+                start += r.rows
+                out.append(self._slate(r, candidate_pos[rows], candidate_scores[rows],
+                                       None if valid is None else valid[rows]))
         self.last_timings = {"actor": t1 - t0, "search": search,
                              "candidates": t2 - t1 - search, "selection": t3 - t2,
                              "slate": clock() - t3}
         return out
+
+    def _retrieve(self, r: SlateRequest, queries: np.ndarray,
+                  all_finite: bool) -> tuple[np.ndarray, bool, float]:
+        """One request's faiss search and candidate rule: its queries ``(b, q, D)`` (rows of
+        the actor's output, C-contiguous) -> ``(b, K)`` candidate ids, whether every slot
+        holds an item, and the search's seconds."""
+        b, q = r.rows, self.num_queries
+        flat = queries.reshape(b * q, self.dim)
+        finite = None if all_finite else np.isfinite(flat).all(axis=1)  # (b*q,)
+        if finite is not None:
+            flat = np.where(finite[:, None], flat, np.float32(0.0))
+        start = time.perf_counter()
+        _, neighbour_ids = self.index.search(flat, r.fetch)  # (b*q, fetch), -1 = none
+        seconds = time.perf_counter() - start
+        if finite is not None:
+            neighbour_ids[~finite] = -1  # a non-finite query retrieves nothing
+        ids, complete = self._candidates(neighbour_ids.reshape(b, q, r.fetch), r.excluded, r.m)
+        return ids, complete, seconds
 
     def _slate(self, r: SlateRequest, candidate_pos: np.ndarray, candidate_scores: np.ndarray,
                valid: np.ndarray | None) -> Recommendation:
@@ -348,7 +358,7 @@ class Recommender:
         m, batch = r.m, r.rows
         if r.epsilon > 0:
             return self._explore(r, candidate_pos, candidate_scores)
-        if not _finite_sum(candidate_scores):  # (an overflowing sum only costs time)
+        if not _all_finite(candidate_scores):
             if valid is None:
                 valid = candidate_pos >= 0
             key = np.where(np.isfinite(candidate_scores), -candidate_scores.astype(np.float64),
@@ -422,8 +432,7 @@ class Recommender:
         if array.ndim != 2 or array.shape[1] != self.state_dim or array.shape[0] == 0:
             raise UsageError(f"states must have shape (B, {self.state_dim}) (manifest state_dim), "
                              f"got {tuple(np.shape(states))}")
-        # one reduction first: a finite sum means finite values (an overflow only costs time)
-        if not _finite_sum(array) and not np.isfinite(array).all():
+        if not _all_finite(array):
             row = int(np.argwhere(~np.isfinite(array))[0, 0])
             raise UsageError(f"states row {row} has NaN or infinite values")
         return array if array.flags.c_contiguous else np.ascontiguousarray(array)
@@ -522,7 +531,7 @@ def _greedy_pscores(batch: int, m: int) -> dict[str, np.ndarray]:
 
 # The one-user path makes a handful of tiny arrays per call, where numpy's Python-level
 # wrappers (np.ones, ndarray.sum, np.argmax) cost several times the C call under them
-# (benchmarks/RESULTS.md "Serving for production"): these two call the C parts directly.
+# (benchmarks/RESULTS.md "Serving for production"): these two go around them.
 def _ones(shape: tuple[int, ...]) -> np.ndarray:
     """``np.ones(shape)`` (float64) without its Python-level fill."""
     array = np.empty(shape)
@@ -530,10 +539,10 @@ def _ones(shape: tuple[int, ...]) -> np.ndarray:
     return array
 
 
-def _finite_sum(array: np.ndarray) -> bool:
-    """Whether the sum of ``array`` is finite: true when all its values are finite and the
-    sum does not overflow (callers check value by value when it is false)."""
-    return math.isfinite(np.add.reduce(array, axis=None))
+def _all_finite(array: np.ndarray) -> bool:
+    """``np.isfinite(array).all()``, exact and without ``ndarray.all``'s Python wrapper: the
+    bool mask's bytes searched for a zero (C speed)."""
+    return b"\x00" not in np.isfinite(array).tobytes()
 
 
 def _check_shape(path: Path, name: str, shape: list, expected: list) -> None:

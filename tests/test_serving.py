@@ -173,6 +173,11 @@ def test_bad_inputs_raise_usage_errors(tiny):
         rec.recommend(np.zeros((2, 5), dtype=np.float32))
     with pytest.raises(UsageError, match="NaN"):
         rec.recommend(np.full((1, 6), np.nan))
+    with pytest.raises(UsageError, match="row 1 has NaN or infinite"):
+        rec.recommend(np.array([[0.0] * 6, [0.0] * 5 + [-np.inf]]))
+    # finite values whose squares overflow float32 (the one-pass check's sum) are states
+    large = rec.recommend(np.full((1, 6), 3e38, dtype=np.float32))  # (warnings are errors)
+    assert len(large) == 1 and large.item_ids[0, 0] in set(rec.item_ids.tolist())
     with pytest.raises(UsageError, match="m must be"):
         rec.recommend(np.zeros(6), m=5)
     with pytest.raises(UsageError, match="m must be"):
