@@ -12,17 +12,31 @@ from pydantic_core import to_json
 BODY_TIMEOUT_S = 10.0
 
 
-class RequestMetrics:
-    """ASGI middleware: count every answered request and time it, per route and status."""
+class _HttpMiddleware:
+    """An ASGI middleware that acts on HTTP requests (``handle``) and passes the rest
+    (lifespan, websockets) to the app untouched."""
 
-    def __init__(self, app: Any, metrics: Any) -> None:
+    def __init__(self, app: Any) -> None:
         self.app = app
-        self.metrics = metrics
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        await self.handle(scope, receive, send)
+
+    async def handle(self, scope, receive, send) -> None:
+        raise NotImplementedError
+
+
+class RequestMetrics(_HttpMiddleware):
+    """ASGI middleware: count every answered request and time it, per route and status."""
+
+    def __init__(self, app: Any, metrics: Any) -> None:
+        super().__init__(app)
+        self.metrics = metrics
+
+    async def handle(self, scope, receive, send) -> None:
         start = time.perf_counter()
         status = {"code": 500}
 
@@ -38,19 +52,16 @@ class RequestMetrics:
                                          time.perf_counter() - start)
 
 
-class BodyLimit:
+class BodyLimit(_HttpMiddleware):
     """ASGI middleware: 413 for bodies over ``max_bytes`` (by header, or while streaming),
     408 for a body not received within ``timeout`` seconds (slow trickle)."""
 
     def __init__(self, app: Any, max_bytes: int, timeout: float = BODY_TIMEOUT_S) -> None:
-        self.app = app
+        super().__init__(app)
         self.max_bytes = max_bytes
         self.timeout = timeout
 
-    async def __call__(self, scope, receive, send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
+    async def handle(self, scope, receive, send) -> None:
         for name, value in scope["headers"]:
             if name == b"content-length":
                 try:
