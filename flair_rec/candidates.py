@@ -49,11 +49,17 @@ def candidates(neighbours: np.ndarray, *, per_query: int, distinct: bool,
     if exclude is not None:
         for b, row in enumerate(exclude):
             if len(row):
-                usable[b] &= ~np.isin(neighbours[b], row)
+                usable[b] &= ~_isin(neighbours[b], row)
     out = np.full((batch, q * per_query), -1, dtype=np.int64)
-    for j in range(q):  # q is small; vectorised over the batch
+    if not distinct:  # the queries do not interact: all of them at once
+        rank = np.cumsum(usable, axis=2) - 1  # rank among the query's free neighbours
+        take = usable & (rank < per_query)
+        rows, queries, _ = np.nonzero(take)
+        out[rows, queries * per_query + rank[take]] = neighbours[take]
+        return out
+    for j in range(q):  # distinct: in query order; q is small, vectorised over the batch
         free = usable[:, j, :]  # (B, fetch)
-        if distinct and j:
+        if j:
             taken = out[:, : j * per_query]  # (B, j * per_query) earlier queries' candidates
             free = free & ~(neighbours[:, j, :, None] == taken[:, None, :]).any(axis=2)
         rank = np.cumsum(free, axis=1) - 1  # rank among the query's free neighbours
@@ -61,3 +67,15 @@ def candidates(neighbours: np.ndarray, *, per_query: int, distinct: bool,
         rows, _ = np.nonzero(take)
         out[rows, j * per_query + rank[take]] = neighbours[:, j, :][take]
     return out
+
+
+_BROADCAST_LIMIT = 4096
+"""Up to this many ``(neighbour, excluded id)`` pairs a row's exclusions are one broadcast
+comparison: a request's few ``exclude`` ids cost ~15 us so, against ~100 us in ``np.isin``."""
+
+
+def _isin(values: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """``np.isin(values, ids)``."""
+    if values.size * len(ids) <= _BROADCAST_LIMIT:
+        return (values[..., None] == ids).any(axis=-1)
+    return np.isin(values, ids)

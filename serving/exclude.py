@@ -81,6 +81,11 @@ def int64_ids(row, i: int) -> np.ndarray:
     """
     if isinstance(row, np.ndarray) and row.dtype.kind in "iu":
         values = row
+    elif isinstance(row, list) and all(type(item) is int for item in row):  # JSON's ints
+        try:
+            values = np.array(row, dtype=np.int64)
+        except OverflowError:  # outside int64: the item-by-item path names the id
+            values = np.asarray([_int64_id(item, i) for item in row], dtype=np.int64)
     else:
         items = list(row) if not isinstance(row, np.ndarray) else row.tolist()
         values = np.asarray([_int64_id(item, i) for item in items], dtype=np.int64)
@@ -88,7 +93,7 @@ def int64_ids(row, i: int) -> np.ndarray:
         raise UsageError(f"exclude row {i} must be a flat list of integer item ids")
     if values.dtype == np.uint64 and len(values) and values.max() > INT64_MAX:
         raise UsageError(f"exclude row {i}: {int(values.max())} is outside int64")
-    return values.astype(np.int64)
+    return values.astype(np.int64, copy=False)
 
 
 def _int64_id(item, i: int) -> int:

@@ -41,23 +41,30 @@ def test_a_query_that_runs_out_leaves_minus_one_in_its_columns():
 
 
 @pytest.mark.parametrize("distinct", [False, True])
-def test_matches_brute_force_and_fetch_size_always_suffices(distinct):
+@pytest.mark.parametrize("num_items, most_excluded", [(40, 6), (3000, 1500)],
+                         ids=["few-exclusions", "many-exclusions"])  # both membership paths
+def test_matches_brute_force_and_fetch_size_always_suffices(distinct, num_items, most_excluded):
     rng = np.random.default_rng(0)
-    num_items, q, per_query = 40, 4, 2
+    q, per_query = 4, 2
     points = rng.standard_normal((num_items, 3))
     for _ in range(50):
         queries = rng.standard_normal((q, 3))
         order = np.argsort(((queries[:, None] - points[None]) ** 2).sum(-1), axis=1)  # (q, N)
-        excluded = rng.choice(num_items, size=rng.integers(0, 6), replace=False)
+        excluded = rng.choice(num_items, size=rng.integers(0, most_excluded), replace=False)
         fetch = fetch_size(per_query, q, distinct=distinct, num_excluded=len(excluded),
                            num_items=num_items)
         got = candidates(order[None, :, :fetch], per_query=per_query, distinct=distinct,
                          exclude=[excluded])[0]
         want: list[int] = []
+        banned = set(excluded.tolist())
         for near in order:  # the rule, written out over the whole catalog
-            usable = [int(i) for i in near if i not in excluded
-                      and not (distinct and i in want)]
-            want += usable[:per_query]
+            usable: list[int] = []
+            for i in near.tolist():  # the first per_query usable items in order
+                if i not in banned and not (distinct and i in want):
+                    usable.append(i)
+                if len(usable) == per_query:
+                    break
+            want += usable
         assert got.tolist() == want  # full rows: fetch_size left no column empty
         if distinct:
             assert len(set(want)) == q * per_query
