@@ -158,14 +158,21 @@ def test_a_stochastic_target_given_by_probabilities_is_estimated_exactly(tmp_pat
             states, 1, batch, rows=rows, slots=np.ones((len(rows), 1), dtype=np.int64))
 
 
+def _dot_logged(seed, *, num_items, dim, n, k, m, epsilon=0.5):
+    """Seeded items and states, and slates of ``m`` sampled by an epsilon-mixing logging policy
+    (the top ``k`` by dot product, catalog pool); the generator goes on to draw the clicks."""
+    rng = np.random.default_rng(seed)
+    reps = rng.normal(size=(num_items, dim)).astype(np.float32)
+    states = rng.normal(size=(n, dim)).astype(np.float32)
+    logging = ScoringTarget(lambda s, r: s @ r.T, representations=reps, state_dim=dim, k=k)
+    cands = logging.candidates(states, m)
+    sample = sample_slates(cands.candidate_pos, cands.candidate_scores, m=m, epsilon=epsilon,
+                           pool="catalog", num_items=num_items, rng=rng)
+    return rng, reps, states, logging, sample
+
+
 def test_rips_refuses_a_log_without_prefix_propensities(tmp_path):
-    rng = np.random.default_rng(1)
-    reps = rng.normal(size=(20, 3)).astype(np.float32)
-    states = rng.normal(size=(50, 3)).astype(np.float32)
-    logging = ScoringTarget(lambda s, r: s @ r.T, representations=reps, state_dim=3, k=4)
-    cands = logging.candidates(states, 2)
-    sample = sample_slates(cands.candidate_pos, cands.candidate_scores, m=2, epsilon=0.5,
-                           pool="catalog", num_items=20, rng=rng)
+    _, _, states, logging, sample = _dot_logged(1, num_items=20, dim=3, n=50, k=4, m=2)
     columns = {"state": states, "slate_ids": sample.slate, "slate_pscore": sample.slate_pscore,
                "pscore_item_position": sample.pscore_item_position,
                "clicks": np.zeros((50, 2), dtype=np.int8), "reward": np.zeros(50)}
@@ -263,13 +270,7 @@ def test_rips_and_cascade_dr_are_unbiased_on_recsim_cascade_logs(tmp_path):
 
 
 def test_cascade_dr_is_dr_for_single_items(tmp_path):
-    rng = np.random.default_rng(3)
-    reps = rng.normal(size=(40, 4)).astype(np.float32)
-    states = rng.normal(size=(3_000, 4)).astype(np.float32)
-    logging = ScoringTarget(lambda s, r: s @ r.T, representations=reps, state_dim=4, k=5)
-    cands = logging.candidates(states, 1)
-    sample = sample_slates(cands.candidate_pos, cands.candidate_scores, m=1, epsilon=0.5,
-                           pool="catalog", num_items=40, rng=rng)
+    rng, reps, states, _, sample = _dot_logged(3, num_items=40, dim=4, n=3_000, k=5, m=1)
     p = 1 / (1 + np.exp(-(states * reps[sample.slate[:, 0]]).sum(axis=1)))
     clicks = (rng.random(3_000) < p).astype(np.int8)[:, None]
     table = pa.Table.from_batches([decision_batch({
@@ -313,14 +314,9 @@ def test_weight_diagnostics_and_the_few_decisions_warning(tmp_path):
 
 
 def test_bootstrap_and_normal_intervals_agree_on_a_large_log():
-    rng = np.random.default_rng(5)
-    reps = rng.normal(size=(200, 5)).astype(np.float32)
     n = 100_000
-    states = rng.normal(size=(n, 5)).astype(np.float32)
-    logging = ScoringTarget(lambda s, r: s @ r.T, representations=reps, state_dim=5, k=10)
-    cands = logging.candidates(states, 1)
-    sample = sample_slates(cands.candidate_pos, cands.candidate_scores, m=1, epsilon=0.6,
-                           pool="catalog", num_items=200, rng=rng)
+    rng, reps, states, _, sample = _dot_logged(5, num_items=200, dim=5, n=n, k=10, m=1,
+                                               epsilon=0.6)
     p = 1 / (1 + np.exp(-(states * reps[sample.slate[:, 0]]).sum(axis=1)))
     clicks = (rng.random(n) < p).astype(np.int8)[:, None]
     table = pa.Table.from_batches([decision_batch({
