@@ -11,9 +11,12 @@ from support.ope import (
     NO_CLICK,
     NUM_ITEMS,
     click_probabilities,
+    dot_among_nearest4,
     dot_scores,
     linear_bundle,
     log_columns,
+    nearest_among_dot4,
+    neg_l2_scores,
     world,
 )
 
@@ -23,19 +26,6 @@ from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log, evalu
 from flair_rec.evaluation.targets import ScoringTarget
 from flair_rec.logs import DecisionLogWriter, decision_batch, iter_decision_batches
 from flair_rec.propensity import sample_slates
-
-
-def _neg_l2(states, reps):
-    return -((states[:, None, :] - reps[None, :, :]) ** 2).sum(axis=2)
-
-
-def _rerank_top4(states, reps):
-    """Nearest-first among the 4 best items by dot product (the logging policy's pool)."""
-    dot = dot_scores(states, reps)
-    top = np.argpartition(-dot, 3, axis=1)[:, :4]
-    scores = np.full_like(dot, -1e9)
-    np.put_along_axis(scores, top, np.take_along_axis(_neg_l2(states, reps), top, axis=1), axis=1)
-    return scores
 
 
 def _write(directory, columns, rows_per_part=1_000):
@@ -58,9 +48,9 @@ def _truth(target, states, reps, m):
 
 TARGETS = [
     ("dot", dot_scores, 0.0),
-    ("nearest", _neg_l2, 0.0),
+    ("nearest", neg_l2_scores, 0.0),
     ("dot-eps", dot_scores, 0.3),
-    ("nearest-eps", _neg_l2, 0.2),
+    ("nearest-eps", neg_l2_scores, 0.2),
 ]
 
 
@@ -90,7 +80,7 @@ def test_slate_estimators_on_multinomial_logit_slates(tmp_path):
     # The target re-ranks the logging policy's 4 candidates, so its slates have support.
     columns = log_columns(rng, reps, 30_000, m, epsilon=0.8, pool="candidates", k=4)
     log_dir = _write(tmp_path / "log", columns, rows_per_part=10_000)
-    target = ScoringTarget(_rerank_top4, representations=reps, state_dim=DIM, k=4,
+    target = ScoringTarget(nearest_among_dot4, representations=reps, state_dim=DIM, k=4,
                            pool="candidates")
     truth = _truth(target, columns["state"], reps, m)
     report = evaluate_log(log_dir, target, EvaluationConfig(
@@ -113,7 +103,7 @@ def test_streaming_equals_in_memory(tmp_path):
     rng, reps = world(3)
     columns = log_columns(rng, reps, 3_000, 2, epsilon=0.4)
     log_dir = _write(tmp_path / "log", columns, rows_per_part=500)
-    target = ScoringTarget(_neg_l2, representations=reps, state_dim=DIM, k=8, epsilon=0.1)
+    target = ScoringTarget(neg_l2_scores, representations=reps, state_dim=DIM, k=8, epsilon=0.1)
     names = ("ips", "snips", "dm", "dr", "iips", "rips")
     streamed = evaluate_log(log_dir, target, EvaluationConfig(
         estimators=names, bootstrap=30, batch_size=128))
@@ -240,7 +230,7 @@ def _recsim_log(tmp_path, *, m, epsilon, pool, k, episodes, seed=0, **env):
     sim = make_env(config, 1)
     reps = sim.action_representations
     state_dim = sim.single_observation_space.shape[0]
-    logging = ScoringTarget(_neg_l2, representations=reps, state_dim=state_dim, k=k)
+    logging = ScoringTarget(neg_l2_scores, representations=reps, state_dim=state_dim, k=k)
     summary = collect(logging, tmp_path / "log", config)
     table = pa.Table.from_batches(list(iter_decision_batches(tmp_path / "log", ["state"])))
     states = np.stack(table.column("state").to_numpy(zero_copy_only=False)).astype(np.float32)
@@ -267,7 +257,7 @@ def test_recsim_log_estimators_match_simulator_truth(tmp_path):
     targets = [
         best,
         ScoringTarget(dot_scores, representations=reps, state_dim=state_dim, k=5, name="dot"),
-        ScoringTarget(_neg_l2, representations=reps, state_dim=state_dim, k=5, epsilon=0.1,
+        ScoringTarget(neg_l2_scores, representations=reps, state_dim=state_dim, k=5, epsilon=0.1,
                       name="logging greedy, eps 0.1"),
     ]
     for target in targets:
@@ -287,15 +277,8 @@ def test_recsim_slate_estimators(tmp_path, choice_model):
     summary, sim, reps, state_dim, states = _recsim_log(
         tmp_path, m=m, epsilon=0.8, pool="candidates", k=4, episodes=500,
         choice_model=choice_model)
-
-    def rerank(s, r):  # dot-product order among the logging policy's 4 candidates
-        near = _neg_l2(s, r)
-        top = np.argpartition(-near, 3, axis=1)[:, :4]
-        scores = np.full_like(near, -1e9)
-        np.put_along_axis(scores, top, np.take_along_axis(dot_scores(s, r), top, axis=1), axis=1)
-        return scores
-
-    target = ScoringTarget(rerank, representations=reps, state_dim=state_dim, k=4,
+    # dot-product order among the logging policy's 4 candidates
+    target = ScoringTarget(dot_among_nearest4, representations=reps, state_dim=state_dim, k=4,
                            pool="candidates")
     truth = _recsim_truth(sim, target, states, m)
     report = evaluate_log(tmp_path / "log", target, EvaluationConfig(

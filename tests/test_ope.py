@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pyarrow as pa
 import pytest
+from support.ope import dot_among_nearest4, neg_l2_scores
 
 from flair_rec.errors import LogError, UsageError
 from flair_rec.evaluation.accumulators import evaluate_arrays
@@ -192,19 +193,6 @@ def test_rips_refuses_a_log_without_prefix_propensities(tmp_path):
 RECSIM = dict(num_items=30, dim=6, no_click_mass=0.0, score_scale=2.0, choice_model="cascade")
 
 
-def _neg_l2(s, r):
-    return -((s[:, None, :] - r[None, :, :]) ** 2).sum(axis=2)
-
-
-def _rerank(s, r):
-    """Dot-product order among the logging policy's 4 nearest candidates (shared support)."""
-    near = _neg_l2(s, r)
-    top = np.argpartition(-near, 3, axis=1)[:, :4]
-    scores = np.full_like(near, -1e9)
-    np.put_along_axis(scores, top, np.take_along_axis(s @ r.T, top, axis=1), axis=1)
-    return scores
-
-
 def _target_value(sim, target, states, m):
     """The target's exact expected reward per state, enumerating its slates over its k = 4
     candidates (epsilon-greedy over the candidates, or deterministic). (B,)"""
@@ -233,11 +221,11 @@ def test_rips_and_cascade_dr_are_unbiased_on_recsim_cascade_logs(tmp_path):
     sim = make_env(CollectConfig(env_kwargs=RECSIM, m=m), 1)
     reps = sim.action_representations
     state_dim = sim.single_observation_space.shape[0]
-    logging = ScoringTarget(_neg_l2, representations=reps, state_dim=state_dim, k=4)
+    logging = ScoringTarget(neg_l2_scores, representations=reps, state_dim=state_dim, k=4)
     targets = {
-        "greedy": ScoringTarget(_rerank, representations=reps, state_dim=state_dim, k=4,
+        "greedy": ScoringTarget(dot_among_nearest4, representations=reps, state_dim=state_dim, k=4,
                                 pool="candidates"),
-        "eps": ScoringTarget(_rerank, representations=reps, state_dim=state_dim, k=4,
+        "eps": ScoringTarget(dot_among_nearest4, representations=reps, state_dim=state_dim, k=4,
                              pool="candidates", epsilon=0.2),
     }
     names = ("ips", "iips", "rips", "cascade-dr")

@@ -31,6 +31,30 @@ def dot_scores(states, reps):
     return states @ reps.T
 
 
+def neg_l2_scores(states, reps):
+    """Nearest first: minus the squared distance from each state to each item. (B, N)"""
+    return -((states[:, None, :] - reps[None, :, :]) ** 2).sum(axis=2)
+
+
+def _order_the_top4(pool, order):
+    """``order``'s scores on the 4 best items by ``pool``, -1e9 on every other item."""
+    top = np.argpartition(-pool, 3, axis=1)[:, :4]
+    scores = np.full_like(pool, -1e9)
+    np.put_along_axis(scores, top, np.take_along_axis(order, top, axis=1), axis=1)
+    return scores
+
+
+def dot_among_nearest4(states, reps):
+    """Dot-product order among the 4 nearest items (a nearest-4 logging policy's candidates,
+    so the two share their support)."""
+    return _order_the_top4(neg_l2_scores(states, reps), dot_scores(states, reps))
+
+
+def nearest_among_dot4(states, reps):
+    """Nearest-first among the 4 best items by dot product (a dot-4 logging policy's pool)."""
+    return _order_the_top4(dot_scores(states, reps), neg_l2_scores(states, reps))
+
+
 def log_columns(rng, reps, n, m, epsilon=0.5, pool="catalog", k=10):
     states = rng.normal(size=(n, DIM)).astype(np.float32)
     logging = ScoringTarget(dot_scores, representations=reps, state_dim=DIM, k=k)
