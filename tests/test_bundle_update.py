@@ -226,6 +226,22 @@ def test_collect_accepts_the_served_catalog_of_an_updated_bundle(tmp_path):
         _check_catalog_matches(stale, bundle, {})
 
 
+def _log_both_versions(tmp_path: Path, v1: Path, decide, *, n: int, seed: int) -> list:
+    """Log ``n`` decisions of ``v1`` and then ``n`` of its update ``tmp_path / "v2"`` into
+    ``tmp_path / "log"`` (states seeded ``seed`` and ``seed + 1``). ``decide(rec, states)``
+    gives one version's log columns and its hand-computed IPS terms; returns the terms of each."""
+    from flair_rec.logs import DecisionLogWriter
+
+    expected = []
+    with DecisionLogWriter(tmp_path / "log") as writer:
+        for step, bundle in enumerate((v1, tmp_path / "v2")):
+            rec = Recommender(bundle)
+            columns, terms = decide(rec, random_states(n, seed=seed + step))
+            writer.write(columns)
+            expected.append(terms)
+    return expected
+
+
 def test_ope_evaluates_each_decision_against_its_index_version(tmp_path):
     """A log spanning an update: IPS with each row's own catalog version equals the hand
     computation; the new version alone cannot even score the old rows (retired items)."""
@@ -241,23 +257,21 @@ def test_ope_evaluates_each_decision_against_its_index_version(tmp_path):
                                       reps[40:80] + np.float32(1e-3)),
                   retire=write_ids(tmp_path / "r.txt", ids[:40]), out=tmp_path / "v2")
     rng = np.random.default_rng(0)
-    expected = []
-    with DecisionLogWriter(tmp_path / "log") as writer:
-        for step, bundle in enumerate((v1, tmp_path / "v2")):
-            rec = Recommender(bundle)
-            states = random_states(300, seed=10 + step)
-            logged = rec.recommend(states, m=1, epsilon=0.5, rng=rng)  # the logging policy
-            greedy = rec.recommend(states, m=1)  # the target: this version, greedy
-            reward = (logged.item_ids[:, 0] % 3 == 0).astype(np.float64)
-            writer.write({"state": states, "slate_ids": logged.item_ids,
-                          "candidate_ids": logged.candidate_ids,
-                          "slate_pscore": logged.slate_pscore,
-                          "pscore_item_position": logged.pscore_item_position,
-                          "pscore_cascade": logged.pscore_cascade, "reward": reward,
-                          "index_version": [rec.manifest.index_version] * len(states),
-                          "policy_version": [rec.manifest.policy_version] * len(states)})
-            match = logged.item_ids[:, 0] == greedy.item_ids[:, 0]
-            expected.append(reward * match / logged.slate_pscore)
+
+    def decide(rec, states):
+        logged = rec.recommend(states, m=1, epsilon=0.5, rng=rng)  # the logging policy
+        greedy = rec.recommend(states, m=1)  # the target: this version, greedy
+        reward = (logged.item_ids[:, 0] % 3 == 0).astype(np.float64)
+        match = logged.item_ids[:, 0] == greedy.item_ids[:, 0]
+        return ({"state": states, "slate_ids": logged.item_ids,
+                 "candidate_ids": logged.candidate_ids, "slate_pscore": logged.slate_pscore,
+                 "pscore_item_position": logged.pscore_item_position,
+                 "pscore_cascade": logged.pscore_cascade, "reward": reward,
+                 "index_version": [rec.manifest.index_version] * len(states),
+                 "policy_version": [rec.manifest.policy_version] * len(states)},
+                reward * match / logged.slate_pscore)
+
+    expected = _log_both_versions(tmp_path, v1, decide, n=300, seed=10)
     target = load_target(tmp_path / "v2", versions=[v1])
     report = evaluate_log(tmp_path / "log", target, EvaluationConfig(estimators=("ips",)))
     assert report.num_decisions == 600
@@ -283,7 +297,6 @@ def test_ope_across_versions_of_a_string_id_bundle(tmp_path):
     of the versions' keys, and IPS with each row's own version equals the hand computation."""
     from flair_rec.evaluation.streaming import EvaluationConfig, evaluate_log
     from flair_rec.evaluation.targets import load_target
-    from flair_rec.logs import DecisionLogWriter
 
     keys = np.asarray([f"sku-{i}" for i in range(NUM_ITEMS)], dtype=object)
     v1, _, _, _, reps = make_tiny_bundle(tmp_path / "v1", num_items=NUM_ITEMS, item_keys=keys)
@@ -291,21 +304,20 @@ def test_ope_across_versions_of_a_string_id_bundle(tmp_path):
                                       reps[30:60] + np.float32(1e-3)),
                   retire=write_ids(tmp_path / "r.txt", keys[:30].tolist()), out=tmp_path / "v2")
     rng = np.random.default_rng(1)
-    expected = []
-    with DecisionLogWriter(tmp_path / "log") as writer:
-        for step, bundle in enumerate((v1, tmp_path / "v2")):
-            rec = Recommender(bundle)
-            states = random_states(200, seed=20 + step)
-            logged = rec.recommend(states, m=1, epsilon=0.5, rng=rng)
-            greedy = rec.recommend(states, m=1)
-            ids = rec.item_ids[logged.item_positions]  # (B, 1) the bundle's int64 ids
-            reward = (ids[:, 0] % 2 == 0).astype(np.float64)
-            writer.write({"state": states, "slate_ids": ids, "slate_keys": rec.public_ids(ids),
-                          "slate_pscore": logged.slate_pscore, "reward": reward,
-                          "index_version": [rec.manifest.index_version] * len(states)})
-            assert logged.item_ids[:, 0].tolist() == [row[0] for row in rec.public_ids(ids)]
-            expected.append(reward * (logged.item_positions[:, 0] == greedy.item_positions[:, 0])
-                            / logged.slate_pscore)
+
+    def decide(rec, states):
+        logged = rec.recommend(states, m=1, epsilon=0.5, rng=rng)
+        greedy = rec.recommend(states, m=1)
+        ids = rec.item_ids[logged.item_positions]  # (B, 1) the bundle's int64 ids
+        reward = (ids[:, 0] % 2 == 0).astype(np.float64)
+        assert logged.item_ids[:, 0].tolist() == [row[0] for row in rec.public_ids(ids)]
+        return ({"state": states, "slate_ids": ids, "slate_keys": rec.public_ids(ids),
+                 "slate_pscore": logged.slate_pscore, "reward": reward,
+                 "index_version": [rec.manifest.index_version] * len(states)},
+                reward * (logged.item_positions[:, 0] == greedy.item_positions[:, 0])
+                / logged.slate_pscore)
+
+    expected = _log_both_versions(tmp_path, v1, decide, n=200, seed=20)
     target = load_target(tmp_path / "v2", versions=[v1])
     assert target.item_keys is not None and len(target.item_keys) == NUM_ITEMS + 30
     report = evaluate_log(tmp_path / "log", target, EvaluationConfig(estimators=("ips",)))
