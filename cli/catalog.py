@@ -72,6 +72,16 @@ def split_cols(value: str | None) -> list[str] | None:
 _split_cols = split_cols
 
 
+def echo_results(bench, results: dict, out_json: Path | None) -> None:
+    """Print a benchmark harness's table of ``results`` and, with ``--out-json``, write them
+    there as JSON too."""
+    from flair_rec.utils import atomic_write_json
+
+    typer.echo(bench.format_table(results))
+    if out_json is not None:
+        atomic_write_json(out_json, results)
+
+
 def _parse_floats(option: str, value: str) -> np.ndarray:
     try:
         return np.asarray([float(v) for v in value.split(",")], dtype=np.float32)
@@ -258,7 +268,7 @@ def bench_retrieval(
     ] = None,
 ) -> None:
     """Build time, memory, recall@1, per-request latency and batched QPS per index kind."""
-    from flair_rec.utils import atomic_write_json, load_benchmark
+    from flair_rec.utils import load_benchmark
 
     bench = load_benchmark("bench_retrieval")
     kind_list = [k.strip() for k in kinds.split(",") if k.strip()]
@@ -270,9 +280,7 @@ def bench_retrieval(
         ef_search_sweep=_parse_ints("--ef-search", ef_search),
         nprobe_sweep=_parse_ints("--nprobe", nprobe), echo=typer.echo,
     )
-    typer.echo(bench.format_table(results))
-    if out_json is not None:
-        atomic_write_json(out_json, results)
+    echo_results(bench, results, out_json)
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

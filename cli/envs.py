@@ -10,6 +10,8 @@ from typing import Annotated
 
 import typer
 
+from flair_rec.cli.catalog import echo_results
+
 envs_app = typer.Typer(help="Registered environments.", no_args_is_help=True)
 
 
@@ -36,13 +38,10 @@ def bench_envs(
     ] = None,
 ) -> None:
     """Steps/s of every env and the returns of random and reference policies."""
-    from flair_rec.utils import atomic_write_json, load_benchmark
+    from flair_rec.utils import load_benchmark
 
     bench = load_benchmark("bench_envs")
-    results = bench.run(quick=quick, echo=typer.echo)
-    typer.echo(bench.format_table(results))
-    if out_json is not None:
-        atomic_write_json(out_json, results)
+    echo_results(bench, bench.run(quick=quick, echo=typer.echo), out_json)
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
