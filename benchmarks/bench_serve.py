@@ -161,6 +161,24 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
+def wait_ready(base: str, server: subprocess.Popen, *, timeout: float, path: str = "/readyz",
+               request_timeout: float = 1.0, poll: float = 0.2) -> bool:
+    """Ask ``base + path`` every ``poll`` seconds until it answers 200 (True), or until
+    ``server`` has exited or ``timeout`` seconds have passed (False)."""
+    import httpx
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            if httpx.get(f"{base}{path}", timeout=request_timeout).status_code == 200:
+                return True
+        except httpx.HTTPError:
+            pass
+        if server.poll() is not None or time.monotonic() > deadline:
+            return False
+        time.sleep(poll)
+
+
 def _rss_mib(pid: int) -> float:
     import psutil
 
@@ -270,21 +288,10 @@ def measure_http(bundle: Path, *, duration: float, concurrency: int, workers: in
                str(bundle), "--port", str(port), "--workers", str(workers)]
     server = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        import httpx
-
-        base = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 120
-        while True:
+        if not wait_ready(f"http://127.0.0.1:{port}", server, timeout=120, path="/healthz"):
             if server.poll() is not None:
                 raise RuntimeError(f"server exited: {server.stderr.read().decode()}")
-            try:
-                if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("server did not start")
-            time.sleep(0.2)
+            raise RuntimeError("server did not start")
         time.sleep(1.0 if workers == 1 else 3.0)  # let every worker finish loading
         rng = np.random.default_rng(2)
         bodies = [json.dumps({"state": rng.standard_normal(STATE_DIM).round(5).tolist(),

@@ -188,8 +188,6 @@ def _wrk(url: str, seconds: float, connections: int, script: Path | None = None,
 def http(bundle: Path, *, seconds: float, connections: int, workers: int,
          max_batches: list[int]) -> list[dict]:
     """Per ``--max-batch``: a fresh server, wrk on /healthz then /v1/recommend."""
-    import httpx
-
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         script, bodies = Path(tmp) / "post.lua", Path(tmp) / "bodies.txt"
@@ -206,16 +204,8 @@ def http(bundle: Path, *, seconds: float, connections: int, workers: int,
                                       stderr=subprocess.PIPE)
             base = f"http://127.0.0.1:{port}"
             try:
-                deadline = time.monotonic() + 180
-                while True:
-                    try:
-                        if httpx.get(f"{base}/readyz", timeout=1).status_code == 200:
-                            break
-                    except httpx.HTTPError:
-                        pass
-                    if server.poll() is not None or time.monotonic() > deadline:
-                        raise RuntimeError(f"server did not start: {server.stderr.read()}")
-                    time.sleep(0.3)
+                if not bench_serve.wait_ready(base, server, timeout=180, poll=0.3):
+                    raise RuntimeError(f"server did not start: {server.stderr.read()}")
                 time.sleep(3.0 if workers > 1 else 1.0)  # every worker loaded
                 _wrk(f"{base}/v1/recommend", 3, connections, script, bodies)  # warm-up
                 health = _wrk(f"{base}/healthz", seconds, connections)

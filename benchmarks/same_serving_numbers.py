@@ -33,14 +33,17 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_serve  # noqa: E402
 
 TINY = [
     "env.slate_size=3", "num_envs=4", "warmup_steps=64",
@@ -174,17 +177,11 @@ def requests_for(inputs: Path, name: str) -> list[tuple[str, str, Any]]:
     return out
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def serve(side: Side, inputs: Path, name: str) -> dict[str, Any]:
     """Start ``flair-rec serve``, send the requests one at a time, stop it (SIGTERM)."""
     import httpx
 
-    port = free_port()
+    port = bench_serve._free_port()
     out = side.out / f"serve-{name}"
     env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "OMP_NUM_THREADS": "1"}
     server = subprocess.Popen(
@@ -196,17 +193,9 @@ def serve(side: Side, inputs: Path, name: str) -> dict[str, Any]:
     answers = []
     try:
         url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise SystemExit(f"[{side.name}] server did not start: "
-                                 f"{server.stderr.read().decode()[-2000:]}")
-            time.sleep(0.2)
+        if not bench_serve.wait_ready(url, server, timeout=120, request_timeout=2):
+            raise SystemExit(f"[{side.name}] server did not start: "
+                             f"{server.stderr.read().decode()[-2000:]}")
         token = None
         for method, path, body in requests_for(inputs, name):
             text = json.dumps(body)
