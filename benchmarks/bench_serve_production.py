@@ -71,31 +71,34 @@ def inprocess(bundle: Path, calls: int) -> dict:
     # Two interleaved loops, not one: after a 2-thread search faiss's OpenMP thread keeps
     # spinning for a while and takes the core from whatever call comes next, so a 2-thread
     # call in the first loop would slow the next 1-thread call and inflate the ratio.
-    times = {"recommender": [], "minimal": [], "recommender_faiss1": [], "recommender_faiss2": []}
-    agree = 0
-    clock = time.perf_counter_ns
-    for state in states:
-        t0 = clock()
-        got = rec.recommend(state, 1)
-        t1 = clock()
-        want = minimal(state)
-        t2 = clock()
-        times["recommender"].append(t1 - t0)
-        times["minimal"].append(t2 - t1)
-        agree += int(got.item_ids[0, 0]) == want
-    for state in states:
-        t0 = clock()
-        rec.recommend(state, 1)
-        t1 = clock()
-        rec2.recommend(state, 1)
-        t2 = clock()
-        times["recommender_faiss1"].append(t1 - t0)
-        times["recommender_faiss2"].append(t2 - t1)
+    same = []
+    times = dict(zip(("recommender", "minimal"), _interleaved(
+        states, lambda state: same.append(int(rec.recommend(state, 1).item_ids[0, 0])),
+        lambda state: same.append(minimal(state)))))
+    agree = sum(a == b for a, b in zip(same[::2], same[1::2]))  # each state's two answers
+    times.update(zip(("recommender_faiss1", "recommender_faiss2"), _interleaved(
+        states, lambda state: rec.recommend(state, 1), lambda state: rec2.recommend(state, 1))))
     p50 = {name: float(np.median(v)) / 1e6 for name, v in times.items()}
     p99 = {name: float(np.percentile(v, 99)) / 1e6 for name, v in times.items()}
     return {"calls": calls, "p50_ms": p50, "p99_ms": p99, "same_item": agree / calls,
             "ratio_p50": p50["recommender"] / p50["minimal"],
             "faiss2_over_faiss1_p50": p50["recommender_faiss2"] / p50["recommender_faiss1"]}
+
+
+def _interleaved(states: np.ndarray, first, second) -> tuple[list[int], list[int]]:
+    """Nanoseconds of ``first(state)`` and ``second(state)`` over ``states``, the two calls
+    of a state back to back and who goes first alternating: the second search of the same
+    queries finds the index's graph in the cache (at 1M items 177 against 283 us for the
+    same search when the minimal pipeline always went second)."""
+    clock = time.perf_counter_ns
+    times: tuple[list[int], list[int]] = ([], [])
+    for i, state in enumerate(states):
+        order = (0, 1) if i % 2 == 0 else (1, 0)
+        for which in order:
+            start = clock()
+            (first, second)[which](state)
+            times[which].append(clock() - start)
+    return times
 
 
 def profile(bundle: Path, calls: int) -> dict:
