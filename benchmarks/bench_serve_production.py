@@ -74,10 +74,11 @@ def inprocess(bundle: Path, calls: int) -> dict:
     same = []
     times = dict(zip(("recommender", "minimal"), _interleaved(
         states, lambda state: same.append(int(rec.recommend(state, 1).item_ids[0, 0])),
-        lambda state: same.append(minimal(state)))))
-    agree = sum(a == b for a, b in zip(same[::2], same[1::2]))  # each state's two answers
+        lambda state: same.append(minimal(state))), strict=True))
+    agree = sum(a == b for a, b in zip(same[::2], same[1::2], strict=True))  # a state's two
     times.update(zip(("recommender_faiss1", "recommender_faiss2"), _interleaved(
-        states, lambda state: rec.recommend(state, 1), lambda state: rec2.recommend(state, 1))))
+        states, lambda state: rec.recommend(state, 1), lambda state: rec2.recommend(state, 1)),
+        strict=True))
     p50 = {name: float(np.median(v)) / 1e6 for name, v in times.items()}
     p99 = {name: float(np.percentile(v, 99)) / 1e6 for name, v in times.items()}
     return {"calls": calls, "p50_ms": p50, "p99_ms": p99, "same_item": agree / calls,
