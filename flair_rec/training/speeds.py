@@ -20,6 +20,9 @@ Sources:
 * Reacher, CEM: the median run of docs/results/fig4-reacher-cem.toml (30 000 steps, two
   workers, 2026-12-20). The other Reacher agents' runs predate ``summary.json``'s speeds
   being kept: no estimate.
+* recsim-100k and recsim-1m: seed 0 of docs/results/recsim-100k.toml (640 000 steps, two
+  workers next to other jobs, load 4-13) and of docs/results/recsim-1m.toml (one worker,
+  load 4-6), 2026-12-21: slower than an idle machine gives.
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ REFERENCE_STEPS_PER_SECOND: dict[tuple[str, str], float] = {
     ("mine-world-small", "joint"): 560.0, ("mine-world-small", "flair-no-cascade"): 455.0,
     ("mine-world-small", "flair-diversity"): 353.0, ("mine-world-small", "cem"): 228.0,
     ("reacher-d5", "cem"): 71.0, ("reacher", "cem"): 44.0,
+    ("recsim-100k", "flair"): 68.0, ("recsim-100k", "ddpg-knn"): 126.0,
+    ("recsim-1m", "flair"): 136.0,
 }
 
 
