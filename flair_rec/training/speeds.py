@@ -42,7 +42,7 @@ REFERENCE_STEPS_PER_SECOND: dict[tuple[str, str], float] = {
     ("mine-world-small", "flair-diversity"): 353.0, ("mine-world-small", "cem"): 228.0,
     ("reacher-d5", "cem"): 71.0, ("reacher", "cem"): 44.0,
     ("recsim-100k", "flair"): 68.0, ("recsim-100k", "ddpg-knn"): 126.0,
-    ("recsim-1m", "flair"): 136.0,
+    ("recsim-1m", "flair"): 136.0, ("recsim-1m", "ddpg-knn"): 528.0,
 }
 
 
