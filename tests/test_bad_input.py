@@ -21,7 +21,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from support.bundles import make_tiny_bundle, random_states  # noqa: E402
-from support.cli import cli, one_error_line  # noqa: E402
+from support.cli import cli, one_error_line, run_cli  # noqa: E402
 
 from flair_rec.catalog import synthesize_catalog, write_table  # noqa: E402
 from flair_rec.errors import BundleError, CheckpointError, ConfigError  # noqa: E402
@@ -94,7 +94,7 @@ def test_planted_pickle_payload_runs_on_no_entry_point(trained, tmp_path):
         ("train", "--out", run, "--resume", "--no-progress"),
     ]
     for args in commands:
-        done = cli(*args)
+        done = run_cli(*args)
         one_error_line(done, "checkpoint.pt", "refused")
         assert not marker.exists(), f"payload ran on {args[0]}"
     assert {p.name: p.stat().st_mtime_ns for p in run.iterdir()} == before  # nothing touched
@@ -106,7 +106,7 @@ def test_broken_checkpoints_are_one_line_errors(trained, tmp_path):
     honest = torch.load(run / "checkpoint.pt", weights_only=True)
     # an entry missing
     torch.save({k: v for k, v in honest.items() if k != "replay"}, run / "checkpoint.pt")
-    one_error_line(cli("train", "--out", run, "--resume", "--no-progress"),
+    one_error_line(run_cli("train", "--out", run, "--resume", "--no-progress"),
                    "checkpoint.pt", "no entry 'replay'")
     # weights of another network size: torch's 9-line size-mismatch becomes one line
     agent = dict(honest["agent"])
@@ -117,10 +117,10 @@ def test_broken_checkpoints_are_one_line_errors(trained, tmp_path):
     torch.save({**honest, "agent": agent}, run / "checkpoint.pt")
     for args in (("train", "--out", run, "--resume", "--no-progress"),
                  ("export", run, "--out", tmp_path / "b")):
-        one_error_line(cli(*args), "checkpoint.pt", "entry 'agent' does not fit")
+        one_error_line(run_cli(*args), "checkpoint.pt", "entry 'agent' does not fit")
     # not a checkpoint at all
     (run / "checkpoint.pt").write_bytes(b"not a zip file")
-    one_error_line(cli("export", run, "--out", tmp_path / "b"), "checkpoint.pt",
+    one_error_line(run_cli("export", run, "--out", tmp_path / "b"), "checkpoint.pt",
                    "cannot read checkpoint")
 
 
@@ -132,7 +132,7 @@ def _snapshot(folder: Path) -> dict[str, bytes]:
             if p.is_file()}
 
 
-def test_resume_refuses_another_catalog_before_touching_the_run(tmp_path):
+def test_resume_refuses_another_catalog_before_touching_the_run(tmp_path, monkeypatch):
     from flair_rec.config import resolve_config
     from flair_rec.training import Trainer, train
 
@@ -141,9 +141,10 @@ def test_resume_refuses_another_catalog_before_touching_the_run(tmp_path):
     work = tmp_path / "work"
     work.mkdir()
     # a relative catalog path: the run records where it resolved to
-    done = cli("train", "--catalog", "../items.parquet", "--steps", "480", "--out", "run",
+    monkeypatch.chdir(work)
+    done = run_cli("train", "--catalog", "../items.parquet", "--steps", "480", "--out", "run",
                "--no-progress", *[a for s in TINY for a in ("--set", s)],
-               "--set", "checkpoint_every=160", cwd=work)
+               "--set", "checkpoint_every=160")
     assert done.returncode == 0, done.stderr
     run = work / "run"
     config_text = (run / "config.toml").read_text()
@@ -159,7 +160,7 @@ def test_resume_refuses_another_catalog_before_touching_the_run(tmp_path):
     # 1. same path, other content (a smaller catalog)
     original = catalog.read_bytes()
     write_table(synthesize_catalog(120, 6, seed=1), catalog)
-    one_error_line(cli("train", "--out", run, "--resume", "--no-progress"),
+    one_error_line(run_cli("train", "--out", run, "--resume", "--no-progress"),
                    str(catalog.resolve()), "catalog changed since the run started")
     with pytest.raises(CheckpointError, match="catalog changed"):
         train(config, run, resume=True)
@@ -170,14 +171,15 @@ def test_resume_refuses_another_catalog_before_touching_the_run(tmp_path):
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     write_table(synthesize_catalog(150, 6, seed=2), elsewhere / "items.parquet")
-    one_error_line(cli("train", "--catalog", "items.parquet", "--steps", "480", "--out", run,
-                       "--resume", "--no-progress", *[a for s in TINY for a in ("--set", s)],
-                       "--set", "checkpoint_every=160", cwd=elsewhere),
+    monkeypatch.chdir(elsewhere)
+    one_error_line(run_cli("train", "--catalog", "items.parquet", "--steps", "480", "--out", run,
+                           "--resume", "--no-progress", *[a for s in TINY for a in ("--set", s)],
+                           "--set", "checkpoint_every=160"),
                    "run.catalog")
     assert _snapshot(run) == before
 
     # 3. the real catalog, from anywhere: resumes and finishes
-    done = cli("train", "--out", run, "--resume", "--no-progress", cwd=elsewhere)
+    done = run_cli("train", "--out", run, "--resume", "--no-progress")  # from elsewhere
     assert done.returncode == 0, done.stderr
     assert json.loads((run / "summary.json").read_text())["finished"]
 
@@ -208,13 +210,13 @@ def test_export_overwrite_replaces_only_a_bundle(trained, bundle, tmp_path):
         (a_file, "is not a bundle folder"),
     ]
     for out, message in cases:
-        one_error_line(cli("export", run, "--out", out, "--overwrite"), str(out), message)
+        one_error_line(run_cli("export", run, "--out", out, "--overwrite"), str(out), message)
     assert _snapshot(run) == before
     assert (other / "keep.txt").read_text() == "precious" and a_file.read_text() == "precious"
     # a real bundle is replaced
     target = tmp_path / "bundle"
     shutil.copytree(bundle, target)
-    done = cli("export", run, "--out", target, "--overwrite")
+    done = run_cli("export", run, "--out", target, "--overwrite")
     assert done.returncode == 0, done.stderr
     assert json.loads((target / "manifest.json").read_text())["run"] == str(run.resolve())
 
@@ -230,22 +232,16 @@ def _modes(folder: Path) -> set[tuple[str, int]]:
 def test_atomic_writes_respect_the_umask(trained, tmp_path, umask):
     run = copy_run(trained, tmp_path / "run")
     file_mode, dir_mode = 0o666 & ~umask, 0o777 & ~umask
-    done = subprocess.run(
-        [sys.executable, "-c", f"import os, sys; os.umask({umask}); "
-         "from flair_rec.cli.main import main; main()", "export", str(run), "--out",
-         str(tmp_path / "bundle")], capture_output=True, text=True, timeout=180)
-    assert done.returncode == 0, done.stderr
-    assert _modes(tmp_path / "bundle") == {
-        ("bundle", dir_mode), *((name, file_mode) for name in os.listdir(tmp_path / "bundle"))}
-    done = subprocess.run(
-        [sys.executable, "-c", f"import os; os.umask({umask}); "
-         "from flair_rec.cli.main import main; main()", "catalog", "synth", "--items", "50",
-         "--dim", "4", "--out", str(tmp_path / "items.parquet")],
-        capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert (tmp_path / "items.parquet").stat().st_mode & 0o777 == file_mode
-    old = os.umask(umask)
+    old = os.umask(umask)  # process-wide: put back below, whatever happens
     try:
+        done = run_cli("export", run, "--out", tmp_path / "bundle")
+        assert done.returncode == 0, done.stderr
+        assert _modes(tmp_path / "bundle") == {
+            ("bundle", dir_mode), *((name, file_mode) for name in os.listdir(tmp_path / "bundle"))}
+        done = run_cli("catalog", "synth", "--items", "50", "--dim", "4", "--out",
+                       tmp_path / "items.parquet")
+        assert done.returncode == 0, done.stderr
+        assert (tmp_path / "items.parquet").stat().st_mode & 0o777 == file_mode
         from flair_rec.utils import atomic_write_json
 
         atomic_write_json(tmp_path / "x.json", {"a": 1})
@@ -270,13 +266,15 @@ def test_a_replaced_bundle_part_is_refused_at_load(bundle, tmp_path):
         (copy / name).write_bytes(bytes(data) if replacement is None else replacement)
         with pytest.raises(BundleError, match=rf"{name}: sha256 .* does not match manifest"):
             Recommender(copy)
-        one_error_line(cli("recommend", copy, "--state", ",".join(["0.1"] * 10)),
+        one_error_line(run_cli("recommend", copy, "--state", ",".join(["0.1"] * 10)),
                        str(copy / name), "sha256")
     # another bundle's actor (a valid graph of another model): served under the old version
     # before; refused now
     copy = tmp_path / "b-swapped"
     shutil.copytree(bundle, copy)
     shutil.copyfile(other / "actor.onnx", copy / "actor.onnx")
+    # a child: serve sets PROMETHEUS_MULTIPROC_DIR for prometheus_client, which reads it when
+    # first imported; in this process that mode would stay for every later in-process server
     one_error_line(cli("serve", copy, "--port", "1"), "actor.onnx", "does not match")
 
 
@@ -292,7 +290,7 @@ def test_manifest_fields_of_the_wrong_type_are_one_line_errors(bundle, tmp_path)
         shutil.copytree(bundle, copy)
         text = json.dumps({**manifest, **change}).replace("Infinity", "1e400")
         (copy / "manifest.json").write_text(text)
-        one_error_line(cli("recommend", copy, "--state", "0.1"), "manifest.json", message)
+        one_error_line(run_cli("recommend", copy, "--state", "0.1"), "manifest.json", message)
 
 
 @pytest.mark.parametrize("text, fragment", [
@@ -344,10 +342,10 @@ def test_a_manifest_with_blank_digests_verifies_nothing_and_is_refused(tmp_path,
 def test_collect_refuses_another_catalog(bundle, trained, tmp_path):
     other = tmp_path / "other.parquet"
     write_table(synthesize_catalog(150, 6, seed=5), other)  # same size, other content
-    one_error_line(cli("collect", bundle, "--catalog", other, "--episodes", "2", "--out",
+    one_error_line(run_cli("collect", bundle, "--catalog", other, "--episodes", "2", "--out",
                        tmp_path / "log"), str(other), "differs from the policy's catalog")
     assert not (tmp_path / "log").exists()
-    done = cli("collect", bundle, "--catalog", trained[1], "--episodes", "2", "--out",
+    done = run_cli("collect", bundle, "--catalog", trained[1], "--episodes", "2", "--out",
                tmp_path / "log")
     assert done.returncode == 0, done.stderr
 
@@ -358,12 +356,12 @@ def test_collect_refuses_another_catalog(bundle, trained, tmp_path):
 def test_out_naming_a_folder_names_the_folder(bundle, trained, tmp_path):
     folder = tmp_path / "existing"
     folder.mkdir()
-    one_error_line(cli("catalog", "synth", "--items", "20", "--dim", "3", "--out", folder),
+    one_error_line(run_cli("catalog", "synth", "--items", "20", "--dim", "3", "--out", folder),
                    f"error: {folder}: is a directory")
     log = tmp_path / "log"
-    done = cli("collect", bundle, "--catalog", trained[1], "--episodes", "2", "--out", log)
+    done = run_cli("collect", bundle, "--catalog", trained[1], "--episodes", "2", "--out", log)
     assert done.returncode == 0, done.stderr
-    one_error_line(cli("evaluate", "--logs", log, "--policy", bundle, "--out", folder),
+    one_error_line(run_cli("evaluate", "--logs", log, "--policy", bundle, "--out", folder),
                    f"error: {folder}: is a directory")
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp file left
 
@@ -430,9 +428,11 @@ def test_killed_export_leaves_a_temporary_folder_the_next_export_removes(trained
     process.wait()
     stale = list(tmp_path.glob(".bundle.*.tmp"))
     assert stale and not out.exists()
-    live = tmp_path / f".bundle.pid{os.getpid()}-inuse.tmp"  # a running export's: kept
+    # a running export's (another live process: the export below runs in this one, whose own
+    # temporary folders it removes as stale): kept
+    live = tmp_path / f".bundle.pid{os.getppid()}-inuse.tmp"
     live.mkdir()
-    done = cli("export", run, "--out", out)
+    done = run_cli("export", run, "--out", out)
     assert done.returncode == 0, done.stderr
     assert sorted(p.name for p in tmp_path.glob(".bundle.*")) == [".bundle.lock", live.name]
 
@@ -538,7 +538,7 @@ def test_int64_ids_near_2_62_are_excluded_exactly(hostile_server):
         {"state": state, "exclude": [2**63]}), headers={"content-type": "application/json"})
     assert too_big.status_code == 422
     # the CLI parses ids as integers too
-    done = cli("recommend", hostile_server["bundle"], "--state", ",".join(map(str, state)),
+    done = run_cli("recommend", hostile_server["bundle"], "--state", ",".join(map(str, state)),
                "--m", "1", "--exclude", str(first[0]), "--json")
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout)["items"] == again
@@ -775,7 +775,7 @@ steps = 100
 def test_bad_pipeline_configs_are_one_line_errors(tmp_path, text, fragment):
     path = tmp_path / "pipeline.toml"
     path.write_text(text)
-    one_error_line(cli("pipeline", "run", path, "--out", tmp_path / "out"), str(path), fragment)
+    one_error_line(run_cli("pipeline", "run", path, "--out", tmp_path / "out"), str(path), fragment)
     assert not (tmp_path / "out").exists()
 
 
@@ -802,14 +802,14 @@ seeds = 1
 def test_bad_experiment_configs_are_one_line_errors(tmp_path, text, fragment):
     path = tmp_path / "grid.toml"
     path.write_text(text)
-    one_error_line(cli("experiment", "run", path, "--out", tmp_path / "out"), str(path),
+    one_error_line(run_cli("experiment", "run", path, "--out", tmp_path / "out"), str(path),
                    fragment)
     assert not (tmp_path / "out").exists()
 
 
 def test_cli_seed_and_lr_are_checked_before_a_run_starts(tmp_path):
-    one_error_line(cli("train", "--seed", "-1", "--out", tmp_path / "r"), "seed = -1")
-    one_error_line(cli("train", "--set", "agent.lr=nan", "--out", tmp_path / "r"),
+    one_error_line(run_cli("train", "--seed", "-1", "--out", tmp_path / "r"), "seed = -1")
+    one_error_line(run_cli("train", "--set", "agent.lr=nan", "--out", tmp_path / "r"),
                    "agent.lr = nan")
     assert not (tmp_path / "r").exists()
 
@@ -867,7 +867,7 @@ bootstrap = 0
     assert not summary["finished"] and checkpoint.exists()
     first_steps = summary["global_step"]
 
-    done = cli("pipeline", "run", config, "--out", out, timeout=300)
+    done = run_cli("pipeline", "run", config, "--out", out)
     assert done.returncode == 0, done.stderr
     assert "[train] killed before it finished: resuming from its checkpoint" in done.stdout
     summary = json.loads((out / "train" / "summary.json").read_text())
