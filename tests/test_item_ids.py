@@ -18,6 +18,7 @@ import pytest
 
 pytest.importorskip("torch")
 
+from support.cli import run_cli as cli_here  # noqa: E402
 from support.server import free_port, wait_healthy  # noqa: E402
 
 from flair_rec.catalog import synthesize_catalog, write_table  # noqa: E402
@@ -66,15 +67,11 @@ def bundle(request, tmp_path_factory):
     catalog = root / "items.parquet"
     ids = user_catalog(catalog, request.param)
     sets = [a for s in TINY for a in ("--set", s)]
-    done = subprocess.run(
-        [sys.executable, "-m", "flair_rec.cli.main", "train", "--catalog", str(catalog),
-         "--embedding-cols", "emb_*", "--id-col", "sku", "--steps", "192", "--out",
-         str(root / "run"), "--no-progress", *sets, "--set", "env.slate_size=2"],
-        capture_output=True, text=True, timeout=300)
+    done = cli_here("train", "--catalog", catalog, "--embedding-cols", "emb_*", "--id-col",
+                    "sku", "--steps", "192", "--out", root / "run", "--no-progress", *sets,
+                    "--set", "env.slate_size=2")
     assert done.returncode == 0, done.stderr
-    done = subprocess.run(
-        [sys.executable, "-m", "flair_rec.cli.main", "export", str(root / "run"), "--out",
-         str(root / "bundle")], capture_output=True, text=True, timeout=300)
+    done = cli_here("export", root / "run", "--out", root / "bundle")
     assert done.returncode == 0, done.stderr
     return {"root": root, "catalog": catalog, "ids": ids, "kind": request.param}
 
