@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,6 +11,7 @@ torch = pytest.importorskip("torch")
 
 import onnx  # noqa: E402
 import onnxruntime as ort  # noqa: E402
+from support.cli import Ran, run_cli  # noqa: E402
 from support.settings import EXPORT_TINY  # noqa: E402
 
 from flair_rec.config import agent_sets, resolve_config  # noqa: E402
@@ -41,9 +40,9 @@ def runs(tmp_path_factory):
     return out
 
 
-def _cli(*argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", "from flair_rec.cli.main import main; main()",
-                           *argv], capture_output=True, text=True, timeout=300)
+def _cli(*argv: str) -> Ran:
+    """``flair-rec ARGV`` in this process (no child pays torch's start-up)."""
+    return run_cli(*argv)
 
 
 @pytest.mark.parametrize("agent", EXPORTABLE)
