@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from support.cli import run_cli  # noqa: E402
 from support.settings import TINY  # noqa: E402
 
 from flair_rec.config import (
@@ -317,6 +318,7 @@ def test_resume_refuses_another_config(tmp_path: Path) -> None:
 
 
 def _cli(*args: str) -> list[str]:
+    """The argv of ``flair-rec ARGS`` in a child (for a run that is killed)."""
     return [sys.executable, "-m", "flair_rec.cli.main", *args]
 
 
@@ -343,8 +345,7 @@ def test_sigkill_then_resume_finishes_without_gaps(tmp_path: Path) -> None:
     summary = json.loads((run / "summary.json").read_text())
     assert not summary["finished"]
     # `--out RUN --resume` alone reuses the run's config.toml
-    done = subprocess.run(_cli("train", "--out", str(run), "--no-progress", "--resume"), env=env,
-                          capture_output=True, text=True, timeout=180)
+    done = run_cli("train", "--out", run, "--no-progress", "--resume")  # in this process
     assert done.returncode == 0, done.stderr
     summary = json.loads((run / "summary.json").read_text())
     assert summary["finished"] and summary["global_step"] == steps
@@ -398,9 +399,8 @@ def test_cli_trains_over_a_catalog(tmp_path: Path) -> None:
     write_table(synthesize_catalog(150, 6, seed=0), tmp_path / "items.parquet")
     run = tmp_path / "run"
     sets = [a for s in TINY if not s.startswith("env.") for a in ("--set", s)]
-    done = subprocess.run(_cli("train", "--catalog", str(tmp_path / "items.parquet"),
-                               "--steps", "160", "--out", str(run), "--no-progress", *sets),
-                          capture_output=True, text=True, timeout=180)
+    done = run_cli("train", "--catalog", tmp_path / "items.parquet", "--steps", "160", "--out",
+                   run, "--no-progress", *sets)
     assert done.returncode == 0, done.stderr
     assert "final eval return" in done.stdout and "random policy" in done.stdout
     summary = json.loads((run / "summary.json").read_text())
@@ -409,7 +409,6 @@ def test_cli_trains_over_a_catalog(tmp_path: Path) -> None:
     catalog = json.loads((run / "catalog.json").read_text())
     assert catalog["num_items"] == 150 and catalog["dim"] == 6
     assert catalog["source"].endswith("items.parquet")
-    again = subprocess.run(_cli("train", "--catalog", str(tmp_path / "items.parquet"),
-                                "--steps", "160", "--out", str(run), "--no-progress", *sets),
-                           capture_output=True, text=True, timeout=180)
+    again = run_cli("train", "--catalog", tmp_path / "items.parquet", "--steps", "160", "--out",
+                    run, "--no-progress", *sets)
     assert again.returncode == 1 and "already holds a run" in again.stderr
