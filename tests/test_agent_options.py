@@ -246,13 +246,11 @@ def test_grid_wide_sets_pass_each_run_only_its_agents_options(tmp_path):
 # ----------------------------------------------------------------------------- the CLI
 
 def _cli(*args: str):
-    import os
-    import subprocess
-    import sys
+    """``flair-rec ARGS`` in this process (``test_agents_commands_do_not_import_torch`` needs
+    a fresh interpreter and starts its own child)."""
+    from support.cli import run_cli
 
-    return subprocess.run([sys.executable, "-m", "flair_rec.cli.main", *map(str, args)],
-                          capture_output=True, text=True, timeout=180,
-                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    return run_cli(*args)
 
 
 def test_cli_option_of_another_agent_is_one_error_line(tmp_path):
