@@ -22,6 +22,7 @@ import pytest
 pytest.importorskip("torch")
 
 from support.bundles import DIM, make_tiny_bundle  # noqa: E402
+from support.cli import run_cli  # noqa: E402
 
 from flair_rec.bundle_update import update_bundle  # noqa: E402
 from flair_rec.catalog import synthesize_catalog, write_table  # noqa: E402
@@ -36,6 +37,8 @@ NUM_ITEMS = 60
 
 def flair_rec(*args, env: dict | None = None, timeout: float = 120
               ) -> subprocess.CompletedProcess:
+    """``flair-rec ARGS`` in a child (to be killed at a commit by ``faults/sitecustomize``;
+    ``run_cli`` runs the commands that are not killed in this process)."""
     return subprocess.run([sys.executable, "-m", "flair_rec.cli.main", *map(str, args)],
                           capture_output=True, text=True, timeout=timeout,
                           env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
@@ -180,8 +183,8 @@ def test_logs_join_killed_at_each_write_is_refused_or_whole(tmp_path):
         except LogError as exc:
             assert "incomplete decision log" in str(exc) and "did not finish" in str(exc)
             if "refused" not in outcomes:  # the CLI readers say so in one line
-                done = flair_rec("logs", "export", "--logs", out, "--out",
-                                 tmp_path / "long.parquet", "--format", "long")
+                done = run_cli("logs", "export", "--logs", out, "--out",
+                               tmp_path / "long.parquet", "--format", "long")
                 assert done.returncode == 1 and done.stderr.count("\n") == 1, done.stderr
                 assert "incomplete decision log" in done.stderr
                 assert "logs join" in done.stderr  # names the command that did not finish
@@ -203,7 +206,7 @@ def test_catalog_index_killed_at_each_write_keeps_one_whole_index(tmp_path):
     items = tmp_path / "items.parquet"
     write_table(synthesize_catalog(80, 4, seed=0), items)
     index = tmp_path / "index"
-    first = flair_rec("catalog", "index", items, "--out", index)
+    first = run_cli("catalog", "index", items, "--out", index)
     assert first.returncode == 0, first.stderr
     before = json.loads((index / "manifest.json").read_text())["created_at"]
     pristine = tmp_path / "pristine"
