@@ -16,6 +16,7 @@ pytest.importorskip("torch")
 
 from support.bundles import DIM, STATE_DIM, make_tiny_bundle, random_states  # noqa: E402
 from support.catalogs import write_ids, write_items  # noqa: E402
+from support.cli import Ran, run_cli  # noqa: E402
 
 from flair_rec.bundle_update import update_bundle  # noqa: E402
 from flair_rec.catalog import Normalizer  # noqa: E402
@@ -150,9 +151,9 @@ def test_string_id_bundle(tmp_path):
     assert "sku-8" not in shown and shown <= set(updated.item_keys.keys.tolist())
 
 
-def _cli(*argv: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", "from flair_rec.cli.main import main; main()",
-                           *argv], capture_output=True, text=True)
+def _cli(*argv: str) -> Ran:
+    """``flair-rec ARGV`` in this process (two concurrent updates below need children)."""
+    return run_cli(*argv)
 
 
 def test_refusals_are_one_line_and_leave_the_bundle(tmp_path):

@@ -14,6 +14,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from support.cli import run_cli
 
 from flair_rec.errors import LogError
 from flair_rec.logs import (
@@ -279,9 +280,8 @@ def test_a_part_that_is_not_a_regular_file_is_refused_not_read(tmp_path: Path) -
     os.mkfifo(tmp_path / "part-00001.parquet")  # reading it would block forever
     with pytest.raises(LogError, match="part-00001.parquet: not a regular file"):
         open_decisions(tmp_path)
-    done = subprocess.run([sys.executable, "-m", "flair_rec.cli.main", "logs", "export",
-                           "--logs", str(tmp_path), "--out", str(tmp_path.parent / "x.parquet"),
-                           "--format", "long"], capture_output=True, text=True, timeout=60)
+    done = run_cli("logs", "export", "--logs", tmp_path, "--out", tmp_path.parent / "x.parquet",
+                   "--format", "long")
     assert done.returncode == 1 and "not a regular file" in done.stderr
 
 

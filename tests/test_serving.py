@@ -27,6 +27,7 @@ from support.bundles import (  # noqa: E402
     make_tiny_bundle,
     random_states,
 )
+from support.cli import run_cli  # noqa: E402
 
 from flair_rec.errors import BundleError, UsageError  # noqa: E402
 from flair_rec.export import write_bundle  # noqa: E402
@@ -272,8 +273,7 @@ def test_cli_recommend_errors_are_one_line(tiny, tmp_path):
         (["recommend", str(tiny[0]), "--state", "0,0,0,0,0,0", "--m", "9"], "m must be"),
     ]
     for argv, message in cases:
-        done = subprocess.run([sys.executable, "-c", "from flair_rec.cli.main import main; main()",
-                               *argv], capture_output=True, text=True, timeout=120)
+        done = run_cli(*argv)  # in this process
         assert done.returncode in (1, 2), done.stderr
         assert done.stderr.startswith("error: ") and message in done.stderr, done.stderr
         assert len(done.stderr.strip().splitlines()) == 1
@@ -295,6 +295,8 @@ def test_cli_serve_start_up_errors_are_one_line(tiny, tmp_path):
             (["--port", str(port)], f"--port {port}: cannot listen there"),
         ]
         for extra, message in cases:
+            # a child: serve sets PROMETHEUS_MULTIPROC_DIR for prometheus_client, which reads
+            # it when first imported; in this process that mode would stay for later servers
             done = subprocess.run([sys.executable, "-c",
                                    "from flair_rec.cli.main import main; main()",
                                    "serve", str(tiny[0]), *extra],
