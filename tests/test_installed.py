@@ -111,7 +111,7 @@ def test_reference_speeds_name_real_pairs_and_give_the_train_estimate():
     speed = REFERENCE_STEPS_PER_SECOND[("mine-world-small", "cem")]
     assert _time_estimate("mine-world-small", "cem", round(speed * 180)) == (
         f"about 3 min at ~{speed:.0f} env steps/s, as measured for cem on mine-world-small; ")
-    assert _time_estimate("recsim", "flair", 1000).startswith("under a minute at ~357")
+    assert _time_estimate("recsim", "flair", 1000).startswith("under a minute at ~552")
     assert _time_estimate("mine-world", "flair", 1000) == ""  # never measured: no guess
 
 

@@ -8,8 +8,10 @@ other configurations and machines differ, and a pair without a measurement has n
 
 Sources:
 
-* RecSim flair, ddpg-knn and dqn-oracle: benchmarks/RESULTS.md, "The full Table 1 budget,
-  run" and the `flair-rec bench train` table beside it (idle machine);
+* RecSim flair: `make demo`'s 48 000-step run of the preset (evaluations included, load
+  ~0.5, 2026-12-21, after the training-speed work);
+* RecSim ddpg-knn and dqn-oracle: benchmarks/RESULTS.md, "The full Table 1 budget, run"
+  and the `flair-rec bench train` table beside it (idle machine);
 * joint, ddpg2-knn, flair-no-cascade and the recsim-5k preset: the median run of
   docs/results/fig5-action-set.toml and fig6-ablations.toml (40 000 steps, two workers,
   2026-12-20);
@@ -28,7 +30,7 @@ Sources:
 from __future__ import annotations
 
 REFERENCE_STEPS_PER_SECOND: dict[tuple[str, str], float] = {
-    ("recsim", "flair"): 357.0, ("recsim", "ddpg-knn"): 1732.0,
+    ("recsim", "flair"): 552.0, ("recsim", "ddpg-knn"): 1732.0,
     ("recsim", "dqn-oracle"): 3100.0,
     ("recsim", "cem"): 300.0, ("recsim", "flair-diversity"): 270.0,
     ("recsim", "flair-no-cascade"): 514.0, ("recsim", "ddpg2-knn"): 2268.0,
