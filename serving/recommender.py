@@ -288,7 +288,9 @@ class Recommender:
         ``exclude`` and ε. ``last_timings`` holds the stages of this call."""
         self._set_faiss_threads(self.faiss_threads)  # this thread's OpenMP setting
         clock = time.perf_counter
-        single = len(requests) == 1  # the common case, kept free of per-request slicing
+        # one request, the common case, skips the per-request slicing and lists: 1.24 against
+        # 1.27-1.28 of the minimal pipeline when it went through the loop (same machine)
+        single = len(requests) == 1
         states = requests[0].states if single else np.concatenate([r.states for r in requests])
         t0 = clock()
         queries = self._actor.run([self._actor_output], {self._actor_input: states})[0]
