@@ -12,8 +12,6 @@ from flair_rec.threads import configure_threads  # noqa: E402
 configure_threads(torch_threads=1, faiss_threads=1)
 
 
-import contextlib  # noqa: E402
-import io  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 
 import pytest  # noqa: E402
@@ -27,19 +25,13 @@ class CliResult:
 
 @pytest.fixture
 def cli():
-    """Run ``flair-rec ARGS`` in this process as the console script does (``main``: one-line
-    errors, exit codes); returns the exit code and everything it printed."""
-    from flair_rec.cli.main import main
+    """Run ``flair-rec ARGS`` in this process as the console script does
+    (``support.cli.run_cli``); returns the exit code and everything it printed."""
+    from support.cli import run_cli
 
     def run(*args) -> CliResult:
-        buffer = io.StringIO()
-        code = 0
-        with contextlib.redirect_stdout(buffer), contextlib.redirect_stderr(buffer):
-            try:
-                main([str(arg) for arg in args])
-            except SystemExit as exc:
-                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-        return CliResult(code, buffer.getvalue())
+        ran = run_cli(*args)
+        return CliResult(ran.returncode, ran.stdout + ran.stderr)
 
     return run
 

@@ -271,18 +271,18 @@ def test_cli_option_of_another_agent_is_one_error_line(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_agents_list_and_show(capsys):
+def test_agents_list_and_show():
     from support.cli import run_main
 
     from flair_rec.registry import AGENT_NAMES
 
-    code, out, _ = run_main(capsys, "agents", "list")
+    code, out, _ = run_main("agents", "list")
     assert code == 0
     lines = out.splitlines()
     assert [line.split()[0] for line in lines] == list(AGENT_NAMES)
     assert lines[0].split(None, 1)[1] == ("Cascaded actor-critic retrieval of k queries + "
                                           "selection Q-network.")
-    code, out, _ = run_main(capsys, "agents", "show", "cem")
+    code, out, _ = run_main("agents", "show", "cem")
     assert code == 0
     assert out.splitlines()[0].startswith("cem: A TD-trained critic")
     names = [line.split()[0] for line in out.splitlines() if line.startswith("  ")]
@@ -291,7 +291,7 @@ def test_agents_list_and_show(capsys):
     row = next(line for line in out.splitlines() if line.startswith("  cem_samples"))
     assert row.split()[:3] == ["cem_samples", "=", "64"]
     assert "CEM: actions sampled from the search Gaussian at each iteration" in row
-    code, out, _ = run_main(capsys, "agents", "show", "flair")
+    code, out, _ = run_main("agents", "show", "flair")
     assert "[training from logs]" in out and "cem_samples" not in out
     assert '  selection_hidden   = [64, 32]' in out
 

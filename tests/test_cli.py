@@ -95,7 +95,7 @@ def test_index_ip_metric_and_normalization(items, tmp_path):
     assert index.metric == "ip" and index.normalizer.kind == "l2"
 
 
-def test_index_and_synth_outputs_are_checked_like_export_out(capsys, items, tmp_path):
+def test_index_and_synth_outputs_are_checked_like_export_out(items, tmp_path):
     """No overwriting a bundle's files, no ``--out /``: an existing --out needs --overwrite,
     and --overwrite replaces only what the command itself writes."""
     bundle = tmp_path / "bundle"
@@ -110,17 +110,17 @@ def test_index_and_synth_outputs_are_checked_like_export_out(capsys, items, tmp_
             (Path("/"), False, "already exists and is not empty"),
             (Path("/"), True, "--overwrite replaces only an index folder"),
             (items, True, "is not a folder")]:
-        code, _, err = run_main(capsys, "catalog", "index", str(items), "--out", str(out),
+        code, _, err = run_main("catalog", "index", str(items), "--out", str(out),
                                  *(["--overwrite"] if overwrite else []))
         assert code == 1 and fragment in err and len(err.strip().splitlines()) == 1, err
     (bundle / "actor.onnx").unlink()  # a manifest of a bundle is no index manifest either
-    code, _, err = run_main(capsys, "catalog", "index", str(items), "--out", str(bundle),
+    code, _, err = run_main("catalog", "index", str(items), "--out", str(bundle),
                              "--overwrite")
     assert code == 1 and "not an index manifest (a model bundle's?)" in err
     for out, overwrite, fragment in [
             (bundle / "manifest.json", False, "already exists (pass --overwrite"),
             (bundle / "manifest.json", True, "is not a Parquet file")]:
-        code, _, err = run_main(capsys, "catalog", "synth", "--items", "5", "--dim", "2",
+        code, _, err = run_main("catalog", "synth", "--items", "5", "--dim", "2",
                                  "--out", str(out), *(["--overwrite"] if overwrite else []))
         assert code == 1 and fragment in err, err
     assert {p.name: p.read_bytes() for p in bundle.iterdir()} == {
@@ -139,22 +139,22 @@ def test_index_and_synth_outputs_are_checked_like_export_out(capsys, items, tmp_
         assert result.exit_code == 0, result.output
 
 
-def test_an_eof_error_is_an_error_line_not_aborted(capsys, monkeypatch, items):
+def test_an_eof_error_is_an_error_line_not_aborted(monkeypatch, items):
     """click turns an EOFError (a file that ended early) into Abort, which printed only
     "aborted"; --debug shows the EOFError itself."""
     def ended(*args, **kwargs):
         raise EOFError("No data left in file")
 
     monkeypatch.setattr(ItemCatalog, "read", ended)
-    code, _, err = run_main(capsys, "catalog", "validate", str(items))
+    code, _, err = run_main("catalog", "validate", str(items))
     assert code == 1 and err.strip() == (
         "error: EOFError: No data left in file (run with --debug for the traceback)")
     with pytest.raises(EOFError):
         main(["--debug", "catalog", "validate", str(items)])
 
 
-def test_version(capsys):
-    code, out, _ = run_main(capsys, "--version")
+def test_version():
+    code, out, _ = run_main("--version")
     assert code == 0 and out.strip() == f"flair-rec {__version__}"
 
 
@@ -166,23 +166,23 @@ def _bad_catalog(tmp_path) -> Path:
     return path
 
 
-def test_bad_file_is_one_line_error_exit_1(capsys, tmp_path):
+def test_bad_file_is_one_line_error_exit_1(tmp_path):
     path = _bad_catalog(tmp_path)
-    code, out, err = run_main(capsys, "catalog", "validate", str(path))
+    code, out, err = run_main("catalog", "validate", str(path))
     assert code == 1
     assert err == f"error: {path}: column 'embedding' row 17 has 29 values, expected 30\n"
     assert "Traceback" not in err + out
 
 
-def test_not_a_parquet_file(capsys, tmp_path):
+def test_not_a_parquet_file(tmp_path):
     path = tmp_path / "items.parquet"
     path.write_text("hello")
-    code, _, err = run_main(capsys, "catalog", "validate", str(path))
+    code, _, err = run_main("catalog", "validate", str(path))
     assert code == 1 and err.startswith(f"error: {path}: not a readable Parquet file")
     assert len(err.strip().splitlines()) == 1
 
 
-def test_debug_shows_the_exception(capsys, tmp_path):
+def test_debug_shows_the_exception(tmp_path):
     with pytest.raises(CatalogError, match="row 17 has 29 values"):
         main(["--debug", "catalog", "validate", str(_bad_catalog(tmp_path))])
 
@@ -208,35 +208,35 @@ def test_debug_shows_the_exception(capsys, tmp_path):
          "--budget nan: must be a finite number > 0"),
     ],
 )
-def test_usage_errors_exit_2(capsys, items, tmp_path, argv, fragment):
+def test_usage_errors_exit_2(items, tmp_path, argv, fragment):
     from flair_rec.cli.pipeline import shipped_configs
 
     named = {"ITEMS": str(items), "OUT": str(tmp_path / "o"),
              "CONFIG": str(shipped_configs()["recsim"])}
     argv = [named.get(a, a) for a in argv]
-    code, out, err = run_main(capsys, *argv)
+    code, out, err = run_main(*argv)
     assert code == 2, (out, err)
     assert err.startswith("error: ") and fragment in err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
 
 
-def test_search_rejects_wrong_query_dim_and_other_catalog(capsys, items, tmp_path):
+def test_search_rejects_wrong_query_dim_and_other_catalog(items, tmp_path):
     out = tmp_path / "idx"
     assert runner.invoke(app, ["catalog", "index", str(items), "--out", str(out),
                                "--kind", "flat"]).exit_code == 0
-    code, _, err = run_main(capsys, "catalog", "search", str(out), "--catalog", str(items),
+    code, _, err = run_main("catalog", "search", str(out), "--catalog", str(items),
                              "--query", "1,2,3")
     assert code == 2 and "--query has 3 values, expected 8" in err
-    code, _, err = run_main(capsys, "catalog", "search", str(out), "--catalog", str(items),
+    code, _, err = run_main("catalog", "search", str(out), "--catalog", str(items),
                              "--query", "1,x")
     assert code == 2 and "not a comma-separated list of numbers" in err
     other = tmp_path / "other.parquet"
     assert runner.invoke(app, ["catalog", "synth", "--items", "100", "--dim", "8",
                                "--out", str(other)]).exit_code == 0
-    code, _, err = run_main(capsys, "catalog", "search", str(out), "--catalog", str(other),
+    code, _, err = run_main("catalog", "search", str(out), "--catalog", str(other),
                              "--random-queries", "1")
     assert code == 1 and "index was built for catalog sha256" in err
-    code, _, err = run_main(capsys, "catalog", "search", str(tmp_path / "none"), "--catalog",
+    code, _, err = run_main("catalog", "search", str(tmp_path / "none"), "--catalog",
                              str(items), "--random-queries", "1")
     assert code == 1 and "no such index directory" in err
 
@@ -275,12 +275,12 @@ def test_console_script_has_no_traceback(tmp_path):
         f"error: {path}: column 'embedding' row 17 has 29 values, expected 30")
 
 
-def test_unwritable_output_is_one_line_error_naming_it(capsys, tmp_path):
+def test_unwritable_output_is_one_line_error_naming_it(tmp_path):
     """An OSError on a file the user named: ``error: <that file>: ...``, exit 1."""
     blocker = tmp_path / "file"
     blocker.write_text("")
     out = blocker / "items.parquet"  # its folder would have to replace a file
-    code, stdout, err = run_main(capsys, "catalog", "synth", "--items", "10", "--dim", "2",
+    code, stdout, err = run_main("catalog", "synth", "--items", "10", "--dim", "2",
                                   "--out", str(out))
     assert code == 1, (stdout, err)
     assert err.startswith(f"error: {out}: cannot create its folder {blocker}")

@@ -172,32 +172,32 @@ TINY = ["--set", "agent.batch_size=16", "--set", "agent.actor_hidden=[16]",
         "--set", "agent.critic_hidden=[16]", "--set", "agent.encoder_dim=8"]
 
 
-def test_train_from_logs_makes_a_run_folder(tmp_path, catalog, capsys):
+def test_train_from_logs_makes_a_run_folder(tmp_path, catalog):
     path, _ = catalog
     _random_log(tmp_path / "log", IDS)
-    code, out, err = run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
+    code, out, err = run_main("train", "--logs", str(tmp_path / "log"), "--catalog",
                                str(path), "--steps", "30", "--out", str(tmp_path / "run"), *TINY)
     assert code == 0, err
     assert "200 decisions -> 180 transitions" in out and "30 updates" in out
     for name in ("config.toml", "checkpoint.pt", "catalog.json", "representations.npy",
                  "item_ids.npy", "summary.json", "offline.json"):
         assert (tmp_path / "run" / name).is_file(), name
-    code, out, err = run_main(capsys, "export", str(tmp_path / "run"), "--out",
+    code, out, err = run_main("export", str(tmp_path / "run"), "--out",
                                str(tmp_path / "bundle"))
     assert code == 0, err
     assert (tmp_path / "bundle" / "manifest.json").is_file()
-    code, out, err = run_main(capsys, "evaluate", "--logs", str(tmp_path / "log"), "--policy",
+    code, out, err = run_main("evaluate", "--logs", str(tmp_path / "log"), "--policy",
                                str(tmp_path / "bundle"), "--estimators", "ips,snips")
     assert code == 0, err
     assert "SNIPS" in out
 
 
-def test_holdout_leaves_whole_episodes_out_and_estimates_on_them(tmp_path, catalog, capsys,
+def test_holdout_leaves_whole_episodes_out_and_estimates_on_them(tmp_path, catalog,
                                                                 monkeypatch):
     path, _ = catalog
     _random_log(tmp_path / "log", IDS)
     monkeypatch.setenv("FLAIR_REC_PROGRESS_SECONDS", "0")  # every update prints a line
-    code, out, err = run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
+    code, out, err = run_main("train", "--logs", str(tmp_path / "log"), "--catalog",
                                str(path), "--steps", "20", "--holdout", "0.3", "--seed", "4",
                                "--out", str(tmp_path / "run"), *TINY)
     assert code == 0, err
@@ -218,7 +218,7 @@ def test_holdout_leaves_whole_episodes_out_and_estimates_on_them(tmp_path, catal
     assert summary["holdout"]["logged"]["value"] == pytest.approx(logged)
     assert f"logging policy {logged:.4f}" in line
     # the printed numbers are flair-rec evaluate's on the held-out folder
-    code, out, err = run_main(capsys, "evaluate", "--logs", str(tmp_path / "run" / "holdout"),
+    code, out, err = run_main("evaluate", "--logs", str(tmp_path / "run" / "holdout"),
                                "--policy", str(tmp_path / "run"), "--estimators", "ips",
                                "--out", str(tmp_path / "report.json"))
     assert code == 0, err
@@ -226,8 +226,8 @@ def test_holdout_leaves_whole_episodes_out_and_estimates_on_them(tmp_path, catal
     assert report["estimates"]["ips"]["value"] == pytest.approx(summary["holdout"]["ips"]["value"])
 
 
-def _one_line_error(capsys, log: Path, catalog: Path, tmp_path: Path) -> str:
-    code, out, err = run_main(capsys, "train", "--logs", str(log), "--catalog", str(catalog),
+def _one_line_error(log: Path, catalog: Path, tmp_path: Path) -> str:
+    code, out, err = run_main("train", "--logs", str(log), "--catalog", str(catalog),
                                "--steps", "5", "--out", str(tmp_path / "run"), *TINY)
     assert code != 0
     lines = err.strip().splitlines()
@@ -237,53 +237,53 @@ def _one_line_error(capsys, log: Path, catalog: Path, tmp_path: Path) -> str:
     return lines[0]
 
 
-def test_bad_logs_are_one_line_errors(tmp_path, catalog, capsys):
+def test_bad_logs_are_one_line_errors(tmp_path, catalog):
     path, _ = catalog
     # item ids not in the catalog
     _random_log(tmp_path / "strangers", np.array([100, 101, 999]), seed=3)
-    line = _one_line_error(capsys, tmp_path / "strangers", path, tmp_path)
+    line = _one_line_error(tmp_path / "strangers", path, tmp_path)
     assert "column 'slate_ids'" in line and "item id 999" in line and "items.parquet" in line
     # a part without the reward column
     (tmp_path / "noreward").mkdir()
     _random_log(tmp_path / "full", IDS)
     table = pq.read_table(tmp_path / "full" / "part-00000.parquet").drop_columns(["reward"])
     pq.write_table(table, tmp_path / "noreward" / "part-00000.parquet")
-    line = _one_line_error(capsys, tmp_path / "noreward", path, tmp_path)
+    line = _one_line_error(tmp_path / "noreward", path, tmp_path)
     assert "part-00000.parquet" in line and "'reward' is missing" in line
     # no parts at all, and a part of zero rows
     (tmp_path / "empty").mkdir()
-    assert "no part files" in _one_line_error(capsys, tmp_path / "empty", path, tmp_path)
+    assert "no part files" in _one_line_error(tmp_path / "empty", path, tmp_path)
     (tmp_path / "zero").mkdir()
     pq.write_table(table.slice(0, 0).append_column("reward", pa.array([], pa.float64())),
                    tmp_path / "zero" / "part-00000.parquet")
-    assert "no decisions" in _one_line_error(capsys, tmp_path / "zero", path, tmp_path)
+    assert "no decisions" in _one_line_error(tmp_path / "zero", path, tmp_path)
     # states of different lengths
     _write(tmp_path / "ragged", episode_id=np.array([0, 0]), step=np.array([0, 1], np.int32),
            state=[np.zeros(3, np.float32), np.zeros(4, np.float32)],
            slate_ids=IDS[[0, 1]][:, None], reward=np.ones(2))
-    line = _one_line_error(capsys, tmp_path / "ragged", path, tmp_path)
+    line = _one_line_error(tmp_path / "ragged", path, tmp_path)
     assert "column 'state' has 4 values at row 1, expected 3" in line
     # a null reward (a served log never joined with its feedback)
     _write(tmp_path / "nullreward", episode_id=np.array([0]), step=np.array([0], np.int32),
            state=np.zeros((1, 3), np.float32), slate_ids=IDS[[0]][:, None],
            reward=np.array([None], dtype=object))
     assert "column 'reward' row 0 is null" in _one_line_error(
-        capsys, tmp_path / "nullreward", path, tmp_path)
+        tmp_path / "nullreward", path, tmp_path)
 
 
-def test_options_are_checked(tmp_path, catalog, capsys):
+def test_options_are_checked(tmp_path, catalog):
     path, _ = catalog
     _random_log(tmp_path / "log", IDS)
-    code, _, err = run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--out",
+    code, _, err = run_main("train", "--logs", str(tmp_path / "log"), "--out",
                              str(tmp_path / "run"))
     assert code == 2 and "--logs needs --catalog" in err
-    code, _, err = run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
+    code, _, err = run_main("train", "--logs", str(tmp_path / "log"), "--catalog",
                              str(path), "--set", "agent.offline_safeguard=bcq")
     assert code == 2 and "agent.offline_safeguard" in err and "bcq" in err
-    code, _, err = run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
+    code, _, err = run_main("train", "--logs", str(tmp_path / "log"), "--catalog",
                              str(path), "--agent", "ddpg-knn", "--out", str(tmp_path / "run"))
     assert code == 2 and "training from logs supports flair" in err
-    code, _, err = run_main(capsys, "train", "--logs", str(tmp_path / "log"), "--catalog",
+    code, _, err = run_main("train", "--logs", str(tmp_path / "log"), "--catalog",
                              str(path), "--set", 'agent.td3=["twin"]', "--set",
                              "agent.offline_safeguard=cql", "--out", str(tmp_path / "run"))
     assert code == 2 and "agent.td3 'twin' with agent.offline_safeguard 'cql'" in err

@@ -88,10 +88,10 @@ def test_the_option_belongs_to_the_retrieval_agents_only():
         resolve_config("recsim", agent="flair", sets=["agent.td3=twin"])
 
 
-def test_agents_show_lists_the_option(capsys):
+def test_agents_show_lists_the_option():
     from support.cli import run_main
 
-    code, out, _ = run_main(capsys, "agents", "show", "flair")
+    code, out, _ = run_main("agents", "show", "flair")
     assert code == 0
     row = next(line for line in out.splitlines() if line.startswith("  td3 "))
     assert row.split()[:3] == ["td3", "=", "[]"]

@@ -135,12 +135,7 @@ def one_error_line(done: subprocess.CompletedProcess | Ran, *fragments: str) -> 
     return lines[0]
 
 
-def run_main(capsys, *argv: str) -> tuple[int, str, str]:
-    """Call ``main`` like the console script; returns (exit code, stdout, stderr)."""
-    try:
-        main(list(argv))
-        code = 0
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
+def run_main(*argv: str) -> tuple[int, str, str]:
+    """:func:`run_cli` as ``(exit code, stdout, stderr)``."""
+    ran = run_cli(*argv)
+    return ran.returncode, ran.stdout, ran.stderr
