@@ -171,8 +171,26 @@ end
 """
 
 
+def _tree_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` and its living descendants."""
+    import psutil
+
+    root = psutil.Process(pid)
+    total = 0.0
+    for proc in (root, *root.children(recursive=True)):
+        try:
+            times = proc.cpu_times()
+        except psutil.NoSuchProcess:
+            continue
+        total += times.user + times.system
+    return total
+
+
 def _wrk(url: str, seconds: float, connections: int, script: Path | None = None,
-         bodies: Path | None = None) -> dict:
+         bodies: Path | None = None, server_pid: int | None = None) -> dict:
+    """wrk's rate and latency; with ``server_pid``, also the server's CPU time per answer
+    (all its processes), a figure the other jobs on the machine do not inflate."""
+    before = _tree_cpu_s(server_pid) if server_pid is not None else 0.0
     command = ["wrk", "-t2", f"-c{connections}", f"-d{seconds:g}s", "--latency", url]
     if script is not None:
         command[1:1] = ["-s", str(script)]
@@ -185,8 +203,13 @@ def _wrk(url: str, seconds: float, connections: int, script: Path | None = None,
         return float(value) * {"us": 1e-3, "ms": 1.0, "s": 1e3}[unit]
 
     errors = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
-    return {"requests_per_s": rate, "p50_ms": ms("50%"), "p99_ms": ms("99%"),
-            "non_2xx": int(errors.group(1)) if errors else 0, "command": " ".join(command)}
+    result = {"requests_per_s": rate, "p50_ms": ms("50%"), "p99_ms": ms("99%"),
+              "non_2xx": int(errors.group(1)) if errors else 0, "command": " ".join(command)}
+    if server_pid is not None:
+        answered = int(re.search(r"(\d+) requests in", out).group(1))
+        result["server_cpu_us_per_request"] = (
+            (_tree_cpu_s(server_pid) - before) / max(answered, 1) * 1e6)
+    return result
 
 
 def http(bundle: Path, *, seconds: float, connections: int, workers: int,
@@ -212,12 +235,15 @@ def http(bundle: Path, *, seconds: float, connections: int, workers: int,
                     raise RuntimeError(f"server did not start: {server.stderr.read()}")
                 time.sleep(3.0 if workers > 1 else 1.0)  # every worker loaded
                 _wrk(f"{base}/v1/recommend", 3, connections, script, bodies)  # warm-up
-                health = _wrk(f"{base}/healthz", seconds, connections)
-                recommend = _wrk(f"{base}/v1/recommend", seconds, connections, script, bodies)
+                health = _wrk(f"{base}/healthz", seconds, connections, server_pid=server.pid)
+                recommend = _wrk(f"{base}/v1/recommend", seconds, connections, script, bodies,
+                                 server_pid=server.pid)
                 results.append({"max_batch": max_batch, "healthz": health,
                                 "recommend": recommend, "load_before": os.getloadavg()[0],
                                 "share_of_healthz": recommend["requests_per_s"]
-                                / health["requests_per_s"]})
+                                / health["requests_per_s"],
+                                "cpu_share_of_healthz": health["server_cpu_us_per_request"]
+                                / recommend["server_cpu_us_per_request"]})
             finally:
                 server.terminate()
                 server.wait(timeout=60)
