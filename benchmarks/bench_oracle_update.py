@@ -11,13 +11,13 @@ one matrix product. Interleaved rounds (MLP, two-tower, MLP, ...), median ms per
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import time
 
 import numpy as np
 import torch
+from script_options import options_parser
 
 from flair_rec.agents import AgentConfig, EnvSpec, make_agent
 from flair_rec.replay import Batch
@@ -32,12 +32,7 @@ def _batch(spec: EnvSpec, rng: np.random.Generator, rows: int = 256) -> Batch:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--items", type=int, default=10_000)
-    parser.add_argument("--updates", type=int, default=20)
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
+    args = options_parser(__doc__, items=10_000, updates=20, rounds=3, threads=1).parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
     reps = rng.uniform(-1, 1, (args.items, 30)).astype(np.float32)

@@ -19,7 +19,6 @@ for part 3). Prints one JSON object.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import os
@@ -34,6 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_serve  # noqa: E402
+from script_options import options_parser  # noqa: E402
 
 STATE_DIM = bench_serve.STATE_DIM
 
@@ -225,12 +225,8 @@ def http(bundle: Path, *, seconds: float, connections: int, workers: int,
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--items", type=int, default=3000)
-    parser.add_argument("--calls", type=int, default=5000)
-    parser.add_argument("--seconds", type=float, default=15.0)
-    parser.add_argument("--connections", type=int, default=16)
-    parser.add_argument("--workers", type=int, default=2)
+    parser = options_parser(__doc__, items=3000, calls=5000, seconds=15.0, connections=16,
+                            workers=2)
     parser.add_argument("--max-batch", default="64,1", help="comma-separated")
     parser.add_argument("--parts", default="inprocess,profile,http")
     parser.add_argument("--work-dir", type=Path, default=Path("bench-output/serve"))

@@ -8,12 +8,12 @@ Rolls out 20-step episodes for ``--users`` users of ``FlairRec/RecSim-v0`` over
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+from script_options import options_parser
 
 import flair_rec.envs as flair_envs
 from flair_rec.catalog import ItemCatalog, synthesize_catalog
@@ -31,12 +31,7 @@ def mean_return(catalog: ItemCatalog, policy, users: int, seed: int) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--items", type=int, default=10_000)
-    parser.add_argument("--dim", type=int, default=30)
-    parser.add_argument("--users", type=int, default=64)
-    parser.add_argument("--seed", type=int, default=1)
-    args = parser.parse_args()
+    args = options_parser(__doc__, items=10_000, dim=30, users=64, seed=1).parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "items.parquet"
         pq.write_table(synthesize_catalog(args.items, args.dim, seed=0), path)
