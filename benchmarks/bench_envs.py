@@ -224,27 +224,32 @@ def format_table(results: dict[str, Any]) -> str:
             f" | best item {r['best']:.3f} ± {r['best_stderr']:.3f} | nearest repr. "
             f"{r['nearest']:.3f} ± {r['nearest_stderr']:.3f} "
             f"({100 * r['nearest_over_best']:.1f}%) |")
-    mine = results.get("mineworld")
-    if mine is None:
-        lines.append("| MineWorld | module not present | | | |")
-    else:
-        planner = mine.get("planner_return")
-        planner_text = "planner n/a" if planner is None else f"planner {planner:.3f}"
-        lines.append(f"| MineWorld-v0 | {mine['steps_per_s']:,.0f} steps/s "
-                     f"({mine['unwrapped_steps_per_s']:,.0f} unwrapped) | "
-                     f"{mine['random_return']:.3f} | {planner_text} | |")
-    reach = results.get("reacher")
-    if reach is None:
-        lines.append("| Reacher | module not present | | | |")
-    else:
-        lines.append(f"| Reacher-v0 (D = 50) | {reach['steps_per_s']:,.0f} steps/s vs raw "
-                     f"Reacher-v5 {reach['raw_reacher_v5_steps_per_s']:,.0f} "
-                     f"({100 * reach['speed_vs_raw']:.0f}%); unwrapped "
-                     f"{reach['unwrapped_steps_per_s']:,.0f} vs "
-                     f"{reach['raw_reacher_v5_unwrapped_steps_per_s']:,.0f} "
-                     f"({100 * reach['unwrapped_speed_vs_raw']:.0f}%) | "
-                     f"{reach['random_return']:.3f} | | |")
+    for name, key, row in (("MineWorld", "mineworld", _mineworld_row),
+                           ("Reacher", "reacher", _reacher_row)):
+        figures = results.get(key)
+        lines.append(f"| {name} | module not present | | | |" if figures is None
+                     else row(figures))
     return "\n".join(lines)
+
+
+def _mineworld_row(mine: dict[str, Any]) -> str:
+    """The table's MineWorld row from :func:`mineworld`'s figures."""
+    planner = mine.get("planner_return")
+    planner_text = "planner n/a" if planner is None else f"planner {planner:.3f}"
+    return (f"| MineWorld-v0 | {mine['steps_per_s']:,.0f} steps/s "
+            f"({mine['unwrapped_steps_per_s']:,.0f} unwrapped) | "
+            f"{mine['random_return']:.3f} | {planner_text} | |")
+
+
+def _reacher_row(reach: dict[str, Any]) -> str:
+    """The table's Reacher row from :func:`reacher`'s figures."""
+    return (f"| Reacher-v0 (D = 50) | {reach['steps_per_s']:,.0f} steps/s vs raw "
+            f"Reacher-v5 {reach['raw_reacher_v5_steps_per_s']:,.0f} "
+            f"({100 * reach['speed_vs_raw']:.0f}%); unwrapped "
+            f"{reach['unwrapped_steps_per_s']:,.0f} vs "
+            f"{reach['raw_reacher_v5_unwrapped_steps_per_s']:,.0f} "
+            f"({100 * reach['unwrapped_speed_vs_raw']:.0f}%) | "
+            f"{reach['random_return']:.3f} | | |")
 
 
 def main() -> None:
