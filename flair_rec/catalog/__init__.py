@@ -14,47 +14,18 @@ fewer than ``n`` items exist.
 
 Split by job: ``items`` (reading and validation), ``normalize`` (normalisers),
 ``synthetic`` (generated catalogs), ``index`` (the faiss index); this package re-exports
-their public names.
+their public names (each module's ``__all__``).
 """
 
 from __future__ import annotations
 
-from flair_rec.catalog.constants import (
-    AUTO_FLAT_MAX_ITEMS,
-    HNSW_DEFAULTS,
-    INDEX_FORMAT_VERSION,
-    INDEX_KINDS,
-    IVF_TRAIN_POINTS_PER_LIST,
-    METRICS,
-    NORMALIZATIONS,
-)
-from flair_rec.catalog.index import (
-    ItemIndex,
-    check_index_target,
-    default_ivf_nlist,
-    default_ivf_nprobe,
-    recall_at,
-    recall_of_results,
-    resolve_index_kind,
-    trained_ivf_flat,
-)
-from flair_rec.catalog.items import (
-    ItemCatalog,
-    check_parquet_target,
-    expand_embedding_cols,
-    parse_embedding_cols,
-    write_table,
-)
-from flair_rec.catalog.normalize import Normalizer
-from flair_rec.catalog.synthetic import nonlinear_item_features, sample_queries, synthesize_catalog
+from flair_rec.catalog import constants, index, items, normalize, synthetic
+from flair_rec.catalog.constants import *  # noqa: F403 - each module's __all__
+from flair_rec.catalog.index import *  # noqa: F403
+from flair_rec.catalog.items import *  # noqa: F403
+from flair_rec.catalog.normalize import *  # noqa: F403
+from flair_rec.catalog.synthetic import *  # noqa: F403
 from flair_rec.threads import faiss_threads
 
-__all__ = [
-    "AUTO_FLAT_MAX_ITEMS", "HNSW_DEFAULTS", "INDEX_FORMAT_VERSION", "INDEX_KINDS",
-    "IVF_TRAIN_POINTS_PER_LIST", "METRICS", "NORMALIZATIONS", "ItemCatalog", "ItemIndex",
-    "Normalizer", "check_index_target", "check_parquet_target", "default_ivf_nlist",
-    "default_ivf_nprobe", "expand_embedding_cols",
-    "faiss_threads", "nonlinear_item_features", "parse_embedding_cols", "recall_at",
-    "recall_of_results", "resolve_index_kind", "sample_queries", "synthesize_catalog",
-    "trained_ivf_flat", "write_table",
-]
+__all__ = [*constants.__all__, *index.__all__, *items.__all__, *normalize.__all__,
+           *synthetic.__all__, "faiss_threads"]

@@ -22,3 +22,8 @@ def check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
     """UsageError unless ``value`` is one of ``choices``."""
     if value not in choices:
         raise UsageError(f"{name} {value!r} is not one of {', '.join(choices)}")
+
+
+# the public names, which flair_rec.catalog re-exports
+__all__ = ["AUTO_FLAT_MAX_ITEMS", "HNSW_DEFAULTS", "INDEX_FORMAT_VERSION", "INDEX_KINDS",
+           "IVF_TRAIN_POINTS_PER_LIST", "METRICS", "NORMALIZATIONS"]

@@ -410,3 +410,8 @@ def recall_of_results(
     same_id = (approx_i[:, :, None] == exact_i[:, None, :]).any(axis=2)  # (Q, n)
     hits = (within | same_id) & (approx_i >= 0)
     return float(hits.sum(axis=1).clip(max=n).mean() / n)
+
+
+# the public names, which flair_rec.catalog re-exports
+__all__ = ["ItemIndex", "check_index_target", "default_ivf_nlist", "default_ivf_nprobe",
+           "recall_at", "recall_of_results", "resolve_index_kind", "trained_ivf_flat"]

@@ -534,3 +534,6 @@ def _read_scalar_column(name: str, col: str, column: pa.ChunkedArray) -> np.ndar
     return x
 
 
+# the public names, which flair_rec.catalog re-exports
+__all__ = ["ItemCatalog", "check_parquet_target", "expand_embedding_cols", "parse_embedding_cols",
+           "write_table"]

@@ -89,3 +89,7 @@ class Normalizer:
 def _floats(values: np.ndarray) -> list[float]:
     # float32 -> python float is exact, so a JSON round trip restores the same float32 values.
     return [float(v) for v in np.asarray(values, dtype=np.float32)]
+
+
+# the public names, which flair_rec.catalog re-exports
+__all__ = ["Normalizer"]

@@ -111,3 +111,5 @@ def sample_queries(
     return queries.astype(np.float32)
 
 
+# the public names, which flair_rec.catalog re-exports
+__all__ = ["nonlinear_item_features", "sample_queries", "synthesize_catalog"]
