@@ -37,7 +37,12 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from flair_rec.errors import UsageError
-from flair_rec.evaluation.targets import TargetCandidates, TargetPolicy, TargetProbabilities
+from flair_rec.evaluation.targets import (
+    LogBoundTarget,
+    TargetCandidates,
+    TargetPolicy,
+    TargetProbabilities,
+)
 
 SUM_TOLERANCE = 1e-6  # a distribution's probabilities sum to 1 within this
 METRIC_CANDIDATES = 10  # the most probable items, the "candidates" of the ranking metrics
@@ -133,13 +138,15 @@ def _dense(column: pa.Array, path: Path, rows: np.ndarray, per_position: bool) -
         len(rows), n_items, slots)
 
 
-class ProbabilityTarget(TargetPolicy):
+class ProbabilityTarget(LogBoundTarget):
     """A stochastic target given by its probabilities (see the module docstring).
 
     ``probs``: an array ``(n, N)`` / ``(n, N, P)``, a callable ``(rows, states) -> array``, or
     a :class:`TargetProbsFile` / path. ``representations`` (N, D) and ``item_ids`` (N,) are
     the catalog the probabilities are over (row ``p`` = item ``item_ids[p]``).
     """
+
+    without_log = "a target given by probabilities needs each decision's row in the log"
 
     def __init__(self, probs: np.ndarray | Callable | TargetProbsFile | str | Path, *,
                  representations: np.ndarray, item_ids: np.ndarray | None = None,
@@ -194,10 +201,6 @@ class ProbabilityTarget(TargetPolicy):
             if given is not None:
                 out[key] = given[rows]
         return out
-
-    def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
-        raise UsageError("a target given by probabilities needs each decision's row in the "
-                         "log (evaluate a decision log)")
 
     def candidates_for_log(self, states: np.ndarray, m: int, batch: Any, *,
                            rows: np.ndarray | None = None,

@@ -198,6 +198,17 @@ class TargetPolicy:
         return expected
 
 
+class LogBoundTarget(TargetPolicy):
+    """Base class of a target that answers only for the decisions of a log: it needs more of
+    each logged decision than its state, so it implements :meth:`candidates_for_log` and
+    refuses bare states with the error ``without_log`` (which says what it needs)."""
+
+    without_log = "this target needs more of each decision than its state"
+
+    def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
+        raise UsageError(f"{self.without_log} (evaluate a decision log)")
+
+
 def _check_target_settings(epsilon: float, pool: str) -> None:
     if not 0.0 <= float(epsilon) <= 1.0:
         raise UsageError(f"--target-epsilon must be in [0, 1], got {epsilon}")
@@ -349,7 +360,7 @@ class ScoringTarget(TargetPolicy):
         return TargetCandidates(cand_pos, cand_scores, cand_pos[:, :m].copy())
 
 
-class VersionedBundleTarget(TargetPolicy):
+class VersionedBundleTarget(LogBoundTarget):
     """One policy at several catalog versions: bundles of the same ``policy_version`` (its
     ONNX graphs) that ``flair-rec bundle update`` gave different indexes.
 
@@ -361,6 +372,8 @@ class VersionedBundleTarget(TargetPolicy):
     Deterministic targets (``epsilon`` 0) and the ``candidates`` pool only: an
     epsilon-mixing draw over "the catalog" would need each version's own catalog size.
     """
+
+    without_log = "a target of several catalog versions needs each decision's index_version"
 
     def __init__(self, bundle_dirs: list[str | Path], *, epsilon: float = 0.0,
                  pool: str = "catalog"):
@@ -425,10 +438,6 @@ class VersionedBundleTarget(TargetPolicy):
 
     def factory(self) -> Callable[[], TargetPolicy]:
         return self._rebuild
-
-    def candidates(self, states: np.ndarray, m: int) -> TargetCandidates:
-        raise UsageError("a target of several catalog versions needs each decision's "
-                         "index_version (evaluate a decision log)")
 
     def candidates_for_log(self, states: np.ndarray, m: int, batch: Any, *,
                            rows: np.ndarray | None = None,
