@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import json
 import time
-from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
 import numpy as np
 import typer
 
+from flair_rec.catalog.constants import INDEX_KINDS, METRICS, NORMALIZATIONS
+from flair_rec.cli.options import choice_enum
 from flair_rec.config import MAX_SEED
 from flair_rec.errors import UsageError
 
@@ -21,23 +22,9 @@ catalog_app = typer.Typer(help="Item catalogs: synthesise, validate, index, sear
                           no_args_is_help=True)
 
 
-class Kind(StrEnum):
-    auto = "auto"
-    flat = "flat"
-    hnsw = "hnsw"
-    ivf = "ivf"
-
-
-class Metric(StrEnum):
-    l2 = "l2"
-    ip = "ip"
-
-
-class Normalization(StrEnum):
-    minmax = "minmax"
-    zscore = "zscore"
-    l2 = "l2"
-    none = "none"
+Kind = choice_enum("Kind", INDEX_KINDS)
+Metric = choice_enum("Metric", METRICS)
+Normalization = choice_enum("Normalization", NORMALIZATIONS)
 
 
 EmbeddingCols = Annotated[

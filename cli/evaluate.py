@@ -13,8 +13,10 @@ from typing import Annotated
 import typer
 
 from flair_rec.cli.catalog import MAX_COUNT, EmbeddingCols, IdCol, split_cols
+from flair_rec.cli.options import choice_enum
 from flair_rec.config import MAX_SEED
 from flair_rec.errors import UsageError
+from flair_rec.evaluation.executors import EXECUTORS
 
 
 class Pool(StrEnum):
@@ -22,9 +24,7 @@ class Pool(StrEnum):
     candidates = "candidates"
 
 
-class Executor(StrEnum):
-    local = "local"
-    ray = "ray"
+Executor = choice_enum("Executor", EXECUTORS)
 
 
 # the longer options of `evaluate`, named

@@ -3,21 +3,23 @@ standard formats. Thin: parse, call ``flair_rec.feedback`` / ``flair_rec.logs``,
 
 from __future__ import annotations
 
-from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from flair_rec.cli.catalog import EmbeddingCols, IdCol, split_cols
+from flair_rec.cli.options import choice_enum
+from flair_rec.feedback import MISSING_RULES
+from flair_rec.obp_export import FORMATS
+from flair_rec.obp_import import ACTION_CONTEXTS
+from flair_rec.obp_import import FORMATS as IMPORT_FORMATS
 
 logs_app = typer.Typer(help="Decision and feedback logs: join, import, export.",
                        no_args_is_help=True)
 
 
-class Missing(StrEnum):
-    zero = "zero"
-    drop = "drop"
+Missing = choice_enum("Missing", MISSING_RULES)
 
 
 @logs_app.command("join")
@@ -42,10 +44,7 @@ def join(
     typer.echo(summary.line())
 
 
-class Format(StrEnum):
-    obp = "obp"
-    obp_slate = "obp-slate"
-    long = "long"
+Format = choice_enum("Format", FORMATS)
 
 
 @logs_app.command("export")
@@ -119,13 +118,8 @@ def export(
                f"({fmt.value})")
 
 
-class ImportFormat(StrEnum):
-    obp = "obp"
-
-
-class ActionContext(StrEnum):
-    given = "given"
-    one_hot = "one-hot"
+ImportFormat = choice_enum("ImportFormat", IMPORT_FORMATS)
+ActionContext = choice_enum("ActionContext", ACTION_CONTEXTS)
 
 
 @logs_app.command("import")

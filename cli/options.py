@@ -1,0 +1,15 @@
+"""What several commands' options share: the choices of an option, made from the library's
+own list of accepted values."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+
+def choice_enum(name: str, values: tuple[str, ...]) -> type[StrEnum]:
+    """The StrEnum an option is typed with to offer ``values`` as its choices, in that order:
+    member ``one_hot`` stands for ``"one-hot"`` (``-`` is ``_`` in a name).
+
+    Built from the tuple the library checks its arguments against (``METRICS``,
+    ``MISSING_RULES``, ...), so the command line offers exactly what the library accepts."""
+    return StrEnum(name, [(value.replace("-", "_"), value) for value in values])
