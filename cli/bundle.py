@@ -11,6 +11,7 @@ from typing import Annotated
 import typer
 
 from flair_rec.cli.catalog import EmbeddingCols, IdCol, split_cols
+from flair_rec.cli.options import BundleDir
 
 bundle_app = typer.Typer(help="Change a model bundle after export (live catalogs).",
                          no_args_is_help=True)
@@ -18,7 +19,7 @@ bundle_app = typer.Typer(help="Change a model bundle after export (live catalogs
 
 @bundle_app.command("update")
 def update_command(
-    bundle: Annotated[Path, typer.Argument(help="Model bundle directory (flair-rec export).")],
+    bundle: BundleDir,
     add: Annotated[Path | None, typer.Option(
         "--add", help="items.parquet of the items to add (read like the training catalog, "
                       "normalised with the bundle's normaliser).")] = None,

@@ -14,7 +14,7 @@ import numpy as np
 import typer
 
 from flair_rec.catalog.constants import INDEX_KINDS, METRICS, NORMALIZATIONS
-from flair_rec.cli.options import choice_enum
+from flair_rec.cli.options import FiguresJson, choice_enum
 from flair_rec.config import MAX_SEED
 from flair_rec.errors import UsageError
 
@@ -250,9 +250,7 @@ def bench_retrieval(
     nprobe: Annotated[
         str | None, typer.Option("--nprobe", help="Also measure these IVF nprobe, 'a,b'.")
     ] = None,
-    out_json: Annotated[
-        Path | None, typer.Option("--out-json", help="Also write the figures as JSON.")
-    ] = None,
+    out_json: FiguresJson = None,
 ) -> None:
     """Build time, memory, recall@1, per-request latency and batched QPS per index kind."""
     from flair_rec.utils import load_benchmark

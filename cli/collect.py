@@ -11,6 +11,7 @@ import typer
 
 from flair_rec.cli.catalog import MAX_COUNT, EmbeddingCols, IdCol, split_cols
 from flair_rec.cli.evaluate import Pool
+from flair_rec.cli.options import NewLogDir
 from flair_rec.config import MAX_SEED
 from flair_rec.errors import UsageError
 
@@ -21,7 +22,7 @@ class Env(StrEnum):
 
 def collect(
     policy: Annotated[Path, typer.Argument(help="Model bundle or training run folder.")],
-    out: Annotated[Path, typer.Option("--out", help="New decision log directory.")],
+    out: NewLogDir,
     env: Annotated[Env, typer.Option("--env", help="Simulator.")] = Env.recsim,
     catalog: Annotated[Path | None, typer.Option(
         "--catalog", help="items.parquet of the simulator (the policy's catalog; a run "

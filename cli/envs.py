@@ -5,12 +5,12 @@ The harness of the benchmark is ``benchmarks/bench_envs.py``.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from flair_rec.cli.catalog import echo_results
+from flair_rec.cli.options import FiguresJson
 
 envs_app = typer.Typer(help="Registered environments.", no_args_is_help=True)
 
@@ -33,9 +33,7 @@ def list_envs() -> None:
 
 def bench_envs(
     quick: Annotated[bool, typer.Option("--quick", help="Fewer steps and episodes.")] = False,
-    out_json: Annotated[
-        Path | None, typer.Option("--out-json", help="Also write the figures as JSON.")
-    ] = None,
+    out_json: FiguresJson = None,
 ) -> None:
     """Steps/s of every env and the returns of random and reference policies."""
     from flair_rec.utils import load_benchmark

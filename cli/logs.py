@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from flair_rec.cli.catalog import EmbeddingCols, IdCol, split_cols
-from flair_rec.cli.options import choice_enum
+from flair_rec.cli.options import NewLogDir, choice_enum
 from flair_rec.feedback import MISSING_RULES
 from flair_rec.obp_export import FORMATS
 from flair_rec.obp_import import ACTION_CONTEXTS
@@ -28,7 +28,7 @@ def join(
         "--decisions", help="The served decision log (flair-rec serve --log-dir).")],
     feedback: Annotated[Path, typer.Option(
         "--feedback", help="The feedback log (flair-rec serve --feedback-dir).")],
-    out: Annotated[Path, typer.Option("--out", help="New decision log directory.")],
+    out: NewLogDir,
     missing: Annotated[Missing, typer.Option(
         "--missing", help="A decision without feedback: zero (reward 0, no clicks) or drop."
     )] = Missing.zero,
@@ -126,7 +126,7 @@ ActionContext = choice_enum("ActionContext", ACTION_CONTEXTS)
 def import_(
     source: Annotated[Path, typer.Argument(
         help="OBP bandit_feedback saved with numpy.savez (.npz); pickles are refused.")],
-    out: Annotated[Path, typer.Option("--out", help="New decision log directory.")],
+    out: NewLogDir,
     fmt: Annotated[ImportFormat, typer.Option(
         "--format", help="obp: OBP's bandit_feedback dict, single-item or slate form "
                          "(slate_id).")] = ImportFormat.obp,

@@ -1,9 +1,13 @@
-"""What several commands' options share: the choices of an option, made from the library's
-own list of accepted values."""
+"""What several commands' options share: the options they declare alike, and the choices of
+an option, made from the library's own list of accepted values."""
 
 from __future__ import annotations
 
 from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
 
 
 def choice_enum(name: str, values: tuple[str, ...]) -> type[StrEnum]:
@@ -13,3 +17,11 @@ def choice_enum(name: str, values: tuple[str, ...]) -> type[StrEnum]:
     Built from the tuple the library checks its arguments against (``METRICS``,
     ``MISSING_RULES``, ...), so the command line offers exactly what the library accepts."""
     return StrEnum(name, [(value.replace("-", "_"), value) for value in values])
+
+
+# options that several commands declare alike
+NewLogDir = Annotated[Path, typer.Option("--out", help="New decision log directory.")]
+BundleDir = Annotated[Path, typer.Argument(help="Model bundle directory (flair-rec export).")]
+FiguresJson = Annotated[
+    Path | None, typer.Option("--out-json", help="Also write the figures as JSON.")
+]

@@ -9,6 +9,7 @@ from typing import Annotated
 
 import typer
 
+from flair_rec.cli.options import BundleDir
 from flair_rec.errors import UsageError
 
 
@@ -27,7 +28,7 @@ def parse_ints(text: str, option: str, what: str = "integer item ids") -> list[i
 
 
 def recommend_command(
-    bundle: Annotated[Path, typer.Argument(help="Model bundle directory (flair-rec export).")],
+    bundle: BundleDir,
     state: Annotated[str | None, typer.Option(
         "--state", help="One state: comma-separated numbers (state_dim of them).")] = None,
     states: Annotated[Path | None, typer.Option(

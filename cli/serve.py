@@ -11,20 +11,24 @@ from typing import Annotated
 
 import typer
 
+from flair_rec.cli.options import BundleDir
 from flair_rec.cli.recommend import parse_ints
 from flair_rec.errors import FlairError, UsageError
 from flair_rec.serving.batching import MAX_BATCH_DEFAULT, MAX_WAIT_MS_DEFAULT
 
 SERVE_CONFIG_ENV = "FLAIR_REC_SERVE_CONFIG"
 
+# of serve and bench serve (whose defaults differ)
+Workers = Annotated[int, typer.Option("--workers", help="Server processes.")]
+
 
 def serve_command(
-    bundle: Annotated[Path, typer.Argument(help="Model bundle directory (flair-rec export).")],
+    bundle: BundleDir,
     host: Annotated[str, typer.Option("--host", help="Address to bind.")] = "127.0.0.1",
     port: Annotated[int, typer.Option("--port", help="TCP port.")] = 8000,
     log_dir: Annotated[Path | None, typer.Option(
         "--log-dir", help="Decision log directory: every served slate becomes a row.")] = None,
-    workers: Annotated[int, typer.Option("--workers", help="Server processes.")] = 1,
+    workers: Workers = 1,
     epsilon: Annotated[float, typer.Option(
         "--epsilon", help="ε-mixing exploration; exact propensities are logged.")] = 0.0,
     explore_pool: Annotated[str, typer.Option(
@@ -167,7 +171,7 @@ def bench_serve_command(
         "--duration", help="Seconds of HTTP load (0 skips it).")] = 60.0,
     concurrency: Annotated[int, typer.Option(
         "--concurrency", help="Concurrent HTTP requests of the load client.")] = 16,
-    workers: Annotated[int, typer.Option("--workers", help="Server processes.")] = 2,
+    workers: Workers = 2,
     actor_hidden: Annotated[str | None, typer.Option(
         "--actor-hidden", help="Actor hidden sizes, e.g. 256,256,256 (default: AgentConfig's)."
     )] = None,
