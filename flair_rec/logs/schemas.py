@@ -59,14 +59,10 @@ OPTIONAL_COLUMNS: frozenset[str] = frozenset({"pscore_cascade", "slate_keys", "c
 
 
 # The feedback log (``flair-rec serve --feedback-dir``): one row per feedback event on a
-# served slate, joined to the decision log by request_id (``flair_rec.feedback``).
+# served slate, joined to the decision log by request_id (``flair_rec.feedback``); its columns
+# are the decision log's of the same names.
 FEEDBACK_SCHEMA = pa.schema(
-    [
-        pa.field("request_id", pa.string()),
-        pa.field("timestamp", pa.timestamp("us")),
-        pa.field("reward", pa.float64()),
-        pa.field("clicks", pa.list_(pa.int8())),
-    ]
+    [DECISION_SCHEMA.field(name) for name in ("request_id", "timestamp", "reward", "clicks")]
 )
 
 
