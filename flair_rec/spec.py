@@ -435,10 +435,6 @@ class AgentConfig:
             raise ConfigError(f"agent.td3: invalid value {self.td3!r} (expected a list of "
                               f"any of: {', '.join(TD3_TRICKS)})")
         object.__setattr__(self, "td3", tuple(self.td3))
-        if "twin" in self.td3 and self.selection_link != "identity":
-            raise ConfigError(f"agent.td3 = {list(self.td3)!r}: the twin regresses values by "
-                              f"squared error and needs agent.selection_link='identity', got "
-                              f"{self.selection_link!r}")
         if self.cem_elites > self.cem_samples:
             raise ConfigError(f"agent.cem_elites: invalid value {self.cem_elites!r} (more "
                               f"elites than agent.cem_samples = {self.cem_samples})")

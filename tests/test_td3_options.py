@@ -68,8 +68,34 @@ def test_the_option_is_validated_and_kept_as_a_tuple():
         AgentConfig(td3=["bogus"])
     with pytest.raises(ConfigError, match=r"^agent\.td3: invalid value 'twin'"):
         AgentConfig(td3="twin")  # a list of names, not one name
-    with pytest.raises(ConfigError, match="agent.td3.*selection_link='identity'"):
-        AgentConfig(td3=("twin",), gamma=0.0, selection_link="logistic")
+
+
+def test_twin_with_the_logistic_link_fits_click_probabilities():
+    """Each member's logits are fitted by cross-entropy: on a fixed batch with a click rate of
+    0.25 both members' sigmoids converge to it, the loss is the sum of the two
+    cross-entropies and the chart is the probability of the min logit."""
+    config = AgentConfig(**{**SMALL, "gamma": 0.0, "selection_link": "logistic", "lr": 0.05,
+                            "grad_clip": 0.0, "td3": ("twin",)})
+    spec = tiny_spec("m1")
+    torch.manual_seed(0)
+    learner = TwinSelectionLearner(spec, config)
+    state = torch.rand(256, 6)
+    items = torch.as_tensor(spec.representations[np.arange(256) % 60])[:, None, :]
+    clicks = (torch.arange(256) % 4 == 0).to(torch.float32)
+    for _ in range(300):
+        learner.update(state, items, clicks)
+    with torch.no_grad():
+        both = learner.q.both(state, items)[:, :, 0]  # (2, B)
+    for member in both:
+        assert abs(float(torch.sigmoid(member).mean()) - 0.25) < 0.02
+    metrics = learner.update(state, items, clicks)
+    expected = sum(float(torch.nn.functional.binary_cross_entropy_with_logits(member, clicks))
+                   for member in both)
+    assert metrics["losses/selection"] == pytest.approx(expected, rel=1e-5)
+    assert metrics["charts/q_mean"] == pytest.approx(
+        float(torch.sigmoid(both.min(dim=0).values).mean()), rel=1e-5)
+    with pytest.raises(ConfigError, match="rewards in \\[0, 1\\]"):
+        learner.update(state, items, clicks * 2.0)
 
 
 def test_the_option_belongs_to_the_retrieval_agents_only():

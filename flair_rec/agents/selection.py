@@ -40,6 +40,7 @@ class QLearner(Parts):
 
     def __init__(self, q: nn.Module, config: AgentConfig) -> None:
         self.config = config
+        self.logistic = config.selection_link == "logistic"
         self.q = q
         initialize(self.q, config.init, config.init_std)
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
@@ -52,12 +53,33 @@ class QLearner(Parts):
         next_q = self.q_target(next_state, next_items).max(dim=1).values  # (B,)
         return rewards + self.config.gamma * (1.0 - terminated) * next_q
 
+    def regression_loss(self, q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """The fit of one network's scores ``q (B, m)`` (a scalar) or of stacked members'
+        ``(M, B, m)`` (one loss each, ``(M,)``) to ``target (B,)``: the mean squared error,
+        or with the logistic link the mean binary cross-entropy of the logits
+        (``ConfigError`` unless every target is in [0, 1])."""
+        if self.logistic and bool(((target < 0) | (target > 1)).any()):
+            raise ConfigError("agent.selection_link='logistic' needs rewards in [0, 1]; "
+                              f"a batch holds {float(target.min())}..{float(target.max())}")
+        if q.dim() == 2:
+            targets = target[:, None].expand_as(q)
+            if self.logistic:
+                return nn.functional.binary_cross_entropy_with_logits(q, targets)
+            return nn.functional.mse_loss(q, targets)
+        if self.logistic:
+            return nn.functional.binary_cross_entropy_with_logits(
+                q, target[None, :, None].expand_as(q), reduction="none").mean(dim=(1, 2))
+        return ((q - target[None, :, None]) ** 2).mean(dim=(1, 2))
+
+    def value(self, scores: torch.Tensor) -> torch.Tensor:
+        """The scores as values: the scores, or their sigmoid (logistic link)."""
+        return scores.sigmoid() if self.logistic else scores
+
 
 class SelectionLearner(QLearner):
     """The selection Q-network, its target copy, its optimiser and its TD update."""
 
     def __init__(self, spec: EnvSpec, config: AgentConfig) -> None:
-        self.logistic = config.selection_link == "logistic"
         super().__init__(SelectionQNetwork(spec, config), config)
 
     def update(self, state: torch.Tensor, action_items: torch.Tensor,
@@ -70,14 +92,7 @@ class SelectionLearner(QLearner):
         the loss also holds the CQL penalty (:func:`conservative_penalty`)."""
         with stage("update/selection/forward"):
             q = self.q(state, action_items)  # (B, m)
-        targets = target[:, None].expand_as(q)
-        if self.logistic:
-            if bool(((target < 0) | (target > 1)).any()):
-                raise ConfigError("agent.selection_link='logistic' needs rewards in [0, 1]; "
-                                  f"a batch holds {float(target.min())}..{float(target.max())}")
-            loss = nn.functional.binary_cross_entropy_with_logits(q, targets)
-        else:
-            loss = nn.functional.mse_loss(q, targets)
+        loss = self.regression_loss(q, target)
         metrics = {}
         if conservative_items is not None and conservative_weight > 0:
             penalty = conservative_penalty(q, self.q(state, conservative_items))
@@ -93,10 +108,6 @@ class SelectionLearner(QLearner):
             "charts/target_mean": float(target.mean()),
             **metrics,
         }
-
-    def value(self, scores: torch.Tensor) -> torch.Tensor:
-        """The selection Q's scores as values: the scores, or their sigmoid (logistic link)."""
-        return scores.sigmoid() if self.logistic else scores
 
 
 __all__ = ["QLearner", "SelectionLearner", "conservative_penalty"]

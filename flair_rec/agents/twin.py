@@ -4,7 +4,8 @@ Actor-Critic Methods"), shared by the agents that use them (``savo`` and ``td3``
 
 * ``TwinSelectionQ``: clipped double Q, two critics scoring ``(state, items)``, their
   minimum the score every caller sees (acting, TD targets, ``selection.onnx``);
-* ``TwinSelectionLearner``: the twin, its target copy, its optimiser and its TD regression,
+* ``TwinSelectionLearner``: the twin, its target copy, its optimiser and its TD regression
+  (squared error, or each member's cross-entropy with ``selection_link = "logistic"``),
   the ``SelectionLearner`` interface with the target's polyak step left to the agent
   (TD3 moves the targets on its delayed schedule);
 * ``target_smoothing``: TD3's target policy smoothing, clipped Gaussian noise on the
@@ -73,14 +74,16 @@ class TwinSelectionLearner(QLearner):
     def update(self, state: torch.Tensor, action_items: torch.Tensor,
                target: torch.Tensor) -> dict[str, float]:
         """Both members regress ``target (B,)`` for every executed item ``action_items
-        (B, m, D)``; one step on the sum of their mean squared errors."""
+        (B, m, D)``; one step on the sum of their losses (squared error, or with the
+        logistic link the cross-entropy of each member's logits: the min of two logits is
+        the logit of the smaller probability)."""
         q = self.q.both(state, action_items)  # (2, B, m)
-        losses = ((q - target[None, :, None]) ** 2).mean(dim=(1, 2))  # (2,)
+        losses = self.regression_loss(q, target)  # (2,)
         clip_and_step(self.optimizer, losses.sum(), list(self.q.parameters()),
                       self.config.grad_clip)
         return {
             "losses/selection": float(losses.detach().sum()),
-            "charts/q_mean": float(q.detach().min(dim=0).values.mean()),
+            "charts/q_mean": float(self.value(q.detach().min(dim=0).values).mean()),
             "charts/target_mean": float(target.mean()),
         }
 
