@@ -57,6 +57,7 @@ Never imports torch (tested in a process where ``import torch`` fails).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -465,7 +466,7 @@ class Recommender:
         candidates = candidate_rule.candidates(
             neighbour_ids, per_query=self.neighbours_per_query,
             distinct=self._distinct(m), exclude=excluded)
-        if np.minimum.reduce(candidates, axis=None) >= 0:  # (ndarray.min: a Python wrapper)
+        if _smallest(candidates) >= 0:
             return candidates, True
         short = np.flatnonzero((candidates >= 0).sum(axis=1) < m)
         for b in short:  # rare
@@ -532,8 +533,13 @@ def _greedy_pscores(batch: int, m: int) -> dict[str, np.ndarray]:
 
 
 # The one-user path makes a handful of tiny arrays per call, where numpy's Python-level
-# wrappers (np.ones, ndarray.sum, np.argmax) cost several times the C call under them
-# (benchmarks/RESULTS.md "Serving for production"): these two go around them.
+# wrappers (np.ones, ndarray.sum, ndarray.min, np.argmax) cost several times the C call
+# under them (benchmarks/RESULTS.md "Serving for production"): these go around them.
+_SMALL = 16
+"""Up to this many values a Python pass over ``tolist()`` beats numpy's reductions (at 32 the
+two cost the same, 1.7 us; at 4 the list is 3-4x cheaper)."""
+
+
 def _ones(shape: tuple[int, ...]) -> np.ndarray:
     """``np.ones(shape)`` (float64) without its Python-level fill."""
     array = np.empty(shape)
@@ -542,9 +548,20 @@ def _ones(shape: tuple[int, ...]) -> np.ndarray:
 
 
 def _all_finite(array: np.ndarray) -> bool:
-    """``np.isfinite(array).all()``, exact and without ``ndarray.all``'s Python wrapper: the
+    """``np.isfinite(array).all()``, exact, without ``ndarray.all``'s Python wrapper. A small
+    float32 array: its sum in float64 is finite exactly when every value is (NaN and inf
+    carry through a sum, and float32 values cannot add up to a float64 overflow); else the
     bool mask's bytes searched for a zero (C speed)."""
+    if array.size <= _SMALL and array.dtype == np.float32:
+        return math.isfinite(sum(array.ravel().tolist()))
     return b"\x00" not in np.isfinite(array).tobytes()
+
+
+def _smallest(array: np.ndarray) -> int:
+    """The smallest value of an int array (``array.min()`` without its Python wrapper)."""
+    if array.size <= _SMALL:
+        return min(array.ravel().tolist())
+    return int(np.minimum.reduce(array, axis=None))
 
 
 def _check_shape(path: Path, name: str, shape: list, expected: list) -> None:

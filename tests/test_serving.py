@@ -424,3 +424,23 @@ def test_index_ids_must_be_the_bundles_item_ids(tmp_path):
     (path / "item_ids.npy").write_bytes(b"")  # an empty file
     with pytest.raises(BundleError, match="item_ids.npy: cannot be read as a .npy array"):
         load_bundle(path, verify_hash=False)
+
+
+def test_the_small_array_checks_agree_with_numpy():
+    """The one-user path's finiteness and minimum checks (a Python pass for small arrays,
+    numpy above) give numpy's answers, at the float32 extremes too."""
+    from flair_rec.serving.recommender import _all_finite, _smallest
+
+    rng = np.random.default_rng(0)
+    big = np.finfo(np.float32).max
+    for size in (1, 4, 16, 17, 40):
+        for fill in (0.5, big, -big):
+            array = np.full(size, fill, dtype=np.float32)
+            assert _all_finite(array)  # finite float32 extremes never overflow the check
+            for bad in (np.nan, np.inf, -np.inf):
+                broken = array.copy()
+                broken[rng.integers(size)] = bad
+                assert not _all_finite(broken)
+        ids = rng.integers(-1, 1000, size)
+        assert _smallest(ids) == ids.min()
+        assert _smallest(ids.reshape(1, -1)) == ids.min()
