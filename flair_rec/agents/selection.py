@@ -61,6 +61,8 @@ class QLearner(Parts):
         if self.logistic and bool(((target < 0) | (target > 1)).any()):
             raise ConfigError("agent.selection_link='logistic' needs rewards in [0, 1]; "
                               f"a batch holds {float(target.min())}..{float(target.max())}")
+        # two forms, each the exact expression its learner had before they shared this
+        # method: a seeded run's numbers stay those of earlier runs (benchmarks/same_numbers.py)
         if q.dim() == 2:
             targets = target[:, None].expand_as(q)
             if self.logistic:
