@@ -164,7 +164,8 @@ def _resolved_config(env: str | None, *, agent: str | None, catalog: Path | None
                      sets: list[str] | None, resume: bool) -> TrainConfig:
     """The run's config: the presets with the options, or with ``--resume --out RUN`` alone
     the run's own ``config.toml``."""
-    from flair_rec.config import config_from_dict, read_toml, resolve_config
+    from flair_rec.config import config_from_dict, resolve_config
+    from flair_rec.toml_io import read_toml
 
     shaping = (env, agent, catalog, steps, seed, config, sets or None, embedding_cols, id_col)
     if resume and out is not None and all(v is None for v in shaping) \

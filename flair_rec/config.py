@@ -28,8 +28,9 @@ An [agent] option the user sets (``--set agent.x=V``, a ``--config`` file) must 
 the run's agent (its declared options, ``flair_rec.registry.option_agents``;
 :func:`check_agent_option`): else a one-line ConfigError "--set agent.cem_samples=8: agent
 flair has no option cem_samples (it applies to: cem); see flair-rec agents show flair".
-The env presets set options for every agent of an env (recsim.toml: FLAIR's critic_target)
-and are not checked; a config file's value equal to its preset's is a record of the
+The env presets set options for every agent of an env (recsim.toml: FLAIR's critic_target),
+and for one agent in an ``[agent.NAME]`` table (:func:`agent_preset_tables`), and are not
+checked; a config file's value equal to its preset's is a record of the
 preset (a run's ``config.toml``), not checked either. The agents ignore options that are
 not theirs. :func:`check_table` does the same for the tables of pipeline and experiment
 configs.
@@ -56,6 +57,7 @@ except ImportError:  # pragma: no cover - Python 3.10
 from flair_rec.errors import ConfigError
 from flair_rec.registry import check_agent_name, option_agents
 from flair_rec.spec import AgentConfig
+from flair_rec.toml_io import read_toml
 
 ENV_PRESETS = ("recsim", "recsim-5k", "recsim-100k", "recsim-1m", "mine-world",
                "mine-world-small", "reacher", "reacher-d5")
@@ -140,22 +142,7 @@ RUN_FIELDS: tuple[str, ...] = tuple(
 )
 
 
-# ----------------------------------------------------------------------------- TOML
-
-def read_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file; ConfigError naming the file on a missing file or bad syntax."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: config file not found")
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
-    except ValueError as exc:  # an integer of more than 4300 digits
-        raise ConfigError(f"{path}: invalid TOML: {str(exc).split(':')[0]}") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path}: invalid TOML: not UTF-8 text") from None
-
+# ----------------------------------------------------------------------------- presets
 
 def preset_path(env: str) -> Path:
     """Path of the packaged preset of ``env``."""
@@ -163,40 +150,41 @@ def preset_path(env: str) -> Path:
 
 
 def load_preset(env: str) -> dict[str, Any]:
-    """The preset of ``env`` as a raw ``{"run", "env", "agent"}`` dict."""
+    """The preset of ``env`` as a raw ``{"run", "env", "agent"}`` dict; an ``[agent.NAME]``
+    sub-table (options for agent NAME only, :func:`agent_preset_tables`) stays nested."""
     if env not in ENV_PRESETS:
         raise ConfigError(f"unknown env {env!r}; valid: {', '.join(ENV_PRESETS)}")
     return read_toml(preset_path(env))
 
 
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, str):
-        escaped = value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
-        return f'"{escaped}"'
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise ConfigError(f"cannot write value {value!r} of type {type(value).__name__} to TOML")
+def agent_preset_tables(preset: dict[str, Any], origin: str) -> dict[str, dict[str, Any]]:
+    """Pop a preset's ``[agent.NAME]`` sub-tables out of its ``[agent]`` table: the options
+    it sets for agent NAME only, over the ``[agent]`` options every agent of the env gets
+    (the RecSim presets give FLAIR and its ablations the selection Q's logistic link)."""
+    agent_table = preset.get("agent", {})
+    tables = {name: agent_table.pop(name) for name in
+              [key for key, value in agent_table.items() if isinstance(value, dict)]}
+    for name in tables:
+        try:
+            check_agent_name(name)
+        except ConfigError as error:
+            raise ConfigError(f"{origin}: [agent.{name}]: {error}") from None
+    return tables
 
 
-def dumps_toml(tables: dict[str, dict[str, Any]]) -> str:
-    """Write ``{"table": {key: scalar | list}}`` as TOML (the only shape configs use)."""
-    lines: list[str] = []
-    for table, values in tables.items():
-        lines.append(f"[{table}]")
-        for key in sorted(values) if table != "run" else values:
-            lines.append(f"{key} = {_toml_value(values[key])}")
-        lines.append("")
-    return "\n".join(lines)
+def _chosen_agent(agent: str | None, file_layer: dict[str, Any],
+                  set_pairs: list[tuple[str, Any]], preset: dict[str, Any]) -> str:
+    """The run's agent as the layers will resolve it (explicit > --set > file > preset)."""
+    if agent is not None:
+        return agent
+    for key, value in reversed(set_pairs):
+        if key in ("agent", "run.agent") and isinstance(value, str):
+            return value
+    for layer in (file_layer, preset):
+        name = layer.get("run", {}).get("agent")
+        if isinstance(name, str):
+            return name
+    return TrainConfig.agent
 
 
 # ----------------------------------------------------------------------------- resolution
@@ -439,7 +427,13 @@ def resolve_config(env: str | None = None, *, agent: str | None = None,
             env = value
     merged: dict[str, dict[str, Any]] = {"run": {}, "env": {}, "agent": {}}
     agent_fields = _agent_fields()
-    _apply_layer(merged, load_preset(env), f"preset {env}", agent_fields, strict=True)
+    preset = load_preset(env)
+    per_agent = agent_preset_tables(preset, f"preset {env}")
+    _apply_layer(merged, preset, f"preset {env}", agent_fields, strict=True)
+    chosen = _chosen_agent(agent, file_layer, set_pairs, preset)
+    if chosen in per_agent:
+        _apply_layer(merged, {"agent": per_agent[chosen]}, f"preset {env} [agent.{chosen}]",
+                     agent_fields, strict=True)
     preset_agent = dict(merged["agent"])
     user_set: dict[str, str] = {}  # agent option -> where the user set it (checked below)
     if file_layer:
@@ -589,6 +583,10 @@ def _validate_agent(config: TrainConfig) -> None:
         if key.endswith("_hidden") and isinstance(value, list | tuple) and not all(
                 isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in value):
             raise ConfigError(f"{where}: must be a list of layer sizes >= 1")
+    # the checks across options (AgentConfig.__post_init__: the logistic link with gamma > 0,
+    # more CEM elites than samples, ...) before anything is written, not when the agent is built
+    AgentConfig(**{key: tuple(value) if isinstance(value, list) else value
+                   for key, value in agent.items()})
     batch_size = agent.get("batch_size", _agent_fields().get("batch_size"))
     if isinstance(batch_size, int) and config.buffer_size < batch_size:
         raise ConfigError(f"buffer_size = {config.buffer_size}: smaller than agent.batch_size = "

@@ -429,7 +429,9 @@ class AgentConfig:
                               f"got {self.selection_form!r}")
         if self.selection_link == "logistic" and self.gamma != 0.0:
             raise ConfigError(f"agent.selection_link='logistic' models a reward probability "
-                              f"and needs agent.gamma=0, got gamma={self.gamma!r}")
+                              f"and needs agent.gamma=0, got gamma={self.gamma!r} (the RecSim "
+                              f"presets set the link for FLAIR: add --set "
+                              f"agent.selection_link=identity to discount)")
         if isinstance(self.td3, str) or not isinstance(self.td3, list | tuple) or any(
                 trick not in TD3_TRICKS for trick in self.td3):
             raise ConfigError(f"agent.td3: invalid value {self.td3!r} (expected a list of "

@@ -28,9 +28,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from flair_rec.config import check_table, read_toml, unknown_key_error
+from flair_rec.config import check_table, unknown_key_error
 from flair_rec.errors import ConfigError, FlairError
 from flair_rec.pipelines.commands import run_flair_rec, set_args
+from flair_rec.toml_io import read_toml
 from flair_rec.utils import atomic_path, atomic_write_json, sha256_file
 
 STEPS = ("catalog", "validate", "index", "train", "export", "collect", "evaluate")

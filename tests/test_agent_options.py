@@ -193,10 +193,44 @@ def test_presets_set_options_of_some_agents_only():
     assert build_agent_config(AgentConfig, config).critic_target == preset["critic_target"]
 
 
-def test_a_saved_run_config_resolves_again(tmp_path):
-    from flair_rec.config import config_from_dict, dumps_toml, resolve_config
+@pytest.mark.parametrize("env", ["recsim", "recsim-5k", "recsim-100k", "recsim-1m"])
+def test_a_preset_sets_options_for_one_agent_in_its_agent_table(env):
+    """The RecSim presets' ``[agent.flair]`` (and its ablations') tables give those agents
+    the logistic link; every other agent keeps the default; the user's layers override it."""
+    from flair_rec.config import resolve_config
 
-    config = resolve_config("recsim", agent="ddpg-knn", sets=["agent.k=3"])
+    def link(**kwargs):
+        return resolve_config(env, **kwargs).agent_config.get("selection_link", "identity")
+
+    for name in ("flair", "flair-no-cascade", "flair-diversity"):
+        assert link(agent=name) == "logistic"
+    assert link() == "logistic"  # flair is the default agent
+    for name in ("ddpg-knn", "ddpg2-knn", "savo", "dqn-oracle", "joint"):
+        assert link(agent=name) == "identity"
+    assert link(sets=["agent=savo"]) == "identity"  # the agent chosen by --set
+    assert link(sets=["agent.selection_link=identity"]) == "identity"
+    with pytest.raises(ConfigError, match=r"needs agent.gamma=0, got gamma=0.9 .*"
+                                          r"--set agent.selection_link=identity"):
+        resolve_config(env, sets=["agent.gamma=0.9"])
+    config = resolve_config(env, sets=["agent.gamma=0.9", "agent.selection_link=identity"])
+    assert config.agent_config["gamma"] == 0.9
+
+
+def test_an_agent_table_of_a_preset_names_a_registered_agent():
+    from flair_rec.config import agent_preset_tables
+
+    preset = {"agent": {"k": 4, "flair": {"k": 3}, "flairr": {"k": 2}}}
+    with pytest.raises(ConfigError, match=r"^preset x: \[agent.flairr\]: unknown agent "
+                                          r"'flairr'; did you mean 'flair'"):
+        agent_preset_tables(preset, "preset x")
+
+
+@pytest.mark.parametrize("agent", ["ddpg-knn", "flair"])
+def test_a_saved_run_config_resolves_again(tmp_path, agent):
+    from flair_rec.config import config_from_dict, resolve_config
+    from flair_rec.toml_io import dumps_toml
+
+    config = resolve_config("recsim", agent=agent, sets=["agent.k=3"])
     path = tmp_path / "config.toml"
     path.write_text(dumps_toml(config.to_dict()))
     again = resolve_config(config_file=path)

@@ -265,7 +265,8 @@ def test_resume_of_a_run_recorded_with_the_generated_catalog_size(tmp_path, caps
     args = ["train", "--catalog", catalog, "--embedding-cols", "emb_*", "--id-col", "sku",
             "--steps", "96", "--out", run, "--no-progress",
             *[a for s in TINY for a in ("--set", s)], "--set", "checkpoint_every=32"]
-    from flair_rec.config import config_from_dict, read_toml
+    from flair_rec.config import config_from_dict
+    from flair_rec.toml_io import read_toml
     from flair_rec.training import Trainer
 
     config = config_from_dict(read_toml_of(run_cli, capsys, args, run), "config.toml")
@@ -283,7 +284,7 @@ def read_toml_of(run, capsys, args, folder) -> dict:
     """Train once to get the resolved config, then remove the run (keep its config)."""
     import shutil
 
-    from flair_rec.config import read_toml
+    from flair_rec.toml_io import read_toml
 
     run(capsys, *args)
     config = read_toml(folder / "config.toml")

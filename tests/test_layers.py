@@ -14,7 +14,7 @@ PACKAGES = {"flair_rec": ROOT / "flair_rec", "flair_rec.cli": ROOT / "cli",
             "flair_rec.envs": ROOT / "envs", "flair_rec.pipelines": ROOT / "pipelines",
             "flair_rec.serving": ROOT / "serving"}
 LAYERS = {
-    0: ["errors", "utils", "threads", "progress", "profiling", "folder_swap"],
+    0: ["errors", "utils", "threads", "progress", "profiling", "folder_swap", "toml_io"],
     1: ["spec", "registry", "config", "candidates", "propensity", "catalog", "logs",
         "item_keys", "id_map", "envs", "diagnostics"],
     2: ["agents", "networks", "replay", "checkpoints"],

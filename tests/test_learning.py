@@ -13,7 +13,7 @@ best-item return: 1.97 vs 12.66, random 1.50). Hyper-parameters (a small sweep, 
 report in docs/architecture.md "Agents"): smaller networks than Table 1, batch 64,
 gamma 0.5, Adam 1e-3 everywhere, tau 0.01, epsilon-mixing over the *catalog* (with the
 candidate pool FLAIR closed 30% of the gap, with the catalog 48-61%), exploration decayed
-within the budget, 24k env steps with 2 updates per vector step of 16 envs.
+within the budget, 24k env steps (FLAIR: 16k) with 2 updates per vector step of 16 envs.
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def test_recsim_flair_retrieves_top_items_and_closes_half_the_gap(index):
     start = time.perf_counter()
     random_return, best_return = recsim_references(RECSIM)
     agent = train("flair", "FlairRec/RecSim-v0", RECSIM,
-                  dataclasses.replace(FLAIR_RECSIM_CONFIG, **index), steps=24_000,
+                  dataclasses.replace(FLAIR_RECSIM_CONFIG, **index), steps=16_000,
                   updates_per_step=2)
     env = flair_rec.envs.make_vector("FlairRec/RecSim-v0", 1, seed=123, **RECSIM)
     low, high = agent.spec.query_bounds()

@@ -365,21 +365,26 @@ envs = ["reacher-d5"]
 
 # The tiny RecSim and loop of test_learning.py (24k env steps, 2 updates per vector step).
 # FLAIR's variants and Joint run FLAIR's test config (the RecSim presets' retrieval
-# settings: two-tower forms, critic_target "selection", no anchor, gamma 0); SAC k-NN the
+# settings: two-tower forms, critic_target "selection", no anchor, gamma 0; the logistic link
+# for FLAIR's variants, the squared error for Joint, as their presets); SAC k-NN the
 # presets' two-tower forms and gamma 0 (as SAVO's test), SAC defaults otherwise. Gap closed
 # (random -> best item) for seeds 0 / 1 / 2, measured on the shared 2-core machine: see
 # docs/architecture.md "More comparison agents".
 LEARNING_CONFIGS = {
     "sac-knn": dataclasses.replace(RECSIM_CONFIG, gamma=0.0, selection_form="two-tower",
                                    critic_form="two-tower"),
-    "joint": FLAIR_RECSIM_CONFIG,
+    "joint": FLAIR_RECSIM_CONFIG.replace(selection_link="identity"),  # as its preset
     "flair-no-cascade": FLAIR_RECSIM_CONFIG,
     "flair-diversity": FLAIR_RECSIM_CONFIG,
 }
 LEARNING_THRESHOLD = 0.5  # lowest of the 12 measured runs: 58% (joint, seed 0)
+# FLAIR's variants with the logistic link learn in two thirds of the budget: gap closed at
+# 16k steps, seeds 0 / 1 / 2: flair-no-cascade 81% / 74% / 68%, flair-diversity 82% / 75% / 75%
+LEARNING_STEPS = {"flair-no-cascade": 16_000, "flair-diversity": 16_000}
 
 
 @pytest.mark.parametrize("name", NEW_AGENTS)
 def test_recsim_agent_closes_a_clear_margin_of_the_gap(name):
-    gap = recsim_gap_closed(name, LEARNING_CONFIGS[name], steps=24_000, updates_per_step=2)
+    gap = recsim_gap_closed(name, LEARNING_CONFIGS[name], steps=LEARNING_STEPS.get(name, 24_000),
+                            updates_per_step=2)
     assert gap >= LEARNING_THRESHOLD

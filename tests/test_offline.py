@@ -320,7 +320,8 @@ def test_offline_policy_beats_random_in_the_simulator(tmp_path):
     config = resolve_config("recsim", catalog=str(path), steps=800, seed=0, sets=[
         "env.score_scale=2.0", "agent.batch_size=64", "agent.gamma=0.5", "agent.lr=0.001",
         "agent.actor_lr=0.001", "agent.critic_lr=0.001", "agent.actor_hidden=[64,64]",
-        "agent.critic_hidden=[64]", "agent.encoder_dim=32", "agent.tau=0.01"])
+        "agent.critic_hidden=[64]", "agent.encoder_dim=32", "agent.tau=0.01",
+        "agent.selection_link=identity"])  # gamma 0.5: the squared error, not the preset's link
     started = __import__("time").perf_counter()
     trainer = OfflineTrainer(config, tmp_path / "run", tmp_path / "log")
     trainer.run()

@@ -223,8 +223,9 @@ def test_every_shipped_results_config_still_loads(path: Path) -> None:
     # docs/results/ reports name these configs as their commands: each must still expand to
     # the grid (or train run) it describes on today's code, and a grid's header must carry
     # its own run and report commands and its measured wall time.
-    from flair_rec.config import read_toml, resolve_config
+    from flair_rec.config import resolve_config
     from flair_rec.pipelines.experiment import load_experiment_config
+    from flair_rec.toml_io import read_toml
 
     text = path.read_text()
     if "experiment" in read_toml(path):

@@ -377,7 +377,7 @@ def test_flair_with_every_trick_beats_random_on_the_tiny_recsim():
     # FLAIR's learning-test config with gamma 0.5 (at its gamma 0 the smoothing has no s'
     # to reach), on half the budget of test_learning's FLAIR test. Gap closed, seeds 0 / 1:
     # 46% / 58% with every trick, 60% / 46% without (shared 2-core machine, ~30 s a run)
-    config = FLAIR_RECSIM_CONFIG.replace(gamma=0.5, td3=ALL)
+    config = FLAIR_RECSIM_CONFIG.replace(gamma=0.5, td3=ALL, selection_link="identity")
     gap = recsim_gap_closed("flair", config, steps=12_000, updates_per_step=2,
                             label=f"flair td3={list(ALL)}")
     assert gap >= 0.25

@@ -17,10 +17,11 @@ from flair_rec.checkpoints import (
     read_checkpoint,
     set_global_rng_states,
 )
-from flair_rec.config import TrainConfig, config_from_dict, read_toml
+from flair_rec.config import TrainConfig, config_from_dict
 from flair_rec.errors import CheckpointError, ConfigError
 from flair_rec.item_keys import ITEM_KEYS_FILE, read_item_keys
 from flair_rec.spec import AgentConfig, EnvSpec
+from flair_rec.toml_io import read_toml
 
 CHECKPOINT_FORMAT = 2  # 2: plain data only (weights_only); 1 pickled the env
 CHECKPOINT_KEYS = ("format", "config", "run_id", "spec", "global_step", "vector_step", "agent",

@@ -19,10 +19,11 @@ import numpy as np
 
 from flair_rec.catalog import ItemCatalog
 from flair_rec.checkpoints import global_rng_states, keep_copy, save_checkpoint
-from flair_rec.config import TrainConfig, config_from_dict, dumps_toml, read_toml
+from flair_rec.config import TrainConfig, config_from_dict
 from flair_rec.errors import CheckpointError
 from flair_rec.item_keys import ITEM_KEYS_FILE, KeyMap, write_item_keys
 from flair_rec.logs import EpisodeLog, prune_parts
+from flair_rec.toml_io import dumps_toml, read_toml
 from flair_rec.training.run_folder import (
     CHECKPOINT_FORMAT,
     config_diff,

@@ -106,7 +106,7 @@ RECSIM_CONFIG = AgentConfig(
 # anchor, gamma 0.
 FLAIR_RECSIM_CONFIG = dataclasses.replace(
     RECSIM_CONFIG, gamma=0.0, selection_form="two-tower", critic_form="two-tower",
-    critic_target="selection", selection_anchor=0.0)
+    critic_target="selection", selection_anchor=0.0, selection_link="logistic")
 
 
 def recsim_gap_closed(agent_name: str, config: AgentConfig, *, steps: int,
