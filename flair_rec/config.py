@@ -149,12 +149,33 @@ def preset_path(env: str) -> Path:
     return Path(str(importlib.resources.files("flair_rec") / "presets" / f"{env}.toml"))
 
 
-def load_preset(env: str) -> dict[str, Any]:
+def load_preset(env: str, _seen: tuple[str, ...] = ()) -> dict[str, Any]:
     """The preset of ``env`` as a raw ``{"run", "env", "agent"}`` dict; an ``[agent.NAME]``
-    sub-table (options for agent NAME only, :func:`agent_preset_tables`) stays nested."""
+    sub-table (options for agent NAME only, :func:`agent_preset_tables`) stays nested.
+
+    A preset that starts with ``extends = "BASE"`` is preset BASE with its own values over
+    BASE's, table by table (recsim-100k.toml: recsim.toml with more items and an IVF index).
+    """
     if env not in ENV_PRESETS:
         raise ConfigError(f"unknown env {env!r}; valid: {', '.join(ENV_PRESETS)}")
-    return read_toml(preset_path(env))
+    preset = read_toml(preset_path(env))
+    base = preset.pop("extends", None)
+    if base is None:
+        return preset
+    if base in (*_seen, env):
+        raise ConfigError(f"preset {env}: extends = {base!r} extends itself")
+    merged = load_preset(base, (*_seen, env))
+    _merge_tables(merged, preset)
+    return merged
+
+
+def _merge_tables(into: dict[str, Any], over: dict[str, Any]) -> None:
+    """``over``'s values into ``into``, sub-tables merged key by key."""
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _merge_tables(into[key], value)
+        else:
+            into[key] = value
 
 
 def agent_preset_tables(preset: dict[str, Any], origin: str) -> dict[str, dict[str, Any]]:

@@ -45,13 +45,13 @@ from flair_rec.config import (
     ENV_PRESETS,
     INT64_MAX,
     check_table,
-    read_toml,
     resolve_config,
     unknown_key_error,
 )
 from flair_rec.errors import ConfigError, FlairError
 from flair_rec.pipelines.commands import CommandResult, run_flair_rec, set_args
 from flair_rec.registry import AGENT_NAMES, option_applies
+from flair_rec.toml_io import read_toml
 from flair_rec.utils import atomic_write_json
 
 EXECUTORS = ("local", "ray")

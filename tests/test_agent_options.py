@@ -216,6 +216,23 @@ def test_a_preset_sets_options_for_one_agent_in_its_agent_table(env):
     assert config.agent_config["gamma"] == 0.9
 
 
+def test_a_preset_that_extends_another_is_the_base_with_its_own_values():
+    """recsim-5k / -100k / -1m are ``extends = "recsim"`` plus what they change."""
+    from flair_rec.config import load_preset
+
+    base = load_preset("recsim")
+    changes = {"recsim-5k": {"env": {"num_items": 5000, "dim": 60}},
+               "recsim-100k": {"env": {"num_items": 100_000}, "agent": {"index_kind": "ivf"}},
+               "recsim-1m": {"env": {"num_items": 1_000_000},
+                             "agent": {"index_kind": "ivf", "index_nprobe": 32}}}
+    for env, change in changes.items():
+        preset = load_preset(env)
+        assert "extends" not in preset
+        expected = {table: {**values, **change.get(table, {})} for table, values in base.items()}
+        assert preset == expected, env
+        assert preset["agent"]["flair"] == {"selection_link": "logistic"}  # nested, inherited
+
+
 def test_an_agent_table_of_a_preset_names_a_registered_agent():
     from flair_rec.config import agent_preset_tables
 

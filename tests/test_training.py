@@ -20,13 +20,12 @@ from flair_rec.config import (
     ENV_PRESETS,
     TrainConfig,
     config_from_dict,
-    dumps_toml,
     load_preset,
     parse_set,
-    read_toml,
     resolve_config,
 )
 from flair_rec.errors import CheckpointError, ConfigError
+from flair_rec.toml_io import dumps_toml, read_toml
 
 
 def tiny_config(steps: int = 320, seed: int = 0, extra: list[str] | None = None) -> TrainConfig:
