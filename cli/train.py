@@ -14,8 +14,9 @@ from typing import Annotated, Any
 import typer
 
 from flair_rec.cli.catalog import EmbeddingCols, IdCol, split_cols
-from flair_rec.config import ENV_PRESETS, RECSIM_PRESETS, TrainConfig
+from flair_rec.config import TrainConfig
 from flair_rec.errors import UsageError
+from flair_rec.preset_files import ENV_PRESETS, RECSIM_PRESETS
 from flair_rec.registry import AGENT_NAMES
 
 

@@ -29,7 +29,7 @@ the run's agent (its declared options, ``flair_rec.registry.option_agents``;
 :func:`check_agent_option`): else a one-line ConfigError "--set agent.cem_samples=8: agent
 flair has no option cem_samples (it applies to: cem); see flair-rec agents show flair".
 The env presets set options for every agent of an env (recsim.toml: FLAIR's critic_target),
-and for one agent in an ``[agent.NAME]`` table (:func:`agent_preset_tables`), and are not
+and for one agent in an ``[agent.NAME]`` table (``flair_rec.preset_files``), and are not
 checked; a config file's value equal to its preset's is a record of the
 preset (a run's ``config.toml``), not checked either. The agents ignore options that are
 not theirs. :func:`check_table` does the same for the tables of pipeline and experiment
@@ -55,14 +55,10 @@ except ImportError:  # pragma: no cover - Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
 from flair_rec.errors import ConfigError
+from flair_rec.preset_files import agent_preset_tables, load_preset
 from flair_rec.registry import check_agent_name, option_agents
 from flair_rec.spec import AgentConfig
 from flair_rec.toml_io import read_toml
-
-ENV_PRESETS = ("recsim", "recsim-5k", "recsim-100k", "recsim-1m", "mine-world",
-               "mine-world-small", "reacher", "reacher-d5")
-RECSIM_PRESETS = tuple(env for env in ENV_PRESETS if env.startswith("recsim"))
-"""The presets a ``--catalog`` (a RecSim catalog) can train with."""
 
 
 @dataclass(frozen=True)
@@ -140,57 +136,6 @@ class TrainConfig:
 RUN_FIELDS: tuple[str, ...] = tuple(
     f.name for f in dataclasses.fields(TrainConfig) if f.name not in ("env_kwargs", "agent_config")
 )
-
-
-# ----------------------------------------------------------------------------- presets
-
-def preset_path(env: str) -> Path:
-    """Path of the packaged preset of ``env``."""
-    return Path(str(importlib.resources.files("flair_rec") / "presets" / f"{env}.toml"))
-
-
-def load_preset(env: str, _seen: tuple[str, ...] = ()) -> dict[str, Any]:
-    """The preset of ``env`` as a raw ``{"run", "env", "agent"}`` dict; an ``[agent.NAME]``
-    sub-table (options for agent NAME only, :func:`agent_preset_tables`) stays nested.
-
-    A preset that starts with ``extends = "BASE"`` is preset BASE with its own values over
-    BASE's, table by table (recsim-100k.toml: recsim.toml with more items and an IVF index).
-    """
-    if env not in ENV_PRESETS:
-        raise ConfigError(f"unknown env {env!r}; valid: {', '.join(ENV_PRESETS)}")
-    preset = read_toml(preset_path(env))
-    base = preset.pop("extends", None)
-    if base is None:
-        return preset
-    if base in (*_seen, env):
-        raise ConfigError(f"preset {env}: extends = {base!r} extends itself")
-    merged = load_preset(base, (*_seen, env))
-    _merge_tables(merged, preset)
-    return merged
-
-
-def _merge_tables(into: dict[str, Any], over: dict[str, Any]) -> None:
-    """``over``'s values into ``into``, sub-tables merged key by key."""
-    for key, value in over.items():
-        if isinstance(value, dict) and isinstance(into.get(key), dict):
-            _merge_tables(into[key], value)
-        else:
-            into[key] = value
-
-
-def agent_preset_tables(preset: dict[str, Any], origin: str) -> dict[str, dict[str, Any]]:
-    """Pop a preset's ``[agent.NAME]`` sub-tables out of its ``[agent]`` table: the options
-    it sets for agent NAME only, over the ``[agent]`` options every agent of the env gets
-    (the RecSim presets give FLAIR and its ablations the selection Q's logistic link)."""
-    agent_table = preset.get("agent", {})
-    tables = {name: agent_table.pop(name) for name in
-              [key for key, value in agent_table.items() if isinstance(value, dict)]}
-    for name in tables:
-        try:
-            check_agent_name(name)
-        except ConfigError as error:
-            raise ConfigError(f"{origin}: [agent.{name}]: {error}") from None
-    return tables
 
 
 def _chosen_agent(agent: str | None, file_layer: dict[str, Any],

@@ -41,15 +41,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from flair_rec.config import (
-    ENV_PRESETS,
-    INT64_MAX,
-    check_table,
-    resolve_config,
-    unknown_key_error,
-)
+from flair_rec.config import INT64_MAX, check_table, resolve_config, unknown_key_error
 from flair_rec.errors import ConfigError, FlairError
 from flair_rec.pipelines.commands import CommandResult, run_flair_rec, set_args
+from flair_rec.preset_files import ENV_PRESETS
 from flair_rec.registry import AGENT_NAMES, option_applies
 from flair_rec.toml_io import read_toml
 from flair_rec.utils import atomic_write_json

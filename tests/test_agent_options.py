@@ -182,7 +182,8 @@ def test_a_config_file_is_checked_against_the_agent(tmp_path):
 
 
 def test_presets_set_options_of_some_agents_only():
-    from flair_rec.config import load_preset, resolve_config
+    from flair_rec.config import resolve_config
+    from flair_rec.preset_files import load_preset
 
     preset = load_preset("recsim")["agent"]
     assert {"critic_target", "selection_anchor"} <= set(preset)
@@ -218,7 +219,7 @@ def test_a_preset_sets_options_for_one_agent_in_its_agent_table(env):
 
 def test_a_preset_that_extends_another_is_the_base_with_its_own_values():
     """recsim-5k / -100k / -1m are ``extends = "recsim"`` plus what they change."""
-    from flair_rec.config import load_preset
+    from flair_rec.preset_files import load_preset
 
     base = load_preset("recsim")
     changes = {"recsim-5k": {"env": {"num_items": 5000, "dim": 60}},
@@ -234,7 +235,7 @@ def test_a_preset_that_extends_another_is_the_base_with_its_own_values():
 
 
 def test_an_agent_table_of_a_preset_names_a_registered_agent():
-    from flair_rec.config import agent_preset_tables
+    from flair_rec.preset_files import agent_preset_tables
 
     preset = {"agent": {"k": 4, "flair": {"k": 3}, "flairr": {"k": 2}}}
     with pytest.raises(ConfigError, match=r"^preset x: \[agent.flairr\]: unknown agent "

@@ -102,7 +102,7 @@ def test_cost_estimate_prefers_speeds_of_finished_runs(tmp_path):
 
 def test_reference_speeds_name_real_pairs_and_give_the_train_estimate():
     from flair_rec.cli.train import _time_estimate
-    from flair_rec.config import ENV_PRESETS
+    from flair_rec.preset_files import ENV_PRESETS
     from flair_rec.registry import AGENT_NAMES
     from flair_rec.training.speeds import REFERENCE_STEPS_PER_SECOND
 

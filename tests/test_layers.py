@@ -15,8 +15,8 @@ PACKAGES = {"flair_rec": ROOT / "flair_rec", "flair_rec.cli": ROOT / "cli",
             "flair_rec.serving": ROOT / "serving"}
 LAYERS = {
     0: ["errors", "utils", "threads", "progress", "profiling", "folder_swap", "toml_io"],
-    1: ["spec", "registry", "config", "candidates", "propensity", "catalog", "logs",
-        "item_keys", "id_map", "envs", "diagnostics"],
+    1: ["spec", "registry", "config", "preset_files", "candidates", "propensity", "catalog",
+        "logs", "item_keys", "id_map", "envs", "diagnostics"],
     2: ["agents", "networks", "replay", "checkpoints"],
     3: ["training", "offline", "export", "bundle_update", "evaluation", "serving", "feedback",
         "obp_export", "obp_import", "picture"],

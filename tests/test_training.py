@@ -16,15 +16,9 @@ import pytest
 from support.cli import run_cli  # noqa: E402
 from support.settings import TINY  # noqa: E402
 
-from flair_rec.config import (
-    ENV_PRESETS,
-    TrainConfig,
-    config_from_dict,
-    load_preset,
-    parse_set,
-    resolve_config,
-)
+from flair_rec.config import TrainConfig, config_from_dict, parse_set, resolve_config
 from flair_rec.errors import CheckpointError, ConfigError
+from flair_rec.preset_files import ENV_PRESETS, load_preset
 from flair_rec.toml_io import dumps_toml, read_toml
 
 
