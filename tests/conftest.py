@@ -16,6 +16,16 @@ from dataclasses import dataclass  # noqa: E402
 
 import pytest  # noqa: E402
 
+# The modules whose learning runs and grids take 10-50 s a test: collected first, so that
+# `make test`'s two workers take them at the start and finish on the short tests together
+# (in file order they came last, and one worker ran the last of them while the other idled).
+LONG_MODULES = ("test_learning.py", "test_savo.py", "test_more_agents.py",
+                "test_continuous_agents.py", "test_pipelines.py", "test_ope_ray.py")
+
+
+def pytest_collection_modifyitems(items):
+    items.sort(key=lambda item: item.path.name not in LONG_MODULES)  # stable: file order kept
+
 
 @dataclass
 class CliResult:
