@@ -57,7 +57,7 @@ except ImportError:  # pragma: no cover - Python 3.10
 from flair_rec.errors import ConfigError
 from flair_rec.preset_files import agent_preset_tables, load_preset
 from flair_rec.registry import check_agent_name, option_agents
-from flair_rec.spec import AgentConfig
+from flair_rec.spec import AgentConfig, config_arguments
 from flair_rec.toml_io import read_toml
 
 
@@ -395,8 +395,8 @@ def resolve_config(env: str | None = None, *, agent: str | None = None,
     agent_fields = _agent_fields()
     preset = load_preset(env)
     per_agent = agent_preset_tables(preset, f"preset {env}")
+    chosen = check_agent_name(_chosen_agent(agent, file_layer, set_pairs, preset))
     _apply_layer(merged, preset, f"preset {env}", agent_fields, strict=True)
-    chosen = _chosen_agent(agent, file_layer, set_pairs, preset)
     if chosen in per_agent:
         _apply_layer(merged, {"agent": per_agent[chosen]}, f"preset {env} [agent.{chosen}]",
                      agent_fields, strict=True)
@@ -424,9 +424,7 @@ def resolve_config(env: str | None = None, *, agent: str | None = None,
         if value is not None:
             _set_one(merged, "run", key, value, "option", agent_fields, strict=True)
     merged["run"]["env"] = env
-    if agent is not None:
-        merged["run"]["agent"] = agent
-    chosen = check_agent_name(merged["run"].get("agent", TrainConfig.agent))
+    merged["run"]["agent"] = chosen  # what the layers set, in their order (_chosen_agent)
     for key, where in user_set.items():
         check_agent_option(where, key, chosen)
     config = TrainConfig(**merged["run"], env_kwargs=merged["env"],
@@ -551,8 +549,7 @@ def _validate_agent(config: TrainConfig) -> None:
             raise ConfigError(f"{where}: must be a list of layer sizes >= 1")
     # the checks across options (AgentConfig.__post_init__: the logistic link with gamma > 0,
     # more CEM elites than samples, ...) before anything is written, not when the agent is built
-    AgentConfig(**{key: tuple(value) if isinstance(value, list) else value
-                   for key, value in agent.items()})
+    AgentConfig(**config_arguments(agent))
     batch_size = agent.get("batch_size", _agent_fields().get("batch_size"))
     if isinstance(batch_size, int) and config.buffer_size < batch_size:
         raise ConfigError(f"buffer_size = {config.buffer_size}: smaller than agent.batch_size = "

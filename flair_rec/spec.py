@@ -494,6 +494,13 @@ OFFLINE_SAFEGUARD_OPTIONS = ("offline_safeguard", "cql_alpha", "cql_samples", "b
 """Read only when training from a decision log (``flair-rec train --logs``)."""
 
 
+def config_arguments(table: dict[str, Any]) -> dict[str, Any]:
+    """An ``[agent]`` table's values as ``AgentConfig`` arguments: TOML's lists become the
+    tuples the frozen config holds."""
+    return {key: tuple(value) if isinstance(value, list) else value
+            for key, value in table.items()}
+
+
 def field_docs(cls: type = AgentConfig) -> dict[str, str]:
     """``{field: docstring}`` of a dataclass whose fields are documented by a string literal
     after each (AgentConfig), read from the source with ``ast`` (no import of the agents)."""

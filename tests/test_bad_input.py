@@ -73,17 +73,17 @@ class Payload:
         return (os.system, (f"touch {self.marker}",))
 
 
-@pytest.mark.parametrize("sets", [["agent.gamma=0.9"],
-                                  ["agent.cem_elites=9", "agent.cem_samples=4"]])
-def test_options_that_contradict_each_other_stop_train_before_it_writes(tmp_path, sets):
+@pytest.mark.parametrize(("env", "agent", "sets", "named"), [
+    ("recsim", "flair", ["agent.gamma=0.9"], "agent.selection_link='logistic'"),
+    ("reacher-d5", "cem", ["agent.cem_elites=9", "agent.cem_samples=4"], "agent.cem_elites")])
+def test_options_that_contradict_each_other_stop_train_before_it_writes(tmp_path, env, agent,
+                                                                        sets, named):
     """The checks across agent options (the logistic link with gamma > 0, more CEM elites
     than samples) are one-line errors before the run folder exists."""
     out = tmp_path / "run"
-    agent = "cem" if "cem" in sets[0] else "flair"
-    env = "reacher-d5" if agent == "cem" else "recsim"
     args = [f"--set={item}" for item in sets]
     one_error_line(run_cli("train", "--env", env, "--agent", agent, "--steps", "50", *args,
-                           "--out", out), sets[0].split("=")[0])
+                           "--out", out), named)
     assert not out.exists()
 
 

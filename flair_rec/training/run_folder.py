@@ -20,7 +20,7 @@ from flair_rec.checkpoints import (
 from flair_rec.config import TrainConfig, config_from_dict
 from flair_rec.errors import CheckpointError, ConfigError
 from flair_rec.item_keys import ITEM_KEYS_FILE, read_item_keys
-from flair_rec.spec import AgentConfig, EnvSpec
+from flair_rec.spec import AgentConfig, EnvSpec, config_arguments
 from flair_rec.toml_io import read_toml
 
 CHECKPOINT_FORMAT = 2  # 2: plain data only (weights_only); 1 pickled the env
@@ -161,8 +161,7 @@ def build_agent_config(cls: type, config: TrainConfig) -> Any:
     if unknown:
         raise ConfigError(f"agent.{unknown[0]}: unknown agent key; valid: "
                           f"{', '.join(sorted(names))}")
-    values = {key: tuple(v) if isinstance(v, list) else v for key, v in config.agent_config.items()}
-    return cls(**values)
+    return cls(**config_arguments(config.agent_config))
 
 
 def recorded_catalog_config(config: TrainConfig) -> TrainConfig:
